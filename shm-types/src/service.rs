@@ -1,0 +1,700 @@
+//! Service names, QoS, and the one helper every process uses to open a service.
+//!
+//! Every service is a publish-subscribe service plus a companion *event* service of the same
+//! name: a subscriber cannot sit in a WaitSet, its listener can. The publisher notifies
+//! [`EV_SAMPLE`] after each send; iceoryx2 itself notifies when a publisher's notifier appears,
+//! leaves cleanly, or is found dead ([`LinkEvent`]).
+//!
+//! QoS is set explicitly and identically by every process (iceoryx2 verifies a setting on open
+//! only if it was set, and only as a minimum), so settings never diverge.
+
+use core::fmt;
+use core::marker::PhantomData;
+use core::time::Duration;
+
+use iceoryx2::config::Config;
+use iceoryx2::node::NodeCreationFailure;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::{Publisher as IoxPublisher, PublisherCreateError};
+use iceoryx2::port::subscriber::Subscriber as IoxSubscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+use iceoryx2::service::port_factory::{event, publish_subscribe, request_response};
+
+use crate::clock::monotonic_ns;
+use crate::msg::{
+    Backend, ControlRequest, ControlResponse, FlowSample, FusedPose, GnssFix, GroundTruth, Health,
+    MagSample, Message, WheelOdom,
+};
+use crate::names::{Namespace, Role};
+
+/// Event ids on every companion event service.
+pub const EV_SAMPLE: usize = 1;
+pub const EV_PUBLISHER_UP: usize = 2;
+pub const EV_PUBLISHER_DOWN: usize = 3;
+pub const EV_PUBLISHER_DEAD: usize = 4;
+
+/// Quality of service of one service.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Qos {
+    /// Samples a late-joining subscriber receives at once (a restarted fusion or logger gets the
+    /// last value immediately).
+    pub history: usize,
+    /// Largest per-subscriber queue a subscriber may request. Sized for the logger, which must be
+    /// lossless across a scheduling hiccup: 1 s of the fastest stream.
+    pub max_buffer: usize,
+    pub max_borrowed: usize,
+    /// 1 for every stream: the interlock that makes a swap explicit (a second live producer is
+    /// refused instead of interleaving with the first).
+    pub max_publishers: usize,
+    pub max_subscribers: usize,
+    pub max_nodes: usize,
+}
+
+/// Sensor streams, truth and pose: up to 250 Hz.
+pub const STREAM_QOS: Qos = Qos {
+    history: 1,
+    max_buffer: 256,
+    max_borrowed: 4,
+    max_publishers: 1,
+    max_subscribers: 8,
+    max_nodes: 16,
+};
+
+/// Health reports: ~2 Hz, 4 KB each.
+pub const HEALTH_QOS: Qos = Qos {
+    history: 1,
+    max_buffer: 16,
+    max_borrowed: 2,
+    max_publishers: 1,
+    max_subscribers: 8,
+    max_nodes: 16,
+};
+
+/// A typed service: path below the namespace plus QoS.
+#[derive(Debug)]
+pub struct ServiceSpec<T> {
+    pub path: &'static str,
+    pub qos: Qos,
+    _t: PhantomData<fn() -> T>,
+}
+
+impl<T> Clone for ServiceSpec<T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<T> Copy for ServiceSpec<T> {}
+
+impl<T> ServiceSpec<T> {
+    pub const fn new(path: &'static str, qos: Qos) -> Self {
+        Self {
+            path,
+            qos,
+            _t: PhantomData,
+        }
+    }
+}
+
+pub const GNSS: ServiceSpec<GnssFix> = ServiceSpec::new("sensor/gnss", STREAM_QOS);
+pub const FLOW: ServiceSpec<FlowSample> = ServiceSpec::new("sensor/flow", STREAM_QOS);
+pub const MAG: ServiceSpec<MagSample> = ServiceSpec::new("sensor/mag", STREAM_QOS);
+pub const ODOM: ServiceSpec<WheelOdom> = ServiceSpec::new("sensor/odom", STREAM_QOS);
+pub const POSE: ServiceSpec<FusedPose> = ServiceSpec::new("fusion/pose", STREAM_QOS);
+pub const TRUTH: ServiceSpec<GroundTruth> = ServiceSpec::new("sim/truth", STREAM_QOS);
+
+/// Path of the supervisor's request-response control service.
+pub const CONTROL_PATH: &str = "control/supervisor";
+
+/// `health/<role>`.
+pub const fn health(role: Role) -> ServiceSpec<Health> {
+    let path = match role {
+        Role::Gnss => "health/gnss",
+        Role::Flow => "health/flow",
+        Role::Mag => "health/mag",
+        Role::Odom => "health/odom",
+        Role::Truth => "health/truth",
+        Role::Fusion => "health/fusion",
+        Role::Guidance => "health/guidance",
+        Role::Logger => "health/logger",
+        Role::Status => "health/status",
+        Role::Supervisor => "health/supervisor",
+    };
+    ServiceSpec::new(path, HEALTH_QOS)
+}
+
+/// Everything that can go wrong when talking to shared memory, with a one-line explanation.
+#[derive(Debug)]
+pub enum IpcError {
+    /// Another live process already publishes on this service.
+    PublisherExists {
+        service: String,
+    },
+    /// The service exists with another type layout or version (an old binary still running, or
+    /// leftovers of a crashed creation).
+    Incompatible {
+        service: String,
+        detail: String,
+    },
+    Node(String),
+    Service {
+        service: String,
+        detail: String,
+    },
+    Port {
+        service: String,
+        detail: String,
+    },
+    Transfer {
+        service: String,
+        detail: String,
+    },
+}
+
+impl fmt::Display for IpcError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::PublisherExists { service } => write!(
+                f,
+                "service '{service}' already has a live publisher: stop the other producer first (or use `agriloc swap`)"
+            ),
+            Self::Incompatible { service, detail } => write!(
+                f,
+                "service '{service}' exists with an incompatible layout ({detail}): is an older agriloc still running? \
+                 `agriloc clean` removes leftovers of crashed processes"
+            ),
+            Self::Node(d) => write!(f, "cannot create the iceoryx2 node: {d}"),
+            Self::Service { service, detail } => {
+                write!(f, "cannot open service '{service}': {detail}")
+            }
+            Self::Port { service, detail } => {
+                write!(f, "cannot create a port on '{service}': {detail}")
+            }
+            Self::Transfer { service, detail } => {
+                write!(f, "transfer on '{service}' failed: {detail}")
+            }
+        }
+    }
+}
+
+impl std::error::Error for IpcError {}
+
+/// The iceoryx2 configuration every agriloc process uses. Built in code (not looked up in the
+/// working directory), so a process started from anywhere behaves the same and iceoryx2 never
+/// warns about a missing config file. `AGRILOC_IOX2_CONFIG` may point to a TOML file instead.
+pub fn iceoryx2_config() -> Result<Config, IpcError> {
+    match std::env::var("AGRILOC_IOX2_CONFIG") {
+        Ok(path) if !path.is_empty() => {
+            let fp = FilePath::new(path.as_bytes())
+                .map_err(|e| IpcError::Node(format!("AGRILOC_IOX2_CONFIG={path}: {e:?}")))?;
+            Config::from_file(&fp)
+                .map_err(|e| IpcError::Node(format!("AGRILOC_IOX2_CONFIG={path}: {e:?}")))
+        }
+        _ => Ok(Config::default()),
+    }
+}
+
+/// Sets iceoryx2's log level from `IOX2_LOG_LEVEL`, defaulting to warnings only.
+pub fn init_iceoryx2_logging() {
+    set_log_level_from_env_or(LogLevel::Warn);
+}
+
+/// One process's handle on the pipeline's shared memory: its node, namespace and role.
+pub struct Ipc {
+    node: Node<ipc::Service>,
+    ns: Namespace,
+    role: Role,
+    pid: u32,
+}
+
+impl fmt::Debug for Ipc {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Ipc")
+            .field("ns", &self.ns)
+            .field("role", &self.role)
+            .finish()
+    }
+}
+
+impl Ipc {
+    /// Creates this process's node (named `<ns>.<role>`). Creating a node also removes the
+    /// resources of dead nodes (a crashed producer), per iceoryx2's default configuration.
+    pub fn open(ns: &Namespace, role: Role) -> Result<Self, IpcError> {
+        init_iceoryx2_logging();
+        let config = iceoryx2_config()?;
+        let name = format!("{}.{}", ns.as_str(), role.name());
+        let node_name: NodeName = name
+            .as_str()
+            .try_into()
+            .map_err(|e| IpcError::Node(format!("node name {name:?}: {e:?}")))?;
+        let node = NodeBuilder::new()
+            .name(&node_name)
+            .config(&config)
+            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+            .create::<ipc::Service>()
+            .map_err(|e: NodeCreationFailure| IpcError::Node(format!("{e:?}")))?;
+        Ok(Self {
+            node,
+            ns: ns.clone(),
+            role,
+            pid: std::process::id(),
+        })
+    }
+
+    pub fn node(&self) -> &Node<ipc::Service> {
+        &self.node
+    }
+    pub fn namespace(&self) -> &Namespace {
+        &self.ns
+    }
+    pub fn role(&self) -> Role {
+        self.role
+    }
+
+    /// Removes the resources of crashed processes; returns how many nodes were cleaned up.
+    pub fn cleanup_dead_nodes(&self) -> usize {
+        self.node.try_cleanup_dead_nodes().cleanups as usize
+    }
+
+    fn service_name(&self, path: &str) -> Result<(String, ServiceName), IpcError> {
+        let full = self.ns.service(path);
+        let name: ServiceName = full.as_str().try_into().map_err(|e| IpcError::Service {
+            service: full.clone(),
+            detail: format!("{e:?}"),
+        })?;
+        Ok((full, name))
+    }
+
+    fn open_pair<T: Message>(
+        &self,
+        spec: &ServiceSpec<T>,
+    ) -> Result<
+        (
+            String,
+            publish_subscribe::PortFactory<ipc::Service, T, ()>,
+            event::PortFactory<ipc::Service>,
+        ),
+        IpcError,
+    > {
+        let (full, name) = self.service_name(spec.path)?;
+        let q = spec.qos;
+        let open_ps = || {
+            self.node
+                .service_builder(&name)
+                .publish_subscribe::<T>()
+                .history_size(q.history)
+                .subscriber_max_buffer_size(q.max_buffer)
+                .subscriber_max_borrowed_samples(q.max_borrowed)
+                .enable_safe_overflow(true)
+                .max_publishers(q.max_publishers)
+                .max_subscribers(q.max_subscribers)
+                .max_nodes(q.max_nodes)
+                .open_or_create()
+        };
+        let ps = match open_ps() {
+            Ok(ps) => ps,
+            Err(first) => {
+                // Leftovers of a crashed creator can block the open; clean up once and retry.
+                self.cleanup_dead_nodes();
+                open_ps().map_err(|e| {
+                    let detail = format!("{e:?} (first attempt: {first:?})");
+                    if detail.contains("Incompatible") || detail.contains("VersionMismatch") {
+                        IpcError::Incompatible {
+                            service: full.clone(),
+                            detail,
+                        }
+                    } else {
+                        IpcError::Service {
+                            service: full.clone(),
+                            detail,
+                        }
+                    }
+                })?
+            }
+        };
+        let ev = self
+            .node
+            .service_builder(&name)
+            .event()
+            .max_notifiers(4)
+            .max_listeners(q.max_subscribers + 4)
+            .max_nodes(q.max_nodes)
+            .event_id_max_value(8)
+            .notifier_created_event(EventId::new(EV_PUBLISHER_UP))
+            .notifier_dropped_event(EventId::new(EV_PUBLISHER_DOWN))
+            .notifier_dead_event(EventId::new(EV_PUBLISHER_DEAD))
+            .open_or_create()
+            .map_err(|e| IpcError::Service {
+                service: full.clone(),
+                detail: format!("event: {e:?}"),
+            })?;
+        Ok((full, ps, ev))
+    }
+
+    /// The publisher of a stream. Fails with [`IpcError::PublisherExists`] while another live
+    /// process publishes on it; a crashed predecessor is cleaned up and does not count.
+    pub fn publisher<T: Message>(
+        &self,
+        spec: &ServiceSpec<T>,
+        backend: Backend,
+    ) -> Result<Publisher<T>, IpcError> {
+        let (service, ps, ev) = self.open_pair(spec)?;
+        let mut attempt = 0;
+        let publisher = loop {
+            match ps
+                .publisher_builder()
+                .max_loaned_samples(2)
+                .backpressure_strategy(BackpressureStrategy::DiscardData)
+                .create()
+            {
+                Ok(p) => break p,
+                Err(PublisherCreateError::ExceedsMaxSupportedPublishers) if attempt < 20 => {
+                    // A killed predecessor is only detected dead once its parent reaped it; give
+                    // that a moment (bounded), cleaning up on every try.
+                    attempt += 1;
+                    self.node
+                        .blocking_cleanup_dead_nodes(Duration::from_millis(50));
+                    std::thread::sleep(Duration::from_millis(50));
+                }
+                Err(PublisherCreateError::ExceedsMaxSupportedPublishers) => {
+                    return Err(IpcError::PublisherExists { service });
+                }
+                Err(e) => {
+                    return Err(IpcError::Port {
+                        service,
+                        detail: format!("{e:?}"),
+                    });
+                }
+            }
+        };
+        let notifier = ev
+            .notifier_builder()
+            .default_event_id(EventId::new(EV_SAMPLE))
+            .create()
+            .map_err(|e| IpcError::Port {
+                service: service.clone(),
+                detail: format!("notifier: {e:?}"),
+            })?;
+        // Connect to existing subscribers now so the first sample is not missed.
+        let _ = publisher.update_connections();
+        Ok(Publisher {
+            service,
+            publisher,
+            notifier,
+            next_seq: 0,
+            pid: self.pid,
+            backend: backend as u8,
+            _ps: ps,
+            _ev: ev,
+        })
+    }
+
+    /// A subscriber with a queue of `buffer` samples (≤ the service's maximum) and its listener.
+    pub fn subscriber<T: Message>(
+        &self,
+        spec: &ServiceSpec<T>,
+        buffer: usize,
+    ) -> Result<Subscriber<T>, IpcError> {
+        let (service, ps, ev) = self.open_pair(spec)?;
+        let buffer = buffer.clamp(1, spec.qos.max_buffer);
+        let subscriber = ps
+            .subscriber_builder()
+            .buffer_size(buffer)
+            .create()
+            .map_err(|e| IpcError::Port {
+                service: service.clone(),
+                detail: format!("{e:?}"),
+            })?;
+        let listener = ev.listener_builder().create().map_err(|e| IpcError::Port {
+            service: service.clone(),
+            detail: format!("listener: {e:?}"),
+        })?;
+        let _ = subscriber.update_connections();
+        Ok(Subscriber {
+            service,
+            path: spec.path,
+            subscriber,
+            listener,
+            _ps: ps,
+            _ev: ev,
+        })
+    }
+
+    fn control_factory(
+        &self,
+    ) -> Result<
+        (
+            String,
+            request_response::PortFactory<ipc::Service, ControlRequest, (), ControlResponse, ()>,
+        ),
+        IpcError,
+    > {
+        let (full, name) = self.service_name(CONTROL_PATH)?;
+        let f = self
+            .node
+            .service_builder(&name)
+            .request_response::<ControlRequest, ControlResponse>()
+            .max_servers(1)
+            .max_clients(4)
+            .max_active_requests_per_client(1)
+            .max_response_buffer_size(1)
+            .max_nodes(8)
+            .open_or_create()
+            .map_err(|e| IpcError::Service {
+                service: full.clone(),
+                detail: format!("{e:?}"),
+            })?;
+        Ok((full, f))
+    }
+
+    /// The supervisor's side of the control channel.
+    pub fn control_server(&self) -> Result<ControlServer, IpcError> {
+        let (service, f) = self.control_factory()?;
+        let server = f.server_builder().create().map_err(|e| {
+            let detail = format!("{e:?}");
+            if detail.contains("ExceedsMaxSupportedServers") {
+                IpcError::PublisherExists {
+                    service: service.clone(),
+                }
+            } else {
+                IpcError::Port {
+                    service: service.clone(),
+                    detail,
+                }
+            }
+        })?;
+        Ok(ControlServer {
+            service,
+            server,
+            _f: f,
+        })
+    }
+
+    /// A client of the running supervisor (`agriloc swap`).
+    pub fn control_client(&self) -> Result<ControlClient, IpcError> {
+        let (service, f) = self.control_factory()?;
+        let client = f.client_builder().create().map_err(|e| IpcError::Port {
+            service: service.clone(),
+            detail: format!("{e:?}"),
+        })?;
+        Ok(ControlClient {
+            service,
+            client,
+            _f: f,
+        })
+    }
+}
+
+/// Publishes samples of one stream: fills the header (sequence, publish time, pid, backend,
+/// source), writes the sample into a loaned shared-memory slot, sends it and notifies.
+pub struct Publisher<T: Message> {
+    service: String,
+    publisher: IoxPublisher<ipc::Service, T, ()>,
+    notifier: Notifier<ipc::Service>,
+    next_seq: u64,
+    pid: u32,
+    backend: u8,
+    _ps: publish_subscribe::PortFactory<ipc::Service, T, ()>,
+    _ev: event::PortFactory<ipc::Service>,
+}
+
+/// What one send achieved.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Sent {
+    pub seq: u64,
+    pub t_pub_ns: u64,
+    /// Subscribers the sample reached.
+    pub subscribers: usize,
+}
+
+impl<T: Message> Publisher<T> {
+    pub fn service(&self) -> &str {
+        &self.service
+    }
+
+    /// Sequence number the next sample will carry.
+    pub fn next_seq(&self) -> u64 {
+        self.next_seq
+    }
+
+    /// Publishes `msg`. Header fields `seq`, `t_pub_ns`, `producer_pid`, `backend` and `source`
+    /// are overwritten; `t_meas_ns` is the caller's.
+    pub fn publish(&mut self, msg: &T) -> Result<Sent, IpcError> {
+        let sample = self
+            .publisher
+            .loan_uninit()
+            .map_err(|e| IpcError::Transfer {
+                service: self.service.clone(),
+                detail: format!("loan: {e:?}"),
+            })?;
+        let seq = self.next_seq;
+        let mut value = *msg;
+        let h = value.header_mut();
+        h.seq = seq;
+        h.producer_pid = self.pid;
+        h.backend = self.backend;
+        h.source = T::SOURCE as u8;
+        let t_pub_ns = monotonic_ns();
+        h.t_pub_ns = t_pub_ns;
+        let sample = sample.write_payload(value);
+        let subscribers = sample.send().map_err(|e| IpcError::Transfer {
+            service: self.service.clone(),
+            detail: format!("send: {e:?}"),
+        })?;
+        self.next_seq += 1;
+        // A failed notify only delays a listener until its next wake-up; the sample is sent.
+        let _ = self.notifier.notify();
+        Ok(Sent {
+            seq,
+            t_pub_ns,
+            subscribers,
+        })
+    }
+}
+
+/// What a listener reports about the stream's publisher.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LinkEvent {
+    Sample,
+    PublisherUp,
+    PublisherDown,
+    PublisherDead,
+    Other(usize),
+}
+
+/// Subscribes to one stream; samples are read in place in shared memory.
+pub struct Subscriber<T: Message> {
+    service: String,
+    path: &'static str,
+    subscriber: IoxSubscriber<ipc::Service, T, ()>,
+    listener: Listener<ipc::Service>,
+    _ps: publish_subscribe::PortFactory<ipc::Service, T, ()>,
+    _ev: event::PortFactory<ipc::Service>,
+}
+
+/// A received sample: derefs to the payload, which stays in shared memory until dropped.
+pub type Received<T> = Sample<ipc::Service, T, ()>;
+
+impl<T: Message> Subscriber<T> {
+    pub fn service(&self) -> &str {
+        &self.service
+    }
+    /// Service path without the namespace (`sensor/gnss`).
+    pub fn path(&self) -> &'static str {
+        self.path
+    }
+
+    /// The next queued sample, borrowed from shared memory (zero copy).
+    pub fn receive(&self) -> Result<Option<Received<T>>, IpcError> {
+        self.subscriber.receive().map_err(|e| IpcError::Transfer {
+            service: self.service.clone(),
+            detail: format!("receive: {e:?}"),
+        })
+    }
+
+    /// The listener to attach to a WaitSet.
+    pub fn listener(&self) -> &Listener<ipc::Service> {
+        &self.listener
+    }
+
+    /// Drains pending events without blocking (must be called after every wake-up, otherwise the
+    /// WaitSet fires again at once).
+    pub fn drain_events(&self, mut f: impl FnMut(LinkEvent)) {
+        let _ = self.listener.try_wait(|ev| {
+            let id = ev.id.as_value();
+            f(match id {
+                EV_SAMPLE => LinkEvent::Sample,
+                EV_PUBLISHER_UP => LinkEvent::PublisherUp,
+                EV_PUBLISHER_DOWN => LinkEvent::PublisherDown,
+                EV_PUBLISHER_DEAD => LinkEvent::PublisherDead,
+                other => LinkEvent::Other(other),
+            })
+        });
+    }
+
+    /// Re-reads the service's port list (picks up a restarted publisher at once).
+    pub fn update_connections(&self) {
+        let _ = self.subscriber.update_connections();
+    }
+}
+
+/// The supervisor's side of `control/supervisor`.
+pub struct ControlServer {
+    service: String,
+    server: iceoryx2::port::server::Server<ipc::Service, ControlRequest, (), ControlResponse, ()>,
+    _f: request_response::PortFactory<ipc::Service, ControlRequest, (), ControlResponse, ()>,
+}
+
+impl ControlServer {
+    /// Answers every pending request with `handle`. Returns the number handled.
+    pub fn poll(
+        &self,
+        mut handle: impl FnMut(&ControlRequest) -> ControlResponse,
+    ) -> Result<usize, IpcError> {
+        let mut n = 0;
+        loop {
+            let req = self.server.receive().map_err(|e| IpcError::Transfer {
+                service: self.service.clone(),
+                detail: format!("receive: {e:?}"),
+            })?;
+            let Some(active) = req else { return Ok(n) };
+            let resp = handle(active.payload());
+            if let Ok(slot) = active.loan_uninit() {
+                let _ = slot.write_payload(resp).send();
+            }
+            n += 1;
+        }
+    }
+}
+
+/// A client of `control/supervisor`.
+pub struct ControlClient {
+    service: String,
+    client: iceoryx2::port::client::Client<ipc::Service, ControlRequest, (), ControlResponse, ()>,
+    _f: request_response::PortFactory<ipc::Service, ControlRequest, (), ControlResponse, ()>,
+}
+
+impl ControlClient {
+    /// Sends a request and waits up to `timeout` for the answer (polling every 5 ms: the
+    /// request-response API has no blocking receive).
+    pub fn request(
+        &self,
+        req: &ControlRequest,
+        timeout: Duration,
+    ) -> Result<ControlResponse, IpcError> {
+        let pending = self
+            .client
+            .send_copy(*req)
+            .map_err(|e| IpcError::Transfer {
+                service: self.service.clone(),
+                detail: format!("{e:?}"),
+            })?;
+        if pending.number_of_server_connections() == 0 {
+            return Err(IpcError::Transfer {
+                service: self.service.clone(),
+                detail: "no supervisor is running in this namespace (start one with `agriloc demo` or `agriloc up`)".into(),
+            });
+        }
+        let deadline = monotonic_ns() + timeout.as_nanos() as u64;
+        loop {
+            if let Some(resp) = pending.receive().map_err(|e| IpcError::Transfer {
+                service: self.service.clone(),
+                detail: format!("{e:?}"),
+            })? {
+                return Ok(*resp.payload());
+            }
+            if monotonic_ns() > deadline {
+                return Err(IpcError::Transfer {
+                    service: self.service.clone(),
+                    detail: format!(
+                        "the supervisor did not answer within {} s",
+                        timeout.as_secs()
+                    ),
+                });
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+}
