@@ -1,1 +1,415 @@
+//! # agriloc-scenario — the simulated world
+//!
+//! A scenario describes a field of crop rows, the ground-truth trajectory through it, and the
+//! parameters of each simulated sensor (noise, biases, distortions, outages, slip), all seeded
+//! and deterministic. The producers' sim models turn it into the bytes each real device sends;
+//! guidance uses its rows; the accuracy benchmark uses its ground truth.
+//!
+//! Scenarios come from TOML files or from the built-ins ([`Scenario::builtin`]): `demo` (the
+//! default, ~2.5 min), `field` (≥ 500 m serpentine with float, no-fix, dropout, slip),
+//! `stress` (120 s outage, long bad light, magnetic disturbance), `thesis-straight` (4.27 m at
+//! 0.2 m/s, GNSS only at start and stop).
 
+pub mod config;
+pub mod model;
+pub mod rng;
+pub mod trajectory;
+
+use serde::Deserialize;
+
+pub use config::{ConfigError, parse_toml};
+pub use model::*;
+pub use rng::{GaussMarkov, Rng};
+pub use trajectory::{RowLine, RowRelation, SegmentKind, Trajectory, TruthState, wrap_pi};
+
+/// A complete scenario.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Scenario {
+    pub name: String,
+    /// Seed of every noise stream (the launcher's `--seed` overrides it).
+    pub seed: u64,
+    /// How long the scenario runs (s); default: until 5 s after the robot stops.
+    pub duration_s: Option<f64>,
+    pub datum: Datum,
+    pub trajectory: TrajectorySpec,
+    pub gnss: GnssModel,
+    pub flow: FlowModel,
+    pub mag: MagModel,
+    pub odom: OdomModel,
+    pub truth: TruthModel,
+}
+
+impl Default for Scenario {
+    fn default() -> Self {
+        Self {
+            name: "demo".into(),
+            seed: 1,
+            duration_s: None,
+            datum: Datum::default(),
+            trajectory: TrajectorySpec::default(),
+            gnss: GnssModel::default(),
+            flow: FlowModel::default(),
+            mag: MagModel::default(),
+            odom: OdomModel::default(),
+            truth: TruthModel::default(),
+        }
+    }
+}
+
+/// Names of the built-in scenarios.
+pub const BUILTIN: [&str; 4] = ["demo", "field", "stress", "thesis-straight"];
+
+impl Scenario {
+    /// A built-in scenario by name.
+    pub fn builtin(name: &str) -> Option<Self> {
+        let mut s = Self::default();
+        match name {
+            "demo" => {}
+            "field" => {
+                s.name = "field".into();
+                s.trajectory = TrajectorySpec {
+                    rows: 6,
+                    row_length_m: 90.0,
+                    start_wait_s: 5.0,
+                    ..Default::default()
+                };
+                // Row i starts at ≈ 5 + 121.9·i s; turn i spans ≈ [117.5, 126.9] + 121.9·i s.
+                s.gnss.windows = vec![
+                    GnssWindow {
+                        from_s: 150.0,
+                        to_s: 180.0,
+                        state: RtkState::Float,
+                    },
+                    // 30 s without a fix, straddling the headland turn after row 2.
+                    GnssWindow {
+                        from_s: 350.0,
+                        to_s: 380.0,
+                        state: RtkState::NoFix,
+                    },
+                ];
+                s.flow.windows = vec![
+                    FlowWindow {
+                        from_s: 200.0,
+                        to_s: 203.0,
+                        kind: FlowWindowKind::Dropout,
+                    },
+                    FlowWindow {
+                        from_s: 450.0,
+                        to_s: 452.0,
+                        kind: FlowWindowKind::Dropout,
+                    },
+                ];
+                s.odom.slips = vec![SlipWindow {
+                    from_s: 420.0,
+                    to_s: 440.0,
+                    slip_ratio: 0.20,
+                }];
+            }
+            "stress" => {
+                s.name = "stress".into();
+                s.trajectory = TrajectorySpec {
+                    rows: 3,
+                    row_length_m: 90.0,
+                    start_wait_s: 5.0,
+                    ..Default::default()
+                };
+                s.gnss.windows = vec![GnssWindow {
+                    from_s: 60.0,
+                    to_s: 180.0,
+                    state: RtkState::NoFix,
+                }];
+                s.flow.windows = vec![FlowWindow {
+                    from_s: 200.0,
+                    to_s: 260.0,
+                    kind: FlowWindowKind::BadLight,
+                }];
+                // A parked trailer beside row 2.
+                s.mag.disturbances = vec![MagDisturbance {
+                    center_m: [50.0, 12.0],
+                    radius_m: 8.0,
+                    field_gauss: [0.15, -0.10, 0.05],
+                }];
+                s.odom.slips = vec![SlipWindow {
+                    from_s: 100.0,
+                    to_s: 110.0,
+                    slip_ratio: 0.25,
+                }];
+            }
+            "thesis-straight" => {
+                s.name = "thesis-straight".into();
+                s.trajectory = TrajectorySpec {
+                    rows: 1,
+                    row_length_m: 4.27,
+                    row_speed_mps: 0.2,
+                    start_wait_s: 5.0,
+                    ..Default::default()
+                };
+                // GNSS only while standing at the start and at the stop; flow is the only
+                // velocity source (no wheel odometer), as in the study.
+                let t_move = 5.0;
+                let t_stop = Trajectory::new(&s.trajectory)
+                    .map(|t| t.end_time_s())
+                    .unwrap_or(27.0);
+                s.gnss.windows = vec![GnssWindow {
+                    from_s: t_move,
+                    to_s: t_stop,
+                    state: RtkState::NoFix,
+                }];
+                s.flow.windows.clear();
+                s.odom.enabled = false;
+                s.odom.slips.clear();
+                s.duration_s = Some(t_stop + 5.0);
+            }
+            _ => return None,
+        }
+        Some(s)
+    }
+
+    /// Loads `spec`: a built-in name, or a path to a TOML file.
+    pub fn load(spec: &str) -> Result<Self, ConfigError> {
+        if let Some(s) = Self::builtin(spec) {
+            return Ok(s);
+        }
+        let text = std::fs::read_to_string(spec).map_err(|e| ConfigError {
+            file: spec.to_owned(),
+            line: None,
+            column: None,
+            field: None,
+            message: format!(
+                "cannot read scenario ({e}); built-in scenarios are: {}",
+                BUILTIN.join(", ")
+            ),
+        })?;
+        Self::from_toml(spec, &text)
+    }
+
+    /// Parses and validates a scenario file's text.
+    pub fn from_toml(file: &str, text: &str) -> Result<Self, ConfigError> {
+        let s: Scenario = parse_toml(file, text)?;
+        s.validate(file, Some(text))?;
+        Ok(s)
+    }
+
+    /// Checks ranges and consistency; errors name the field (and its line when `text` is given).
+    pub fn validate(&self, file: &str, text: Option<&str>) -> Result<(), ConfigError> {
+        let bad = |field: &str, msg: &str| Err(config::invalid(file, text, field, msg));
+        let positive = |v: f64| v.is_finite() && v > 0.0;
+        if let Err(e) = Trajectory::new(&self.trajectory) {
+            return bad(e.field, &e.message);
+        }
+        if let Some(d) = self.duration_s {
+            if !positive(d) {
+                return bad("duration_s", "must be > 0");
+            }
+        }
+        if !(self.datum.lat_deg.abs() <= 90.0
+            && self.datum.lon_deg.abs() <= 180.0
+            && self.datum.height_m.is_finite())
+        {
+            return bad(
+                "datum",
+                "latitude must be within ±90°, longitude within ±180°",
+            );
+        }
+        if !positive(self.gnss.rate_hz) || self.gnss.rate_hz > 20.0 {
+            return bad("gnss.rate_hz", "must be in (0, 20] Hz");
+        }
+        if !(self.gnss.latency_ms.is_finite() && (0.0..=1000.0).contains(&self.gnss.latency_ms)) {
+            return bad("gnss.latency_ms", "must be within 0..1000 ms");
+        }
+        for (i, w) in self.gnss.windows.iter().enumerate() {
+            if !(w.from_s.is_finite() && w.to_s.is_finite() && w.to_s > w.from_s) {
+                return bad(&format!("gnss.window[{i}].to_s"), "must be after from_s");
+            }
+        }
+        for (name, v) in [
+            ("gnss.fixed_sigma_m", self.gnss.fixed_sigma_m),
+            ("gnss.float_sigma_m", self.gnss.float_sigma_m),
+            ("gnss.gnss3d_sigma_m", self.gnss.gnss3d_sigma_m),
+            ("gnss.fixed_h_acc_m", self.gnss.fixed_h_acc_m),
+            ("gnss.float_h_acc_m", self.gnss.float_h_acc_m),
+            ("gnss.gnss3d_h_acc_m", self.gnss.gnss3d_h_acc_m),
+            ("gnss.s_acc_mps", self.gnss.s_acc_mps),
+            ("flow.height_m", self.flow.height_m),
+            ("flow.focal_length_px", self.flow.focal_length_px),
+            ("flow.read_rate_hz", self.flow.read_rate_hz),
+            ("flow.frame_rate_hz", self.flow.frame_rate_hz),
+            ("flow.scale_true", self.flow.scale_true),
+            ("flow.sonar_rate_hz", self.flow.sonar_rate_hz),
+            ("mag.rate_hz", self.mag.rate_hz),
+            ("mag.field_gauss", self.mag.field_gauss),
+            (
+                "odom.wheel_circumference_m",
+                self.odom.wheel_circumference_m,
+            ),
+            ("odom.true_circumference_m", self.odom.true_circumference_m),
+            ("truth.rate_hz", self.truth.rate_hz),
+        ] {
+            if !positive(v) {
+                return bad(name, "must be > 0");
+            }
+        }
+        for (name, v) in [
+            ("gnss.vel_sigma_mps", self.gnss.vel_sigma_mps),
+            ("flow.flow_noise_px", self.flow.flow_noise_px),
+            ("flow.gyro_noise_rps", self.flow.gyro_noise_rps),
+            ("flow.sonar_noise_m", self.flow.sonar_noise_m),
+            ("mag.noise_gauss", self.mag.noise_gauss),
+            ("odom.edge_jitter_us", self.odom.edge_jitter_us),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return bad(name, "must be >= 0");
+            }
+        }
+        for (i, w) in self.flow.windows.iter().enumerate() {
+            if !(w.from_s.is_finite() && w.to_s.is_finite() && w.to_s > w.from_s) {
+                return bad(&format!("flow.window[{i}].to_s"), "must be after from_s");
+            }
+        }
+        if ![1370, 1090, 820, 660, 440, 390, 330, 230].contains(&self.mag.gain_lsb_per_gauss) {
+            return bad(
+                "mag.gain_lsb_per_gauss",
+                "must be one of the HMC5883L gains 1370, 1090, 820, 660, 440, 390, 330, 230",
+            );
+        }
+        if self.mag.rate_hz > 160.0 {
+            return bad("mag.rate_hz", "the HMC5883L delivers at most 160 Hz");
+        }
+        if self.odom.magnets_per_turn == 0 {
+            return bad("odom.magnets_per_turn", "must be at least 1");
+        }
+        if !(self.odom.duty_cycle > 0.0 && self.odom.duty_cycle < 1.0) {
+            return bad("odom.duty_cycle", "must be strictly between 0 and 1");
+        }
+        for (i, w) in self.odom.slips.iter().enumerate() {
+            if !(w.to_s > w.from_s && w.slip_ratio.is_finite() && w.slip_ratio > -1.0) {
+                return bad(
+                    &format!("odom.slip[{i}]"),
+                    "needs to_s > from_s and slip_ratio > -1",
+                );
+            }
+        }
+        Ok(())
+    }
+
+    /// The ground-truth trajectory (validated scenarios always have one).
+    pub fn trajectory(&self) -> Trajectory {
+        Trajectory::new(&self.trajectory).unwrap_or_else(|_| {
+            Trajectory::new(&TrajectorySpec::default()).expect("the default trajectory is valid")
+        })
+    }
+
+    /// Scenario length in seconds.
+    pub fn duration_s(&self) -> f64 {
+        self.duration_s
+            .unwrap_or_else(|| self.trajectory().end_time_s() + 5.0)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_builtin_is_valid() {
+        for name in BUILTIN {
+            let s = Scenario::builtin(name).unwrap();
+            s.validate("<built-in>", None)
+                .unwrap_or_else(|e| panic!("{name}: {e}"));
+            assert!(s.duration_s() > 10.0);
+        }
+    }
+
+    #[test]
+    fn field_is_long_enough_and_its_outage_straddles_a_turn() {
+        let s = Scenario::builtin("field").unwrap();
+        let tr = s.trajectory();
+        assert!(tr.length_m() >= 500.0, "{}", tr.length_m());
+        let nofix = s
+            .gnss
+            .windows
+            .iter()
+            .find(|w| w.state == RtkState::NoFix)
+            .unwrap();
+        assert_eq!(nofix.to_s - nofix.from_s, 30.0);
+        let turning = (0..300)
+            .map(|i| nofix.from_s + i as f64 * 0.1)
+            .any(|t| matches!(tr.state_at(t).kind, SegmentKind::Turn(_)));
+        assert!(turning, "the no-fix window should include a headland turn");
+        for t in [10.0, 100.0, 300.0] {
+            let v = tr.state_at(t).speed_mps;
+            assert!((0.5..=1.0).contains(&v), "speed {v} at {t}");
+        }
+    }
+
+    #[test]
+    fn thesis_straight_has_gnss_only_at_rest() {
+        let s = Scenario::builtin("thesis-straight").unwrap();
+        let tr = s.trajectory();
+        assert!((tr.length_m() - 4.27).abs() < 1e-12);
+        assert_eq!(s.gnss.state_at(1.0), RtkState::Fixed);
+        assert_eq!(s.gnss.state_at(10.0), RtkState::NoFix);
+        assert_eq!(s.gnss.state_at(tr.end_time_s() + 0.1), RtkState::Fixed);
+        assert!(!s.odom.enabled);
+    }
+
+    #[test]
+    fn partial_file_overrides_defaults() {
+        let s = Scenario::from_toml(
+            "x.toml",
+            "name = \"mine\"\n[trajectory]\nrows = 2\n[gnss]\nrate_hz = 8.0\n",
+        )
+        .unwrap();
+        assert_eq!(s.name, "mine");
+        assert_eq!(s.trajectory.rows, 2);
+        assert_eq!(s.gnss.rate_hz, 8.0);
+        assert_eq!(s.flow, FlowModel::default());
+    }
+
+    #[test]
+    fn bad_files_name_file_line_and_field() {
+        let text = "[gnss]\nrate_hz = 5.0\n\n[[gnss.window]]\nfrom_s = 10.0\nto_s = 5.0\nstate = \"fixed\"\n";
+        let e = Scenario::from_toml("bad.toml", text).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "bad.toml:6: gnss.window[0].to_s: must be after from_s"
+        );
+
+        let e = Scenario::from_toml("bad.toml", "[gnss.window]\n").unwrap_err();
+        assert_eq!(e.file, "bad.toml");
+        assert!(e.line.is_some(), "{e}");
+
+        let e = Scenario::from_toml("bad.toml", "[mag]\ngain_lsb_per_gauss = 1000\n").unwrap_err();
+        assert_eq!(e.line, Some(2));
+        assert_eq!(e.field.as_deref(), Some("mag.gain_lsb_per_gauss"));
+
+        let e = Scenario::from_toml(
+            "bad.toml",
+            "[gnss]\nwindow = [{ from_s = 1, to_s = 2, state = \"rtk\" }]\n",
+        )
+        .unwrap_err();
+        assert_eq!(e.line, Some(2), "{e}");
+        assert!(e.message.contains("unknown variant"), "{e}");
+
+        let e = Scenario::load("/nonexistent/s.toml").unwrap_err();
+        assert!(
+            e.to_string().contains("built-in scenarios are: demo"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn shipped_scenario_files_parse() {
+        let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/../config/scenarios");
+        let mut n = 0;
+        for entry in std::fs::read_dir(dir).unwrap() {
+            let p = entry.unwrap().path();
+            if p.extension().is_some_and(|e| e == "toml") {
+                Scenario::load(p.to_str().unwrap()).unwrap_or_else(|e| panic!("{e}"));
+                n += 1;
+            }
+        }
+        assert!(n >= 1);
+    }
+}

@@ -1,0 +1,226 @@
+//! TOML parsing with errors that name the file, the line and the field.
+//!
+//! Used for scenario files and, by the launcher, for pipeline files: a bad file stops start-up
+//! with `path:line:column: field: what is wrong`.
+
+use core::fmt;
+
+use serde::de::DeserializeOwned;
+
+/// A configuration error located in its file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ConfigError {
+    /// File name, or `<built-in>` / `<command line>`.
+    pub file: String,
+    /// 1-based line and column, when known.
+    pub line: Option<usize>,
+    pub column: Option<usize>,
+    /// Dotted path of the field at fault (`gnss.window[1].to_s`), when known.
+    pub field: Option<String>,
+    pub message: String,
+}
+
+impl fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}", self.file)?;
+        if let Some(l) = self.line {
+            write!(f, ":{l}")?;
+            if let Some(c) = self.column {
+                write!(f, ":{c}")?;
+            }
+        }
+        write!(f, ": ")?;
+        if let Some(k) = &self.field {
+            write!(f, "{k}: ")?;
+        }
+        write!(f, "{}", self.message)
+    }
+}
+
+impl std::error::Error for ConfigError {}
+
+/// 1-based (line, column) of a byte offset.
+pub fn line_col(text: &str, offset: usize) -> (usize, usize) {
+    let offset = offset.min(text.len());
+    let before = &text[..offset];
+    let line = before.matches('\n').count() + 1;
+    let col = before.rfind('\n').map(|i| offset - i).unwrap_or(offset + 1);
+    (line, col)
+}
+
+/// Parses `text` (from `file`) into `T`; syntax and type errors carry line, column and, where
+/// the line shows it, the key.
+pub fn parse_toml<T: DeserializeOwned>(file: &str, text: &str) -> Result<T, ConfigError> {
+    toml::from_str::<T>(text).map_err(|e| {
+        let (line, column) = match e.span() {
+            Some(span) => {
+                let (l, c) = line_col(text, span.start);
+                (Some(l), Some(c))
+            }
+            None => (None, None),
+        };
+        let field = line.and_then(|l| field_on_line(text, l));
+        ConfigError {
+            file: file.to_owned(),
+            line,
+            column,
+            field,
+            message: e.message().trim().to_owned(),
+        }
+    })
+}
+
+/// The dotted key defined on `line` (1-based), prefixed by its `[table]` header.
+fn field_on_line(text: &str, line: usize) -> Option<String> {
+    let mut table = String::new();
+    for (i, raw) in text.lines().enumerate() {
+        let l = raw.trim();
+        if let Some(h) = l.strip_prefix("[[").and_then(|r| r.split("]]").next()) {
+            table = h.trim().to_owned();
+        } else if let Some(h) = l.strip_prefix('[').and_then(|r| r.split(']').next()) {
+            table = h.trim().to_owned();
+        }
+        if i + 1 == line {
+            let key = l.split('=').next()?.trim();
+            if key.is_empty() || key.starts_with('[') || !l.contains('=') {
+                return (!table.is_empty()).then_some(table);
+            }
+            return Some(if table.is_empty() {
+                key.to_owned()
+            } else {
+                format!("{table}.{key}")
+            });
+        }
+    }
+    None
+}
+
+/// Finds the line defining `path` (e.g. `gnss.rate_hz`, `gnss.window[1].to_s`), for errors found
+/// after parsing (validation). Array-of-table indices count `[[…]]` headers.
+pub fn find_key_line(text: &str, path: &str) -> Option<usize> {
+    // Split "a.b[2].c" into table part "a.b", index 2, key "c".
+    let (table_part, key) = match path.rfind('.') {
+        Some(i) => (&path[..i], &path[i + 1..]),
+        None => ("", path),
+    };
+    let (table, index) = match table_part.rfind('[') {
+        Some(i) if table_part.ends_with(']') => (
+            &table_part[..i],
+            table_part[i + 1..table_part.len() - 1]
+                .parse::<usize>()
+                .ok(),
+        ),
+        _ => (table_part, None),
+    };
+    let mut current = String::new();
+    let mut seen_index: Option<usize> = None;
+    for (i, raw) in text.lines().enumerate() {
+        let l = raw.trim();
+        if let Some(h) = l.strip_prefix("[[").and_then(|r| r.split("]]").next()) {
+            current = h.trim().to_owned();
+            if current == table {
+                seen_index = Some(seen_index.map_or(0, |n| n + 1));
+            }
+            continue;
+        }
+        if let Some(h) = l.strip_prefix('[').and_then(|r| r.split(']').next()) {
+            current = h.trim().to_owned();
+            continue;
+        }
+        let in_table = current == table && (index.is_none() || seen_index == index);
+        if in_table {
+            if let Some(k) = l.split('=').next() {
+                if l.contains('=') && k.trim() == key {
+                    return Some(i + 1);
+                }
+            }
+        }
+    }
+    // Fall back to the table header, then to nothing.
+    if !table.is_empty() {
+        for (i, raw) in text.lines().enumerate() {
+            let l = raw.trim();
+            if l == format!("[{table}]") || l == format!("[[{table}]]") {
+                return Some(i + 1);
+            }
+        }
+    }
+    None
+}
+
+/// A validation error for `field`, located by searching `text`.
+pub fn invalid(
+    file: &str,
+    text: Option<&str>,
+    field: &str,
+    message: impl Into<String>,
+) -> ConfigError {
+    let line = text.and_then(|t| find_key_line(t, field));
+    ConfigError {
+        file: file.to_owned(),
+        line,
+        column: None,
+        field: Some(field.to_owned()),
+        message: message.into(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde::Deserialize;
+
+    #[derive(Debug, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    #[allow(dead_code)]
+    struct T {
+        a: A,
+    }
+    #[derive(Debug, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    #[allow(dead_code)]
+    struct A {
+        rate_hz: f64,
+    }
+
+    #[test]
+    fn unknown_field_names_line_and_key() {
+        let text = "# comment\n[a]\nrate_hz = 5.0\nrate_hzz = 3\n";
+        let e = parse_toml::<T>("x.toml", text).unwrap_err();
+        assert_eq!(e.line, Some(4), "{e}");
+        assert_eq!(e.field.as_deref(), Some("a.rate_hzz"));
+        assert!(e.to_string().starts_with("x.toml:4:"), "{e}");
+        assert!(e.message.contains("unknown field"), "{e}");
+    }
+
+    #[test]
+    fn wrong_type_names_line() {
+        let e = parse_toml::<T>("y.toml", "[a]\nrate_hz = \"fast\"\n").unwrap_err();
+        assert_eq!(e.line, Some(2), "{e}");
+        assert_eq!(e.field.as_deref(), Some("a.rate_hz"));
+    }
+
+    #[test]
+    fn validation_errors_find_array_of_table_entries() {
+        let text = "[gnss]\nrate_hz = 5\n[[gnss.window]]\nto_s = 1\n[[gnss.window]]\nfrom_s = 3\nto_s = 2\n";
+        assert_eq!(find_key_line(text, "gnss.rate_hz"), Some(2));
+        assert_eq!(find_key_line(text, "gnss.window[0].to_s"), Some(4));
+        assert_eq!(find_key_line(text, "gnss.window[1].to_s"), Some(7));
+        let e = invalid(
+            "s.toml",
+            Some(text),
+            "gnss.window[1].to_s",
+            "must be after from_s",
+        );
+        assert_eq!(
+            e.to_string(),
+            "s.toml:7: gnss.window[1].to_s: must be after from_s"
+        );
+    }
+
+    #[test]
+    fn line_col_counts_from_one() {
+        assert_eq!(line_col("ab\ncd", 0), (1, 1));
+        assert_eq!(line_col("ab\ncd", 4), (2, 2));
+    }
+}

@@ -1,0 +1,392 @@
+//! The scenario schema: trajectory and sensor-model parameters.
+//!
+//! Every struct has defaults (those of the built-in `demo` scenario), so a scenario file only
+//! states what differs. Unknown keys are errors. Units are in the key names.
+
+use serde::Deserialize;
+
+/// Which side of the first row the following rows lie on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TurnSide {
+    Left,
+    Right,
+}
+
+/// A field of straight crop rows driven in a serpentine, joined by headland turns
+/// (quarter arc, straight, quarter arc). `rows = 1` is a single straight run.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrajectorySpec {
+    pub rows: u32,
+    pub row_length_m: f64,
+    /// Distance between consecutive driven rows.
+    pub row_spacing_m: f64,
+    /// Radius of the headland arcs (at most half the row spacing).
+    pub turn_radius_m: f64,
+    pub row_speed_mps: f64,
+    pub turn_speed_mps: f64,
+    /// Magnitude of every speed change.
+    pub accel_mps2: f64,
+    /// Time standing still at the start (lets the filter initialise).
+    pub start_wait_s: f64,
+    /// Direction of the first row, ENU, counter-clockwise from east.
+    pub heading_deg: f64,
+    /// Start of the first row in the local ENU frame (origin at the datum / base station).
+    pub start_m: [f64; 2],
+    pub turn_side: TurnSide,
+}
+
+impl Default for TrajectorySpec {
+    fn default() -> Self {
+        Self {
+            rows: 4,
+            row_length_m: 25.0,
+            row_spacing_m: 3.0,
+            turn_radius_m: 1.5,
+            row_speed_mps: 0.8,
+            turn_speed_mps: 0.5,
+            accel_mps2: 0.5,
+            start_wait_s: 3.0,
+            heading_deg: 0.0,
+            start_m: [5.0, 5.0],
+            turn_side: TurnSide::Left,
+        }
+    }
+}
+
+/// WGS84 datum of the local ENU frame: the RTK base station's antenna.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Datum {
+    pub lat_deg: f64,
+    pub lon_deg: f64,
+    pub height_m: f64,
+}
+
+impl Default for Datum {
+    fn default() -> Self {
+        // A market garden near Freising, Bavaria.
+        Self {
+            lat_deg: 48.402_315,
+            lon_deg: 11.739_812,
+            height_m: 486.0,
+        }
+    }
+}
+
+/// Carrier-phase state of the simulated receiver during a window.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+pub enum RtkState {
+    #[serde(rename = "fixed")]
+    Fixed,
+    #[serde(rename = "float")]
+    Float,
+    /// Plain 3-D GNSS, no carrier solution.
+    #[serde(rename = "3d")]
+    Gnss3d,
+    /// No fix (trees, buildings): the receiver still sends epochs, with fixType 0.
+    #[serde(rename = "none")]
+    NoFix,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GnssWindow {
+    pub from_s: f64,
+    pub to_s: f64,
+    pub state: RtkState,
+}
+
+/// u-blox NEO-M8P rover.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GnssModel {
+    pub enabled: bool,
+    pub rate_hz: f64,
+    /// True output latency: bytes of an epoch leave the receiver this long after its time of
+    /// validity. (The producer is configured with its own estimate of it.)
+    pub latency_ms: f64,
+    /// Antenna position in the body frame (forward, left) relative to the reference point.
+    pub lever_arm_m: [f64; 2],
+    /// Antenna height above the ground (m).
+    pub antenna_height_m: f64,
+    pub num_sv: u8,
+    pub default_state: RtkState,
+    #[serde(rename = "window")]
+    pub windows: Vec<GnssWindow>,
+    /// Real horizontal error per axis (1σ) and its correlation time, per state.
+    pub fixed_sigma_m: f64,
+    pub fixed_tau_s: f64,
+    pub float_sigma_m: f64,
+    pub float_tau_s: f64,
+    pub gnss3d_sigma_m: f64,
+    pub gnss3d_tau_s: f64,
+    /// hAcc the receiver *reports* per state (u-blox reports ~3 mm when fixed, optimistic).
+    pub fixed_h_acc_m: f64,
+    pub float_h_acc_m: f64,
+    pub gnss3d_h_acc_m: f64,
+    /// Velocity error per axis (1σ) and the sAcc reported.
+    pub vel_sigma_mps: f64,
+    pub s_acc_mps: f64,
+    /// Emit NAV-HPPOSLLH, NAV-RELPOSNED (v0) and NAV-EOE in each epoch, as a configured M8P does.
+    pub hppos: bool,
+    pub relposned: bool,
+    pub eoe: bool,
+}
+
+impl Default for GnssModel {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            rate_hz: 5.0,
+            latency_ms: 100.0,
+            lever_arm_m: [0.30, 0.0],
+            antenna_height_m: 1.0,
+            num_sv: 16,
+            default_state: RtkState::Fixed,
+            windows: vec![
+                GnssWindow {
+                    from_s: 20.0,
+                    to_s: 30.0,
+                    state: RtkState::Float,
+                },
+                GnssWindow {
+                    from_s: 40.0,
+                    to_s: 55.0,
+                    state: RtkState::NoFix,
+                },
+            ],
+            fixed_sigma_m: 0.007,
+            fixed_tau_s: 2.0,
+            float_sigma_m: 0.10,
+            float_tau_s: 20.0,
+            gnss3d_sigma_m: 1.0,
+            gnss3d_tau_s: 60.0,
+            fixed_h_acc_m: 0.003,
+            float_h_acc_m: 0.15,
+            gnss3d_h_acc_m: 1.5,
+            vel_sigma_mps: 0.02,
+            s_acc_mps: 0.05,
+            hppos: true,
+            relposned: true,
+            eoe: true,
+        }
+    }
+}
+
+impl GnssModel {
+    /// Receiver state at scenario time `t_s` (the last matching window wins).
+    pub fn state_at(&self, t_s: f64) -> RtkState {
+        self.windows
+            .iter()
+            .rev()
+            .find(|w| t_s >= w.from_s && t_s < w.to_s)
+            .map_or(self.default_state, |w| w.state)
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FlowWindowKind {
+    /// No usable frames at all (lens covered, camera reset): frame count 0, quality 0.
+    Dropout,
+    /// Low light / no texture: quality drops and noise rises.
+    BadLight,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FlowWindow {
+    pub from_s: f64,
+    pub to_s: f64,
+    pub kind: FlowWindowKind,
+}
+
+/// PX4Flow with sonar.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FlowModel {
+    pub enabled: bool,
+    /// Host read rate of the integral frame.
+    pub read_rate_hz: f64,
+    /// Firmware's internal flow frame rate.
+    pub frame_rate_hz: f64,
+    /// Sensor position in the body frame (forward, left).
+    pub position_m: [f64; 2],
+    /// True sonar height above the ground.
+    pub height_m: f64,
+    pub focal_length_px: f64,
+    /// Mounting: rotation of the sensor about body z (deg). PX4's default board mounting is 270.
+    pub yaw_mount_deg: f64,
+    /// Per-frame pixel-flow noise (px, 1σ).
+    pub flow_noise_px: f64,
+    /// True scale error of the flow (lens focal length / height error): measured = k × true.
+    pub scale_true: f64,
+    pub gyro_noise_rps: f64,
+    /// Gyro bias about x, y, z (rad/s).
+    pub gyro_bias_rps: [f64; 3],
+    pub sonar_noise_m: f64,
+    pub sonar_rate_hz: f64,
+    /// Quality with good light and no rotation.
+    pub quality_nominal: u8,
+    /// Quality lost per rad/s of yaw rate (motion blur).
+    pub quality_loss_per_rps: f64,
+    #[serde(rename = "window")]
+    pub windows: Vec<FlowWindow>,
+}
+
+impl Default for FlowModel {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            read_rate_hz: 250.0,
+            frame_rate_hz: 400.0,
+            position_m: [0.25, 0.0],
+            height_m: 0.30,
+            focal_length_px: 666.7,
+            yaw_mount_deg: 0.0,
+            flow_noise_px: 0.15,
+            scale_true: 1.0,
+            gyro_noise_rps: 0.003,
+            gyro_bias_rps: [0.0, 0.0, 0.004],
+            sonar_noise_m: 0.002,
+            sonar_rate_hz: 20.0,
+            quality_nominal: 180,
+            quality_loss_per_rps: 60.0,
+            windows: vec![FlowWindow {
+                from_s: 25.0,
+                to_s: 26.0,
+                kind: FlowWindowKind::Dropout,
+            }],
+        }
+    }
+}
+
+impl FlowModel {
+    pub fn window_at(&self, t_s: f64) -> Option<FlowWindowKind> {
+        self.windows
+            .iter()
+            .rev()
+            .find(|w| t_s >= w.from_s && t_s < w.to_s)
+            .map(|w| w.kind)
+    }
+}
+
+/// A metal object that adds a local field (ENU, gauss) within `radius_m` of `center_m`,
+/// fading linearly to zero at the radius.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MagDisturbance {
+    pub center_m: [f64; 2],
+    pub radius_m: f64,
+    pub field_gauss: [f64; 3],
+}
+
+/// HMC5883L with hard- and soft-iron distortion.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MagModel {
+    pub enabled: bool,
+    pub rate_hz: f64,
+    /// Earth field: total intensity, inclination (down positive), declination (east positive).
+    pub field_gauss: f64,
+    pub inclination_deg: f64,
+    pub declination_deg: f64,
+    /// Hard iron (sensor frame, gauss): m = A b + c.
+    pub hard_iron_gauss: [f64; 3],
+    /// Soft iron (row-major 3×3, sensor frame).
+    pub soft_iron: [[f64; 3]; 3],
+    pub noise_gauss: f64,
+    /// Configured gain (LSB/gauss): one of the HMC5883L's eight.
+    pub gain_lsb_per_gauss: u32,
+    #[serde(rename = "disturbance")]
+    pub disturbances: Vec<MagDisturbance>,
+}
+
+impl Default for MagModel {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            rate_hz: 75.0,
+            field_gauss: 0.48,
+            inclination_deg: 64.0,
+            declination_deg: 3.5,
+            hard_iron_gauss: [0.12, -0.09, 0.05],
+            soft_iron: [[1.06, 0.04, 0.01], [0.04, 0.94, 0.02], [0.01, 0.02, 1.01]],
+            noise_gauss: 0.0015,
+            gain_lsb_per_gauss: 1090,
+            disturbances: Vec::new(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SlipWindow {
+    pub from_s: f64,
+    pub to_s: f64,
+    /// Wheel surface speed = true speed × (1 + slip_ratio).
+    pub slip_ratio: f64,
+}
+
+/// Hall sensor on one wheel with magnets around the rim.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OdomModel {
+    pub enabled: bool,
+    pub magnets_per_turn: u32,
+    /// Nominal circumference (what the producer is configured with).
+    pub wheel_circumference_m: f64,
+    /// Real circumference on this soil (tyre compression): the wheel-scale error.
+    pub true_circumference_m: f64,
+    /// Wheel position across the body (left positive): a side wheel sees v − ω·y.
+    pub wheel_lateral_m: f64,
+    /// Fraction of each magnet sector during which the sensor output is high.
+    pub duty_cycle: f64,
+    pub edge_jitter_us: f64,
+    #[serde(rename = "slip")]
+    pub slips: Vec<SlipWindow>,
+}
+
+impl Default for OdomModel {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            magnets_per_turn: 8,
+            wheel_circumference_m: 1.25,
+            true_circumference_m: 1.2475,
+            wheel_lateral_m: 0.0,
+            duty_cycle: 0.5,
+            edge_jitter_us: 30.0,
+            slips: vec![SlipWindow {
+                from_s: 60.0,
+                to_s: 65.0,
+                slip_ratio: 0.15,
+            }],
+        }
+    }
+}
+
+impl OdomModel {
+    pub fn slip_at(&self, t_s: f64) -> f64 {
+        self.slips
+            .iter()
+            .rev()
+            .find(|w| t_s >= w.from_s && t_s < w.to_s)
+            .map_or(0.0, |w| w.slip_ratio)
+    }
+}
+
+/// Ground-truth publication.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TruthModel {
+    pub rate_hz: f64,
+}
+
+impl Default for TruthModel {
+    fn default() -> Self {
+        Self { rate_hz: 250.0 }
+    }
+}
