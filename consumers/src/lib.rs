@@ -1,1 +1,1 @@
-
+//! # agriloc-consumers — the reading side of the pipeline

@@ -14,6 +14,7 @@
 //!   and [`latency`] the histogram → percentile summary every process reports identically.
 
 pub mod clock;
+pub mod health;
 pub mod latency;
 pub mod msg;
 pub mod names;
@@ -26,6 +27,7 @@ pub use service::{
     ControlClient, ControlServer, Ipc, IpcError, LinkEvent, Publisher, ServiceSpec, Subscriber,
 };
 pub use stream::{SeqEvent, SeqTracker};
+pub use health::HealthReporter;
 
 /// Re-exported so that dependants name the same iceoryx2 version.
 pub use iceoryx2;

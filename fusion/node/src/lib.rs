@@ -1,1 +1,1 @@
-
+//! # agriloc-fusion-node — the fusion process

@@ -1,0 +1,196 @@
+//! The producer loop every sensor process runs, and its command-line arguments.
+
+use std::path::PathBuf;
+
+use shm_types::clock::{monotonic_ns, sleep_until_ns, stop_requested};
+use shm_types::latency::LatencyHistogram;
+use shm_types::service::ServiceSpec;
+use shm_types::{Backend, Health, HealthReporter, Ipc, Message, Namespace, Role};
+
+use agriloc_scenario::{ConfigError, Scenario};
+
+use crate::settings;
+use crate::sim::SimContext;
+use crate::source::SensorSource;
+
+/// Arguments shared by every producer role (`agriloc producer <sensor> ...`).
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct ProducerArgs {
+    /// Service-name prefix (default: $AGRILOC_NS, else "agriloc").
+    #[arg(long)]
+    pub ns: Option<String>,
+    /// Scenario for the sim backend: a built-in name (demo, field, stress, thesis-straight) or
+    /// a TOML file.
+    #[arg(long, default_value = "demo")]
+    pub scenario: String,
+    /// Seed of the simulated noise (default: the scenario's).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// CLOCK_MONOTONIC ns of scenario time 0 (the launcher passes the same value to every
+    /// process; default: now + 0.5 s).
+    #[arg(long)]
+    pub t0_ns: Option<u64>,
+    /// Exit after this many seconds (default: run until SIGINT/SIGTERM).
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Settings as key=value, e.g. `backend=hw device=/dev/ttyACM0 baud=115200`.
+    #[arg(value_name = "KEY=VALUE")]
+    pub settings: Vec<String>,
+    /// Read settings from this file's [sensors.<sensor>] table first (key=value pairs override).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+}
+
+impl ProducerArgs {
+    pub fn namespace(&self) -> Result<Namespace, String> {
+        Namespace::resolve(self.ns.as_deref())
+    }
+
+    /// The settings table: the `[sensors.<sensor>]` table of `--config` (if given), overridden
+    /// by the `key=value` pairs.
+    pub fn settings_table(&self, sensor: &str) -> Result<(toml::Table, String), ConfigError> {
+        let mut origin = settings::COMMAND_LINE.to_owned();
+        let mut table = toml::Table::new();
+        if let Some(path) = &self.config {
+            let file = path.display().to_string();
+            let text = std::fs::read_to_string(path).map_err(|e| ConfigError {
+                file: file.clone(),
+                line: None,
+                column: None,
+                field: None,
+                message: format!("cannot read: {e}"),
+            })?;
+            let doc: toml::Table = agriloc_scenario::parse_toml(&file, &text)?;
+            if let Some(toml::Value::Table(sensors)) = doc.get("sensors") {
+                if let Some(toml::Value::Table(t)) = sensors.get(sensor) {
+                    table = t.clone();
+                    origin = file;
+                }
+            }
+        }
+        for (k, v) in settings::parse_pairs(&self.settings)? {
+            table.insert(k, v);
+            origin = settings::COMMAND_LINE.to_owned();
+        }
+        Ok((table, origin))
+    }
+
+    /// Deserializes this sensor's settings.
+    pub fn settings<T: serde::de::DeserializeOwned>(&self, sensor: &str) -> Result<T, ConfigError> {
+        let (table, origin) = self.settings_table(sensor)?;
+        settings::from_table(table, &origin)
+    }
+
+    /// The simulation context (scenario, seed, t0) for sim backends.
+    pub fn sim_context(&self) -> Result<SimContext, ConfigError> {
+        let scenario = Scenario::load(&self.scenario)?;
+        let t0 = self.t0_ns.unwrap_or_else(|| monotonic_ns() + 500_000_000);
+        Ok(SimContext::new(scenario, self.seed, t0))
+    }
+
+    /// Absolute stop time from `--duration`.
+    pub fn stop_at_ns(&self) -> Option<u64> {
+        self.duration.filter(|d| d.is_finite() && *d > 0.0).map(|d| monotonic_ns() + (d * 1e9) as u64)
+    }
+}
+
+/// What a producer did before it stopped.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct RunSummary {
+    pub published: u64,
+    pub poll_errors: u64,
+    pub publish_errors: u64,
+    /// Polls that started more than 2 ms after they were due (scheduling hiccups).
+    pub late_polls: u64,
+}
+
+/// Runs `source` until SIGINT/SIGTERM, `stop_at_ns`, the end of a replay, or a fatal error:
+/// paces it, publishes every sample it emits, and reports health at 2 Hz (the last report marked
+/// final). Returns a one-line error on failure.
+pub fn run_producer<S: SensorSource>(
+    ipc: &Ipc,
+    spec: &ServiceSpec<S::Sample>,
+    backend: Backend,
+    source: &mut S,
+    stop_at_ns: Option<u64>,
+) -> Result<RunSummary, String> {
+    let mut publisher = ipc.publisher(spec, backend).map_err(|e| e.to_string())?;
+    let mut health = HealthReporter::new(ipc, backend).map_err(|e| e.to_string())?;
+    let mut meas_to_pub = LatencyHistogram::new("meas_to_pub");
+    let mut sum = RunSummary::default();
+    let mut last_error = String::new();
+    let result = loop {
+        if stop_requested() || source.finished() {
+            break Ok(());
+        }
+        if let Some(due) = source.next_due_ns() {
+            if stop_at_ns.is_some_and(|s| due > s) {
+                break Ok(());
+            }
+            if !sleep_until_ns(due) {
+                break Ok(());
+            }
+            if monotonic_ns() > due + 2_000_000 {
+                sum.late_polls += 1;
+            }
+        } else if stop_at_ns.is_some_and(|s| monotonic_ns() > s) {
+            break Ok(());
+        }
+        let now = monotonic_ns();
+        let polled = source.poll(now, &mut |sample: S::Sample| match publisher.publish(&sample) {
+            Ok(sent) => {
+                meas_to_pub.record_between(sample.header().t_meas_ns, sent.t_pub_ns);
+                sum.published += 1;
+            }
+            Err(_) => sum.publish_errors += 1,
+        });
+        if let Err(e) = polled {
+            sum.poll_errors += 1;
+            if e.fatal {
+                break Err(e.message);
+            }
+            if e.message != last_error {
+                last_error = e.message;
+                health.set_message(&last_error);
+            }
+        }
+        if health.maybe_publish(now) {
+            fill_health(&mut health, source, &sum, &meas_to_pub, &last_error);
+        }
+    };
+    fill_health(&mut health, source, &sum, &meas_to_pub, &last_error);
+    if let Err(e) = &result {
+        health.set_message(e);
+    }
+    health.publish_final();
+    result.map(|()| sum)
+}
+
+fn fill_health<S: SensorSource>(
+    health: &mut HealthReporter,
+    source: &S,
+    sum: &RunSummary,
+    meas_to_pub: &LatencyHistogram,
+    last_error: &str,
+) {
+    health.set_counter("published", sum.published as i64);
+    health.set_counter("poll_errors", sum.poll_errors as i64);
+    health.set_counter("publish_errors", sum.publish_errors as i64);
+    health.set_counter("late_polls", sum.late_polls as i64);
+    health.set_latency(meas_to_pub);
+    health.set_state(if last_error.is_empty() { Health::STATE_RUNNING } else { Health::STATE_DEGRADED });
+    source.report(health.report());
+}
+
+/// Opens the node of a producer role.
+pub fn open_ipc(args: &ProducerArgs, role: Role) -> Result<Ipc, String> {
+    let ns = args.namespace()?;
+    Ipc::open(&ns, role).map_err(|e| e.to_string())
+}
+
+/// Writes the sample's measurement time `t_meas_ns` into a fresh sample.
+pub fn stamped<T: Message>(t_meas_ns: u64) -> T {
+    let mut m = T::zeroed();
+    m.header_mut().t_meas_ns = t_meas_ns;
+    m
+}
