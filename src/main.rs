@@ -1,1 +1,106 @@
-fn main() {}
+//! `agriloc` — one multi-call binary: the launcher/supervisor, and every pipeline role as a
+//! subcommand. The supervisor spawns its own executable with a role subcommand, so one
+//! `cargo run --release --bin agriloc -- demo` builds and runs the whole pipeline.
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+mod bench;
+
+use agriloc_producer_runtime::ProducerArgs;
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "agriloc",
+    version,
+    about = "Centimetre localization for a market-gardening robot"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    // ---- launcher ----
+    /// Run the whole pipeline on simulated sensors (no file needed).
+    Demo(DemoPlaceholder),
+
+    // ---- roles (started by the launcher; usable alone) ----
+    /// A sensor producer: `agriloc producer gnss backend=hw device=/dev/ttyACM0`.
+    Producer {
+        #[command(subcommand)]
+        sensor: ProducerRole,
+    },
+    /// The fusion process.
+    Fusion(agriloc_fusion_node::FusionArgs),
+    /// Guidance: cross-track and heading error to the current crop row, read zero-copy.
+    Guidance(agriloc_consumers::ConsumerArgs),
+    /// Log every sample of every service to an MCAP file.
+    Logger(agriloc_consumers::logger::LoggerArgs),
+    /// Live status: per-service rate and age, latency percentiles, filter status.
+    Status(agriloc_consumers::ConsumerArgs),
+
+    // ---- tools ----
+    /// GNSS receiver tools (decode, configure).
+    Gnss {
+        #[command(subcommand)]
+        cmd: agriloc_gnss::cli::Command,
+    },
+    /// Magnetometer tools (calibrate, check, self-test).
+    Mag {
+        #[command(subcommand)]
+        cmd: agriloc_hmc5883l::cli::Command,
+    },
+    /// Benchmarks.
+    Bench {
+        #[command(subcommand)]
+        cmd: bench::Command,
+    },
+}
+
+#[derive(Debug, clap::Args)]
+struct DemoPlaceholder {}
+
+#[derive(Debug, Subcommand)]
+enum ProducerRole {
+    /// u-blox NEO-M8P GNSS RTK receiver.
+    Gnss(ProducerArgs),
+    /// PX4Flow optical-flow camera.
+    Flow(ProducerArgs),
+    /// HMC5883L magnetometer.
+    Mag(ProducerArgs),
+    /// Hall-effect wheel odometer.
+    Odom(ProducerArgs),
+    /// Ground truth of a simulated run.
+    Truth(ProducerArgs),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Demo(_) => Err("demo: not implemented yet".to_owned()),
+        Command::Producer { sensor } => match sensor {
+            ProducerRole::Gnss(a) => agriloc_gnss::run(&a),
+            ProducerRole::Flow(a) => agriloc_px4flow::run(&a),
+            ProducerRole::Mag(a) => agriloc_hmc5883l::run(&a),
+            ProducerRole::Odom(a) => agriloc_odometer::run(&a),
+            ProducerRole::Truth(a) => agriloc_producer_runtime::truth::run(&a),
+        },
+        Command::Fusion(a) => agriloc_fusion_node::run(&a),
+        Command::Guidance(a) => agriloc_consumers::guidance::run(&a),
+        Command::Logger(a) => agriloc_consumers::logger::run(&a),
+        Command::Status(a) => agriloc_consumers::status::run(&a),
+        Command::Gnss { cmd } => agriloc_gnss::cli::run(cmd),
+        Command::Mag { cmd } => agriloc_hmc5883l::cli::run(cmd),
+        Command::Bench { cmd } => bench::run(cmd),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("agriloc: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}

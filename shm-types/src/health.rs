@@ -29,7 +29,13 @@ impl HealthReporter {
         report.pid = std::process::id();
         report.state = Health::STATE_STARTING;
         let now = monotonic_ns();
-        Ok(Self { publisher, report, start_ns: now, last_pub_ns: 0, period_ns: HEALTH_PERIOD_NS })
+        Ok(Self {
+            publisher,
+            report,
+            start_ns: now,
+            last_pub_ns: 0,
+            period_ns: HEALTH_PERIOD_NS,
+        })
     }
 
     pub fn role(&self) -> Option<Role> {

@@ -21,13 +21,13 @@ pub mod names;
 pub mod service;
 pub mod stream;
 
+pub use health::HealthReporter;
 pub use msg::*;
 pub use names::{Namespace, Role, Source};
 pub use service::{
     ControlClient, ControlServer, Ipc, IpcError, LinkEvent, Publisher, ServiceSpec, Subscriber,
 };
 pub use stream::{SeqEvent, SeqTracker};
-pub use health::HealthReporter;
 
 /// Re-exported so that dependants name the same iceoryx2 version.
 pub use iceoryx2;

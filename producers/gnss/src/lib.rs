@@ -1,1 +1,22 @@
-//! placeholder
+//! # agriloc-gnss — u-blox NEO-M8P RTK receiver (UBX over a serial port)
+
+use agriloc_producer_runtime::ProducerArgs;
+
+/// The `agriloc producer gnss` role.
+pub fn run(_args: &ProducerArgs) -> Result<(), String> {
+    Err("the gnss producer is not implemented yet".into())
+}
+
+/// `agriloc gnss ...` tools.
+pub mod cli {
+    /// Offline and receiver-configuration tools.
+    #[derive(Debug, clap::Subcommand)]
+    pub enum Command {
+        /// Decode a UBX file offline.
+        Decode { file: std::path::PathBuf },
+    }
+
+    pub fn run(_cmd: Command) -> Result<(), String> {
+        Err("agriloc gnss is not implemented yet".into())
+    }
+}

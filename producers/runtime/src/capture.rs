@@ -59,7 +59,10 @@ pub struct CaptureHeader {
 
 impl CaptureHeader {
     pub fn new(sensor: CaptureSensor) -> Self {
-        Self { sensor, keys: BTreeMap::new() }
+        Self {
+            sensor,
+            keys: BTreeMap::new(),
+        }
     }
     pub fn with(mut self, key: &str, value: impl ToString) -> Self {
         self.keys.insert(key.to_owned(), value.to_string());
@@ -123,7 +126,10 @@ impl CaptureWriter {
     }
 
     pub fn new(out: Box<dyn Write + Send>, header: &CaptureHeader) -> std::io::Result<Self> {
-        let mut w = Self { out: BufWriter::new(out), line: String::with_capacity(128) };
+        let mut w = Self {
+            out: BufWriter::new(out),
+            line: String::with_capacity(128),
+        };
         let mut h = format!("# agriloc-capture v1 {}", header.sensor.name());
         for (k, v) in &header.keys {
             let _ = write!(h, " {k}={v}");
@@ -133,7 +139,12 @@ impl CaptureWriter {
     }
 
     /// One bus read.
-    pub fn bytes(&mut self, t_ns: u64, bytes: &[u8], reference: Option<f64>) -> std::io::Result<()> {
+    pub fn bytes(
+        &mut self,
+        t_ns: u64,
+        bytes: &[u8],
+        reference: Option<f64>,
+    ) -> std::io::Result<()> {
         self.line.clear();
         let _ = write!(self.line, "{t_ns} ");
         for b in bytes {
@@ -145,7 +156,11 @@ impl CaptureWriter {
     /// One GPIO edge.
     pub fn edge(&mut self, t_ns: u64, rising: bool, reference: Option<f64>) -> std::io::Result<()> {
         self.line.clear();
-        let _ = write!(self.line, "{t_ns} {}", if rising { "rising" } else { "falling" });
+        let _ = write!(
+            self.line,
+            "{t_ns} {}",
+            if rising { "rising" } else { "falling" }
+        );
         self.finish(reference)
     }
 
@@ -165,14 +180,24 @@ impl CaptureWriter {
 /// Reads a whole capture file.
 pub fn read_capture(path: &Path) -> Result<(CaptureHeader, Vec<CaptureRecord>), CaptureError> {
     let file = path.display().to_string();
-    let f = std::fs::File::open(path)
-        .map_err(|e| CaptureError { file: file.clone(), line: 0, message: format!("cannot open: {e}") })?;
+    let f = std::fs::File::open(path).map_err(|e| CaptureError {
+        file: file.clone(),
+        line: 0,
+        message: format!("cannot open: {e}"),
+    })?;
     parse_capture(&file, BufReader::new(f))
 }
 
 /// Parses a capture from any reader (`file` names it in errors).
-pub fn parse_capture(file: &str, input: impl BufRead) -> Result<(CaptureHeader, Vec<CaptureRecord>), CaptureError> {
-    let err = |line: usize, message: String| CaptureError { file: file.to_owned(), line, message };
+pub fn parse_capture(
+    file: &str,
+    input: impl BufRead,
+) -> Result<(CaptureHeader, Vec<CaptureRecord>), CaptureError> {
+    let err = |line: usize, message: String| CaptureError {
+        file: file.to_owned(),
+        line,
+        message,
+    };
     let mut header: Option<CaptureHeader> = None;
     let mut records = Vec::new();
     for (i, line) in input.lines().enumerate() {
@@ -186,11 +211,18 @@ pub fn parse_capture(file: &str, input: impl BufRead) -> Result<(CaptureHeader, 
             let mut parts = rest.split_whitespace();
             let sensor_name = parts.next().unwrap_or("");
             let sensor = CaptureSensor::parse(sensor_name).ok_or_else(|| {
-                err(n, format!("unknown sensor {sensor_name:?} (expected px4flow, hmc5883l or odometer)"))
+                err(
+                    n,
+                    format!(
+                        "unknown sensor {sensor_name:?} (expected px4flow, hmc5883l or odometer)"
+                    ),
+                )
             })?;
             let mut h = CaptureHeader::new(sensor);
             for kv in parts {
-                let (k, v) = kv.split_once('=').ok_or_else(|| err(n, format!("header item {kv:?} is not key=value")))?;
+                let (k, v) = kv
+                    .split_once('=')
+                    .ok_or_else(|| err(n, format!("header item {kv:?} is not key=value")))?;
                 h.keys.insert(k.to_owned(), v.to_owned());
             }
             header = Some(h);
@@ -201,26 +233,32 @@ pub fn parse_capture(file: &str, input: impl BufRead) -> Result<(CaptureHeader, 
         }
         let mut parts = l.split_whitespace();
         let t = parts.next().unwrap_or("");
-        let t_ns: u64 = t.parse().map_err(|_| err(n, format!("timestamp {t:?} is not an integer number of ns")))?;
-        let payload = parts.next().ok_or_else(|| err(n, "missing bytes or edge after the timestamp".into()))?;
+        let t_ns: u64 = t
+            .parse()
+            .map_err(|_| err(n, format!("timestamp {t:?} is not an integer number of ns")))?;
+        let payload = parts
+            .next()
+            .ok_or_else(|| err(n, "missing bytes or edge after the timestamp".into()))?;
         let event = match payload {
             "rising" => CaptureEvent::Edge { rising: true },
             "falling" => CaptureEvent::Edge { rising: false },
             hex => CaptureEvent::Bytes(decode_hex(hex).map_err(|m| err(n, m))?),
         };
-        let reference = match parts.next() {
-            None => None,
-            Some(r) => Some(
-                r.parse::<f64>()
-                    .ok()
-                    .filter(|v| v.is_finite())
-                    .ok_or_else(|| err(n, format!("reference value {r:?} is not a finite number")))?,
-            ),
-        };
+        let reference =
+            match parts.next() {
+                None => None,
+                Some(r) => Some(r.parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(
+                    || err(n, format!("reference value {r:?} is not a finite number")),
+                )?),
+            };
         if let Some(extra) = parts.next() {
             return Err(err(n, format!("unexpected field {extra:?}")));
         }
-        records.push(CaptureRecord { t_ns, event, reference });
+        records.push(CaptureRecord {
+            t_ns,
+            event,
+            reference,
+        });
     }
     let header = header.ok_or_else(|| err(1, "empty file: no capture header".into()))?;
     Ok((header, records))
@@ -229,12 +267,16 @@ pub fn parse_capture(file: &str, input: impl BufRead) -> Result<(CaptureHeader, 
 /// Lowercase or uppercase hex without separators.
 pub fn decode_hex(s: &str) -> Result<Vec<u8>, String> {
     if s.len() % 2 != 0 {
-        return Err(format!("hex field has an odd number of digits ({})", s.len()));
+        return Err(format!(
+            "hex field has an odd number of digits ({})",
+            s.len()
+        ));
     }
     (0..s.len())
         .step_by(2)
         .map(|i| {
-            u8::from_str_radix(&s[i..i + 2], 16).map_err(|_| format!("{:?} is not a hex byte", &s[i..i + 2]))
+            u8::from_str_radix(&s[i..i + 2], 16)
+                .map_err(|_| format!("{:?} is not a hex byte", &s[i..i + 2]))
         })
         .collect()
 }
@@ -261,7 +303,8 @@ mod tests {
         let buf = Shared::default();
         let h = CaptureHeader::new(CaptureSensor::Hmc5883l).with("gain_lsb_per_gauss", 1090);
         let mut w = CaptureWriter::new(Box::new(buf.clone()), &h).unwrap();
-        w.bytes(100, &[0x00, 0xf0, 0xff, 0x9c, 0x01, 0x02], Some(40.0)).unwrap();
+        w.bytes(100, &[0x00, 0xf0, 0xff, 0x9c, 0x01, 0x02], Some(40.0))
+            .unwrap();
         w.bytes(200, &[0xab; 6], None).unwrap();
         w.flush().unwrap();
         drop(w);
@@ -274,7 +317,10 @@ mod tests {
         assert_eq!(h2, h);
         assert_eq!(h2.get::<u32>("gain_lsb_per_gauss").unwrap(), Some(1090));
         assert_eq!(recs.len(), 2);
-        assert_eq!(recs[0].event, CaptureEvent::Bytes(vec![0x00, 0xf0, 0xff, 0x9c, 0x01, 0x02]));
+        assert_eq!(
+            recs[0].event,
+            CaptureEvent::Bytes(vec![0x00, 0xf0, 0xff, 0x9c, 0x01, 0x02])
+        );
         assert_eq!(recs[0].reference, Some(40.0));
         assert_eq!(recs[1].reference, None);
     }
@@ -285,24 +331,38 @@ mod tests {
         let (h, r) = parse_capture("o", text.as_bytes()).unwrap();
         assert_eq!(h.sensor, CaptureSensor::Odometer);
         assert_eq!(h.get::<f64>("wheel_circumference_m").unwrap(), Some(1.25));
-        assert_eq!(r[0], CaptureRecord { t_ns: 5, event: CaptureEvent::Edge { rising: true }, reference: None });
+        assert_eq!(
+            r[0],
+            CaptureRecord {
+                t_ns: 5,
+                event: CaptureEvent::Edge { rising: true },
+                reference: None
+            }
+        );
         assert_eq!(r[1].reference, Some(1.5));
     }
 
     #[test]
     fn bad_lines_are_located() {
-        let e = parse_capture("c.txt", "# agriloc-capture v1 px4flow\n1 abc\n".as_bytes()).unwrap_err();
+        let e =
+            parse_capture("c.txt", "# agriloc-capture v1 px4flow\n1 abc\n".as_bytes()).unwrap_err();
         assert_eq!((e.line, e.file.as_str()), (2, "c.txt"));
         assert!(e.message.contains("odd number"), "{e}");
-        let e = parse_capture("c.txt", "# agriloc-capture v1 px4flow\nx 00\n".as_bytes()).unwrap_err();
+        let e =
+            parse_capture("c.txt", "# agriloc-capture v1 px4flow\nx 00\n".as_bytes()).unwrap_err();
         assert!(e.to_string().starts_with("c.txt:2: timestamp"), "{e}");
         let e = parse_capture("c.txt", "hello\n".as_bytes()).unwrap_err();
         assert_eq!(e.line, 1);
         let e = parse_capture("c.txt", "# agriloc-capture v1 lidar\n".as_bytes()).unwrap_err();
         assert!(e.message.contains("unknown sensor"), "{e}");
-        let e = parse_capture("c.txt", "# agriloc-capture v1 px4flow\n1 00 nan\n".as_bytes()).unwrap_err();
+        let e = parse_capture(
+            "c.txt",
+            "# agriloc-capture v1 px4flow\n1 00 nan\n".as_bytes(),
+        )
+        .unwrap_err();
         assert!(e.message.contains("finite"), "{e}");
-        let e = parse_capture("c.txt", "# agriloc-capture v1 px4flow\n1 zz\n".as_bytes()).unwrap_err();
+        let e =
+            parse_capture("c.txt", "# agriloc-capture v1 px4flow\n1 zz\n".as_bytes()).unwrap_err();
         assert!(e.message.contains("not a hex byte"), "{e}");
     }
 }

@@ -90,7 +90,9 @@ impl ProducerArgs {
 
     /// Absolute stop time from `--duration`.
     pub fn stop_at_ns(&self) -> Option<u64> {
-        self.duration.filter(|d| d.is_finite() && *d > 0.0).map(|d| monotonic_ns() + (d * 1e9) as u64)
+        self.duration
+            .filter(|d| d.is_finite() && *d > 0.0)
+            .map(|d| monotonic_ns() + (d * 1e9) as u64)
     }
 }
 
@@ -137,13 +139,16 @@ pub fn run_producer<S: SensorSource>(
             break Ok(());
         }
         let now = monotonic_ns();
-        let polled = source.poll(now, &mut |sample: S::Sample| match publisher.publish(&sample) {
-            Ok(sent) => {
-                meas_to_pub.record_between(sample.header().t_meas_ns, sent.t_pub_ns);
-                sum.published += 1;
-            }
-            Err(_) => sum.publish_errors += 1,
-        });
+        let polled = source.poll(
+            now,
+            &mut |sample: S::Sample| match publisher.publish(&sample) {
+                Ok(sent) => {
+                    meas_to_pub.record_between(sample.header().t_meas_ns, sent.t_pub_ns);
+                    sum.published += 1;
+                }
+                Err(_) => sum.publish_errors += 1,
+            },
+        );
         if let Err(e) = polled {
             sum.poll_errors += 1;
             if e.fatal {
@@ -178,7 +183,11 @@ fn fill_health<S: SensorSource>(
     health.set_counter("publish_errors", sum.publish_errors as i64);
     health.set_counter("late_polls", sum.late_polls as i64);
     health.set_latency(meas_to_pub);
-    health.set_state(if last_error.is_empty() { Health::STATE_RUNNING } else { Health::STATE_DEGRADED });
+    health.set_state(if last_error.is_empty() {
+        Health::STATE_RUNNING
+    } else {
+        Health::STATE_DEGRADED
+    });
     source.report(health.report());
 }
 

@@ -46,7 +46,9 @@ pub fn parse_pairs(pairs: &[String]) -> Result<toml::Table, ConfigError> {
 pub fn parse_value(v: &str) -> toml::Value {
     let doc = format!("v = {v}");
     match doc.parse::<toml::Table>() {
-        Ok(mut t) => t.remove("v").unwrap_or_else(|| toml::Value::String(v.to_owned())),
+        Ok(mut t) => t
+            .remove("v")
+            .unwrap_or_else(|| toml::Value::String(v.to_owned())),
         Err(_) => toml::Value::String(v.to_owned()),
     }
 }
@@ -114,7 +116,12 @@ mod tests {
 
     #[test]
     fn pairs_round_trip_through_a_table() {
-        let t = parse_pairs(&["device=/dev/tty USB0".into(), "baud=115200".into(), "x=[1, 2]".into()]).unwrap();
+        let t = parse_pairs(&[
+            "device=/dev/tty USB0".into(),
+            "baud=115200".into(),
+            "x=[1, 2]".into(),
+        ])
+        .unwrap();
         let back = parse_pairs(&table_to_pairs(&t)).unwrap();
         assert_eq!(t, back);
     }

@@ -25,7 +25,12 @@ impl SimContext {
     pub fn new(scenario: Scenario, seed: Option<u64>, t0_ns: u64) -> Self {
         let seed = seed.unwrap_or(scenario.seed);
         let trajectory = scenario.trajectory();
-        Self { scenario, trajectory, seed, t0_ns }
+        Self {
+            scenario,
+            trajectory,
+            seed,
+            t0_ns,
+        }
     }
 
     /// Scenario time (s) of a CLOCK_MONOTONIC stamp (negative before `t0`).

@@ -49,10 +49,16 @@ pub struct SourceError {
 
 impl SourceError {
     pub fn transient(message: impl Into<String>) -> Self {
-        Self { fatal: false, message: message.into() }
+        Self {
+            fatal: false,
+            message: message.into(),
+        }
     }
     pub fn fatal(message: impl Into<String>) -> Self {
-        Self { fatal: true, message: message.into() }
+        Self {
+            fatal: true,
+            message: message.into(),
+        }
     }
 }
 

@@ -17,7 +17,11 @@ pub struct TruthSource {
 impl TruthSource {
     pub fn new(ctx: SimContext) -> Self {
         let period_ns = (1e9 / ctx.scenario.truth.rate_hz).round().max(1.0) as u64;
-        Self { ctx, period_ns, k: 0 }
+        Self {
+            ctx,
+            period_ns,
+            k: 0,
+        }
     }
 
     /// The sample at scenario step `k` (also used offline).
@@ -73,11 +77,27 @@ mod tests {
         let mut src = TruthSource::new(ctx);
         assert_eq!(src.next_due_ns(), Some(1_000_000_000));
         let mut got = Vec::new();
-        src.poll(1_000_000_000 + 10_000_000, &mut |g| got.push(g)).unwrap();
+        src.poll(1_000_000_000 + 10_000_000, &mut |g| got.push(g))
+            .unwrap();
         // 0, 4, 8 ms
         assert_eq!(got.len(), 3);
         assert_eq!(got[2].header.t_meas_ns, 1_008_000_000);
         assert_eq!(got[0].segment, 2, "standing still at the start");
         assert_eq!(src.next_due_ns(), Some(1_012_000_000));
     }
+}
+
+/// The `agriloc producer truth` role: publishes `sim/truth` for a simulated run.
+pub fn run(args: &crate::ProducerArgs) -> Result<(), String> {
+    let ctx = args.sim_context().map_err(|e| e.to_string())?;
+    let ipc = crate::producer::open_ipc(args, shm_types::Role::Truth)?;
+    let mut src = TruthSource::new(ctx);
+    crate::run_producer(
+        &ipc,
+        &shm_types::service::TRUTH,
+        shm_types::Backend::Sim,
+        &mut src,
+        args.stop_at_ns(),
+    )
+    .map(|_| ())
 }
