@@ -1,5 +1,7 @@
 //! # agriloc-fusion-node — the fusion process
 
+pub mod convert;
+
 /// Arguments of the fusion role.
 #[derive(Debug, Clone, Default, clap::Args)]
 pub struct FusionArgs {
