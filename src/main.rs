@@ -8,6 +8,10 @@ use clap::{Parser, Subcommand};
 
 mod bench;
 
+/// Counts heap allocations so hot loops can report allocations per step in their health.
+#[global_allocator]
+static ALLOCATOR: shm_types::alloc::CountingAllocator = shm_types::alloc::CountingAllocator;
+
 use agriloc_producer_runtime::ProducerArgs;
 
 #[derive(Debug, Parser)]

@@ -13,6 +13,7 @@
 //! * [`clock`] holds the CLOCK_MONOTONIC helpers (absolute sleeps, timerfd) every process uses,
 //!   and [`latency`] the histogram → percentile summary every process reports identically.
 
+pub mod alloc;
 pub mod clock;
 pub mod health;
 pub mod latency;

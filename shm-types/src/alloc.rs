@@ -1,0 +1,50 @@
+//! A counting global allocator, so a process can measure — and report in its health — how many
+//! heap allocations its hot loop performs (the target is zero per step).
+//!
+//! The `agriloc` binary installs it (`#[global_allocator]`); libraries read the count with
+//! [`allocations`]. Cost: one relaxed atomic increment per allocation.
+
+use core::sync::atomic::{AtomicU64, Ordering};
+use std::alloc::{GlobalAlloc, Layout, System};
+
+static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+
+/// The system allocator, counting every allocation and reallocation.
+pub struct CountingAllocator;
+
+// SAFETY: delegates every call to `System` unchanged; only counts.
+unsafe impl GlobalAlloc for CountingAllocator {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: same contract as the caller's.
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: same contract as the caller's.
+        unsafe { System.alloc_zeroed(layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: same contract as the caller's.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: same contract as the caller's.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+}
+
+/// Allocations so far in this process (0 forever if the counting allocator is not installed;
+/// see [`counting_installed`]).
+pub fn allocations() -> u64 {
+    ALLOCATIONS.load(Ordering::Relaxed)
+}
+
+/// True when the running binary installed [`CountingAllocator`] (checked by allocating once).
+pub fn counting_installed() -> bool {
+    let before = allocations();
+    let v = std::hint::black_box(Box::new(0u64));
+    drop(v);
+    allocations() > before
+}
