@@ -47,10 +47,14 @@ impl ProducerArgs {
     }
 
     /// The settings table: the `[sensors.<sensor>]` table of `--config` (if given), overridden
-    /// by the `key=value` pairs.
-    pub fn settings_table(&self, sensor: &str) -> Result<(toml::Table, String), ConfigError> {
+    /// by the `key=value` pairs. Also returns the origin for errors and the file's text.
+    pub fn settings_table(
+        &self,
+        sensor: &str,
+    ) -> Result<(toml::Table, String, Option<String>), ConfigError> {
         let mut origin = settings::COMMAND_LINE.to_owned();
         let mut table = toml::Table::new();
+        let mut file_text = None;
         if let Some(path) = &self.config {
             let file = path.display().to_string();
             let text = std::fs::read_to_string(path).map_err(|e| ConfigError {
@@ -65,20 +69,33 @@ impl ProducerArgs {
                 if let Some(toml::Value::Table(t)) = sensors.get(sensor) {
                     table = t.clone();
                     origin = file;
+                    file_text = Some(text);
                 }
             }
         }
-        for (k, v) in settings::parse_pairs(&self.settings)? {
-            table.insert(k, v);
+        let overrides = settings::parse_pairs(&self.settings)?;
+        if !overrides.is_empty() {
             origin = settings::COMMAND_LINE.to_owned();
+            file_text = None;
         }
-        Ok((table, origin))
+        table.extend(overrides);
+        Ok((table, origin, file_text))
     }
 
-    /// Deserializes this sensor's settings.
+    /// Deserializes this sensor's settings; an error from a pipeline file names its line there.
     pub fn settings<T: serde::de::DeserializeOwned>(&self, sensor: &str) -> Result<T, ConfigError> {
-        let (table, origin) = self.settings_table(sensor)?;
-        settings::from_table(table, &origin)
+        let (table, origin, text) = self.settings_table(sensor)?;
+        settings::from_table(table, &origin).map_err(|mut e| {
+            if let (Some(text), Some(field)) = (&text, &e.field) {
+                let path = format!("sensors.{sensor}.{field}");
+                e.line = agriloc_scenario::config::find_key_line(text, &path).or_else(|| {
+                    agriloc_scenario::config::find_key_line(text, &format!("sensors.{sensor}"))
+                });
+                e.column = None;
+                e.field = Some(path);
+            }
+            e
+        })
     }
 
     /// The simulation context (scenario, seed, t0) for sim backends.
@@ -202,4 +219,54 @@ pub fn stamped<T: Message>(t_meas_ns: u64) -> T {
     let mut m = T::zeroed();
     m.header_mut().t_meas_ns = t_meas_ns;
     m
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde::Deserialize;
+
+    #[derive(Debug, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    #[allow(dead_code)]
+    struct Gnss {
+        backend: String,
+        #[serde(default)]
+        baud: u32,
+    }
+
+    #[test]
+    fn settings_errors_point_into_the_pipeline_file() {
+        let dir = std::env::temp_dir().join(format!("agriloc-settings-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("pipe.toml");
+        std::fs::write(
+            &p,
+            "[pipeline]\nseed = 1\n\n[sensors.gnss]\nbackend = \"hw\"\nbaudrate = 9600\n",
+        )
+        .unwrap();
+        let args = ProducerArgs {
+            config: Some(p.clone()),
+            ..Default::default()
+        };
+        let e = args.settings::<Gnss>("gnss").unwrap_err();
+        assert_eq!(e.line, Some(6), "{e}");
+        assert_eq!(e.field.as_deref(), Some("sensors.gnss.baudrate"));
+        assert!(
+            e.to_string().starts_with(&format!(
+                "{}:6: sensors.gnss.baudrate: unknown field",
+                p.display()
+            )),
+            "{e}"
+        );
+        // Command-line overrides win and are reported as such.
+        let args = ProducerArgs {
+            config: Some(p),
+            settings: vec!["baud=5".into()],
+            ..Default::default()
+        };
+        let e = args.settings::<Gnss>("gnss").unwrap_err();
+        assert_eq!(e.file, "<command line>");
+        std::fs::remove_dir_all(&dir).ok();
+    }
 }
