@@ -7,6 +7,8 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod bench;
+mod sensors;
+mod supervisor;
 
 /// Counts heap allocations so hot loops can report allocations per step in their health.
 #[global_allocator]
@@ -29,7 +31,14 @@ struct Cli {
 enum Command {
     // ---- launcher ----
     /// Run the whole pipeline on simulated sensors (no file needed).
-    Demo(DemoPlaceholder),
+    Demo(supervisor::DemoArgs),
+    /// Run a pipeline described in a file (which backend per sensor).
+    Up(supervisor::UpArgs),
+    /// Replace one running producer (e.g. `agriloc swap gnss replay file=run.ubx`) while the
+    /// rest of the pipeline keeps running.
+    Swap(supervisor::SwapArgs),
+    /// Remove shared-memory resources left by crashed processes.
+    Clean(supervisor::CleanArgs),
 
     // ---- roles (started by the launcher; usable alone) ----
     /// A sensor producer: `agriloc producer gnss backend=hw device=/dev/ttyACM0`.
@@ -64,9 +73,6 @@ enum Command {
     },
 }
 
-#[derive(Debug, clap::Args)]
-struct DemoPlaceholder {}
-
 #[derive(Debug, Subcommand)]
 enum ProducerRole {
     /// u-blox NEO-M8P GNSS RTK receiver.
@@ -84,7 +90,10 @@ enum ProducerRole {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Demo(_) => Err("demo: not implemented yet".to_owned()),
+        Command::Demo(a) => supervisor::demo(&a),
+        Command::Up(a) => supervisor::up(&a),
+        Command::Swap(a) => supervisor::swap(&a),
+        Command::Clean(a) => supervisor::clean(&a),
         Command::Producer { sensor } => match sensor {
             ProducerRole::Gnss(a) => agriloc_gnss::run(&a),
             ProducerRole::Flow(a) => agriloc_px4flow::run(&a),

@@ -19,6 +19,7 @@ pub mod health;
 pub mod latency;
 pub mod msg;
 pub mod names;
+pub mod poller;
 pub mod service;
 pub mod stream;
 

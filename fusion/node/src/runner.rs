@@ -1,0 +1,159 @@
+//! Samples in, poses out: the fusion core behind the types that cross shared memory.
+//!
+//! Pure (no clock, no I/O): the live process, the accuracy benchmark and log replay all drive
+//! the core through this one type, so a replayed log gives the poses the live run published,
+//! bit for bit.
+
+use agriloc_fusion::{Fusion, FusionConfig, Output};
+use shm_types::{FlowSample, FusedPose, FusionStatus, GnssFix, MagSample, Message, Source, WheelOdom};
+
+use crate::convert::{self, GenerationTracker};
+
+/// What caused a step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Trigger {
+    /// A flow sample (the 250 Hz heartbeat): the pose is computed at its measurement time.
+    Flow { t_meas_ns: u64, t_recv_ns: u64 },
+    /// The 4 ms fallback timer, while no flow arrives.
+    Timer,
+}
+
+/// The core with per-stream publisher generations.
+pub struct FusionRunner {
+    core: Fusion,
+    gens: [GenerationTracker; 4],
+    /// Inputs the core refused (invalid or late), per sensor (gnss, flow, mag, odom).
+    pub refused: [u64; 4],
+    /// GNSS fixes without a local position (not measurements).
+    pub gnss_without_position: u64,
+}
+
+impl FusionRunner {
+    pub fn new(config: FusionConfig) -> Self {
+        Self {
+            core: Fusion::new(config),
+            gens: [GenerationTracker::default(); 4],
+            refused: [0; 4],
+            gnss_without_position: 0,
+        }
+    }
+
+    fn gen(&mut self, s: Source, h: &shm_types::SampleHeader) -> u32 {
+        let i = s.sensor_index().unwrap_or(0);
+        self.gens[i].generation_of(h)
+    }
+
+    fn push(&mut self, i: usize, m: &agriloc_fusion::Measurement) -> bool {
+        let ok = self.core.push(m).is_ok();
+        if !ok {
+            self.refused[i] += 1;
+        }
+        ok
+    }
+
+    /// Queues a GNSS fix; false if it was refused (or carried no position).
+    pub fn push_gnss(&mut self, s: &GnssFix) -> bool {
+        let g = self.gen(Source::Gnss, &s.header);
+        match convert::gnss(s, g) {
+            Some(m) => self.push(0, &m),
+            None => {
+                self.gnss_without_position += 1;
+                false
+            }
+        }
+    }
+
+    pub fn push_flow(&mut self, s: &FlowSample) -> bool {
+        let g = self.gen(Source::Flow, &s.header);
+        self.push(1, &convert::flow(s, g))
+    }
+
+    pub fn push_mag(&mut self, s: &MagSample) -> bool {
+        let g = self.gen(Source::Mag, &s.header);
+        self.push(2, &convert::mag(s, g))
+    }
+
+    pub fn push_odom(&mut self, s: &WheelOdom) -> bool {
+        let g = self.gen(Source::Odom, &s.header);
+        self.push(3, &convert::wheel(s, g))
+    }
+
+    /// Steps the core to `t_k_ns` and returns the pose (header seq/t_pub are the publisher's).
+    pub fn step(&mut self, t_k_ns: u64, trigger: Trigger) -> FusedPose {
+        let timer = trigger == Trigger::Timer;
+        let out = self.core.step(i64::try_from(t_k_ns).unwrap_or(i64::MAX), timer);
+        pose_from(&out, trigger)
+    }
+}
+
+fn ns_u64(t: i64) -> u64 {
+    u64::try_from(t).unwrap_or(0)
+}
+
+/// The core's output as the shared-memory pose.
+pub fn pose_from(out: &Output, trigger: Trigger) -> FusedPose {
+    let mut p = FusedPose::zeroed();
+    p.header.t_meas_ns = ns_u64(out.t_ns);
+    p.x_m = out.x_m;
+    p.y_m = out.y_m;
+    p.heading_rad = out.heading_rad;
+    p.speed_mps = out.speed_mps;
+    p.yaw_rate_rps = out.yaw_rate_rps;
+    p.cov = out.cov;
+    p.t_horizon_ns = ns_u64(out.t_horizon_ns);
+    if let Trigger::Flow { t_meas_ns, t_recv_ns } = trigger {
+        p.t_trigger_meas_ns = t_meas_ns;
+        p.t_trigger_recv_ns = t_recv_ns;
+    }
+    let st = &out.status;
+    p.watermark_ns = st.watermark_ns.map(ns_u64);
+    p.t_last_abs_fix_ns = ns_u64(st.t_last_abs_fix_ns);
+    p.status = FusionStatus {
+        flags: st.flags,
+        cov_resets: st.cov_resets,
+        source_state: st.source_state,
+        rtk_state: st.rtk_state,
+        _reserved: [0; 3],
+        pos_resets: st.pos_resets,
+        _reserved2: 0,
+        rejected: st.rejected,
+        invalid: st.invalid,
+        late: st.late,
+        fused: st.fused,
+        last_reset_delta: st.last_reset_delta,
+    };
+    p
+}
+
+#[cfg(test)]
+mod tests {
+    use agriloc_fusion::output::flags as core;
+    use shm_types::FusionStatus as shm;
+
+    #[test]
+    fn status_bits_mean_the_same_on_both_sides() {
+        for (a, b) in [
+            (core::CONTRIB_GNSS_POS, shm::CONTRIB_GNSS_POS),
+            (core::CONTRIB_GNSS_VEL, shm::CONTRIB_GNSS_VEL),
+            (core::CONTRIB_FLOW, shm::CONTRIB_FLOW),
+            (core::CONTRIB_GYRO, shm::CONTRIB_GYRO),
+            (core::CONTRIB_MAG, shm::CONTRIB_MAG),
+            (core::CONTRIB_WHEEL, shm::CONTRIB_WHEEL),
+            (core::MODE_DEAD_RECKONING, shm::MODE_DEAD_RECKONING),
+            (core::MODE_YAW_ALIGNED, shm::MODE_YAW_ALIGNED),
+            (core::MODE_OUTPUT_VALID, shm::MODE_OUTPUT_VALID),
+            (core::MODE_TIMER_TICK, shm::MODE_TIMER_TICK),
+            (core::MODE_AT_REST, shm::MODE_AT_REST),
+        ] {
+            assert_eq!(a, b);
+        }
+        for (a, b) in [
+            (core::SOURCE_ABSENT, shm::SOURCE_ABSENT),
+            (core::SOURCE_OK, shm::SOURCE_OK),
+            (core::SOURCE_LOST, shm::SOURCE_LOST),
+            (core::SOURCE_REJECTING, shm::SOURCE_REJECTING),
+        ] {
+            assert_eq!(a, b);
+        }
+    }
+}

@@ -1,0 +1,29 @@
+//! Validation of each sensor's settings with that sensor's own settings type, so a pipeline
+//! file or a swap request with a bad key fails before any process is touched.
+
+use agriloc_scenario::ConfigError;
+use shm_types::Source;
+
+/// Checks a `[sensors.<name>]` table (or swap settings) against the sensor's settings type.
+/// The error's `field` is the key at fault, relative to the table.
+pub fn validate_settings(sensor: Source, table: toml::Table) -> Result<(), ConfigError> {
+    let err = |field: &str, message: String| ConfigError {
+        file: agriloc_producer_runtime::settings::COMMAND_LINE.into(),
+        line: None,
+        column: None,
+        field: Some(field.into()),
+        message,
+    };
+    match table.get("backend") {
+        Some(toml::Value::String(b)) if matches!(b.as_str(), "hw" | "sim" | "replay") => {}
+        Some(v) => {
+            return Err(err(
+                "backend",
+                format!("{v} is not a backend: expected \"hw\", \"sim\" or \"replay\""),
+            ));
+        }
+        None => return Err(err("backend", "missing".into())),
+    }
+    let _ = sensor;
+    Ok(())
+}

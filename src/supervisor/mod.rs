@@ -1,0 +1,651 @@
+//! The launcher / supervisor: `agriloc demo`, `agriloc up`, `agriloc swap`, `agriloc clean`.
+//!
+//! It spawns every role as a separate OS process (its own executable with a role subcommand),
+//! waits for each to report health before going on, restarts children that die (with a
+//! backoff), swaps a producer on request while the rest keeps running, stops everything in order
+//! on Ctrl-C or after `--duration` (producers first, the logger last so it records every final
+//! report), reaps every child, and prints a summary. It owns no data path: it only reads health
+//! reports and answers the control service.
+
+pub mod child;
+pub mod pipeline;
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use shm_types::clock::{monotonic_ns, stop_requested};
+use shm_types::service::health;
+use shm_types::{
+    ControlRequest, ControlResponse, Health, Ipc, Namespace, Role, Source, Subscriber, copy_str,
+    str_of,
+};
+
+use child::{Child, Output, describe};
+use pipeline::{PipelineSpec, Restart, SensorSpec};
+
+/// `agriloc demo`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct DemoArgs {
+    /// Stop after this many seconds of scenario time (default: run until Ctrl-C).
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Print the summary as one JSON object on the last line of stdout.
+    #[arg(long)]
+    pub json: bool,
+    /// Scenario: a built-in name (demo, field, stress, thesis-straight) or a TOML file.
+    #[arg(long, default_value = "demo")]
+    pub scenario: String,
+    /// Seed of the simulated noise (default: the scenario's).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Service-name prefix (default: $AGRILOC_NS, else "agriloc").
+    #[arg(long)]
+    pub ns: Option<String>,
+    /// MCAP log file (default: runs/<namespace>-<time>.mcap).
+    #[arg(long)]
+    pub log: Option<PathBuf>,
+    /// Do not write an MCAP log.
+    #[arg(long)]
+    pub no_log: bool,
+    /// No live status view.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// `agriloc up CONFIG`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct UpArgs {
+    /// Pipeline file (see config/pipelines/).
+    pub config: PathBuf,
+    /// Stop after this many seconds (overrides the file's duration_s).
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Print the summary as one JSON object on the last line of stdout.
+    #[arg(long)]
+    pub json: bool,
+    /// Service-name prefix (overrides the file's namespace).
+    #[arg(long)]
+    pub ns: Option<String>,
+    /// No live status view.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// `agriloc swap SENSOR BACKEND [KEY=VALUE...]`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct SwapArgs {
+    /// gnss, flow, mag or odom.
+    pub sensor: String,
+    /// hw, sim or replay.
+    pub backend: String,
+    /// Settings of the new backend, e.g. `file=run.ubx speed=real`.
+    #[arg(value_name = "KEY=VALUE")]
+    pub settings: Vec<String>,
+    /// Namespace of the running pipeline.
+    #[arg(long)]
+    pub ns: Option<String>,
+}
+
+/// `agriloc clean`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct CleanArgs {
+    /// Namespace whose node is used for the clean-up (dead nodes of every namespace go).
+    #[arg(long)]
+    pub ns: Option<String>,
+}
+
+const STARTUP_TIMEOUT: Duration = Duration::from_secs(30);
+const STOP_GRACE: Duration = Duration::from_secs(5);
+const RESTART_BACKOFF_NS: u64 = 2_000_000_000;
+/// Scenario time 0 is this far after the producers are spawned, so that every sim backend
+/// starts on the same grid.
+const T0_MARGIN_NS: u64 = 1_000_000_000;
+
+pub fn demo(args: &DemoArgs) -> Result<(), String> {
+    let ns = Namespace::resolve(args.ns.as_deref())?;
+    let log = if args.no_log {
+        None
+    } else {
+        Some(args.log.clone().unwrap_or_else(|| default_log(&ns)))
+    };
+    let spec = PipelineSpec::demo(ns, &args.scenario, args.seed, args.duration, log);
+    // Fail fast on a bad scenario, before any process starts.
+    agriloc_scenario::Scenario::load(&spec.scenario).map_err(|e| e.to_string())?;
+    Supervisor::new(spec, args.json, args.quiet)?.run()
+}
+
+pub fn up(args: &UpArgs) -> Result<(), String> {
+    let mut spec = pipeline::load(&args.config, args.ns.as_deref()).map_err(|e| e.to_string())?;
+    if args.duration.is_some() {
+        spec.duration_s = args.duration;
+    }
+    Supervisor::new(spec, args.json, args.quiet)?.run()
+}
+
+pub fn swap(args: &SwapArgs) -> Result<(), String> {
+    let sensor = Source::parse_sensor(&args.sensor).ok_or_else(|| {
+        format!(
+            "unknown sensor {:?}: expected gnss, flow, mag or odom",
+            args.sensor
+        )
+    })?;
+    if !matches!(args.backend.as_str(), "hw" | "sim" | "replay") {
+        return Err(format!(
+            "unknown backend {:?}: expected hw, sim or replay",
+            args.backend
+        ));
+    }
+    let mut settings = vec![format!("backend={}", args.backend)];
+    settings.extend(args.settings.iter().cloned());
+    // Validate here too, so a typo is reported before the running producer is touched.
+    let table =
+        agriloc_producer_runtime::settings::parse_pairs(&settings).map_err(|e| e.to_string())?;
+    crate::sensors::validate_settings(sensor, table).map_err(|e| e.to_string())?;
+    let ns = Namespace::resolve(args.ns.as_deref())?;
+    let ipc = Ipc::open(&ns, Role::Supervisor).map_err(|e| e.to_string())?;
+    let client = ipc.control_client().map_err(|e| e.to_string())?;
+    let mut req = ControlRequest {
+        op: ControlRequest::OP_SWAP,
+        sensor: sensor as u32,
+        args: [0; 1024],
+    };
+    let joined = settings.join("\n");
+    if joined.len() >= req.args.len() {
+        return Err("settings too long for one control request (1023 bytes)".into());
+    }
+    copy_str(&mut req.args, &joined);
+    let resp = client
+        .request(&req, Duration::from_secs(40))
+        .map_err(|e| e.to_string())?;
+    let msg = str_of(&resp.message).to_owned();
+    if resp.ok == 1 {
+        println!("{msg}");
+        Ok(())
+    } else {
+        Err(msg)
+    }
+}
+
+pub fn clean(args: &CleanArgs) -> Result<(), String> {
+    let ns = Namespace::resolve(args.ns.as_deref())?;
+    let ipc = Ipc::open(&ns, Role::Supervisor).map_err(|e| e.to_string())?;
+    let n = ipc.cleanup_dead_nodes();
+    println!("removed the resources of {n} dead node(s)");
+    Ok(())
+}
+
+fn default_log(ns: &Namespace) -> PathBuf {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
+    PathBuf::from(format!("runs/{}-{secs}.mcap", ns.as_str()))
+}
+
+/// Latest health report per role, from the health services.
+struct HealthWatch {
+    subs: Vec<(Role, Subscriber<Health>)>,
+    latest: Vec<(Role, Health)>,
+}
+
+impl HealthWatch {
+    fn new(ipc: &Ipc) -> Result<Self, String> {
+        let mut subs = Vec::new();
+        for role in Role::ALL {
+            if role == Role::Supervisor {
+                continue;
+            }
+            subs.push((
+                role,
+                ipc.subscriber(&health(role), 16)
+                    .map_err(|e| e.to_string())?,
+            ));
+        }
+        Ok(Self {
+            subs,
+            latest: Vec::new(),
+        })
+    }
+
+    fn poll(&mut self) {
+        for (role, sub) in &self.subs {
+            sub.drain_events(|_| {});
+            while let Ok(Some(h)) = sub.receive() {
+                let h: Health = *h;
+                match self.latest.iter_mut().find(|(r, _)| r == role) {
+                    Some((_, slot)) => *slot = h,
+                    None => self.latest.push((*role, h)),
+                }
+            }
+        }
+    }
+
+    fn get(&self, role: Role) -> Option<&Health> {
+        self.latest.iter().find(|(r, _)| *r == role).map(|(_, h)| h)
+    }
+
+    /// True once `role` reported from process `pid`.
+    fn reported_by(&self, role: Role, pid: u32) -> bool {
+        self.get(role).is_some_and(|h| h.pid == pid)
+    }
+}
+
+struct Managed {
+    role: Role,
+    child: Child,
+    /// What to spawn again on a restart.
+    args: Vec<String>,
+    output: Output,
+    restarts: u32,
+    /// When to restart after an unexpected exit.
+    restart_at_ns: Option<u64>,
+    last_exit: Option<String>,
+}
+
+struct Supervisor {
+    spec: PipelineSpec,
+    json: bool,
+    quiet: bool,
+    exe: PathBuf,
+    ipc: Ipc,
+    watch: HealthWatch,
+    children: Vec<Managed>,
+    t0_ns: u64,
+    events: Vec<String>,
+}
+
+impl Supervisor {
+    fn new(spec: PipelineSpec, json: bool, quiet: bool) -> Result<Self, String> {
+        let exe =
+            std::env::current_exe().map_err(|e| format!("cannot find my own executable: {e}"))?;
+        let ipc = Ipc::open(&spec.ns, Role::Supervisor).map_err(|e| e.to_string())?;
+        let cleaned = ipc.cleanup_dead_nodes();
+        if cleaned > 0 {
+            eprintln!(
+                "[supervisor] removed the resources of {cleaned} dead node(s) left by a crash"
+            );
+        }
+        let watch = HealthWatch::new(&ipc)?;
+        Ok(Self {
+            spec,
+            json,
+            quiet,
+            exe,
+            ipc,
+            watch,
+            children: Vec::new(),
+            t0_ns: 0,
+            events: Vec::new(),
+        })
+    }
+
+    fn common(&self) -> Vec<String> {
+        vec!["--ns".into(), self.spec.ns.as_str().into()]
+    }
+
+    fn sim_args(&self) -> Vec<String> {
+        let mut a = self.common();
+        a.extend([
+            "--scenario".into(),
+            self.spec.scenario.clone(),
+            "--t0-ns".into(),
+            self.t0_ns.to_string(),
+        ]);
+        if let Some(s) = self.spec.seed {
+            a.extend(["--seed".into(), s.to_string()]);
+        }
+        a
+    }
+
+    fn producer_args(&self, s: &SensorSpec) -> Vec<String> {
+        let mut a = vec!["producer".into(), s.sensor.name().into()];
+        a.extend(self.sim_args());
+        if let Some(f) = &self.spec.config_file {
+            a.extend(["--config".into(), f.display().to_string()]);
+        }
+        a.extend(s.settings.iter().cloned());
+        a
+    }
+
+    fn spawn(&mut self, role: Role, args: Vec<String>, output: Output) -> Result<(), String> {
+        let child = Child::spawn(&self.exe, role.name(), args.clone(), output)
+            .map_err(|e| format!("cannot start {role}: {e}"))?;
+        self.children.push(Managed {
+            role,
+            child,
+            args,
+            output,
+            restarts: 0,
+            restart_at_ns: None,
+            last_exit: None,
+        });
+        Ok(())
+    }
+
+    /// Waits until every listed role reported health from its current process.
+    fn wait_ready(&mut self, roles: &[Role]) -> Result<(), String> {
+        let deadline = monotonic_ns() + STARTUP_TIMEOUT.as_nanos() as u64;
+        loop {
+            self.watch.poll();
+            let mut pending = Vec::new();
+            for m in self.children.iter_mut().filter(|m| roles.contains(&m.role)) {
+                if let Some(st) = m.child.poll_exit() {
+                    let line = m.child.last_line();
+                    return Err(format!(
+                        "{} exited during start-up ({}): {line}",
+                        m.role,
+                        describe(st)
+                    ));
+                }
+                if !self.watch.reported_by(m.role, m.child.pid()) {
+                    pending.push(m.role.name());
+                }
+            }
+            if pending.is_empty() {
+                return Ok(());
+            }
+            if stop_requested() {
+                return Err("interrupted during start-up".into());
+            }
+            if monotonic_ns() > deadline {
+                return Err(format!(
+                    "no health report within {} s from: {}",
+                    STARTUP_TIMEOUT.as_secs(),
+                    pending.join(", ")
+                ));
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
+    fn run(mut self) -> Result<(), String> {
+        let server = self.ipc.control_server().map_err(|e| match e {
+            shm_types::IpcError::PublisherExists { .. } => format!(
+                "another agriloc supervisor is running in namespace '{}' (use --ns to start a second pipeline)",
+                self.spec.ns
+            ),
+            e => e.to_string(),
+        })?;
+        let started = self.start();
+        let outcome = match started {
+            Ok(()) => self.supervise(&server),
+            Err(e) => Err(e),
+        };
+        self.shutdown();
+        self.report(outcome.as_ref().err())?;
+        outcome
+    }
+
+    fn start(&mut self) -> Result<(), String> {
+        let sc = self.spec.scenario.clone();
+        // Consumers first, so the logger records the pipeline from its first sample.
+        if let Some(log) = self.spec.log.clone() {
+            if let Some(dir) = log.parent().filter(|d| !d.as_os_str().is_empty()) {
+                std::fs::create_dir_all(dir)
+                    .map_err(|e| format!("cannot create {}: {e}", dir.display()))?;
+            }
+            let mut a = vec!["logger".into()];
+            a.extend(self.common());
+            a.extend([
+                "--scenario".into(),
+                sc.clone(),
+                "--out".into(),
+                log.display().to_string(),
+            ]);
+            self.spawn(Role::Logger, a, Output::Prefixed)?;
+        }
+        if self.spec.status && !self.quiet {
+            let mut a = vec!["status".into()];
+            a.extend(self.common());
+            a.extend(["--scenario".into(), sc.clone()]);
+            self.spawn(Role::Status, a, Output::Inherit)?;
+        }
+        if self.spec.guidance {
+            let mut a = vec!["guidance".into()];
+            a.extend(self.common());
+            a.extend(["--scenario".into(), sc.clone()]);
+            self.spawn(Role::Guidance, a, Output::Prefixed)?;
+        }
+        let mut a = vec!["fusion".into()];
+        a.extend(self.common());
+        if let Some(f) = &self.spec.config_file {
+            a.extend(["--config".into(), f.display().to_string()]);
+        }
+        self.spawn(Role::Fusion, a, Output::Prefixed)?;
+        let early: Vec<Role> = self.children.iter().map(|m| m.role).collect();
+        self.wait_ready(&early)?;
+
+        self.t0_ns = monotonic_ns() + T0_MARGIN_NS;
+        if self.spec.simulated() {
+            let mut a = vec!["producer".into(), "truth".into()];
+            a.extend(self.sim_args());
+            self.spawn(Role::Truth, a, Output::Prefixed)?;
+        }
+        for s in self.spec.sensors.clone() {
+            let role = Role::of_sensor(s.sensor).unwrap_or(Role::Gnss);
+            let a = self.producer_args(&s);
+            self.spawn(role, a, Output::Prefixed)?;
+        }
+        let all: Vec<Role> = self.children.iter().map(|m| m.role).collect();
+        self.wait_ready(&all)?;
+        eprintln!(
+            "[supervisor] pipeline '{}' up: {} processes, scenario {}",
+            self.spec.ns,
+            self.children.len(),
+            self.spec.scenario
+        );
+        Ok(())
+    }
+
+    fn supervise(&mut self, server: &shm_types::ControlServer) -> Result<(), String> {
+        let end_ns = self.spec.duration_s.map(|d| self.t0_ns + (d * 1e9) as u64);
+        loop {
+            if stop_requested() {
+                eprintln!("[supervisor] stop requested");
+                return Ok(());
+            }
+            let now = monotonic_ns();
+            if end_ns.is_some_and(|e| now >= e) {
+                return Ok(());
+            }
+            self.watch.poll();
+            self.check_children(now);
+            // A swap takes seconds; the client waits for the answer.
+            let _ = server.poll(|req| self.handle_request(req));
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    fn handle_request(&mut self, req: &ControlRequest) -> ControlResponse {
+        let mut resp = ControlResponse {
+            ok: 0,
+            pid: 0,
+            message: [0; 256],
+        };
+        let result = match req.op {
+            ControlRequest::OP_SWAP => self.swap(req),
+            ControlRequest::OP_PING => Ok((
+                0,
+                format!(
+                    "supervisor of '{}' with {} processes",
+                    self.spec.ns,
+                    self.children.len()
+                ),
+            )),
+            op => Err(format!("unknown control operation {op}")),
+        };
+        match result {
+            Ok((pid, msg)) => {
+                resp.ok = 1;
+                resp.pid = pid;
+                copy_str(&mut resp.message, &msg);
+            }
+            Err(msg) => copy_str(&mut resp.message, &msg),
+        }
+        resp
+    }
+
+    /// Replaces one producer: stop and reap the old one, start the new backend on the same
+    /// service (the one-publisher interlock guarantees they never publish together), wait for
+    /// its first health report. If the new one fails, the old backend is started again.
+    fn swap(&mut self, req: &ControlRequest) -> Result<(u32, String), String> {
+        let sensor = u8::try_from(req.sensor)
+            .ok()
+            .and_then(Source::from_u8)
+            .filter(|s| s.sensor_index().is_some())
+            .ok_or_else(|| format!("unknown sensor id {}", req.sensor))?;
+        let role = Role::of_sensor(sensor).ok_or("not a sensor")?;
+        let settings: Vec<String> = str_of(&req.args).lines().map(str::to_owned).collect();
+        let backend = settings
+            .iter()
+            .find_map(|kv| kv.strip_prefix("backend="))
+            .unwrap_or("sim")
+            .to_owned();
+        let new_spec = SensorSpec {
+            sensor,
+            backend: backend.clone(),
+            settings,
+        };
+        let old_spec = self.spec.sensor(sensor).cloned();
+        if let Some(i) = self.children.iter().position(|m| m.role == role) {
+            let mut m = self.children.remove(i);
+            let st = m.child.stop(STOP_GRACE);
+            eprintln!(
+                "[supervisor] swap: stopped {} (pid {}, {})",
+                role,
+                m.child.pid(),
+                describe(st)
+            );
+        }
+        let start = |sup: &mut Self, spec: &SensorSpec| -> Result<u32, String> {
+            let args = sup.producer_args(spec);
+            sup.spawn(role, args, Output::Prefixed)?;
+            sup.wait_ready(&[role]).map_err(|e| {
+                if let Some(i) = sup.children.iter().position(|m| m.role == role) {
+                    let mut m = sup.children.remove(i);
+                    m.child.stop(STOP_GRACE);
+                }
+                e
+            })?;
+            Ok(sup
+                .children
+                .iter()
+                .find(|m| m.role == role)
+                .map_or(0, |m| m.child.pid()))
+        };
+        match start(self, &new_spec) {
+            Ok(pid) => {
+                self.spec.sensors.retain(|s| s.sensor != sensor);
+                self.spec.sensors.push(new_spec);
+                self.spec.sensors.sort_by_key(|s| s.sensor);
+                let msg = format!("{} now runs backend {backend} (pid {pid})", sensor.name());
+                eprintln!("[supervisor] swap: {msg}");
+                self.events.push(msg.clone());
+                Ok((pid, msg))
+            }
+            Err(e) => {
+                let mut msg = format!("the new {} backend {backend} failed: {e}", sensor.name());
+                if let Some(old) = old_spec {
+                    match start(self, &old) {
+                        Ok(pid) => {
+                            msg.push_str(&format!("; restored backend {} (pid {pid})", old.backend))
+                        }
+                        Err(e2) => msg.push_str(&format!(
+                            "; restoring backend {} failed too: {e2}",
+                            old.backend
+                        )),
+                    }
+                }
+                eprintln!("[supervisor] swap: {msg}");
+                Err(msg)
+            }
+        }
+    }
+
+    fn check_children(&mut self, now: u64) {
+        let restart = self.spec.restart == Restart::OnFailure;
+        for i in 0..self.children.len() {
+            let m = &mut self.children[i];
+            if let Some(at) = m.restart_at_ns {
+                if now >= at {
+                    match Child::spawn(&self.exe, m.role.name(), m.args.clone(), m.output) {
+                        Ok(c) => {
+                            m.child = c;
+                            m.restarts += 1;
+                            m.restart_at_ns = None;
+                            let msg = format!(
+                                "restarted {} (pid {}, restart #{})",
+                                m.role,
+                                m.child.pid(),
+                                m.restarts
+                            );
+                            eprintln!("[supervisor] {msg}");
+                            self.events.push(msg);
+                        }
+                        Err(e) => {
+                            m.restart_at_ns = Some(now + RESTART_BACKOFF_NS);
+                            eprintln!("[supervisor] cannot restart {}: {e}", m.role);
+                        }
+                    }
+                }
+                continue;
+            }
+            if let Some(st) = m.child.poll_exit() {
+                let what = format!(
+                    "{} (pid {}) exited: {}; {}",
+                    m.role,
+                    m.child.pid(),
+                    describe(st),
+                    m.child.last_line()
+                );
+                m.last_exit = Some(describe(st));
+                if restart {
+                    m.restart_at_ns = Some(now + RESTART_BACKOFF_NS);
+                    eprintln!(
+                        "[supervisor] {what}; restarting in {} s",
+                        RESTART_BACKOFF_NS / 1_000_000_000
+                    );
+                } else {
+                    eprintln!("[supervisor] {what}");
+                }
+                self.events.push(what);
+            }
+        }
+    }
+
+    /// Producers and truth first, then fusion, then guidance and status, the logger last.
+    fn shutdown(&mut self) {
+        let order: [&[Role]; 4] = [
+            &[Role::Gnss, Role::Flow, Role::Mag, Role::Odom, Role::Truth],
+            &[Role::Fusion],
+            &[Role::Guidance, Role::Status],
+            &[Role::Logger],
+        ];
+        for group in order {
+            for m in self.children.iter_mut().filter(|m| group.contains(&m.role)) {
+                m.child.signal(libc::SIGTERM);
+            }
+            for m in self.children.iter_mut().filter(|m| group.contains(&m.role)) {
+                let st = m.child.stop(STOP_GRACE);
+                m.last_exit = Some(describe(st));
+            }
+            self.watch.poll();
+        }
+        // Final reports published just before exit.
+        self.watch.poll();
+    }
+
+    fn report(&mut self, error: Option<&String>) -> Result<(), String> {
+        let _ = (self.json, error);
+        for m in &self.children {
+            eprintln!(
+                "[supervisor] {:<9} pid {:>7}  restarts {}  {}",
+                m.role.name(),
+                m.child.pid(),
+                m.restarts,
+                m.last_exit.as_deref().unwrap_or("")
+            );
+        }
+        Ok(())
+    }
+}
