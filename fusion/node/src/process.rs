@@ -1,0 +1,311 @@
+//! The fusion process: wakes on each flow sample (the 250 Hz heartbeat), falls back to a 4 ms
+//! CLOCK_MONOTONIC timer when flow is absent, drains every subscriber, feeds the core through
+//! [`FusionRunner`], publishes the pose, and measures every hop.
+//!
+//! The loop waits on its listeners' file descriptors with an allocation-free epoll set, and
+//! counts heap allocations around its per-step work (reported in health; the target is zero).
+
+use core::time::Duration;
+
+use agriloc_fusion::FusionConfig;
+use shm_types::alloc::allocations;
+use shm_types::clock::{TimerFd, monotonic_ns, stop_requested};
+use shm_types::latency::LatencyHistogram;
+use shm_types::poller::Poller;
+use shm_types::service::{FLOW, GNSS, MAG, ODOM, POSE};
+use shm_types::{
+    Backend, FlowSample, FusedPose, Health, HealthReporter, Ipc, LinkEvent, Message, Namespace, Role, Subscriber,
+};
+
+use crate::FusionArgs;
+use crate::runner::{FusionRunner, Trigger};
+
+const TOKEN_TIMER: u64 = 0;
+const TOKEN_FLOW: u64 = 1;
+const TOKEN_GNSS: u64 = 2;
+const TOKEN_MAG: u64 = 3;
+const TOKEN_ODOM: u64 = 4;
+
+/// Fallback: without flow for this long, the timer takes over at 4 ms.
+const FLOW_SILENCE_NS: u64 = 8_000_000;
+const TICK: Duration = Duration::from_millis(4);
+/// Most flow samples handled in one wake-up (more means fusion fell far behind).
+const MAX_TRIGGERS: usize = 64;
+
+/// Per-sensor receive statistics and hop histograms.
+struct Hop {
+    received: u64,
+    pub_to_recv: LatencyHistogram,
+    meas_to_recv: LatencyHistogram,
+    publisher_events: u64,
+}
+
+impl Hop {
+    fn new(name: &str) -> Self {
+        Self {
+            received: 0,
+            pub_to_recv: LatencyHistogram::new(&format!("{name}.pub_to_recv")),
+            meas_to_recv: LatencyHistogram::new(&format!("{name}.meas_to_recv")),
+            publisher_events: 0,
+        }
+    }
+    fn record<T: Message>(&mut self, s: &T, t_recv: u64) {
+        self.received += 1;
+        let h = s.header();
+        self.pub_to_recv.record_between(h.t_pub_ns, t_recv);
+        self.meas_to_recv.record_between(h.t_meas_ns, t_recv);
+    }
+}
+
+/// Reads the `[fusion]` table of `--config` and applies `key=value` overrides.
+pub fn load_config(args: &FusionArgs) -> Result<FusionConfig, String> {
+    let mut table = toml::Table::new();
+    let mut origin = agriloc_scenario::config::COMMAND_LINE.to_owned();
+    let mut text = None;
+    if let Some(path) = &args.config {
+        let file = path.display().to_string();
+        let t = std::fs::read_to_string(path).map_err(|e| format!("{file}: cannot read: {e}"))?;
+        let doc: toml::Table = agriloc_scenario::parse_toml(&file, &t).map_err(|e| e.to_string())?;
+        if let Some(toml::Value::Table(f)) = doc.get("fusion") {
+            table = f.clone();
+            origin = file;
+            text = Some(t);
+        }
+    }
+    let overrides = agriloc_scenario::config::parse_pairs(&args.settings).map_err(|e| e.to_string())?;
+    if !overrides.is_empty() {
+        origin = agriloc_scenario::config::COMMAND_LINE.to_owned();
+        text = None;
+    }
+    table.extend(overrides);
+    agriloc_scenario::config::from_table::<FusionConfig>(table, &origin)
+        .map_err(|mut e| {
+            if let (Some(text), Some(field)) = (&text, &e.field) {
+                let path = format!("fusion.{field}");
+                e.line = agriloc_scenario::config::find_key_line(text, &path);
+                e.column = None;
+                e.field = Some(path);
+            }
+            e
+        })
+        .map_err(|e| e.to_string())
+}
+
+pub fn run(args: &FusionArgs) -> Result<(), String> {
+    let config = load_config(args)?;
+    let ns = Namespace::resolve(args.ns.as_deref())?;
+    let ipc = Ipc::open(&ns, Role::Fusion).map_err(|e| e.to_string())?;
+    let e = |e: shm_types::IpcError| e.to_string();
+    // Queues hold > 1 s of each stream at its rate: fusion never loses input to a hiccup.
+    let gnss = ipc.subscriber(&GNSS, 32).map_err(e)?;
+    let flow = ipc.subscriber(&FLOW, 256).map_err(e)?;
+    let mag = ipc.subscriber(&MAG, 128).map_err(e)?;
+    let odom = ipc.subscriber(&ODOM, 128).map_err(e)?;
+    let mut pose_pub = ipc.publisher(&POSE, Backend::Derived).map_err(e)?;
+    let mut health = HealthReporter::new(&ipc, Backend::Derived).map_err(e)?;
+
+    let timer = TimerFd::new().map_err(|e| format!("timerfd: {e}"))?;
+    timer
+        .arm_at(monotonic_ns() + FLOW_SILENCE_NS, TICK)
+        .map_err(|e| format!("timerfd: {e}"))?;
+    let mut poller = Poller::<8>::new().map_err(|e| format!("epoll: {e}"))?;
+    let epoll = |e: std::io::Error| format!("epoll: {e}");
+    poller.add(&timer, TOKEN_TIMER).map_err(epoll)?;
+    poller.add(flow.listener(), TOKEN_FLOW).map_err(epoll)?;
+    poller.add(gnss.listener(), TOKEN_GNSS).map_err(epoll)?;
+    poller.add(mag.listener(), TOKEN_MAG).map_err(epoll)?;
+    poller.add(odom.listener(), TOKEN_ODOM).map_err(epoll)?;
+
+    let mut runner = FusionRunner::new(config);
+    let mut hops = [Hop::new("gnss"), Hop::new("flow"), Hop::new("mag"), Hop::new("odom")];
+    let mut compute = LatencyHistogram::new("compute");
+    let mut pose_meas_to_pub = LatencyHistogram::new("pose.meas_to_pub");
+    let mut steps: u64 = 0;
+    let mut timer_steps: u64 = 0;
+    let mut skipped_triggers: u64 = 0;
+    let mut overruns: u64 = 0;
+    let mut publish_errors: u64 = 0;
+    let mut allocs_total: u64 = 0;
+    let mut allocs_steps_with: u64 = 0;
+    let mut last_step_ns: u64 = 0;
+    let mut last_flow_ns: u64 = 0;
+    let mut triggers = [(0u64, 0u64); MAX_TRIGGERS];
+    let stop_at = args.duration.filter(|d| *d > 0.0).map(|d| monotonic_ns() + (d * 1e9) as u64);
+    let mut last_message = String::new();
+    health.set_message("waiting for sensors");
+    health.publish_now(monotonic_ns());
+
+    loop {
+        if stop_requested() || stop_at.is_some_and(|s| monotonic_ns() >= s) {
+            break;
+        }
+        let mut tick = false;
+        let mut link_change = false;
+        let mut on_link = |ev: LinkEvent, hop: &mut Hop| {
+            if matches!(ev, LinkEvent::PublisherUp | LinkEvent::PublisherDown | LinkEvent::PublisherDead) {
+                hop.publisher_events += 1;
+                link_change = true;
+            }
+        };
+        // Collect the ready tokens first (the poller borrows its event buffer).
+        let mut ready = [false; 5];
+        for token in poller.wait(100) {
+            if let Some(r) = ready.get_mut(token as usize) {
+                *r = true;
+            }
+        }
+        if ready[TOKEN_TIMER as usize] {
+            let n = timer.consume();
+            tick = n > 0;
+            overruns += n.saturating_sub(1);
+        }
+        // Drain the listeners (else they stay readable), noting publisher comings and goings.
+        flow.drain_events(|ev| on_link(ev, &mut hops[1]));
+        gnss.drain_events(|ev| on_link(ev, &mut hops[0]));
+        mag.drain_events(|ev| on_link(ev, &mut hops[2]));
+        odom.drain_events(|ev| on_link(ev, &mut hops[3]));
+        if link_change {
+            // A producer went away or came back: free a crashed one's resources at once and
+            // connect to a new one immediately.
+            ipc.cleanup_dead_nodes();
+            flow.update_connections();
+            gnss.update_connections();
+            mag.update_connections();
+            odom.update_connections();
+        }
+
+        let allocs_before = allocations();
+        let t_wake = monotonic_ns();
+        // Drain everything; samples are read in place in shared memory.
+        drain(&gnss, &mut hops[0], |s| {
+            runner.push_gnss(s);
+        });
+        drain(&mag, &mut hops[2], |s| {
+            runner.push_mag(s);
+        });
+        drain(&odom, &mut hops[3], |s| {
+            runner.push_odom(s);
+        });
+        let mut n_trig = 0;
+        drain(&flow, &mut hops[1], |s: &FlowSample| {
+            runner.push_flow(s);
+            if n_trig < MAX_TRIGGERS {
+                triggers[n_trig] = (s.header.t_meas_ns, monotonic_ns());
+                n_trig += 1;
+            }
+        });
+
+        let mut step_at = |t_k: u64, trigger: Trigger, runner: &mut FusionRunner| {
+            let t0 = monotonic_ns();
+            let pose: FusedPose = runner.step(t_k, trigger);
+            compute.record_between(t0, monotonic_ns());
+            match pose_pub.publish(&pose) {
+                Ok(sent) => {
+                    if let Trigger::Flow { t_meas_ns, .. } = trigger {
+                        pose_meas_to_pub.record_between(t_meas_ns, sent.t_pub_ns);
+                    }
+                }
+                Err(_) => publish_errors += 1,
+            }
+            steps += 1;
+        };
+        if n_trig > 0 {
+            for &(t_meas, t_recv) in &triggers[..n_trig] {
+                // Steps are monotonic: a flow sample older than the last step (after a timer
+                // tick) is still fused, but no pose is computed at its time.
+                if t_meas <= last_step_ns {
+                    skipped_triggers += 1;
+                    continue;
+                }
+                step_at(t_meas, Trigger::Flow { t_meas_ns: t_meas, t_recv_ns: t_recv }, &mut runner);
+                last_step_ns = t_meas;
+            }
+            last_flow_ns = t_wake;
+            // Flow is alive: push the fallback timer back.
+            let _ = timer.arm_at(t_wake + FLOW_SILENCE_NS, TICK);
+        } else if tick && t_wake.saturating_sub(last_flow_ns) >= FLOW_SILENCE_NS {
+            let t_k = t_wake.max(last_step_ns + 1);
+            step_at(t_k, Trigger::Timer, &mut runner);
+            last_step_ns = t_k;
+            timer_steps += 1;
+        }
+        let allocs = allocations() - allocs_before;
+        if allocs > 0 {
+            allocs_total += allocs;
+            allocs_steps_with += 1;
+        }
+
+        let now = monotonic_ns();
+        if health.maybe_publish(now) {
+            fill_health(
+                &mut health,
+                &runner,
+                &hops,
+                &compute,
+                &pose_meas_to_pub,
+                [steps, timer_steps, skipped_triggers, overruns, publish_errors, allocs_total, allocs_steps_with],
+                &mut last_message,
+            );
+        }
+    }
+    fill_health(
+        &mut health,
+        &runner,
+        &hops,
+        &compute,
+        &pose_meas_to_pub,
+        [steps, timer_steps, skipped_triggers, overruns, publish_errors, allocs_total, allocs_steps_with],
+        &mut last_message,
+    );
+    health.publish_final();
+    Ok(())
+}
+
+fn drain<T: Message>(sub: &Subscriber<T>, hop: &mut Hop, mut f: impl FnMut(&T)) {
+    while let Ok(Some(s)) = sub.receive() {
+        let t_recv = monotonic_ns();
+        hop.record(&*s, t_recv);
+        f(&s);
+    }
+}
+
+fn fill_health(
+    health: &mut HealthReporter,
+    runner: &FusionRunner,
+    hops: &[Hop; 4],
+    compute: &LatencyHistogram,
+    pose_meas_to_pub: &LatencyHistogram,
+    c: [u64; 7],
+    last_message: &mut String,
+) {
+    let [steps, timer_steps, skipped, overruns, publish_errors, allocs_total, allocs_steps] = c;
+    health.set_counter("steps", steps as i64);
+    health.set_counter("timer_steps", timer_steps as i64);
+    health.set_counter("skipped_triggers", skipped as i64);
+    health.set_counter("timer_overruns", overruns as i64);
+    health.set_counter("publish_errors", publish_errors as i64);
+    health.set_counter("loop_allocations", allocs_total as i64);
+    health.set_counter("steps_that_allocated", allocs_steps as i64);
+    health.set_counter("gnss_without_position", runner.gnss_without_position as i64);
+    for (i, name) in ["gnss", "flow", "mag", "odom"].iter().enumerate() {
+        health.set_counter(&format!("{name}_received"), hops[i].received as i64);
+        health.set_counter(&format!("{name}_refused"), runner.refused[i] as i64);
+        health.set_counter(&format!("{name}_link_events"), hops[i].publisher_events as i64);
+        health.set_latency(&hops[i].pub_to_recv);
+        health.set_latency(&hops[i].meas_to_recv);
+    }
+    health.set_latency(compute);
+    health.set_latency(pose_meas_to_pub);
+    let missing: Vec<&str> = ["gnss", "flow", "mag", "odom"]
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| hops[*i].received == 0)
+        .map(|(_, n)| *n)
+        .collect();
+    let msg = if missing.is_empty() { String::new() } else { format!("no samples yet from: {}", missing.join(", ")) };
+    if msg != *last_message {
+        health.set_message(&msg);
+        *last_message = msg;
+    }
+    health.set_state(if steps > 0 { Health::STATE_RUNNING } else { Health::STATE_DEGRADED });
+}
