@@ -116,7 +116,7 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
     poller.add(mag.listener(), TOKEN_MAG).map_err(epoll)?;
     poller.add(odom.listener(), TOKEN_ODOM).map_err(epoll)?;
 
-    let mut runner = FusionRunner::new(config);
+    let mut runner = FusionRunner::new(config)?;
     let mut hops = [Hop::new("gnss"), Hop::new("flow"), Hop::new("mag"), Hop::new("odom")];
     let mut compute = LatencyHistogram::new("compute");
     let mut pose_meas_to_pub = LatencyHistogram::new("pose.meas_to_pub");

@@ -29,13 +29,10 @@ pub struct FusionRunner {
 }
 
 impl FusionRunner {
-    pub fn new(config: FusionConfig) -> Self {
-        Self {
-            core: Fusion::new(config),
-            gens: [GenerationTracker::default(); 4],
-            refused: [0; 4],
-            gnss_without_position: 0,
-        }
+    /// Fails with a one-line reason on an invalid configuration.
+    pub fn new(config: FusionConfig) -> Result<Self, String> {
+        let core = Fusion::new(config).map_err(|e| format!("invalid fusion configuration: {e}"))?;
+        Ok(Self { core, gens: [GenerationTracker::default(); 4], refused: [0; 4], gnss_without_position: 0 })
     }
 
     fn gen(&mut self, s: Source, h: &shm_types::SampleHeader) -> u32 {
@@ -80,8 +77,11 @@ impl FusionRunner {
 
     /// Steps the core to `t_k_ns` and returns the pose (header seq/t_pub are the publisher's).
     pub fn step(&mut self, t_k_ns: u64, trigger: Trigger) -> FusedPose {
-        let timer = trigger == Trigger::Timer;
-        let out = self.core.step(i64::try_from(t_k_ns).unwrap_or(i64::MAX), timer);
+        let cause = match trigger {
+            Trigger::Flow { .. } => agriloc_fusion::Trigger::Flow,
+            Trigger::Timer => agriloc_fusion::Trigger::Timer,
+        };
+        let out = self.core.step(i64::try_from(t_k_ns).unwrap_or(i64::MAX), cause);
         pose_from(&out, trigger)
     }
 }
