@@ -1,5 +1,11 @@
 //! # agriloc-gnss — u-blox NEO-M8P RTK receiver (UBX over a serial port)
 
+pub mod framer;
+pub mod decoder;
+pub mod epoch;
+pub mod geodesy;
+pub mod nav;
+
 use agriloc_producer_runtime::ProducerArgs;
 
 /// The `agriloc producer gnss` role.

@@ -1,0 +1,254 @@
+//! The bytes → `GnssFix` chain every backend (hw, sim, replay) and `agriloc gnss decode` share:
+//! [`Framer`] → [`nav::decode`] → [`EpochAssembler`], plus the receiver diagnostics that go to
+//! the health service (frame and error counters, NAV-SAT C/N0 summary, NAV-SVIN progress).
+
+use core::fmt::Write as _;
+
+use shm_types::Health;
+
+use crate::epoch::{Epoch, EpochAssembler, EpochConfig, EpochStats};
+use crate::framer::{Corruption, Frame, Framer, FramerEvent, FramerStats};
+use crate::geodesy::EnuResolver;
+use crate::nav::{self, DecodeError, NavSatSummary, NavSvin, UbxMessage};
+
+/// Something wrong in the stream, with its stream offset.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Diagnostic {
+    Corrupt { offset: u64, what: Corruption },
+    Decode { offset: u64, what: DecodeError },
+}
+
+impl core::fmt::Display for Diagnostic {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match *self {
+            Self::Corrupt { offset, what } => {
+                write!(f, "offset {offset}: ")?;
+                match what {
+                    Corruption::UbxChecksum { class, id, len } => write!(
+                        f,
+                        "UBX {} ({len}-byte payload): bad checksum, frame skipped",
+                        nav::MsgName(class, id)
+                    ),
+                    Corruption::UbxLength { class, id, len } => write!(
+                        f,
+                        "UBX {}: length {len} exceeds {} (false sync), skipped",
+                        nav::MsgName(class, id),
+                        crate::framer::MAX_UBX_PAYLOAD
+                    ),
+                    Corruption::Rtcm3Crc { len } => {
+                        write!(f, "RTCM3 frame ({len}-byte payload): bad CRC-24Q, skipped")
+                    }
+                    Corruption::NmeaChecksum => write!(f, "NMEA sentence: bad checksum, skipped"),
+                }
+            }
+            Self::Decode { offset, what } => write!(f, "offset {offset}: {what}"),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct DecoderStats {
+    /// Checksum-valid UBX frames whose payload did not decode (length, version, content).
+    pub decode_errors: u64,
+    /// Of those: unsupported message versions (e.g. NAV-RELPOSNED v1).
+    pub unsupported_version: u64,
+    pub rxm_rtcm: u64,
+    pub rxm_rtcm_crc_failed: u64,
+    pub ack: u64,
+    pub nak: u64,
+    pub ubx_other: u64,
+}
+
+/// The shared decoding chain.
+pub struct GnssDecoder {
+    framer: Framer,
+    epochs: EpochAssembler,
+    stats: DecoderStats,
+    sat: Option<NavSatSummary>,
+    svin: Option<NavSvin>,
+    last: Option<(u8, u8, u8, f64)>,
+}
+
+impl GnssDecoder {
+    pub fn new(config: EpochConfig, enu: EnuResolver) -> Self {
+        Self {
+            framer: Framer::new(),
+            epochs: EpochAssembler::new(config, enu),
+            stats: DecoderStats::default(),
+            sat: None,
+            svin: None,
+            last: None,
+        }
+    }
+
+    pub fn framer_stats(&self) -> &FramerStats {
+        self.framer.stats()
+    }
+    pub fn epoch_stats(&self) -> &EpochStats {
+        self.epochs.stats()
+    }
+    pub fn stats(&self) -> &DecoderStats {
+        &self.stats
+    }
+    pub fn sat(&self) -> Option<&NavSatSummary> {
+        self.sat.as_ref()
+    }
+    pub fn svin(&self) -> Option<&NavSvin> {
+        self.svin.as_ref()
+    }
+    /// Bytes held for an incomplete frame.
+    pub fn pending_bytes(&self) -> usize {
+        self.framer.pending()
+    }
+    /// When the open epoch times out.
+    pub fn deadline_ns(&self) -> Option<u64> {
+        self.epochs.deadline_ns()
+    }
+
+    /// Takes one chunk of bytes received at `t_ns`.
+    pub fn feed(
+        &mut self,
+        t_ns: u64,
+        bytes: &[u8],
+        on_epoch: &mut dyn FnMut(&Epoch),
+        on_diag: &mut dyn FnMut(Diagnostic),
+    ) {
+        let Self { framer, epochs, stats, sat, svin, last } = self;
+        framer.push(t_ns, bytes, &mut |ev, info| match ev {
+            FramerEvent::Corrupt(what) => on_diag(Diagnostic::Corrupt { offset: info.offset, what }),
+            FramerEvent::Frame(Frame::Ubx(u)) => match nav::decode(u.class, u.id, u.payload) {
+                Ok(msg) => {
+                    match msg {
+                        UbxMessage::NavSat(s) => *sat = Some(s),
+                        UbxMessage::NavSvin(s) => *svin = Some(s),
+                        UbxMessage::RxmRtcm(r) => {
+                            stats.rxm_rtcm += 1;
+                            stats.rxm_rtcm_crc_failed += r.crc_failed as u64;
+                        }
+                        UbxMessage::AckAck { .. } => stats.ack += 1,
+                        UbxMessage::AckNak { .. } => stats.nak += 1,
+                        UbxMessage::Other { .. } | UbxMessage::MonVer(_) => stats.ubx_other += 1,
+                        _ => {}
+                    }
+                    epochs.push(&msg, info.t_first_byte_ns, &mut |e: &Epoch| {
+                        *last = Some((e.fix.fix_type, e.fix.carr_soln, e.fix.num_sv, e.fix.h_acc_m));
+                        on_epoch(e);
+                    });
+                }
+                Err(what) => {
+                    stats.decode_errors += 1;
+                    if matches!(what, DecodeError::UnsupportedVersion { .. }) {
+                        stats.unsupported_version += 1;
+                    }
+                    on_diag(Diagnostic::Decode { offset: info.offset, what });
+                }
+            },
+            // RTCM3 and NMEA are framed and counted (by the framer); the rover's fix does not
+            // depend on them.
+            FramerEvent::Frame(_) => {}
+        });
+    }
+
+    /// Closes a timed-out epoch.
+    pub fn poll(&mut self, now_ns: u64, on_epoch: &mut dyn FnMut(&Epoch)) {
+        let last = &mut self.last;
+        self.epochs.poll(now_ns, &mut |e: &Epoch| {
+            *last = Some((e.fix.fix_type, e.fix.carr_soln, e.fix.num_sv, e.fix.h_acc_m));
+            on_epoch(e);
+        });
+    }
+
+    /// Closes the open epoch at the end of the input.
+    pub fn flush(&mut self, on_epoch: &mut dyn FnMut(&Epoch)) {
+        self.epochs.flush(on_epoch);
+    }
+
+    /// After a device reopen: a partial frame or epoch from before cannot continue.
+    pub fn reset_stream(&mut self) {
+        self.framer.reset();
+        self.epochs.discard();
+    }
+
+    /// Writes the counters into a health report.
+    pub fn report(&self, h: &mut Health) {
+        let fs = self.framer.stats();
+        let es = self.epochs.stats();
+        let s = &self.stats;
+        for (name, v) in [
+            ("ubx_frames", fs.ubx_frames),
+            ("rtcm3_frames", fs.rtcm3_frames),
+            ("nmea_frames", fs.nmea_frames),
+            ("ubx_bad_checksum", fs.ubx_bad_checksum),
+            ("ubx_bad_length", fs.ubx_bad_length),
+            ("rtcm3_bad_crc", fs.rtcm3_bad_crc),
+            ("nmea_bad_checksum", fs.nmea_bad_checksum),
+            ("junk_bytes", fs.junk_bytes),
+            ("bytes_in", fs.bytes_in),
+            ("decode_errors", s.decode_errors),
+            ("unsupported_version", s.unsupported_version),
+            ("rxm_rtcm", s.rxm_rtcm),
+            ("rxm_rtcm_crc_failed", s.rxm_rtcm_crc_failed),
+            ("epochs", es.epochs),
+            ("epochs_closed_eoe", es.closed_by_eoe),
+            ("epochs_closed_timeout", es.closed_by_timeout),
+            ("epochs_without_pvt", es.without_pvt),
+        ] {
+            h.set_counter(name, v as i64);
+        }
+        if let Some((fix, carr, nsv, hacc)) = self.last {
+            h.set_counter("fix_type", fix as i64);
+            h.set_counter("carr_soln", carr as i64);
+            h.set_counter("num_sv", nsv as i64);
+            h.set_counter("h_acc_mm", (hacc * 1e3).round() as i64);
+        }
+        if let Some(sat) = &self.sat {
+            h.set_counter("sats_tracked", sat.num_svs as i64);
+            h.set_counter("sats_used", sat.used as i64);
+            h.set_counter("sats_ge40dbhz", sat.cno_ge40 as i64);
+            h.set_counter("sats_used_ge40dbhz", sat.used_cno_ge40 as i64);
+        }
+        if let Some(sv) = &self.svin {
+            h.set_counter("svin_dur_s", sv.dur_s as i64);
+            h.set_counter("svin_acc_mm", (sv.mean_acc_01mm as i64 + 5) / 10);
+            h.set_counter("svin_obs", sv.obs as i64);
+            h.set_counter("svin_valid", sv.valid as i64);
+            h.set_counter("svin_active", sv.active as i64);
+        }
+    }
+
+    /// A one-line status: survey-in progress while a survey runs, else the fix state.
+    pub fn status_line(&self) -> String {
+        let mut s = String::new();
+        if let Some(sv) = self.svin.filter(|sv| sv.active || !sv.valid) {
+            let _ = write!(
+                s,
+                "survey-in {} s, mean accuracy {:.3} m, {} obs, {}",
+                sv.dur_s,
+                sv.mean_acc_m(),
+                sv.obs,
+                if sv.active { "active" } else { "stopped, not valid" }
+            );
+            return s;
+        }
+        match self.last {
+            None => s.push_str("waiting for the first epoch"),
+            Some((fix, carr, nsv, hacc)) => {
+                let state = match (fix, carr) {
+                    (0, _) | (5, _) => "no fix",
+                    (_, 2) => "RTK fixed",
+                    (_, 1) => "RTK float",
+                    (2, _) => "2-D fix",
+                    _ => "3-D fix",
+                };
+                let _ = write!(s, "{state}, {nsv} SV, hAcc {hacc:.3} m");
+            }
+        }
+        if let Some(sat) = &self.sat {
+            let _ = write!(s, ", {} of {} SV >= 40 dB-Hz", sat.cno_ge40, sat.num_svs);
+        }
+        if let Some(sv) = self.svin.filter(|sv| sv.valid && !sv.active) {
+            let _ = write!(s, ", base surveyed ({:.3} m)", sv.mean_acc_m());
+        }
+        s
+    }
+}

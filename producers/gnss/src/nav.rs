@@ -1,0 +1,616 @@
+//! UBX message decoding: checked frame (class, id, payload) → typed message with integer fields.
+//!
+//! The `ublox` crate 0.10 (`Proto23::match_packet`) does the field extraction wherever it is
+//! correct; every value leaves here as the receiver's integer in its wire unit (the unit is in
+//! the field name) plus exact conversions, which avoids the crate's defects:
+//!
+//! 1. `NavRelPosNedFlags::carr_soln()` panics on the reserved value 3, and its `Debug` calls it:
+//!    we read `flags_raw()` bits ourselves and never format the crate's flags.
+//! 2. NAV-HPPOSLLH: `height_hp_meters()` / `height_hp_msl()` and `horizontal_accuracy()` /
+//!    `vertical_accuracy()` return **mm**, not m, and `PositionLLA::from(&hppos).alt` adds mm to
+//!    m (233.223 instead of 233.5227): we combine the `*_raw()` integers (1e-9 deg, 0.1 mm).
+//! 3. `PositionLLA` from NAV-PVT carries hMSL in `alt` (not the ellipsoid height that geodesy
+//!    needs): we keep `height_mm` (ellipsoid) and `hmsl_mm` apart.
+//! 4. proto23 maps NAV-RELPOSNED by length only: we check `version == 0` and 40 bytes, so a v1
+//!    (F9, 64 bytes) is reported as unsupported, never read with the v0 layout.
+//! 5. NAV-SVIN (0x01 0x3B) is not decoded by the crate under proto23: decoded here from bytes.
+//!
+//! No allocation, no `std`.
+
+use ublox::proto23::{PacketRef, Proto23};
+use ublox::UbxProtocol;
+
+pub const CLASS_NAV: u8 = 0x01;
+pub const CLASS_RXM: u8 = 0x02;
+pub const CLASS_ACK: u8 = 0x05;
+pub const CLASS_CFG: u8 = 0x06;
+pub const CLASS_MON: u8 = 0x0A;
+
+pub const ID_NAV_PVT: u8 = 0x07;
+pub const ID_NAV_HPPOSLLH: u8 = 0x14;
+pub const ID_NAV_SAT: u8 = 0x35;
+pub const ID_NAV_SVIN: u8 = 0x3B;
+pub const ID_NAV_RELPOSNED: u8 = 0x3C;
+pub const ID_NAV_EOE: u8 = 0x61;
+pub const ID_RXM_RTCM: u8 = 0x32;
+pub const ID_ACK_NAK: u8 = 0x00;
+pub const ID_ACK_ACK: u8 = 0x01;
+pub const ID_MON_VER: u8 = 0x04;
+
+/// C/N0 threshold of the study's RTK condition (≥ 5 common satellites above it).
+pub const CNO_GOOD_DBHZ: u8 = 40;
+
+/// UBX-NAV-PVT (92 bytes), wire units.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct NavPvt {
+    pub itow_ms: u32,
+    pub year: u16,
+    pub month: u8,
+    pub day: u8,
+    pub hour: u8,
+    pub min: u8,
+    pub sec: u8,
+    pub valid: u8,
+    pub t_acc_ns: u32,
+    pub nano_ns: i32,
+    pub fix_type: u8,
+    pub flags: u8,
+    pub flags2: u8,
+    pub num_sv: u8,
+    pub lon_e7: i32,
+    pub lat_e7: i32,
+    pub height_mm: i32,
+    pub hmsl_mm: i32,
+    pub h_acc_mm: u32,
+    pub v_acc_mm: u32,
+    pub vel_n_mmps: i32,
+    pub vel_e_mmps: i32,
+    pub vel_d_mmps: i32,
+    pub g_speed_mmps: i32,
+    pub head_mot_e5: i32,
+    pub s_acc_mmps: u32,
+    pub head_acc_e5: u32,
+    pub p_dop_e2: u16,
+}
+
+impl NavPvt {
+    pub const FLAG_GNSS_FIX_OK: u8 = 0x01;
+    pub const FLAG_DIFF_SOLN: u8 = 0x02;
+    pub const VALID_DATE: u8 = 0x01;
+    pub const VALID_TIME: u8 = 0x02;
+
+    pub fn gnss_fix_ok(&self) -> bool {
+        self.flags & Self::FLAG_GNSS_FIX_OK != 0
+    }
+    pub fn diff_soln(&self) -> bool {
+        self.flags & Self::FLAG_DIFF_SOLN != 0
+    }
+    /// flags bits 6–7: 0 none, 1 float, 2 fixed (3 is reserved).
+    pub fn carr_soln_raw(&self) -> u8 {
+        (self.flags >> 6) & 0x3
+    }
+    pub fn lat_deg(&self) -> f64 {
+        self.lat_e7 as f64 * 1e-7
+    }
+    pub fn lon_deg(&self) -> f64 {
+        self.lon_e7 as f64 * 1e-7
+    }
+    /// UTC of the epoch in ms since 1970-01-01, rounded to the ms; `None` unless date and time
+    /// are flagged valid and in range.
+    pub fn utc_unix_ms(&self) -> Option<i64> {
+        if self.valid & (Self::VALID_DATE | Self::VALID_TIME) != (Self::VALID_DATE | Self::VALID_TIME)
+        {
+            return None;
+        }
+        if !(1..=12).contains(&self.month)
+            || !(1..=31).contains(&self.day)
+            || self.hour > 23
+            || self.min > 59
+            || self.sec > 60
+        {
+            return None;
+        }
+        let days = days_from_civil(self.year as i64, self.month as i64, self.day as i64);
+        let ms = days * 86_400_000
+            + self.hour as i64 * 3_600_000
+            + self.min as i64 * 60_000
+            + self.sec as i64 * 1000;
+        // nano is signed (−1e9..1e9); round half away from zero to the ms, as gpsd prints it.
+        let nano = self.nano_ns as i64;
+        let nano_ms = if nano >= 0 {
+            (nano + 500_000) / 1_000_000
+        } else {
+            -((-nano + 500_000) / 1_000_000)
+        };
+        Some(ms + nano_ms)
+    }
+}
+
+/// Days since 1970-01-01 of a proleptic Gregorian date (H. Hinnant's algorithm).
+pub fn days_from_civil(y: i64, m: i64, d: i64) -> i64 {
+    let y = if m <= 2 { y - 1 } else { y };
+    let era = if y >= 0 { y } else { y - 399 } / 400;
+    let yoe = y - era * 400;
+    let mp = (m + 9) % 12;
+    let doy = (153 * mp + 2) / 5 + d - 1;
+    let doe = yoe * 365 + yoe / 4 - yoe / 100 + doy;
+    era * 146_097 + doe - 719_468
+}
+
+/// (year, month, day) of a day count since 1970-01-01.
+pub fn civil_from_days(z: i64) -> (i64, u8, u8) {
+    let z = z + 719_468;
+    let era = if z >= 0 { z } else { z - 146_096 } / 146_097;
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let y = yoe + era * 400;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = (doy - (153 * mp + 2) / 5 + 1) as u8;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 } as u8;
+    (if m <= 2 { y + 1 } else { y }, m, d)
+}
+
+/// UBX-NAV-HPPOSLLH (36 bytes), wire units.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct NavHpPosLlh {
+    pub version: u8,
+    pub flags: u8,
+    pub itow_ms: u32,
+    pub lon_e7: i32,
+    pub lat_e7: i32,
+    pub height_mm: i32,
+    pub hmsl_mm: i32,
+    pub lon_hp_e9: i8,
+    pub lat_hp_e9: i8,
+    pub height_hp_01mm: i8,
+    pub hmsl_hp_01mm: i8,
+    pub h_acc_01mm: u32,
+    pub v_acc_01mm: u32,
+}
+
+impl NavHpPosLlh {
+    /// flags bit 0 (protocol ≥ 27; reserved, read 0, on the M8P).
+    pub fn invalid_llh(&self) -> bool {
+        self.flags & 0x01 != 0
+    }
+    /// Latitude in 1e-9 deg, exact: lat·100 + latHp.
+    pub fn lat_e9(&self) -> i64 {
+        self.lat_e7 as i64 * 100 + self.lat_hp_e9 as i64
+    }
+    pub fn lon_e9(&self) -> i64 {
+        self.lon_e7 as i64 * 100 + self.lon_hp_e9 as i64
+    }
+    /// Ellipsoid height in 0.1 mm, exact: height·10 + heightHp.
+    pub fn height_01mm(&self) -> i64 {
+        self.height_mm as i64 * 10 + self.height_hp_01mm as i64
+    }
+    pub fn hmsl_01mm(&self) -> i64 {
+        self.hmsl_mm as i64 * 10 + self.hmsl_hp_01mm as i64
+    }
+    pub fn lat_deg(&self) -> f64 {
+        self.lat_e9() as f64 * 1e-9
+    }
+    pub fn lon_deg(&self) -> f64 {
+        self.lon_e9() as f64 * 1e-9
+    }
+    pub fn height_m(&self) -> f64 {
+        self.height_01mm() as f64 * 1e-4
+    }
+    pub fn hmsl_m(&self) -> f64 {
+        self.hmsl_01mm() as f64 * 1e-4
+    }
+    pub fn h_acc_m(&self) -> f64 {
+        self.h_acc_01mm as f64 * 1e-4
+    }
+    pub fn v_acc_m(&self) -> f64 {
+        self.v_acc_01mm as f64 * 1e-4
+    }
+}
+
+/// UBX-NAV-RELPOSNED version 0 (40 bytes, what the NEO-M8P sends), wire units.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct NavRelPosNed {
+    pub ref_station_id: u16,
+    pub itow_ms: u32,
+    pub rel_pos_cm: [i32; 3],
+    pub rel_pos_hp_01mm: [i8; 3],
+    pub acc_01mm: [u32; 3],
+    pub flags: u32,
+}
+
+impl NavRelPosNed {
+    pub const FLAG_GNSS_FIX_OK: u32 = 1 << 0;
+    pub const FLAG_DIFF_SOLN: u32 = 1 << 1;
+    pub const FLAG_REL_POS_VALID: u32 = 1 << 2;
+    pub const FLAG_IS_MOVING: u32 = 1 << 5;
+    pub const FLAG_REF_POS_MISS: u32 = 1 << 6;
+    pub const FLAG_REF_OBS_MISS: u32 = 1 << 7;
+
+    pub fn rel_pos_valid(&self) -> bool {
+        self.flags & Self::FLAG_REL_POS_VALID != 0
+    }
+    /// flags bits 3–4 read directly (the crate's `carr_soln()` panics on 3).
+    pub fn carr_soln_raw(&self) -> u8 {
+        ((self.flags >> 3) & 0x3) as u8
+    }
+    /// Relative position N, E, D in 0.1 mm, exact: relPos·100 + relPosHP.
+    pub fn rel_pos_01mm(&self) -> [i64; 3] {
+        [0, 1, 2].map(|i| self.rel_pos_cm[i] as i64 * 100 + self.rel_pos_hp_01mm[i] as i64)
+    }
+    pub fn rel_pos_ned_m(&self) -> [f64; 3] {
+        self.rel_pos_01mm().map(|v| v as f64 * 1e-4)
+    }
+    pub fn acc_ned_m(&self) -> [f64; 3] {
+        self.acc_01mm.map(|v| v as f64 * 1e-4)
+    }
+}
+
+/// UBX-NAV-SAT summarised (per-satellite C/N0 and use flags → counts).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct NavSatSummary {
+    pub itow_ms: u32,
+    /// Satellites listed.
+    pub num_svs: u8,
+    /// Satellites flagged `svUsed`.
+    pub used: u8,
+    /// Satellites with C/N0 ≥ 40 dB-Hz.
+    pub cno_ge40: u8,
+    /// Used satellites with C/N0 ≥ 40 dB-Hz.
+    pub used_cno_ge40: u8,
+    pub max_cno_dbhz: u8,
+}
+
+/// UBX-NAV-SVIN (40 bytes): survey-in progress of a base station.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct NavSvin {
+    pub version: u8,
+    pub itow_ms: u32,
+    pub dur_s: u32,
+    pub mean_ecef_cm: [i32; 3],
+    pub mean_ecef_hp_01mm: [i8; 3],
+    pub mean_acc_01mm: u32,
+    pub obs: u32,
+    pub valid: bool,
+    pub active: bool,
+}
+
+impl NavSvin {
+    pub fn mean_acc_m(&self) -> f64 {
+        self.mean_acc_01mm as f64 * 1e-4
+    }
+    pub fn mean_ecef_m(&self) -> [f64; 3] {
+        [0, 1, 2].map(|i| {
+            (self.mean_ecef_cm[i] as i64 * 100 + self.mean_ecef_hp_01mm[i] as i64) as f64 * 1e-4
+        })
+    }
+}
+
+/// UBX-RXM-RTCM: an RTCM message the receiver took in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct RxmRtcm {
+    pub version: u8,
+    pub crc_failed: bool,
+    pub ref_station: u16,
+    pub msg_type: u16,
+}
+
+/// UBX-MON-VER, borrowed from the frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MonVer<'a> {
+    pub software: &'a str,
+    pub hardware: &'a str,
+    pub extensions: [&'a str; 8],
+    pub n_extensions: usize,
+}
+
+impl<'a> MonVer<'a> {
+    pub fn extensions(&self) -> &[&'a str] {
+        &self.extensions[..self.n_extensions.min(8)]
+    }
+}
+
+/// A decoded UBX message.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum UbxMessage<'a> {
+    NavPvt(NavPvt),
+    NavHpPosLlh(NavHpPosLlh),
+    NavRelPosNed(NavRelPosNed),
+    NavSat(NavSatSummary),
+    NavSvin(NavSvin),
+    NavEoe { itow_ms: u32 },
+    AckAck { class: u8, id: u8 },
+    AckNak { class: u8, id: u8 },
+    MonVer(MonVer<'a>),
+    RxmRtcm(RxmRtcm),
+    /// A valid frame we do not decode (NAV-DOP, NAV-TIMEGPS, ...).
+    Other { class: u8, id: u8 },
+}
+
+impl UbxMessage<'_> {
+    /// The iTOW of a NAV message that belongs to an epoch.
+    pub fn itow_ms(&self) -> Option<u32> {
+        match self {
+            Self::NavPvt(p) => Some(p.itow_ms),
+            Self::NavHpPosLlh(h) => Some(h.itow_ms),
+            Self::NavRelPosNed(r) => Some(r.itow_ms),
+            Self::NavSat(s) => Some(s.itow_ms),
+            Self::NavSvin(s) => Some(s.itow_ms),
+            Self::NavEoe { itow_ms } => Some(*itow_ms),
+            _ => None,
+        }
+    }
+}
+
+/// A checksum-valid frame whose content is not what its class/id promise.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DecodeError {
+    /// The payload length does not match the message.
+    BadLength { class: u8, id: u8, len: usize, expected: usize },
+    /// A message version this decoder does not read (e.g. NAV-RELPOSNED v1 from an F9).
+    UnsupportedVersion { class: u8, id: u8, version: u8 },
+    /// The crate rejected the payload (invalid field content).
+    Invalid { class: u8, id: u8 },
+}
+
+impl core::fmt::Display for DecodeError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match *self {
+            Self::BadLength { class, id, len, expected } => write!(
+                f,
+                "{}: payload of {len} bytes, expected {expected}",
+                MsgName(class, id)
+            ),
+            Self::UnsupportedVersion { class, id, version } => write!(
+                f,
+                "{}: message version {version} is not supported (only version 0)",
+                MsgName(class, id)
+            ),
+            Self::Invalid { class, id } => write!(f, "{}: invalid payload", MsgName(class, id)),
+        }
+    }
+}
+
+/// Displays a class/id pair by name (`NAV-PVT`) or as hex (`01-3D`).
+#[derive(Debug, Clone, Copy)]
+pub struct MsgName(pub u8, pub u8);
+
+impl core::fmt::Display for MsgName {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        let n = match (self.0, self.1) {
+            (CLASS_NAV, ID_NAV_PVT) => "NAV-PVT",
+            (CLASS_NAV, ID_NAV_HPPOSLLH) => "NAV-HPPOSLLH",
+            (CLASS_NAV, ID_NAV_SAT) => "NAV-SAT",
+            (CLASS_NAV, ID_NAV_SVIN) => "NAV-SVIN",
+            (CLASS_NAV, ID_NAV_RELPOSNED) => "NAV-RELPOSNED",
+            (CLASS_NAV, ID_NAV_EOE) => "NAV-EOE",
+            (CLASS_RXM, ID_RXM_RTCM) => "RXM-RTCM",
+            (CLASS_ACK, ID_ACK_ACK) => "ACK-ACK",
+            (CLASS_ACK, ID_ACK_NAK) => "ACK-NAK",
+            (CLASS_MON, ID_MON_VER) => "MON-VER",
+            (CLASS_CFG, 0x00) => "CFG-PRT",
+            (CLASS_CFG, 0x01) => "CFG-MSG",
+            (CLASS_CFG, 0x08) => "CFG-RATE",
+            (CLASS_CFG, 0x09) => "CFG-CFG",
+            (CLASS_CFG, 0x70) => "CFG-DGNSS",
+            (CLASS_CFG, 0x71) => "CFG-TMODE3",
+            (c, i) => return write!(f, "{c:02X}-{i:02X}"),
+        };
+        f.write_str(n)
+    }
+}
+
+/// A NUL-terminated UTF-8 string field.
+fn cstr(b: &[u8]) -> Option<&str> {
+    let n = b.iter().position(|&c| c == 0)?;
+    core::str::from_utf8(&b[..n]).ok()
+}
+
+fn le_u32(p: &[u8], o: usize) -> u32 {
+    match p.get(o..o + 4) {
+        Some(b) => u32::from_le_bytes([b[0], b[1], b[2], b[3]]),
+        None => 0,
+    }
+}
+
+fn le_i32(p: &[u8], o: usize) -> i32 {
+    le_u32(p, o) as i32
+}
+
+fn expect_len(class: u8, id: u8, payload: &[u8], expected: usize) -> Result<(), DecodeError> {
+    if payload.len() == expected {
+        Ok(())
+    } else {
+        Err(DecodeError::BadLength { class, id, len: payload.len(), expected })
+    }
+}
+
+/// Decodes one checked UBX frame's payload.
+pub fn decode(class: u8, id: u8, payload: &[u8]) -> Result<UbxMessage<'_>, DecodeError> {
+    let invalid = DecodeError::Invalid { class, id };
+    match (class, id) {
+        (CLASS_NAV, ID_NAV_PVT) => {
+            expect_len(class, id, payload, 92)?;
+            let Ok(PacketRef::NavPvt(p)) = Proto23::match_packet(class, id, payload) else {
+                return Err(invalid);
+            };
+            Ok(UbxMessage::NavPvt(NavPvt {
+                itow_ms: p.itow(),
+                year: p.year(),
+                month: p.month(),
+                day: p.day(),
+                hour: p.hour(),
+                min: p.min(),
+                sec: p.sec(),
+                valid: p.valid_raw(),
+                t_acc_ns: p.time_accuracy(),
+                nano_ns: p.nanosec(),
+                fix_type: p.fix_type_raw(),
+                flags: p.flags_raw(),
+                flags2: p.flags2_raw(),
+                num_sv: p.num_satellites(),
+                lon_e7: p.longitude_raw(),
+                lat_e7: p.latitude_raw(),
+                height_mm: p.height_above_ellipsoid_raw(),
+                hmsl_mm: p.height_msl_raw(),
+                h_acc_mm: p.horizontal_accuracy_raw(),
+                v_acc_mm: p.vertical_accuracy_raw(),
+                vel_n_mmps: p.vel_north_raw(),
+                vel_e_mmps: p.vel_east_raw(),
+                vel_d_mmps: p.vel_down_raw(),
+                g_speed_mmps: p.ground_speed_2d_raw(),
+                head_mot_e5: p.heading_motion_raw(),
+                s_acc_mmps: p.speed_accuracy_raw(),
+                head_acc_e5: p.heading_accuracy_raw(),
+                p_dop_e2: p.pdop_raw(),
+            }))
+        }
+        (CLASS_NAV, ID_NAV_HPPOSLLH) => {
+            expect_len(class, id, payload, 36)?;
+            if payload[0] != 0 {
+                return Err(DecodeError::UnsupportedVersion { class, id, version: payload[0] });
+            }
+            let Ok(PacketRef::NavHpPosLlh(h)) = Proto23::match_packet(class, id, payload) else {
+                return Err(invalid);
+            };
+            Ok(UbxMessage::NavHpPosLlh(NavHpPosLlh {
+                version: h.version(),
+                flags: h.flags_raw(),
+                itow_ms: h.itow(),
+                lon_e7: h.lon_degrees_raw(),
+                lat_e7: h.lat_degrees_raw(),
+                height_mm: h.height_meters_raw(),
+                hmsl_mm: h.height_msl_raw(),
+                lon_hp_e9: h.lon_hp_degrees_raw(),
+                lat_hp_e9: h.lat_hp_degrees_raw(),
+                height_hp_01mm: h.height_hp_meters_raw(),
+                hmsl_hp_01mm: h.height_hp_msl_raw(),
+                h_acc_01mm: h.horizontal_accuracy_raw(),
+                v_acc_01mm: h.vertical_accuracy_raw(),
+            }))
+        }
+        (CLASS_NAV, ID_NAV_RELPOSNED) => {
+            // Version first: a v1 (64 bytes) must be named as such, not as a length error.
+            let version = payload.first().copied().unwrap_or(0);
+            if version != 0 {
+                return Err(DecodeError::UnsupportedVersion { class, id, version });
+            }
+            expect_len(class, id, payload, 40)?;
+            let Ok(PacketRef::NavRelPosNed(r)) = Proto23::match_packet(class, id, payload) else {
+                return Err(invalid);
+            };
+            Ok(UbxMessage::NavRelPosNed(NavRelPosNed {
+                ref_station_id: r.ref_station_id(),
+                itow_ms: r.itow(),
+                rel_pos_cm: [r.rel_pos_n_cm_raw(), r.rel_pos_e_cm_raw(), r.rel_pos_d_cm_raw()],
+                rel_pos_hp_01mm: [
+                    r.rel_pos_hp_n_mm_raw(),
+                    r.rel_pos_hp_e_mm_raw(),
+                    r.rel_pos_hp_d_mm_raw(),
+                ],
+                acc_01mm: [r.acc_n_mm_raw(), r.acc_e_mm_raw(), r.acc_d_mm_raw()],
+                flags: r.flags_raw(),
+            }))
+        }
+        (CLASS_NAV, ID_NAV_SAT) => {
+            if payload.len() < 8 || (payload.len() - 8) % 12 != 0 {
+                return Err(DecodeError::BadLength {
+                    class,
+                    id,
+                    len: payload.len(),
+                    expected: 8 + 12 * payload.get(5).copied().unwrap_or(0) as usize,
+                });
+            }
+            let Ok(PacketRef::NavSat(s)) = Proto23::match_packet(class, id, payload) else {
+                return Err(invalid);
+            };
+            let mut sum = NavSatSummary { itow_ms: s.itow(), ..Default::default() };
+            for sv in s.svs() {
+                let used = sv.flags_raw() & 0x08 != 0;
+                let good = sv.cno() >= CNO_GOOD_DBHZ;
+                sum.num_svs = sum.num_svs.saturating_add(1);
+                sum.used = sum.used.saturating_add(used as u8);
+                sum.cno_ge40 = sum.cno_ge40.saturating_add(good as u8);
+                sum.used_cno_ge40 = sum.used_cno_ge40.saturating_add((used && good) as u8);
+                sum.max_cno_dbhz = sum.max_cno_dbhz.max(sv.cno());
+            }
+            Ok(UbxMessage::NavSat(sum))
+        }
+        (CLASS_NAV, ID_NAV_SVIN) => {
+            expect_len(class, id, payload, 40)?;
+            if payload[0] != 0 {
+                return Err(DecodeError::UnsupportedVersion { class, id, version: payload[0] });
+            }
+            let hp = |o: usize| payload[o] as i8;
+            Ok(UbxMessage::NavSvin(NavSvin {
+                version: payload[0],
+                itow_ms: le_u32(payload, 4),
+                dur_s: le_u32(payload, 8),
+                mean_ecef_cm: [le_i32(payload, 12), le_i32(payload, 16), le_i32(payload, 20)],
+                mean_ecef_hp_01mm: [hp(24), hp(25), hp(26)],
+                mean_acc_01mm: le_u32(payload, 28),
+                obs: le_u32(payload, 32),
+                valid: payload[36] != 0,
+                active: payload[37] != 0,
+            }))
+        }
+        (CLASS_NAV, ID_NAV_EOE) => {
+            expect_len(class, id, payload, 4)?;
+            let Ok(PacketRef::NavEoe(e)) = Proto23::match_packet(class, id, payload) else {
+                return Err(invalid);
+            };
+            Ok(UbxMessage::NavEoe { itow_ms: e.itow() })
+        }
+        (CLASS_ACK, ID_ACK_ACK) | (CLASS_ACK, ID_ACK_NAK) => {
+            expect_len(class, id, payload, 2)?;
+            match Proto23::match_packet(class, id, payload) {
+                Ok(PacketRef::AckAck(a)) => {
+                    Ok(UbxMessage::AckAck { class: a.class(), id: a.msg_id() })
+                }
+                Ok(PacketRef::AckNak(a)) => {
+                    Ok(UbxMessage::AckNak { class: a.class(), id: a.msg_id() })
+                }
+                _ => Err(invalid),
+            }
+        }
+        (CLASS_MON, ID_MON_VER) => {
+            if payload.len() < 40 || (payload.len() - 40) % 30 != 0 {
+                return Err(DecodeError::BadLength { class, id, len: payload.len(), expected: 40 });
+            }
+            // The crate validates the strings; its accessors borrow the packet, so the strings
+            // are cut from the payload here.
+            let Ok(PacketRef::MonVer(_)) = Proto23::match_packet(class, id, payload) else {
+                return Err(invalid);
+            };
+            let (Some(software), Some(hardware)) = (cstr(&payload[..30]), cstr(&payload[30..40]))
+            else {
+                return Err(invalid);
+            };
+            let mut out = MonVer { software, hardware, extensions: [""; 8], n_extensions: 0 };
+            for chunk in payload[40..].chunks(30) {
+                match cstr(chunk) {
+                    Some(e) if !e.is_empty() && out.n_extensions < 8 => {
+                        out.extensions[out.n_extensions] = e;
+                        out.n_extensions += 1;
+                    }
+                    Some(_) => {}
+                    None => break,
+                }
+            }
+            Ok(UbxMessage::MonVer(out))
+        }
+        (CLASS_RXM, ID_RXM_RTCM) => {
+            expect_len(class, id, payload, 8)?;
+            let Ok(PacketRef::RxmRtcm(r)) = Proto23::match_packet(class, id, payload) else {
+                return Err(invalid);
+            };
+            Ok(UbxMessage::RxmRtcm(RxmRtcm {
+                version: r.version(),
+                crc_failed: r.flags() & 0x01 != 0,
+                ref_station: r.ref_station(),
+                msg_type: r.msg_type(),
+            }))
+        }
+        _ => Ok(UbxMessage::Other { class, id }),
+    }
+}
