@@ -11,6 +11,19 @@ use crate::framer::{Corruption, Frame, Framer, FramerEvent, FramerStats};
 use crate::geodesy::EnuResolver;
 use crate::nav::{self, DecodeError, NavSatSummary, NavSvin, UbxMessage};
 
+/// The binary stream of a gpsd test log: every leading line that starts with `#` is skipped
+/// (name, chipset, submitter, ...). Data without such a block is returned unchanged.
+pub fn skip_comment_header(data: &[u8]) -> &[u8] {
+    let mut rest = data;
+    while rest.first() == Some(&b'#') {
+        match rest.iter().position(|&c| c == b'\n') {
+            Some(n) => rest = &rest[n + 1..],
+            None => return &[],
+        }
+    }
+    rest
+}
+
 /// Something wrong in the stream, with its stream offset.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Diagnostic {
