@@ -614,3 +614,234 @@ pub fn decode(class: u8, id: u8, payload: &[u8]) -> Result<UbxMessage<'_>, Decod
         _ => Ok(UbxMessage::Other { class, id }),
     }
 }
+
+// ---- encoders: the exact payloads a receiver sends (used by the simulator and tests) --------
+
+fn put_u32(p: &mut [u8], o: usize, v: u32) {
+    p[o..o + 4].copy_from_slice(&v.to_le_bytes());
+}
+fn put_i32(p: &mut [u8], o: usize, v: i32) {
+    p[o..o + 4].copy_from_slice(&v.to_le_bytes());
+}
+
+impl NavPvt {
+    /// The 92-byte payload (flags3, reserved, headVeh, magDec/magAcc written as 0, as on an M8P).
+    pub fn to_payload(&self) -> [u8; 92] {
+        let mut p = [0u8; 92];
+        put_u32(&mut p, 0, self.itow_ms);
+        p[4..6].copy_from_slice(&self.year.to_le_bytes());
+        p[6] = self.month;
+        p[7] = self.day;
+        p[8] = self.hour;
+        p[9] = self.min;
+        p[10] = self.sec;
+        p[11] = self.valid;
+        put_u32(&mut p, 12, self.t_acc_ns);
+        put_i32(&mut p, 16, self.nano_ns);
+        p[20] = self.fix_type;
+        p[21] = self.flags;
+        p[22] = self.flags2;
+        p[23] = self.num_sv;
+        put_i32(&mut p, 24, self.lon_e7);
+        put_i32(&mut p, 28, self.lat_e7);
+        put_i32(&mut p, 32, self.height_mm);
+        put_i32(&mut p, 36, self.hmsl_mm);
+        put_u32(&mut p, 40, self.h_acc_mm);
+        put_u32(&mut p, 44, self.v_acc_mm);
+        put_i32(&mut p, 48, self.vel_n_mmps);
+        put_i32(&mut p, 52, self.vel_e_mmps);
+        put_i32(&mut p, 56, self.vel_d_mmps);
+        put_i32(&mut p, 60, self.g_speed_mmps);
+        put_i32(&mut p, 64, self.head_mot_e5);
+        put_u32(&mut p, 68, self.s_acc_mmps);
+        put_u32(&mut p, 72, self.head_acc_e5);
+        p[76..78].copy_from_slice(&self.p_dop_e2.to_le_bytes());
+        put_i32(&mut p, 84, self.head_mot_e5);
+        p
+    }
+}
+
+impl NavHpPosLlh {
+    pub fn to_payload(&self) -> [u8; 36] {
+        let mut p = [0u8; 36];
+        p[0] = self.version;
+        p[3] = self.flags;
+        put_u32(&mut p, 4, self.itow_ms);
+        put_i32(&mut p, 8, self.lon_e7);
+        put_i32(&mut p, 12, self.lat_e7);
+        put_i32(&mut p, 16, self.height_mm);
+        put_i32(&mut p, 20, self.hmsl_mm);
+        p[24] = self.lon_hp_e9 as u8;
+        p[25] = self.lat_hp_e9 as u8;
+        p[26] = self.height_hp_01mm as u8;
+        p[27] = self.hmsl_hp_01mm as u8;
+        put_u32(&mut p, 28, self.h_acc_01mm);
+        put_u32(&mut p, 32, self.v_acc_01mm);
+        p
+    }
+
+    /// Splits exact values (1e-9 deg, 0.1 mm) into the message's coarse and HP parts the way
+    /// a receiver does (HP part within −99..99 resp. −9..9, same sign rules as integer division).
+    pub fn from_exact(itow_ms: u32, lat_e9: i64, lon_e9: i64, height_01mm: i64, hmsl_01mm: i64) -> Self {
+        let split = |v: i64, k: i64| ((v / k) as i32, (v % k) as i8);
+        let (lat_e7, lat_hp_e9) = split(lat_e9, 100);
+        let (lon_e7, lon_hp_e9) = split(lon_e9, 100);
+        let (height_mm, height_hp_01mm) = split(height_01mm, 10);
+        let (hmsl_mm, hmsl_hp_01mm) = split(hmsl_01mm, 10);
+        Self {
+            version: 0,
+            flags: 0,
+            itow_ms,
+            lon_e7,
+            lat_e7,
+            height_mm,
+            hmsl_mm,
+            lon_hp_e9,
+            lat_hp_e9,
+            height_hp_01mm,
+            hmsl_hp_01mm,
+            h_acc_01mm: 0,
+            v_acc_01mm: 0,
+        }
+    }
+}
+
+impl NavRelPosNed {
+    /// The 40-byte version-0 payload.
+    pub fn to_payload(&self) -> [u8; 40] {
+        let mut p = [0u8; 40];
+        p[2..4].copy_from_slice(&self.ref_station_id.to_le_bytes());
+        put_u32(&mut p, 4, self.itow_ms);
+        for i in 0..3 {
+            put_i32(&mut p, 8 + 4 * i, self.rel_pos_cm[i]);
+            p[20 + i] = self.rel_pos_hp_01mm[i] as u8;
+            put_u32(&mut p, 24 + 4 * i, self.acc_01mm[i]);
+        }
+        put_u32(&mut p, 36, self.flags);
+        p
+    }
+
+    /// Splits an exact vector (0.1 mm) into cm + HP parts.
+    pub fn set_rel_pos_01mm(&mut self, v: [i64; 3]) {
+        for i in 0..3 {
+            self.rel_pos_cm[i] = (v[i] / 100) as i32;
+            self.rel_pos_hp_01mm[i] = (v[i] % 100) as i8;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::framer::{Frame, Framer, FramerEvent};
+
+    const NAVHPPOS: &str =
+        concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared/data/ubx/pyubx2/pygpsdata-NAVHPPOS.log");
+
+    fn first_hppos_payload() -> Vec<u8> {
+        let data = std::fs::read(NAVHPPOS).unwrap();
+        let mut out = None;
+        Framer::new().push(0, &data, &mut |ev, _| {
+            if let FramerEvent::Frame(Frame::Ubx(u)) = ev {
+                if (u.class, u.id) == (CLASS_NAV, ID_NAV_HPPOSLLH) && out.is_none() {
+                    out = Some(u.payload.to_vec());
+                }
+            }
+        });
+        out.unwrap()
+    }
+
+    fn relposned_with_flags(flags: u32) -> [u8; 40] {
+        let mut r = NavRelPosNed { itow_ms: 1000, flags, ..Default::default() };
+        r.set_rel_pos_01mm([123_456, -7_891, 5]);
+        r.to_payload()
+    }
+
+    /// Defect 1: the crate's `carr_soln()` panics on carrSoln = 3 (and its Debug calls it).
+    #[test]
+    fn defect_relposned_carr_soln_3_panics_in_the_crate_but_not_here() {
+        let payload = relposned_with_flags((3 << 3) | 0x7);
+        let crate_result = std::panic::catch_unwind(|| {
+            if let Ok(PacketRef::NavRelPosNed(r)) = Proto23::match_packet(0x01, 0x3C, &payload) {
+                let _ = r.flags().carr_soln();
+            }
+        });
+        assert!(crate_result.is_err(), "the crate defect is gone: the workaround can be revisited");
+        let Ok(UbxMessage::NavRelPosNed(r)) = decode(0x01, 0x3C, &payload) else { panic!() };
+        assert_eq!(r.carr_soln_raw(), 3);
+        assert!(r.rel_pos_valid());
+        assert_eq!(r.rel_pos_01mm(), [123_456, -7_891, 5]);
+        // Our Debug output of the decoded message is safe.
+        assert!(format!("{:?}", UbxMessage::NavRelPosNed(r)).contains("flags: 31"));
+    }
+
+    /// Defect 2: HPPOSLLH unit errors (mm where m is documented) and `PositionLLA` altitude.
+    #[test]
+    fn defect_hpposllh_units_in_the_crate_are_worked_around() {
+        let payload = first_hppos_payload();
+        let Ok(PacketRef::NavHpPosLlh(h)) = Proto23::match_packet(0x01, 0x14, &payload) else { panic!() };
+        // The crate's "meters" HP accessors return mm, its accuracies mm.
+        assert!((h.height_hp_msl() - h.height_hp_msl_raw() as f64 * 0.1).abs() < 1e-12);
+        assert!((h.horizontal_accuracy() - 335.0).abs() < 1e-9, "mm, not m");
+        let lla = ublox::PositionLLA::from(&h);
+        assert!((lla.alt - 233.5227).abs() > 0.2, "the crate's altitude adds mm to m: {}", lla.alt);
+        let Ok(UbxMessage::NavHpPosLlh(ours)) = decode(0x01, 0x14, &payload) else { panic!() };
+        assert!((ours.hmsl_m() - 233.5227).abs() < 1e-9);
+        assert!((ours.height_m() - 281.7858).abs() < 1e-9);
+        assert!((ours.h_acc_m() - 0.3350).abs() < 1e-12);
+    }
+
+    /// Defect 3: `PositionLLA` from NAV-PVT puts hMSL (not the ellipsoid height) in `alt`.
+    #[test]
+    fn defect_position_lla_altitude_is_msl_not_ellipsoidal() {
+        let pvt = NavPvt { itow_ms: 5, lat_e7: 484_023_150, lon_e7: 117_398_120, height_mm: 486_000, hmsl_mm: 438_500, ..Default::default() };
+        let payload = pvt.to_payload();
+        let Ok(PacketRef::NavPvt(p)) = Proto23::match_packet(0x01, 0x07, &payload) else { panic!() };
+        assert_eq!(ublox::PositionLLA::from(&p).alt, 438.5, "crate: alt = hMSL");
+        let Ok(UbxMessage::NavPvt(ours)) = decode(0x01, 0x07, &payload) else { panic!() };
+        assert_eq!(ours, pvt, "every field round-trips through the wire layout");
+        assert_eq!((ours.height_mm, ours.hmsl_mm), (486_000, 438_500));
+    }
+
+    /// Defect 4: version guard; v1 RELPOSNED and wrong lengths are named errors.
+    #[test]
+    fn version_and_length_guards() {
+        let mut v1 = [0u8; 64];
+        v1[0] = 1;
+        assert_eq!(
+            decode(0x01, 0x3C, &v1),
+            Err(DecodeError::UnsupportedVersion { class: 1, id: 0x3C, version: 1 })
+        );
+        assert!(matches!(decode(0x01, 0x07, &[0; 91]), Err(DecodeError::BadLength { expected: 92, .. })));
+        assert!(matches!(decode(0x01, 0x35, &[0; 9]), Err(DecodeError::BadLength { .. })));
+        assert!(matches!(decode(0x0A, 0x04, &[0xFF; 40]), Err(DecodeError::Invalid { .. })));
+        assert_eq!(decode(0x01, 0x04, &[0; 18]), Ok(UbxMessage::Other { class: 1, id: 4 }));
+    }
+
+    #[test]
+    fn hp_split_round_trips_including_negative_values() {
+        for (lat, lon, h) in [(48_402_315_123i64, 11_739_812_987i64, 4_860_123i64), (-33_123_456_789, -70_987_654_321, -12_345)] {
+            let hp = NavHpPosLlh::from_exact(7, lat, lon, h, h - 475_000);
+            let Ok(UbxMessage::NavHpPosLlh(d)) = decode(0x01, 0x14, &hp.to_payload()) else { panic!() };
+            assert_eq!((d.lat_e9(), d.lon_e9(), d.height_01mm(), d.hmsl_01mm()), (lat, lon, h, h - 475_000));
+            assert!(d.lat_hp_e9.abs() <= 99 && d.height_hp_01mm.abs() <= 9);
+        }
+    }
+
+    #[test]
+    fn nav_svin_and_utc() {
+        let mut p = [0u8; 40];
+        p[8..12].copy_from_slice(&125u32.to_le_bytes());
+        p[28..32].copy_from_slice(&13_250u32.to_le_bytes());
+        p[32..36].copy_from_slice(&125u32.to_le_bytes());
+        p[37] = 1;
+        let Ok(UbxMessage::NavSvin(s)) = decode(0x01, 0x3B, &p) else { panic!() };
+        assert_eq!((s.dur_s, s.obs, s.valid, s.active), (125, 125, false, true));
+        assert!((s.mean_acc_m() - 1.325).abs() < 1e-12);
+        let pvt = NavPvt { year: 2021, month: 6, day: 10, hour: 18, min: 18, sec: 55, nano_ns: 749_999_123, valid: 0x07, ..Default::default() };
+        let ms = pvt.utc_unix_ms().unwrap();
+        assert_eq!(ms % 86_400_000, ((18 * 60 + 18) * 60 + 55) * 1000 + 750);
+        assert_eq!(civil_from_days(ms.div_euclid(86_400_000)), (2021, 6, 10));
+        assert_eq!(NavPvt { valid: 0, ..pvt }.utc_unix_ms(), None);
+    }
+}
