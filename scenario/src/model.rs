@@ -133,6 +133,11 @@ pub struct GnssModel {
     pub hppos: bool,
     pub relposned: bool,
     pub eoe: bool,
+    /// Emit NAV-SAT (per-satellite C/N0 and use flags) in each epoch.
+    pub nav_sat: bool,
+    /// Also emit an NMEA GGA sentence per epoch (a receiver with NMEA left on), so the framer's
+    /// demultiplexing runs in simulation too.
+    pub nmea_gga: bool,
 }
 
 impl Default for GnssModel {
@@ -171,6 +176,8 @@ impl Default for GnssModel {
             hppos: true,
             relposned: true,
             eoe: true,
+            nav_sat: true,
+            nmea_gga: false,
         }
     }
 }

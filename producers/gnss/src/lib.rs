@@ -5,6 +5,7 @@ pub mod decoder;
 pub mod epoch;
 pub mod geodesy;
 pub mod nav;
+pub mod sim;
 
 use agriloc_producer_runtime::ProducerArgs;
 

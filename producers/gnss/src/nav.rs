@@ -681,9 +681,13 @@ impl NavHpPosLlh {
     }
 
     /// Splits exact values (1e-9 deg, 0.1 mm) into the message's coarse and HP parts the way
-    /// a receiver does (HP part within −99..99 resp. −9..9, same sign rules as integer division).
+    /// a receiver does: coarse part rounded to nearest, HP part within ±50 resp. ±5.
     pub fn from_exact(itow_ms: u32, lat_e9: i64, lon_e9: i64, height_01mm: i64, hmsl_01mm: i64) -> Self {
-        let split = |v: i64, k: i64| ((v / k) as i32, (v % k) as i8);
+        // Round to the nearest coarse unit: the HP part stays within ±k/2.
+        let split = |v: i64, k: i64| {
+            let (q, r) = (v.div_euclid(k), v.rem_euclid(k));
+            if 2 * r >= k { ((q + 1) as i32, (r - k) as i8) } else { (q as i32, r as i8) }
+        };
         let (lat_e7, lat_hp_e9) = split(lat_e9, 100);
         let (lon_e7, lon_hp_e9) = split(lon_e9, 100);
         let (height_mm, height_hp_01mm) = split(height_01mm, 10);
@@ -721,11 +725,13 @@ impl NavRelPosNed {
         p
     }
 
-    /// Splits an exact vector (0.1 mm) into cm + HP parts.
+    /// Splits an exact vector (0.1 mm) into cm + HP parts (rounded, HP within ±50).
     pub fn set_rel_pos_01mm(&mut self, v: [i64; 3]) {
         for i in 0..3 {
-            self.rel_pos_cm[i] = (v[i] / 100) as i32;
-            self.rel_pos_hp_01mm[i] = (v[i] % 100) as i8;
+            let (q, r) = (v[i].div_euclid(100), v[i].rem_euclid(100));
+            let (q, r) = if r >= 50 { (q + 1, r - 100) } else { (q, r) };
+            self.rel_pos_cm[i] = q as i32;
+            self.rel_pos_hp_01mm[i] = r as i8;
         }
     }
 }

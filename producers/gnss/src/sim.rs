@@ -1,0 +1,346 @@
+//! Simulated NEO-M8P rover: ground truth → the exact UBX bytes the receiver sends.
+//!
+//! Per epoch (on the scenario time grid at `gnss.rate_hz`, k = 0, 1, ...): NAV-PVT, NAV-SAT,
+//! NAV-HPPOSLLH, NAV-RELPOSNED v0 (rover relative to the base = `scenario.datum`), optionally an
+//! NMEA GGA, then NAV-EOE. The bytes of epoch k become available at its time of validity +
+//! `gnss.latency_ms`, the receiver's output delay.
+//!
+//! * Antenna truth = `truth.point_enu(lever_arm)`, at the base antenna's height (flat field).
+//! * RTK state per scenario window: fixed (flags 0x83, carrSoln 2), float (0x43), 3-D (0x01, no
+//!   valid RELPOSNED), none (fixType 0, gnssFixOK 0).
+//! * Real error: a first-order Gauss–Markov process per state and axis with the model's sigma
+//!   and correlation time (vertical: twice the horizontal sigma). All processes advance every
+//!   epoch, so a state change switches to an already-running process (deterministic, no jump
+//!   artefact of re-seeding).
+//! * *Reported* accuracy per state from the model: hAcc 3 mm when fixed is optimistic against a
+//!   7 mm real error, as on the real receiver; vAcc = 2 × hAcc.
+//! * hMSL = height − 47.0 m (constant geoid separation; the geoid is not modelled).
+//! * UTC starts at 2024-05-14T06:00:00Z at scenario time 0 (GPS − UTC = 18 s).
+//!
+//! Deterministic: one noise stream (`Rng::stream(seed, streams::GNSS)`), drawn in epoch order,
+//! so the bytes depend only on the scenario, the seed and which epochs were produced.
+
+use agriloc_producer_runtime::SimContext;
+use agriloc_scenario::rng::streams;
+use agriloc_scenario::{GaussMarkov, GnssModel, Rng, RtkState};
+
+use crate::framer::write_ubx;
+use crate::geodesy::{Geodetic, LocalFrame};
+use crate::nav::{self, NavHpPosLlh, NavPvt, NavRelPosNed, civil_from_days};
+
+/// Constant geoid separation used for hMSL (m).
+pub const SIM_GEOID_SEPARATION_M: f64 = 47.0;
+/// UTC at scenario time 0, ms since 1970: 2024-05-14T06:00:00Z (a Tuesday).
+const SIM_EPOCH_UNIX_MS: i64 = (19_857 * 86_400 + 6 * 3600) * 1000;
+/// GPS − UTC (s).
+const LEAP_S: i64 = 18;
+/// GPS week 0 began 1980-01-06.
+const GPS_EPOCH_UNIX_MS: i64 = 315_964_800_000;
+const WEEK_MS: i64 = 604_800_000;
+
+/// The simulated receiver.
+#[derive(Debug, Clone)]
+pub struct SimReceiver {
+    ctx: SimContext,
+    model: GnssModel,
+    datum: LocalFrame,
+    period_ns: u64,
+    latency_ns: u64,
+    /// Next epoch to produce.
+    k: u64,
+    rng: Rng,
+    /// Error processes [fixed, float, 3-D] × [east, north, up].
+    err: [[GaussMarkov; 3]; 3],
+    frame: [u8; 3200],
+}
+
+fn state_index(s: RtkState) -> usize {
+    match s {
+        RtkState::Fixed => 0,
+        RtkState::Float => 1,
+        RtkState::Gnss3d | RtkState::NoFix => 2,
+    }
+}
+
+impl SimReceiver {
+    pub fn new(ctx: &SimContext) -> Self {
+        let model = ctx.scenario.gnss.clone();
+        let d = ctx.scenario.datum;
+        let mut rng = Rng::stream(ctx.seed, streams::GNSS);
+        let mk = |tau: f64, sigma: f64, rng: &mut Rng| {
+            [
+                GaussMarkov::new(tau, sigma, rng),
+                GaussMarkov::new(tau, sigma, rng),
+                GaussMarkov::new(tau, 2.0 * sigma, rng),
+            ]
+        };
+        let err = [
+            mk(model.fixed_tau_s, model.fixed_sigma_m, &mut rng),
+            mk(model.float_tau_s, model.float_sigma_m, &mut rng),
+            mk(model.gnss3d_tau_s, model.gnss3d_sigma_m, &mut rng),
+        ];
+        let period_ns = (1e9 / model.rate_hz).round().max(1.0) as u64;
+        let latency_ns = (model.latency_ms * 1e6).round().max(0.0) as u64;
+        Self {
+            ctx: ctx.clone(),
+            datum: LocalFrame::new(Geodetic::new(d.lat_deg, d.lon_deg, d.height_m)),
+            model,
+            period_ns,
+            latency_ns,
+            k: 0,
+            rng,
+            err,
+            frame: [0; 3200],
+        }
+    }
+
+    /// The base station / ENU origin (= the scenario datum).
+    pub fn base(&self) -> Geodetic {
+        self.datum.origin
+    }
+
+    /// Time of validity of epoch `k` (CLOCK_MONOTONIC ns).
+    pub fn epoch_time_ns(&self, k: u64) -> u64 {
+        self.ctx.t0_ns + k * self.period_ns
+    }
+
+    /// When the next epoch's bytes are available.
+    pub fn next_available_ns(&self) -> u64 {
+        self.epoch_time_ns(self.k) + self.latency_ns
+    }
+
+    /// Epochs produced so far.
+    pub fn epochs(&self) -> u64 {
+        self.k
+    }
+
+    /// The true antenna position (ENU in the datum frame) at a CLOCK_MONOTONIC time.
+    pub fn antenna_truth_enu(&self, t_ns: u64) -> [f64; 3] {
+        let s = self.ctx.truth_at_ns(t_ns);
+        let p = s.point_enu(self.model.lever_arm_m);
+        [p[0], p[1], 0.0]
+    }
+
+    /// Appends the bytes of the next epoch to `out`; returns (availability time, RTK state).
+    pub fn produce(&mut self, out: &mut Vec<u8>) -> (u64, RtkState) {
+        let k = self.k;
+        self.k += 1;
+        let t_ns = self.epoch_time_ns(k);
+        let t_s = self.ctx.scenario_time_s(t_ns);
+        let state = self.model.state_at(t_s);
+        let dt = self.period_ns as f64 * 1e-9;
+        if k > 0 {
+            for axes in &mut self.err {
+                for gm in axes.iter_mut() {
+                    gm.step(dt, &mut self.rng);
+                }
+            }
+        }
+        let e = self.err[state_index(state)].map(|g| g.value);
+        let truth = self.ctx.truth_at_ns(t_ns);
+        let lever = self.model.lever_arm_m;
+        let p = truth.point_enu(lever);
+        let v = truth.point_velocity_enu(lever);
+        let meas_enu = [p[0] + e[0], p[1] + e[1], e[2]];
+        let vs = self.model.vel_sigma_mps;
+        let vel_ned = [
+            v[1] + self.rng.normal(vs),
+            v[0] + self.rng.normal(vs),
+            self.rng.normal(vs),
+        ];
+
+        // Time: iTOW (GPS) and UTC date fields.
+        let t_ms = (t_s * 1000.0).round() as i64;
+        let utc_ms = SIM_EPOCH_UNIX_MS + t_ms;
+        let itow_ms = (utc_ms + LEAP_S * 1000 - GPS_EPOCH_UNIX_MS).rem_euclid(WEEK_MS) as u32;
+        let day = utc_ms.div_euclid(86_400_000);
+        let ms_of_day = utc_ms.rem_euclid(86_400_000);
+        let (year, month, dom) = civil_from_days(day);
+
+        let (fix_type, flags, num_sv, h_acc_m) = match state {
+            RtkState::Fixed => (3, 0x83, self.model.num_sv, self.model.fixed_h_acc_m),
+            RtkState::Float => (3, 0x43, self.model.num_sv, self.model.float_h_acc_m),
+            RtkState::Gnss3d => (3, 0x01, self.model.num_sv, self.model.gnss3d_h_acc_m),
+            RtkState::NoFix => (0, 0x00, self.model.num_sv.min(3), 20.0 * self.model.gnss3d_h_acc_m),
+        };
+        let v_acc_m = 2.0 * h_acc_m;
+
+        let g = self.datum.enu_to_geodetic(meas_enu);
+        let lat_e9 = (g.lat_deg * 1e9).round() as i64;
+        let lon_e9 = (g.lon_deg * 1e9).round() as i64;
+        let h_01mm = (g.height_m * 1e4).round() as i64;
+        let hmsl_01mm = ((g.height_m - SIM_GEOID_SEPARATION_M) * 1e4).round() as i64;
+        let mut hp = NavHpPosLlh::from_exact(itow_ms, lat_e9, lon_e9, h_01mm, hmsl_01mm);
+        hp.h_acc_01mm = (h_acc_m * 1e4).round() as u32;
+        hp.v_acc_01mm = (v_acc_m * 1e4).round() as u32;
+
+        let mm = |x: f64| (x * 1e3).round() as i32;
+        let g_speed = vel_ned[0].hypot(vel_ned[1]);
+        let head = vel_ned[1].atan2(vel_ned[0]).to_degrees().rem_euclid(360.0);
+        let pvt = NavPvt {
+            itow_ms,
+            year: year as u16,
+            month,
+            day: dom,
+            hour: (ms_of_day / 3_600_000) as u8,
+            min: (ms_of_day / 60_000 % 60) as u8,
+            sec: (ms_of_day / 1000 % 60) as u8,
+            valid: 0x07,
+            t_acc_ns: 20,
+            nano_ns: (ms_of_day % 1000) as i32 * 1_000_000,
+            fix_type,
+            flags,
+            flags2: 0xE0,
+            num_sv,
+            lon_e7: hp.lon_e7,
+            lat_e7: hp.lat_e7,
+            height_mm: hp.height_mm,
+            hmsl_mm: hp.hmsl_mm,
+            h_acc_mm: (h_acc_m * 1e3).round() as u32,
+            v_acc_mm: (v_acc_m * 1e3).round() as u32,
+            vel_n_mmps: mm(vel_ned[0]),
+            vel_e_mmps: mm(vel_ned[1]),
+            vel_d_mmps: mm(vel_ned[2]),
+            g_speed_mmps: mm(g_speed),
+            head_mot_e5: (head * 1e5).round() as i32,
+            s_acc_mmps: (self.model.s_acc_mps * 1e3).round() as u32,
+            head_acc_e5: if g_speed > 0.1 { 50_000 } else { 18_000_000 },
+            p_dop_e2: if state == RtkState::NoFix { 9999 } else { 130 },
+        };
+        self.put(out, nav::CLASS_NAV, nav::ID_NAV_PVT, &pvt.to_payload());
+        if self.model.nav_sat {
+            self.put_nav_sat(out, itow_ms, state, num_sv);
+        }
+        if self.model.hppos {
+            self.put(out, nav::CLASS_NAV, nav::ID_NAV_HPPOSLLH, &hp.to_payload());
+        }
+        if self.model.relposned {
+            let mut r = NavRelPosNed { itow_ms, ..Default::default() };
+            match state {
+                RtkState::Fixed | RtkState::Float => {
+                    let carr = if state == RtkState::Fixed { 2 } else { 1 };
+                    r.flags = NavRelPosNed::FLAG_GNSS_FIX_OK
+                        | NavRelPosNed::FLAG_DIFF_SOLN
+                        | NavRelPosNed::FLAG_REL_POS_VALID
+                        | (carr << 3);
+                    let ned = [meas_enu[1], meas_enu[0], -meas_enu[2]];
+                    r.set_rel_pos_01mm(ned.map(|x| (x * 1e4).round() as i64));
+                    let a = (h_acc_m * 1e4).round() as u32;
+                    r.acc_01mm = [a, a, (v_acc_m * 1e4).round() as u32];
+                }
+                RtkState::Gnss3d => r.flags = NavRelPosNed::FLAG_GNSS_FIX_OK,
+                RtkState::NoFix => {}
+            }
+            self.put(out, nav::CLASS_NAV, nav::ID_NAV_RELPOSNED, &r.to_payload());
+        }
+        if self.model.nmea_gga {
+            put_gga(out, ms_of_day, &pvt, lat_e9, lon_e9);
+        }
+        if self.model.eoe {
+            self.put(out, nav::CLASS_NAV, nav::ID_NAV_EOE, &itow_ms.to_le_bytes());
+        }
+        (t_ns + self.latency_ns, state)
+    }
+
+    fn put(&mut self, out: &mut Vec<u8>, class: u8, id: u8, payload: &[u8]) {
+        if let Some(n) = write_ubx(&mut self.frame, class, id, payload) {
+            out.extend_from_slice(&self.frame[..n]);
+        }
+    }
+
+    fn put_nav_sat(&mut self, out: &mut Vec<u8>, itow_ms: u32, state: RtkState, used: u8) {
+        // `used` satellites in the solution plus 4 tracked but unused; half GPS, half GLONASS.
+        let n = (used as usize + 4).min(60);
+        let mut p = [0u8; 8 + 12 * 60];
+        p[0..4].copy_from_slice(&itow_ms.to_le_bytes());
+        p[4] = 1;
+        p[5] = n as u8;
+        for i in 0..n {
+            let o = 8 + 12 * i;
+            let is_used = i < used as usize;
+            let (lo, span) = match state {
+                RtkState::NoFix => (18.0, 14.0),
+                _ if is_used => (34.0, 16.0),
+                _ => (20.0, 14.0),
+            };
+            let cno = (lo + span * self.rng.uniform()).round() as u8;
+            p[o] = if i % 2 == 0 { 0 } else { 6 };
+            p[o + 1] = (i / 2 + 1) as u8;
+            p[o + 2] = cno;
+            p[o + 3] = (15 + (i * 7) % 70) as u8;
+            p[o + 4..o + 6].copy_from_slice(&(((i * 47) % 360) as i16).to_le_bytes());
+            let quality = if cno >= 28 { 7u32 } else { 4 };
+            let flags = quality | if is_used { 0x08 } else { 0 } | (1 << 4) | (1 << 11);
+            p[o + 8..o + 12].copy_from_slice(&flags.to_le_bytes());
+        }
+        self.put(out, nav::CLASS_NAV, nav::ID_NAV_SAT, &p[..8 + 12 * n]);
+    }
+}
+
+/// `$GNGGA` for the epoch (quality 4 fixed, 5 float, 1 GNSS, 0 none).
+fn put_gga(out: &mut Vec<u8>, ms_of_day: i64, pvt: &NavPvt, lat_e9: i64, lon_e9: i64) {
+    use core::fmt::Write as _;
+    let dm = |v: i64| {
+        let a = v.unsigned_abs() as f64 * 1e-9;
+        let d = a.trunc();
+        (d as u32, (a - d) * 60.0)
+    };
+    let (la_d, la_m) = dm(lat_e9);
+    let (lo_d, lo_m) = dm(lon_e9);
+    let q = match (pvt.fix_type, pvt.carr_soln_raw()) {
+        (0, _) => 0,
+        (_, 2) => 4,
+        (_, 1) => 5,
+        _ => 1,
+    };
+    let mut body = String::with_capacity(96);
+    let _ = write!(
+        body,
+        "GNGGA,{:02}{:02}{:02}.{:02},{la_d:02}{la_m:08.5},{},{lo_d:03}{lo_m:08.5},{},{q},{:02},1.0,{:.1},M,{:.1},M,1.0,0000",
+        ms_of_day / 3_600_000,
+        ms_of_day / 60_000 % 60,
+        ms_of_day / 1000 % 60,
+        ms_of_day % 1000 / 10,
+        if lat_e9 >= 0 { 'N' } else { 'S' },
+        if lon_e9 >= 0 { 'E' } else { 'W' },
+        pvt.num_sv,
+        pvt.hmsl_mm as f64 * 1e-3,
+        SIM_GEOID_SEPARATION_M,
+    );
+    let sum = body.bytes().fold(0u8, |a, c| a ^ c);
+    out.push(b'$');
+    out.extend_from_slice(body.as_bytes());
+    out.extend_from_slice(format!("*{sum:02X}\r\n").as_bytes());
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nav::days_from_civil;
+    use agriloc_scenario::Scenario;
+
+    #[test]
+    fn sim_epoch_is_2024_05_14() {
+        assert_eq!(days_from_civil(2024, 5, 14), 19_857);
+        assert_eq!(SIM_EPOCH_UNIX_MS % 86_400_000, 6 * 3_600_000);
+    }
+
+    #[test]
+    fn same_seed_same_bytes() {
+        let ctx = SimContext::new(Scenario::default(), Some(7), 1_000_000_000);
+        let (mut a, mut b) = (SimReceiver::new(&ctx), SimReceiver::new(&ctx));
+        let (mut ba, mut bb) = (Vec::new(), Vec::new());
+        for _ in 0..50 {
+            a.produce(&mut ba);
+            b.produce(&mut bb);
+        }
+        assert_eq!(ba, bb);
+        let ctx2 = SimContext::new(Scenario::default(), Some(8), 1_000_000_000);
+        let mut c = SimReceiver::new(&ctx2);
+        let mut bc = Vec::new();
+        for _ in 0..50 {
+            c.produce(&mut bc);
+        }
+        assert_ne!(ba, bc, "another seed, other noise");
+    }
+}
