@@ -1,29 +1,281 @@
 //! # agriloc-gnss — u-blox NEO-M8P RTK receiver (UBX over a serial port)
+//!
+//! Side by side, one concern per file:
+//! * [`framer`] — UBX / RTCM3 / NMEA stream framing with checksums, resync and counters;
+//! * [`nav`] — UBX decoding (NAV-PVT, HPPOSLLH, RELPOSNED v0, SAT, SVIN, EOE, ACK, MON-VER,
+//!   RXM-RTCM) over the `ublox` crate, with its defects worked around;
+//! * [`epoch`] — NAV messages of one iTOW → one `GnssFix`, stamped at the first byte;
+//! * [`geodesy`] — exact WGS84 ↔ ECEF ↔ ENU and the local frame's origin;
+//! * [`decoder`] — the chain above, shared by every backend and by `agriloc gnss decode`;
+//! * [`serial`] — the real link (`serialport`, reopen with backoff) behind a byte-link trait;
+//! * [`sim`] — the simulated receiver: ground truth → the UBX bytes the M8P sends;
+//! * [`capture`] — raw-byte capture with host time stamps, and replay input;
+//! * [`configure`] — `agriloc gnss configure rover|base`, every step acknowledged;
+//! * [`source`] — the hw / sim / replay `SensorSource`s;
+//! * [`cli`] — `agriloc gnss decode|configure`.
 
-pub mod framer;
+pub mod capture;
+pub mod cli;
+pub mod configure;
 pub mod decoder;
 pub mod epoch;
+pub mod framer;
 pub mod geodesy;
 pub mod nav;
+pub mod serial;
 pub mod sim;
+pub mod source;
 
-use agriloc_producer_runtime::ProducerArgs;
+use std::path::PathBuf;
+use std::time::Duration;
 
-/// The `agriloc producer gnss` role.
-pub fn run(_args: &ProducerArgs) -> Result<(), String> {
-    Err("the gnss producer is not implemented yet".into())
+use serde::Deserialize;
+use shm_types::{Backend, GnssFix, Role};
+
+use agriloc_producer_runtime::{ProducerArgs, SensorSource, SimContext, run_producer};
+
+use crate::capture::CaptureFile;
+use crate::decoder::GnssDecoder;
+use crate::epoch::EpochConfig;
+use crate::geodesy::{EnuResolver, Geodetic, OriginMode};
+use crate::serial::SerialLink;
+use crate::source::{HwSource, ReplaySource, SimSource, Speed};
+
+/// Which backend feeds the decoder.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BackendSetting {
+    Hw,
+    Sim,
+    Replay,
 }
 
-/// `agriloc gnss ...` tools.
-pub mod cli {
-    /// Offline and receiver-configuration tools.
-    #[derive(Debug, clap::Subcommand)]
-    pub enum Command {
-        /// Decode a UBX file offline.
-        Decode { file: std::path::PathBuf },
+/// Origin of the local ENU frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum OriginSetting {
+    /// The RTK base (from RELPOSNED); `base` if given, else learned from the first RTK epoch.
+    Base,
+    /// The `datum` point.
+    Datum,
+    /// The first valid fix.
+    First,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SpeedSetting {
+    Real,
+    Max,
+}
+
+/// `agriloc producer gnss key=value ...` settings (or `[sensors.gnss]` of a pipeline file).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GnssSettings {
+    pub backend: BackendSetting,
+    /// Serial device of the `hw` backend, e.g. `/dev/ttyACM0`.
+    pub device: Option<String>,
+    pub baud: u32,
+    /// A read waits at most this long (a stop request is noticed within it).
+    pub read_timeout_ms: u64,
+    /// Receiver output delay subtracted from the first byte's time (calibratable).
+    pub receiver_latency_ms: f64,
+    /// An epoch without NAV-EOE and without a following epoch is closed after this long.
+    pub epoch_timeout_ms: f64,
+    pub origin: OriginSetting,
+    /// `[lat_deg, lon_deg, height_m]` of the datum (`origin = "datum"`).
+    pub datum: Option<[f64; 3]>,
+    /// `[lat_deg, lon_deg, height_m]` of the RTK base antenna, if surveyed.
+    pub base: Option<[f64; 3]>,
+    /// Record every read (bytes as read, host time) to this file.
+    pub capture: Option<PathBuf>,
+    /// Capture or UBX stream for the `replay` backend.
+    pub file: Option<PathBuf>,
+    pub speed: SpeedSetting,
+}
+
+impl Default for GnssSettings {
+    fn default() -> Self {
+        Self {
+            backend: BackendSetting::Sim,
+            device: None,
+            baud: 115_200,
+            read_timeout_ms: 50,
+            receiver_latency_ms: 100.0,
+            epoch_timeout_ms: 500.0,
+            origin: OriginSetting::Base,
+            datum: None,
+            base: None,
+            capture: None,
+            file: None,
+            speed: SpeedSetting::Real,
+        }
+    }
+}
+
+fn geodetic(v: [f64; 3], key: &str) -> Result<Geodetic, String> {
+    let g = Geodetic::new(v[0], v[1], v[2]);
+    if g.is_valid() {
+        Ok(g)
+    } else {
+        Err(format!("gnss setting {key}: [lat_deg, lon_deg, height_m] must be finite, |lat| <= 90, |lon| <= 180"))
+    }
+}
+
+impl GnssSettings {
+    /// Checks ranges; errors name the key.
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.receiver_latency_ms.is_finite() && (0.0..=2000.0).contains(&self.receiver_latency_ms)) {
+            return Err("gnss setting receiver_latency_ms: must be within 0..2000".into());
+        }
+        if !(self.epoch_timeout_ms.is_finite() && self.epoch_timeout_ms > 0.0 && self.epoch_timeout_ms <= 10_000.0) {
+            return Err("gnss setting epoch_timeout_ms: must be within (0, 10000]".into());
+        }
+        if !(1..=1000).contains(&self.read_timeout_ms) {
+            return Err("gnss setting read_timeout_ms: must be within 1..1000".into());
+        }
+        if self.baud == 0 {
+            return Err("gnss setting baud: must be > 0".into());
+        }
+        if self.origin == OriginSetting::Datum && self.datum.is_none() {
+            return Err("gnss setting origin=datum needs datum=[lat_deg, lon_deg, height_m]".into());
+        }
+        if let Some(d) = self.datum {
+            geodetic(d, "datum")?;
+        }
+        if let Some(b) = self.base {
+            geodetic(b, "base")?;
+        }
+        match self.backend {
+            BackendSetting::Hw if self.device.is_none() => {
+                Err("gnss backend=hw needs device=PATH (e.g. device=/dev/ttyACM0)".into())
+            }
+            BackendSetting::Replay if self.file.is_none() => {
+                Err("gnss backend=replay needs file=PATH (a capture or a .ubx stream)".into())
+            }
+            _ => Ok(()),
+        }
     }
 
-    pub fn run(_cmd: Command) -> Result<(), String> {
-        Err("agriloc gnss is not implemented yet".into())
+    pub fn epoch_config(&self) -> EpochConfig {
+        EpochConfig {
+            receiver_latency_ns: (self.receiver_latency_ms * 1e6).round() as u64,
+            timeout_ns: (self.epoch_timeout_ms * 1e6).round() as u64,
+        }
+    }
+
+    /// The origin mode; `sim_base` is the simulator's base (= the scenario datum), used when no
+    /// base position is configured.
+    pub fn origin_mode(&self, sim_base: Option<Geodetic>) -> Result<OriginMode, String> {
+        let base = match self.base {
+            Some(b) => Some(geodetic(b, "base")?),
+            None => sim_base,
+        };
+        Ok(match self.origin {
+            OriginSetting::Base => OriginMode::Base { base },
+            OriginSetting::Datum => {
+                let d = self.datum.ok_or("gnss setting origin=datum needs datum=[lat_deg, lon_deg, height_m]")?;
+                OriginMode::Datum { datum: geodetic(d, "datum")?, base }
+            }
+            OriginSetting::First => OriginMode::FirstFix,
+        })
+    }
+
+    fn decoder(&self, sim_base: Option<Geodetic>) -> Result<GnssDecoder, String> {
+        Ok(GnssDecoder::new(self.epoch_config(), EnuResolver::new(self.origin_mode(sim_base)?)))
+    }
+
+    fn capture_file(&self, backend: &str) -> Result<Option<CaptureFile>, String> {
+        let Some(path) = &self.capture else { return Ok(None) };
+        let mut keys = vec![("backend", backend.to_owned()), ("baud", self.baud.to_string())];
+        if let Some(d) = &self.device {
+            keys.push(("device", d.clone()));
+        }
+        CaptureFile::create(path, &keys).map(Some)
+    }
+}
+
+/// The simulated receiver through the production decoder, for the producer and for offline
+/// tools (the accuracy benchmark drives it with a virtual clock: it reads no clock itself).
+/// The base is the scenario datum, so fixes land in the trajectory's ENU frame.
+pub fn sim_source(ctx: &SimContext, settings: &GnssSettings) -> Result<impl SensorSource<Sample = GnssFix> + use<>, String> {
+    settings.validate()?;
+    let d = ctx.scenario.datum;
+    let decoder = settings.decoder(Some(Geodetic::new(d.lat_deg, d.lon_deg, d.height_m)))?;
+    Ok(SimSource::new(ctx, decoder, settings.capture_file("sim")?))
+}
+
+/// The `agriloc producer gnss` role.
+pub fn run(args: &ProducerArgs) -> Result<(), String> {
+    let settings: GnssSettings = args.settings("gnss").map_err(|e| e.to_string())?;
+    settings.validate()?;
+    let stop = args.stop_at_ns();
+    match settings.backend {
+        BackendSetting::Sim => {
+            let ctx = args.sim_context().map_err(|e| e.to_string())?;
+            let mut src = sim_source(&ctx, &settings)?;
+            let ipc = agriloc_producer_runtime::producer::open_ipc(args, Role::Gnss)?;
+            run_producer(&ipc, &shm_types::service::GNSS, Backend::Sim, &mut src, stop).map(|_| ())
+        }
+        BackendSetting::Hw => {
+            let device = settings.device.clone().unwrap_or_default();
+            let link = SerialLink::open(&device, settings.baud, Duration::from_millis(settings.read_timeout_ms))?;
+            let mut src = HwSource::new(link, |l| *l.stats(), settings.decoder(None)?, settings.capture_file("hw")?);
+            let ipc = agriloc_producer_runtime::producer::open_ipc(args, Role::Gnss)?;
+            run_producer(&ipc, &shm_types::service::GNSS, Backend::Hw, &mut src, stop).map(|_| ())
+        }
+        BackendSetting::Replay => {
+            let file = settings.file.clone().unwrap_or_default();
+            let (kind, records) = capture::load_replay(&file)?;
+            if records.is_empty() {
+                return Err(format!("replay {}: no data", file.display()));
+            }
+            let speed = match settings.speed {
+                SpeedSetting::Real => Speed::Real,
+                SpeedSetting::Max => Speed::Max,
+            };
+            let mut src = ReplaySource::new(kind, records, speed, settings.decoder(None)?);
+            let ipc = agriloc_producer_runtime::producer::open_ipc(args, Role::Gnss)?;
+            run_producer(&ipc, &shm_types::service::GNSS, Backend::Replay, &mut src, stop).map(|_| ())
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use agriloc_producer_runtime::settings::from_pairs;
+
+    #[test]
+    fn settings_parse_and_validate() {
+        let s: GnssSettings = from_pairs(&[
+            "backend=hw".into(),
+            "device=/dev/ttyACM0".into(),
+            "receiver_latency_ms=80".into(),
+            "origin=datum".into(),
+            "datum=[48.4, 11.7, 490.0]".into(),
+        ])
+        .unwrap();
+        assert_eq!(s.backend, BackendSetting::Hw);
+        assert_eq!(s.epoch_config().receiver_latency_ns, 80_000_000);
+        s.validate().unwrap();
+        let e = from_pairs::<GnssSettings>(&["backend=hw".into(), "baudrate=9600".into()]).unwrap_err();
+        assert_eq!(e.field.as_deref(), Some("baudrate"));
+        let e = from_pairs::<GnssSettings>(&["backend=usb".into()]).unwrap_err();
+        assert!(e.to_string().contains("backend"), "{e}");
+        let s: GnssSettings = from_pairs(&["backend=hw".into()]).unwrap();
+        assert!(s.validate().unwrap_err().contains("device=PATH"));
+        let s: GnssSettings = from_pairs(&["origin=datum".into()]).unwrap();
+        assert!(s.validate().unwrap_err().contains("datum="));
+        let s: GnssSettings = from_pairs(&["base=[95.0, 0.0, 0.0]".into()]).unwrap();
+        assert!(s.validate().unwrap_err().contains("base"));
+    }
+
+    #[test]
+    fn an_absent_device_is_a_one_line_error() {
+        let e = SerialLink::open("/dev/agriloc-no-such-tty", 115_200, Duration::from_millis(10)).err().unwrap();
+        assert!(e.starts_with("cannot open serial port /dev/agriloc-no-such-tty at 115200 Bd"), "{e}");
+        assert!(!e.contains('\n'));
     }
 }

@@ -1,0 +1,248 @@
+//! `agriloc gnss ...`: offline decoding and receiver configuration.
+
+use std::io::Write as _;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use serde_json::json;
+
+use crate::capture::{self, CAPTURE_MAGIC};
+use crate::configure::{self, Answer, BaseMode, BaseOptions, RoverOptions};
+use crate::decoder::{GnssDecoder, skip_comment_header};
+use crate::epoch::{CloseReason, Epoch, EpochConfig};
+use crate::geodesy::{EnuResolver, Geodetic, OriginMode};
+use crate::serial::SerialLink;
+use shm_types::GnssFix;
+
+/// Offline and receiver-configuration tools.
+#[derive(Debug, clap::Subcommand)]
+pub enum Command {
+    /// Decode a UBX stream (u-center .ubx, gpsd log with its `#` header, or an agriloc capture):
+    /// one line per epoch, errors on stderr with a count at the end.
+    Decode {
+        file: PathBuf,
+        /// One JSON object per epoch.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Configure a NEO-M8P over its serial port (every step waits for ACK-ACK).
+    Configure {
+        #[command(subcommand)]
+        target: ConfigureTarget,
+    },
+}
+
+#[derive(Debug, clap::Args)]
+pub struct PortArgs {
+    /// Serial device, e.g. /dev/ttyACM0.
+    #[arg(long)]
+    pub device: String,
+    /// Baud rate the receiver's port runs at now.
+    #[arg(long, default_value_t = 9600)]
+    pub baud: u32,
+    /// Baud rate to set on UART1 (default: keep --baud).
+    #[arg(long)]
+    pub set_baud: Option<u32>,
+    /// Wait this long for each acknowledgement.
+    #[arg(long, default_value_t = 1500)]
+    pub timeout_ms: u64,
+    /// Do not save the configuration to flash (CFG-CFG).
+    #[arg(long)]
+    pub no_save: bool,
+}
+
+#[derive(Debug, clap::Subcommand)]
+pub enum ConfigureTarget {
+    /// Rover: UBX + RTCM3 in, NAV-PVT/HPPOSLLH/RELPOSNED/SAT/EOE out at --rate-hz, RTK fixed.
+    Rover {
+        #[command(flatten)]
+        port: PortArgs,
+        /// Navigation rate (5 Hz: the M8P's RTK maximum with two constellations).
+        #[arg(long, default_value_t = 5.0)]
+        rate_hz: f64,
+    },
+    /// Base: survey-in (or --fixed LAT,LON,HEIGHT), RTCM3 1005/1077/1087/1230 out at 1 Hz.
+    Base {
+        #[command(flatten)]
+        port: PortArgs,
+        /// Survey-in minimum duration (s).
+        #[arg(long, default_value_t = 300)]
+        survey_min_s: u32,
+        /// Survey-in 3-D accuracy limit (m); the study used 1 m.
+        #[arg(long, default_value_t = 1.0)]
+        survey_acc_m: f64,
+        /// A known antenna position instead of a survey-in: lat_deg,lon_deg,height_m (WGS84).
+        #[arg(long, value_delimiter = ',', num_args = 3)]
+        fixed: Option<Vec<f64>>,
+        /// 3-D accuracy of --fixed (m).
+        #[arg(long, default_value_t = 0.02)]
+        fixed_acc_m: f64,
+    },
+}
+
+pub fn run(cmd: Command) -> Result<(), String> {
+    match cmd {
+        Command::Decode { file, json } => decode(&file, json),
+        Command::Configure { target } => configure(target),
+    }
+}
+
+fn epoch_json(e: &Epoch) -> serde_json::Value {
+    let f = &e.fix;
+    let utc = e.pvt.utc_unix_ms().map(|ms| {
+        let (y, mo, d) = crate::nav::civil_from_days(ms.div_euclid(86_400_000));
+        let t = ms.rem_euclid(86_400_000);
+        format!(
+            "{y:04}-{mo:02}-{d:02}T{:02}:{:02}:{:02}.{:03}Z",
+            t / 3_600_000,
+            t / 60_000 % 60,
+            t / 1000 % 60,
+            t % 1000
+        )
+    });
+    json!({
+        "itow_ms": f.itow_ms,
+        "utc": utc,
+        "lat_deg": f.lat_deg,
+        "lon_deg": f.lon_deg,
+        "height_m": f.height_m,
+        "hmsl_m": f.hmsl_m,
+        "fix_type": f.fix_type,
+        "gnss_fix_ok": f.has(GnssFix::FLAG_GNSS_FIX_OK),
+        "diff_soln": f.has(GnssFix::FLAG_DIFF_SOLN),
+        "carr_soln": f.carr_soln,
+        "num_sv": f.num_sv,
+        "h_acc_m": f.h_acc_m,
+        "v_acc_m": f.v_acc_m,
+        "vel_ned_mps": f.vel_ned_mps,
+        "s_acc_mps": f.s_acc_mps,
+        "g_speed_mps": e.pvt.g_speed_mmps as f64 * 1e-3,
+        "p_dop": f.p_dop,
+        "high_precision": f.has(GnssFix::FLAG_HIGH_PRECISION),
+        "relpos_ned_m": f.has(GnssFix::FLAG_HAS_RELPOS).then_some(f.relpos_ned_m),
+        "relpos_acc_ned_m": f.has(GnssFix::FLAG_HAS_RELPOS).then_some(f.relpos_acc_ned_m),
+        "relpos_valid": f.has(GnssFix::FLAG_RELPOS_VALID),
+        "relpos_carr_soln": f.relpos_carr_soln,
+        "enu_first_fix_m": f.has(GnssFix::FLAG_ENU_VALID).then_some(f.enu_m),
+        "closed_by": match e.closed_by {
+            CloseReason::Eoe => "eoe",
+            CloseReason::NewItow => "new_itow",
+            CloseReason::Timeout => "timeout",
+            CloseReason::Flush => "end_of_input",
+        },
+    })
+}
+
+/// `agriloc gnss decode FILE [--json]`.
+pub fn decode(file: &std::path::Path, as_json: bool) -> Result<(), String> {
+    let name = file.display().to_string();
+    let data = std::fs::read(file).map_err(|e| format!("{name}: {e}"))?;
+    // A capture is replayed with its read times; a plain stream is fed at once.
+    let pieces: Vec<(u64, Vec<u8>)> = if data.starts_with(CAPTURE_MAGIC.as_bytes()) {
+        let (_, recs) = capture::load_replay(file)?;
+        recs.into_iter().map(|r| (r.t_rel_ns, r.bytes)).collect()
+    } else {
+        vec![(0, skip_comment_header(&data).to_vec())]
+    };
+    let mut dec = GnssDecoder::new(EpochConfig::default(), EnuResolver::new(OriginMode::FirstFix));
+    let stdout = std::io::stdout();
+    let mut out = std::io::BufWriter::new(stdout.lock());
+    let stderr = std::io::stderr();
+    let mut errors = 0u64;
+    let mut epochs = 0u64;
+    let mut write_err = None;
+    {
+        let mut on_epoch = |e: &Epoch| {
+            epochs += 1;
+            let line = if as_json {
+                epoch_json(e).to_string()
+            } else {
+                let f = &e.fix;
+                format!(
+                    "iTOW {} fix {} carr {} sv {:2} lat {:.9} lon {:.9} h {:.4} m hAcc {:.4} m{}",
+                    f.itow_ms,
+                    f.fix_type,
+                    f.carr_soln,
+                    f.num_sv,
+                    f.lat_deg,
+                    f.lon_deg,
+                    f.height_m,
+                    f.h_acc_m,
+                    if f.has(GnssFix::FLAG_RELPOS_VALID) {
+                        format!(" relpos N {:.4} E {:.4} D {:.4} m", f.relpos_ned_m[0], f.relpos_ned_m[1], f.relpos_ned_m[2])
+                    } else {
+                        String::new()
+                    }
+                )
+            };
+            if let Err(e) = writeln!(out, "{line}") {
+                write_err.get_or_insert(e);
+            }
+        };
+        for (t, bytes) in &pieces {
+            dec.feed(*t, bytes, &mut on_epoch, &mut |d| {
+                errors += 1;
+                let _ = writeln!(stderr.lock(), "{name}: {d}");
+            });
+        }
+        dec.flush(&mut on_epoch);
+    }
+    out.flush().map_err(|e| format!("stdout: {e}"))?;
+    if let Some(e) = write_err {
+        return Err(format!("stdout: {e}"));
+    }
+    let fs = dec.framer_stats();
+    let _ = writeln!(
+        stderr.lock(),
+        "{name}: {epochs} epochs; {errors} errors ({} bad UBX checksums, {} bad UBX lengths, {} bad RTCM3 CRCs, {} bad NMEA checksums, {} undecodable UBX); frames: {} UBX, {} RTCM3, {} NMEA; {} junk bytes; {} bytes of an incomplete frame at the end",
+        fs.ubx_bad_checksum,
+        fs.ubx_bad_length,
+        fs.rtcm3_bad_crc,
+        fs.nmea_bad_checksum,
+        dec.stats().decode_errors,
+        fs.ubx_frames,
+        fs.rtcm3_frames,
+        fs.nmea_frames,
+        fs.junk_bytes,
+        dec.pending_bytes()
+    );
+    Ok(())
+}
+
+fn configure(target: ConfigureTarget) -> Result<(), String> {
+    let (port, steps) = match target {
+        ConfigureTarget::Rover { port, rate_hz } => {
+            let steps = configure::rover_steps(&RoverOptions {
+                current_baud: port.baud,
+                baud: port.set_baud.unwrap_or(port.baud),
+                rate_hz,
+                save: !port.no_save,
+            })?;
+            (port, steps)
+        }
+        ConfigureTarget::Base { port, survey_min_s, survey_acc_m, fixed, fixed_acc_m } => {
+            let mode = match fixed.as_deref() {
+                Some([lat, lon, h]) => BaseMode::Fixed { position: Geodetic::new(*lat, *lon, *h), accuracy_m: fixed_acc_m },
+                Some(_) => return Err("--fixed takes lat_deg,lon_deg,height_m".into()),
+                None => BaseMode::SurveyIn { min_duration_s: survey_min_s, accuracy_limit_m: survey_acc_m },
+            };
+            let steps = configure::base_steps(&BaseOptions {
+                current_baud: port.baud,
+                baud: port.set_baud.unwrap_or(port.baud),
+                mode,
+                save: !port.no_save,
+            })?;
+            (port, steps)
+        }
+    };
+    let mut link = SerialLink::open(&port.device, port.baud, Duration::from_millis(50))?;
+    let n = steps.len();
+    configure::run_steps(&mut link, &steps, Duration::from_millis(port.timeout_ms), &mut |i, step, answer| {
+        match answer {
+            Answer::Ack => println!("[{}/{n}] {}: ACK", i + 1, step.name),
+            Answer::Version(v) => println!("[{}/{n}] {}: {v}", i + 1, step.name),
+        }
+    })?;
+    println!("{}: configured ({n} steps acknowledged)", port.device);
+    Ok(())
+}

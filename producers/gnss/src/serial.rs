@@ -1,0 +1,153 @@
+//! The real receiver link: a serial port through `serialport` (no libudev), behind the small
+//! [`ByteLink`] trait so that a pty, a test double or the configuration tool plug in the same way.
+//!
+//! Reads wait at most the configured timeout (default 50 ms) so a stop request is noticed. An
+//! unplugged USB receiver shows up as EIO or end-of-file: the port is dropped and reopened with
+//! exponential backoff (100 ms → 5 s), each reopen and failed attempt counted.
+
+use std::io::{Read, Write};
+use std::time::Duration;
+
+use shm_types::clock::{monotonic_ns, sleep_until_ns};
+
+/// What one read produced.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ReadOutcome {
+    /// `n` bytes are in the buffer.
+    Data(usize),
+    /// Nothing arrived within the timeout (or the link is waiting to reopen).
+    Idle,
+    /// The device was reopened: bytes before and after do not join up.
+    Reopened,
+    /// The device went away (EIO, EOF); a reopen is scheduled.
+    Lost(String),
+}
+
+/// A bidirectional byte link to a receiver.
+pub trait ByteLink {
+    /// Reads what is available, waiting at most the link's timeout.
+    fn read_chunk(&mut self, buf: &mut [u8]) -> ReadOutcome;
+    /// Writes all of `data` (configuration frames).
+    fn write_all(&mut self, data: &[u8]) -> Result<(), String>;
+    /// Changes the host side's baud rate (links without one ignore it).
+    fn set_baud(&mut self, _baud: u32) -> Result<(), String> {
+        Ok(())
+    }
+}
+
+/// Counters of a serial link.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct LinkStats {
+    pub reopens: u64,
+    pub open_failures: u64,
+    pub disconnects: u64,
+    pub read_errors: u64,
+}
+
+const BACKOFF_MIN_NS: u64 = 100_000_000;
+const BACKOFF_MAX_NS: u64 = 5_000_000_000;
+
+/// A serial port that reopens itself.
+pub struct SerialLink {
+    path: String,
+    baud: u32,
+    timeout: Duration,
+    port: Option<Box<dyn serialport::SerialPort>>,
+    backoff_ns: u64,
+    next_open_ns: u64,
+    stats: LinkStats,
+}
+
+fn open_port(path: &str, baud: u32, timeout: Duration) -> Result<Box<dyn serialport::SerialPort>, String> {
+    serialport::new(path, baud)
+        .timeout(timeout)
+        .open()
+        .map_err(|e| format!("cannot open serial port {path} at {baud} Bd: {e}"))
+}
+
+impl SerialLink {
+    /// Opens the port; the error is one line naming the device.
+    pub fn open(path: &str, baud: u32, timeout: Duration) -> Result<Self, String> {
+        let port = open_port(path, baud, timeout)?;
+        Ok(Self {
+            path: path.to_owned(),
+            baud,
+            timeout,
+            port: Some(port),
+            backoff_ns: BACKOFF_MIN_NS,
+            next_open_ns: 0,
+            stats: LinkStats::default(),
+        })
+    }
+
+    pub fn path(&self) -> &str {
+        &self.path
+    }
+    pub fn stats(&self) -> &LinkStats {
+        &self.stats
+    }
+    pub fn is_open(&self) -> bool {
+        self.port.is_some()
+    }
+
+    fn lose(&mut self, why: String) -> ReadOutcome {
+        self.port = None;
+        self.stats.disconnects += 1;
+        self.next_open_ns = monotonic_ns() + self.backoff_ns;
+        ReadOutcome::Lost(format!("{}: {why}; reopening in {} ms", self.path, self.backoff_ns / 1_000_000))
+    }
+}
+
+impl ByteLink for SerialLink {
+    fn read_chunk(&mut self, buf: &mut [u8]) -> ReadOutcome {
+        let Some(port) = &mut self.port else {
+            let now = monotonic_ns();
+            if now < self.next_open_ns {
+                // Wait (bounded by the read timeout) rather than spin.
+                let wake = self.next_open_ns.min(now + self.timeout.as_nanos() as u64);
+                sleep_until_ns(wake);
+                return ReadOutcome::Idle;
+            }
+            return match open_port(&self.path, self.baud, self.timeout) {
+                Ok(p) => {
+                    self.port = Some(p);
+                    self.stats.reopens += 1;
+                    self.backoff_ns = BACKOFF_MIN_NS;
+                    ReadOutcome::Reopened
+                }
+                Err(_) => {
+                    self.stats.open_failures += 1;
+                    self.backoff_ns = (self.backoff_ns * 2).min(BACKOFF_MAX_NS);
+                    self.next_open_ns = now + self.backoff_ns;
+                    ReadOutcome::Idle
+                }
+            };
+        };
+        match port.read(buf) {
+            Ok(0) => self.lose("end of file (device unplugged?)".into()),
+            Ok(n) => ReadOutcome::Data(n),
+            Err(e) if matches!(e.kind(), std::io::ErrorKind::TimedOut | std::io::ErrorKind::WouldBlock | std::io::ErrorKind::Interrupted) => {
+                ReadOutcome::Idle
+            }
+            Err(e) => {
+                self.stats.read_errors += 1;
+                self.lose(format!("read error: {e}"))
+            }
+        }
+    }
+
+    fn set_baud(&mut self, baud: u32) -> Result<(), String> {
+        self.baud = baud;
+        match &mut self.port {
+            Some(p) => p.set_baud_rate(baud).map_err(|e| format!("{}: cannot set {baud} Bd: {e}", self.path)),
+            None => Ok(()),
+        }
+    }
+
+    fn write_all(&mut self, data: &[u8]) -> Result<(), String> {
+        let Some(port) = &mut self.port else {
+            return Err(format!("{}: device not open", self.path));
+        };
+        port.write_all(data).and_then(|()| port.flush()).map_err(|e| format!("{}: write failed: {e}", self.path))
+    }
+}

@@ -1,0 +1,255 @@
+//! The three `SensorSource<Sample = GnssFix>` backends. They differ only in where the bytes come
+//! from; all run the same [`GnssDecoder`].
+//!
+//! * [`HwSource`]: a serial port (I/O-driven; stamps each read with CLOCK_MONOTONIC when it
+//!   returns: the receiver is the clock's only reference, so this is the one place time is read);
+//! * [`SimSource`]: the simulated receiver (time-driven: polled when the next epoch's bytes are
+//!   due; all time comes from the `now_ns` it is given);
+//! * [`ReplaySource`]: a capture or plain UBX stream, re-stamped onto the live clock keeping the
+//!   recorded spacing: `t = t_rec − t_first_rec + t_start` (time-driven, told `now_ns`).
+
+use shm_types::clock::monotonic_ns;
+use shm_types::{GnssFix, Health};
+
+use agriloc_producer_runtime::{SensorSource, SimContext, SourceError};
+
+use crate::capture::{CaptureFile, ReplayKind, ReplayRecord};
+use crate::decoder::GnssDecoder;
+use crate::epoch::Epoch;
+use crate::serial::{ByteLink, LinkStats, ReadOutcome};
+use crate::sim::SimReceiver;
+
+fn emit_fix(emit: &mut dyn FnMut(GnssFix)) -> impl FnMut(&Epoch) + '_ {
+    move |e: &Epoch| emit(e.fix)
+}
+
+fn record(capture: &mut Option<CaptureFile>, t_ns: u64, bytes: &[u8], errors: &mut u64) {
+    if let Some(c) = capture {
+        if c.record(t_ns, bytes).is_err() {
+            *errors += 1;
+        }
+    }
+}
+
+fn report_capture(capture: &Option<CaptureFile>, errors: u64, h: &mut Health) {
+    if let Some(c) = capture {
+        h.set_counter("capture_bytes", c.bytes as i64);
+        h.set_counter("capture_errors", errors as i64);
+    }
+}
+
+/// The hardware backend over any [`ByteLink`] (a [`crate::serial::SerialLink`] in production).
+pub struct HwSource<L: ByteLink> {
+    link: L,
+    link_stats: fn(&L) -> LinkStats,
+    decoder: GnssDecoder,
+    capture: Option<CaptureFile>,
+    capture_errors: u64,
+    buf: Box<[u8; 4096]>,
+    lost: Option<String>,
+}
+
+impl<L: ByteLink> HwSource<L> {
+    pub fn new(link: L, link_stats: fn(&L) -> LinkStats, decoder: GnssDecoder, capture: Option<CaptureFile>) -> Self {
+        Self { link, link_stats, decoder, capture, capture_errors: 0, buf: Box::new([0; 4096]), lost: None }
+    }
+}
+
+impl<L: ByteLink> SensorSource for HwSource<L> {
+    type Sample = GnssFix;
+
+    fn next_due_ns(&self) -> Option<u64> {
+        None
+    }
+
+    fn poll(&mut self, _now_ns: u64, emit: &mut dyn FnMut(GnssFix)) -> Result<(), SourceError> {
+        let out = self.link.read_chunk(&mut self.buf[..]);
+        let t = monotonic_ns();
+        match out {
+            ReadOutcome::Data(n) => {
+                self.lost = None;
+                let bytes = &self.buf[..n.min(4096)];
+                record(&mut self.capture, t, bytes, &mut self.capture_errors);
+                self.decoder.feed(t, bytes, &mut emit_fix(emit), &mut |_| {});
+            }
+            ReadOutcome::Idle => {}
+            ReadOutcome::Reopened => {
+                self.lost = None;
+                self.decoder.reset_stream();
+            }
+            ReadOutcome::Lost(msg) => {
+                self.decoder.reset_stream();
+                self.lost = Some(msg.clone());
+                return Err(SourceError::transient(msg));
+            }
+        }
+        self.decoder.poll(t, &mut emit_fix(emit));
+        Ok(())
+    }
+
+    fn report(&self, h: &mut Health) {
+        self.decoder.report(h);
+        let s = (self.link_stats)(&self.link);
+        h.set_counter("reopens", s.reopens as i64);
+        h.set_counter("open_failures", s.open_failures as i64);
+        h.set_counter("disconnects", s.disconnects as i64);
+        h.set_counter("read_errors", s.read_errors as i64);
+        report_capture(&self.capture, self.capture_errors, h);
+        match &self.lost {
+            Some(m) => h.set_message(m),
+            None => h.set_message(&self.decoder.status_line()),
+        }
+    }
+}
+
+/// The simulated receiver through the production decoder.
+pub struct SimSource {
+    rx: SimReceiver,
+    decoder: GnssDecoder,
+    bytes: Vec<u8>,
+    capture: Option<CaptureFile>,
+    capture_errors: u64,
+    enabled: bool,
+}
+
+impl SimSource {
+    pub fn new(ctx: &SimContext, decoder: GnssDecoder, capture: Option<CaptureFile>) -> Self {
+        Self {
+            rx: SimReceiver::new(ctx),
+            decoder,
+            bytes: Vec::with_capacity(4096),
+            capture,
+            capture_errors: 0,
+            enabled: ctx.scenario.gnss.enabled,
+        }
+    }
+
+    pub fn receiver(&self) -> &SimReceiver {
+        &self.rx
+    }
+    pub fn decoder(&self) -> &GnssDecoder {
+        &self.decoder
+    }
+}
+
+impl SensorSource for SimSource {
+    type Sample = GnssFix;
+
+    fn next_due_ns(&self) -> Option<u64> {
+        if !self.enabled {
+            return None;
+        }
+        let next = self.rx.next_available_ns();
+        Some(self.decoder.deadline_ns().map_or(next, |d| d.min(next)))
+    }
+
+    fn poll(&mut self, now_ns: u64, emit: &mut dyn FnMut(GnssFix)) -> Result<(), SourceError> {
+        if !self.enabled {
+            // A disabled receiver: nothing on the wire; the loop still polls (I/O-driven).
+            std::thread::sleep(std::time::Duration::from_millis(100));
+            return Ok(());
+        }
+        while self.rx.next_available_ns() <= now_ns {
+            self.bytes.clear();
+            let (t_avail, _) = self.rx.produce(&mut self.bytes);
+            record(&mut self.capture, t_avail, &self.bytes, &mut self.capture_errors);
+            // Timeouts due before these bytes arrived close first.
+            self.decoder.poll(t_avail, &mut emit_fix(emit));
+            self.decoder.feed(t_avail, &self.bytes, &mut emit_fix(emit), &mut |_| {});
+        }
+        self.decoder.poll(now_ns, &mut emit_fix(emit));
+        Ok(())
+    }
+
+    fn report(&self, h: &mut Health) {
+        self.decoder.report(h);
+        h.set_counter("sim_epochs", self.rx.epochs() as i64);
+        report_capture(&self.capture, self.capture_errors, h);
+        h.set_message(&self.decoder.status_line());
+    }
+}
+
+/// Replay pacing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Speed {
+    /// Each piece at its recorded time after the start.
+    Real,
+    /// As fast as possible (stamps still keep the recorded spacing).
+    Max,
+}
+
+/// Pieces fed per poll at `speed=max`, so health keeps being reported.
+const MAX_SPEED_BATCH: usize = 32;
+
+/// Plays a capture or a plain stream.
+pub struct ReplaySource {
+    records: Vec<ReplayRecord>,
+    kind: ReplayKind,
+    next: usize,
+    speed: Speed,
+    start_ns: Option<u64>,
+    last_poll_ns: u64,
+    decoder: GnssDecoder,
+    done: bool,
+}
+
+impl ReplaySource {
+    pub fn new(kind: ReplayKind, records: Vec<ReplayRecord>, speed: Speed, decoder: GnssDecoder) -> Self {
+        Self { records, kind, next: 0, speed, start_ns: None, last_poll_ns: 0, decoder, done: false }
+    }
+
+    pub fn decoder(&self) -> &GnssDecoder {
+        &self.decoder
+    }
+}
+
+impl SensorSource for ReplaySource {
+    type Sample = GnssFix;
+
+    fn next_due_ns(&self) -> Option<u64> {
+        let Some(start) = self.start_ns else { return Some(0) };
+        match (self.speed, self.records.get(self.next)) {
+            (Speed::Max, _) | (_, None) => Some(self.last_poll_ns),
+            (Speed::Real, Some(r)) => {
+                let due = start + r.t_rel_ns;
+                Some(self.decoder.deadline_ns().map_or(due, |d| d.min(due)))
+            }
+        }
+    }
+
+    fn poll(&mut self, now_ns: u64, emit: &mut dyn FnMut(GnssFix)) -> Result<(), SourceError> {
+        let start = *self.start_ns.get_or_insert(now_ns);
+        self.last_poll_ns = now_ns;
+        let mut fed = 0;
+        while let Some(r) = self.records.get(self.next) {
+            let t = start + r.t_rel_ns;
+            let batch_full = self.speed == Speed::Max && fed == MAX_SPEED_BATCH;
+            if (self.speed == Speed::Real && t > now_ns) || batch_full {
+                break;
+            }
+            self.decoder.poll(t, &mut emit_fix(emit));
+            self.decoder.feed(t, &r.bytes, &mut emit_fix(emit), &mut |_| {});
+            self.next += 1;
+            fed += 1;
+        }
+        if self.next >= self.records.len() && !self.done {
+            self.decoder.flush(&mut emit_fix(emit));
+            self.done = true;
+        } else if self.speed == Speed::Real {
+            self.decoder.poll(now_ns, &mut emit_fix(emit));
+        }
+        Ok(())
+    }
+
+    fn report(&self, h: &mut Health) {
+        self.decoder.report(h);
+        h.set_counter("replay_pieces", self.records.len() as i64);
+        h.set_counter("replay_played", self.next as i64);
+        h.set_counter("replay_is_capture", (self.kind == ReplayKind::Capture) as i64);
+        h.set_message(&self.decoder.status_line());
+    }
+
+    fn finished(&self) -> bool {
+        self.done
+    }
+}
