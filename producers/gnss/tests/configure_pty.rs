@@ -1,0 +1,131 @@
+//! `configure` against fake receivers on a pty: one checks every frame's bytes and answers
+//! ACK (or NAK for one step), interleaving NAV output; a silent one makes the step time out.
+
+use std::io::{Read, Write};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use agriloc_gnss::configure::{self, Answer, BaseMode, BaseOptions, RoverOptions, Step, run_steps};
+use agriloc_gnss::framer::{Frame, Framer, FramerEvent, write_ubx};
+use agriloc_gnss::serial::SerialLink;
+use serialport::{SerialPort, TTYPort};
+
+fn frame(class: u8, id: u8, payload: &[u8]) -> Vec<u8> {
+    let mut f = vec![0u8; payload.len() + 8];
+    let n = write_ubx(&mut f, class, id, payload).unwrap();
+    f.truncate(n);
+    f
+}
+
+fn mon_ver() -> Vec<u8> {
+    let mut p = vec![0u8; 70];
+    p[..12].copy_from_slice(b"ROM CORE 3.0");
+    p[30..38].copy_from_slice(b"00080000");
+    p[40..59].copy_from_slice(b"FWVER=HPG 1.40REF\0\0");
+    frame(0x0A, 0x04, &p)
+}
+
+/// A fake receiver on the master side: answers each configuration frame (in order) per
+/// `answer(i)`: Some(true) ACK, Some(false) NAK, None silence. Returns the frames it received.
+fn fake_receiver(mut master: TTYPort, expected: Vec<Vec<u8>>, answer: fn(usize) -> Option<bool>) -> mpsc::Receiver<Vec<Vec<u8>>> {
+    let (tx, rx) = mpsc::channel();
+    std::thread::spawn(move || {
+        let mut got: Vec<Vec<u8>> = Vec::new();
+        let mut framer = Framer::new();
+        let mut buf = [0u8; 512];
+        let deadline = Instant::now() + Duration::from_secs(20);
+        let _ = master.set_timeout(Duration::from_millis(20));
+        while got.len() < expected.len() && Instant::now() < deadline {
+            let n = match master.read(&mut buf) {
+                Ok(n) => n,
+                Err(_) => 0,
+            };
+            let mut replies: Vec<Vec<u8>> = Vec::new();
+            framer.push(0, &buf[..n], &mut |ev, _| {
+                if let FramerEvent::Frame(Frame::Ubx(u)) = ev {
+                    let i = got.len();
+                    got.push(u.bytes.to_vec());
+                    // Periodic NAV output keeps flowing between answers.
+                    replies.push(frame(0x01, 0x61, &[1, 2, 3, 4]));
+                    match ((u.class, u.id), answer(i)) {
+                        ((0x0A, 0x04), Some(_)) => replies.push(mon_ver()),
+                        (_, Some(true)) => replies.push(frame(0x05, 0x01, &[u.class, u.id])),
+                        (_, Some(false)) => replies.push(frame(0x05, 0x00, &[u.class, u.id])),
+                        (_, None) => {}
+                    }
+                }
+            });
+            for r in replies {
+                // Byte by byte for the first reply: the host must reassemble.
+                let _ = master.write_all(&r);
+            }
+        }
+        let _ = tx.send(got);
+        // Keep the master open until the host is done reading.
+        std::thread::sleep(Duration::from_millis(1500));
+    });
+    rx
+}
+
+fn link() -> (TTYPort, SerialLink) {
+    let (master, slave) = TTYPort::pair().expect("pty pair");
+    let path = slave.name().unwrap();
+    drop(slave);
+    let link = SerialLink::open(&path, 115_200, Duration::from_millis(20)).unwrap();
+    (master, link)
+}
+
+fn frames(steps: &[Step]) -> Vec<Vec<u8>> {
+    steps.iter().map(|s| s.frame.clone()).collect()
+}
+
+#[test]
+fn rover_configuration_sends_the_exact_frames_and_waits_for_each_ack() {
+    let steps = configure::rover_steps(&RoverOptions { current_baud: 115_200, baud: 115_200, rate_hz: 5.0, save: true }).unwrap();
+    let (master, mut link) = link();
+    let got = fake_receiver(master, frames(&steps), |_| Some(true));
+    let mut answers = Vec::new();
+    run_steps(&mut link, &steps, Duration::from_secs(3), &mut |i, _, a| answers.push((i, a.clone()))).unwrap();
+    let got = got.recv_timeout(Duration::from_secs(20)).unwrap();
+    assert_eq!(got, frames(&steps), "the receiver saw exactly these frames, in order");
+    assert_eq!(answers.len(), steps.len());
+    assert_eq!(answers[0].1, Answer::Version("ROM CORE 3.0 / 00080000 / FWVER=HPG 1.40REF".into()));
+    assert!(answers[1..].iter().all(|(_, a)| *a == Answer::Ack));
+    // Spot checks of the bytes on the wire (verified frames from sensors.md).
+    assert_eq!(got[2], [0xB5, 0x62, 0x06, 0x08, 0x06, 0x00, 0xC8, 0x00, 0x01, 0x00, 0x01, 0x00, 0xDE, 0x6A]);
+    assert_eq!(got[3], [0xB5, 0x62, 0x06, 0x01, 0x08, 0x00, 0x01, 0x07, 0x00, 0x01, 0x00, 0x01, 0x00, 0x00, 0x19, 0xE4]);
+    // CFG-PRT: UART1, 8N1, 115200, in UBX+RTCM3 (0x21), out UBX.
+    assert_eq!(&got[1][6..26], &[1, 0, 0, 0, 0xC0, 0x08, 0, 0, 0x00, 0xC2, 0x01, 0x00, 0x21, 0, 0x01, 0, 0, 0, 0, 0]);
+    assert_eq!(got.last().unwrap()[..4], [0xB5, 0x62, 0x06, 0x09], "saved to flash last");
+}
+
+#[test]
+fn a_nak_stops_the_run_and_names_the_step() {
+    let steps = configure::base_steps(&BaseOptions {
+        current_baud: 115_200,
+        baud: 115_200,
+        mode: BaseMode::SurveyIn { min_duration_s: 120, accuracy_limit_m: 1.0 },
+        save: true,
+    })
+    .unwrap();
+    let (master, mut link) = link();
+    // NAK the 4th frame: CFG-TMODE3 (a rover-only NEO-M8P-0 refuses base mode).
+    let _got = fake_receiver(master, frames(&steps)[..4].to_vec(), |i| Some(i != 3));
+    let mut acked = 0;
+    let e = run_steps(&mut link, &steps, Duration::from_secs(3), &mut |_, _, _| acked += 1).unwrap_err();
+    assert_eq!(acked, 3);
+    assert!(e.starts_with("step 4/"), "{e}");
+    assert!(e.contains("CFG-TMODE3 survey-in") && e.contains("ACK-NAK"), "{e}");
+}
+
+#[test]
+fn a_silent_receiver_times_out_plainly() {
+    let steps = configure::rover_steps(&RoverOptions { current_baud: 9600, baud: 9600, rate_hz: 5.0, save: false }).unwrap();
+    let (master, mut link) = link();
+    let got = fake_receiver(master, frames(&steps)[..1].to_vec(), |_| None);
+    let t = Instant::now();
+    let e = run_steps(&mut link, &steps, Duration::from_millis(400), &mut |_, _, _| {}).unwrap_err();
+    assert!(t.elapsed() >= Duration::from_millis(400));
+    assert!(e.starts_with("step 1/10 MON-VER poll") && e.contains("no answer within 400 ms"), "{e}");
+    assert_eq!(got.recv_timeout(Duration::from_secs(20)).unwrap(), frames(&steps)[..1].to_vec(), "the poll was sent");
+}

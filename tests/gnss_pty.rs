@@ -1,0 +1,177 @@
+//! End to end over a pseudo-terminal: a fake NEO-M8P writes UBX into the master side; the real
+//! `agriloc producer gnss backend=hw device=<slave>` process opens the slave with `serialport`
+//! and publishes `GnssFix` samples, which this test receives from shared memory. Then the fake
+//! receiver is unplugged (master closed) and the producer's health reports the disconnect.
+
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use agriloc_gnss::sim::SimReceiver;
+use agriloc_producer_runtime::SimContext;
+use agriloc_scenario::Scenario;
+use shm_types::{Backend, GnssFix, Ipc, Namespace, Role};
+
+struct Pty {
+    master: libc::c_int,
+    slave_path: String,
+}
+
+impl Pty {
+    fn open() -> Self {
+        // SAFETY: plain libc calls on descriptors this test owns; results are checked.
+        unsafe {
+            let m = libc::posix_openpt(libc::O_RDWR | libc::O_NOCTTY | libc::O_NONBLOCK);
+            assert!(m >= 0, "posix_openpt failed");
+            // Not inherited by the producer: closing it here must hang the line up.
+            assert_eq!(libc::fcntl(m, libc::F_SETFD, libc::FD_CLOEXEC), 0);
+            assert_eq!(libc::grantpt(m), 0);
+            assert_eq!(libc::unlockpt(m), 0);
+            let mut name = [0 as libc::c_char; 128];
+            assert_eq!(libc::ptsname_r(m, name.as_mut_ptr(), name.len()), 0);
+            let path = std::ffi::CStr::from_ptr(name.as_ptr()).to_string_lossy().into_owned();
+            // Raw mode before the producer opens it, so bytes written early are not cooked.
+            let cpath = std::ffi::CString::new(path.clone()).unwrap();
+            let s = libc::open(cpath.as_ptr(), libc::O_RDWR | libc::O_NOCTTY);
+            assert!(s >= 0, "cannot open {path}");
+            let mut t: libc::termios = std::mem::zeroed();
+            assert_eq!(libc::tcgetattr(s, &mut t), 0);
+            libc::cfmakeraw(&mut t);
+            assert_eq!(libc::tcsetattr(s, libc::TCSANOW, &t), 0);
+            libc::close(s);
+            Self { master: m, slave_path: path }
+        }
+    }
+
+    /// Non-blocking write; a full buffer (nobody reading yet) drops the rest, like a UART.
+    fn write(&self, data: &[u8]) {
+        // SAFETY: valid fd and buffer.
+        unsafe {
+            libc::write(self.master, data.as_ptr().cast(), data.len());
+        }
+    }
+
+    /// Reads (and discards) whatever the producer wrote (nothing is expected).
+    fn drain(&self) {
+        let mut buf = [0u8; 256];
+        // SAFETY: valid fd and buffer; non-blocking.
+        unsafe { while libc::read(self.master, buf.as_mut_ptr().cast(), buf.len()) > 0 {} }
+    }
+
+    fn close(&mut self) {
+        if self.master >= 0 {
+            // SAFETY: closing our own fd once.
+            unsafe { libc::close(self.master) };
+            self.master = -1;
+        }
+    }
+}
+
+impl Drop for Pty {
+    fn drop(&mut self) {
+        self.close();
+    }
+}
+
+struct Producer(Child);
+
+impl Drop for Producer {
+    fn drop(&mut self) {
+        // SAFETY: signalling our own child by pid.
+        unsafe { libc::kill(self.0.id() as libc::pid_t, libc::SIGTERM) };
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while Instant::now() < deadline {
+            if let Ok(Some(_)) = self.0.try_wait() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+#[test]
+fn hw_producer_reads_a_pty_and_publishes_fixes() {
+    let ns_name = format!("t-gnsspty-{}", std::process::id());
+    let mut pty = Pty::open();
+    let child = Command::new(env!("CARGO_BIN_EXE_agriloc"))
+        .args(["producer", "gnss", "--ns", &ns_name, "--duration", "60", "backend=hw"])
+        .arg(format!("device={}", pty.slave_path))
+        .arg("read_timeout_ms=20")
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("spawn agriloc");
+    let mut producer = Producer(child);
+
+    let ns = Namespace::new(&ns_name).unwrap();
+    let ipc = Ipc::open(&ns, Role::Status).unwrap();
+    let sub = ipc.subscriber(&shm_types::service::GNSS, 64).unwrap();
+    let health = ipc.subscriber(&shm_types::service::health(Role::Gnss), 16).unwrap();
+
+    // The fake receiver: the simulator's exact M8P bytes (RTK fixed at the start of the demo
+    // scenario), one epoch every 50 ms.
+    let ctx = SimContext::new(Scenario::default(), Some(5), 1_000_000_000);
+    let mut rx = SimReceiver::new(&ctx);
+    let mut bytes = Vec::new();
+    let mut fixes: Vec<GnssFix> = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while fixes.len() < 20 {
+        assert!(Instant::now() < deadline, "only {} fixes received", fixes.len());
+        if let Ok(Some(status)) = producer.0.try_wait() {
+            panic!("producer exited early: {status}");
+        }
+        bytes.clear();
+        rx.produce(&mut bytes);
+        // Split each epoch over two writes, as a UART delivers it.
+        let half = bytes.len() / 2;
+        pty.write(&bytes[..half]);
+        pty.write(&bytes[half..]);
+        pty.drain();
+        std::thread::sleep(Duration::from_millis(50));
+        sub.update_connections();
+        while let Ok(Some(s)) = sub.receive() {
+            fixes.push(*s);
+        }
+    }
+    // The first epochs may have been written before the producer opened the port: only
+    // their order and content are checked.
+    for w in fixes.windows(2) {
+        assert!(w[1].header.t_meas_ns > w[0].header.t_meas_ns, "t_meas increases");
+        assert_eq!(w[1].itow_ms, w[0].itow_ms + 200, "5 Hz, no epoch lost");
+        assert_eq!(w[1].header.seq, w[0].header.seq + 1);
+    }
+    let d = ctx.scenario.datum;
+    for f in &fixes {
+        assert_eq!(f.header.backend(), Backend::Hw);
+        assert_eq!((f.fix_type, f.carr_soln), (3, GnssFix::CARR_FIXED));
+        assert!(f.has(GnssFix::FLAG_RELPOS_VALID) && f.has(GnssFix::FLAG_HIGH_PRECISION));
+        assert!(f.has(GnssFix::FLAG_CLOSED_BY_EOE));
+        assert!((f.lat_deg - d.lat_deg).abs() < 1e-3 && (f.lon_deg - d.lon_deg).abs() < 1e-3);
+        // Origin at the base: ENU = the RELPOSNED vector. The antenna (0.3 m ahead of the
+        // reference point) starts at (5.3, 5.0) and drives east along the first row.
+        assert_eq!(f.enu_origin, GnssFix::ENU_BASE);
+        assert!((5.25..6.5).contains(&f.enu_m[0]) && (f.enu_m[1] - 5.0).abs() < 0.05, "{:?}", f.enu_m);
+    }
+
+    // Unplug: the producer sees EIO/EOF, counts the disconnect and keeps trying to reopen.
+    pty.close();
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        assert!(Instant::now() < deadline, "no disconnect reported in health/gnss");
+        health.update_connections();
+        let mut seen = false;
+        while let Ok(Some(h)) = health.receive() {
+            if h.counter("disconnects").unwrap_or(0) >= 1 {
+                assert!(h.counter("epochs").unwrap_or(0) >= 20);
+                assert_eq!(h.counter("ubx_bad_checksum"), Some(0));
+                seen = true;
+            }
+        }
+        if seen {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    assert!(producer.0.try_wait().unwrap().is_none(), "the producer survives the unplug");
+}
