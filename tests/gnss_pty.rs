@@ -28,7 +28,9 @@ impl Pty {
             assert_eq!(libc::unlockpt(m), 0);
             let mut name = [0 as libc::c_char; 128];
             assert_eq!(libc::ptsname_r(m, name.as_mut_ptr(), name.len()), 0);
-            let path = std::ffi::CStr::from_ptr(name.as_ptr()).to_string_lossy().into_owned();
+            let path = std::ffi::CStr::from_ptr(name.as_ptr())
+                .to_string_lossy()
+                .into_owned();
             // Raw mode before the producer opens it, so bytes written early are not cooked.
             let cpath = std::ffi::CString::new(path.clone()).unwrap();
             let s = libc::open(cpath.as_ptr(), libc::O_RDWR | libc::O_NOCTTY);
@@ -38,7 +40,10 @@ impl Pty {
             libc::cfmakeraw(&mut t);
             assert_eq!(libc::tcsetattr(s, libc::TCSANOW, &t), 0);
             libc::close(s);
-            Self { master: m, slave_path: path }
+            Self {
+                master: m,
+                slave_path: path,
+            }
         }
     }
 
@@ -95,7 +100,15 @@ fn hw_producer_reads_a_pty_and_publishes_fixes() {
     let ns_name = format!("t-gnsspty-{}", std::process::id());
     let mut pty = Pty::open();
     let child = Command::new(env!("CARGO_BIN_EXE_agriloc"))
-        .args(["producer", "gnss", "--ns", &ns_name, "--duration", "60", "backend=hw"])
+        .args([
+            "producer",
+            "gnss",
+            "--ns",
+            &ns_name,
+            "--duration",
+            "60",
+            "backend=hw",
+        ])
         .arg(format!("device={}", pty.slave_path))
         .arg("read_timeout_ms=20")
         .stdout(Stdio::null())
@@ -107,7 +120,9 @@ fn hw_producer_reads_a_pty_and_publishes_fixes() {
     let ns = Namespace::new(&ns_name).unwrap();
     let ipc = Ipc::open(&ns, Role::Status).unwrap();
     let sub = ipc.subscriber(&shm_types::service::GNSS, 64).unwrap();
-    let health = ipc.subscriber(&shm_types::service::health(Role::Gnss), 16).unwrap();
+    let health = ipc
+        .subscriber(&shm_types::service::health(Role::Gnss), 16)
+        .unwrap();
 
     // The fake receiver: the simulator's exact M8P bytes (RTK fixed at the start of the demo
     // scenario), one epoch every 50 ms.
@@ -117,7 +132,11 @@ fn hw_producer_reads_a_pty_and_publishes_fixes() {
     let mut fixes: Vec<GnssFix> = Vec::new();
     let deadline = Instant::now() + Duration::from_secs(30);
     while fixes.len() < 20 {
-        assert!(Instant::now() < deadline, "only {} fixes received", fixes.len());
+        assert!(
+            Instant::now() < deadline,
+            "only {} fixes received",
+            fixes.len()
+        );
         if let Ok(Some(status)) = producer.0.try_wait() {
             panic!("producer exited early: {status}");
         }
@@ -137,7 +156,10 @@ fn hw_producer_reads_a_pty_and_publishes_fixes() {
     // The first epochs may have been written before the producer opened the port: only
     // their order and content are checked.
     for w in fixes.windows(2) {
-        assert!(w[1].header.t_meas_ns > w[0].header.t_meas_ns, "t_meas increases");
+        assert!(
+            w[1].header.t_meas_ns > w[0].header.t_meas_ns,
+            "t_meas increases"
+        );
         assert_eq!(w[1].itow_ms, w[0].itow_ms + 200, "5 Hz, no epoch lost");
         assert_eq!(w[1].header.seq, w[0].header.seq + 1);
     }
@@ -151,14 +173,21 @@ fn hw_producer_reads_a_pty_and_publishes_fixes() {
         // Origin at the base: ENU = the RELPOSNED vector. The antenna (0.3 m ahead of the
         // reference point) starts at (5.3, 5.0) and drives east along the first row.
         assert_eq!(f.enu_origin, GnssFix::ENU_BASE);
-        assert!((5.25..6.5).contains(&f.enu_m[0]) && (f.enu_m[1] - 5.0).abs() < 0.05, "{:?}", f.enu_m);
+        assert!(
+            (5.25..6.5).contains(&f.enu_m[0]) && (f.enu_m[1] - 5.0).abs() < 0.05,
+            "{:?}",
+            f.enu_m
+        );
     }
 
     // Unplug: the producer sees EIO/EOF, counts the disconnect and keeps trying to reopen.
     pty.close();
     let deadline = Instant::now() + Duration::from_secs(20);
     loop {
-        assert!(Instant::now() < deadline, "no disconnect reported in health/gnss");
+        assert!(
+            Instant::now() < deadline,
+            "no disconnect reported in health/gnss"
+        );
         health.update_connections();
         let mut seen = false;
         while let Ok(Some(h)) = health.receive() {
@@ -173,5 +202,8 @@ fn hw_producer_reads_a_pty_and_publishes_fixes() {
         }
         std::thread::sleep(Duration::from_millis(100));
     }
-    assert!(producer.0.try_wait().unwrap().is_none(), "the producer survives the unplug");
+    assert!(
+        producer.0.try_wait().unwrap().is_none(),
+        "the producer survives the unplug"
+    );
 }

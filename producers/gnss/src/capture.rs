@@ -40,13 +40,21 @@ impl CaptureFile {
     pub fn create(path: &Path, keys: &[(&str, String)]) -> Result<Self, String> {
         let p = path.display().to_string();
         let f = std::fs::File::create(path).map_err(|e| format!("capture {p}: {e}"))?;
-        let mut w = Self { out: BufWriter::new(f), line: String::with_capacity(8192), path: p, bytes: 0, reads: 0 };
+        let mut w = Self {
+            out: BufWriter::new(f),
+            line: String::with_capacity(8192),
+            path: p,
+            bytes: 0,
+            reads: 0,
+        };
         let mut h = CAPTURE_MAGIC.to_owned();
         for (k, v) in keys {
             let _ = write!(h, " {k}={v}");
         }
         writeln!(w.out, "{h}").map_err(|e| format!("capture {}: {e}", w.path))?;
-        w.out.flush().map_err(|e| format!("capture {}: {e}", w.path))?;
+        w.out
+            .flush()
+            .map_err(|e| format!("capture {}: {e}", w.path))?;
         Ok(w)
     }
 
@@ -63,16 +71,22 @@ impl CaptureFile {
         self.line.push('\n');
         self.bytes += bytes.len() as u64;
         self.reads += 1;
-        self.out.write_all(self.line.as_bytes()).map_err(|e| format!("capture {}: {e}", self.path))?;
+        self.out
+            .write_all(self.line.as_bytes())
+            .map_err(|e| format!("capture {}: {e}", self.path))?;
         // Flushed every few reads so a crash loses little (SIGTERM exits cleanly and flushes).
         if self.reads % 16 == 0 {
-            self.out.flush().map_err(|e| format!("capture {}: {e}", self.path))?;
+            self.out
+                .flush()
+                .map_err(|e| format!("capture {}: {e}", self.path))?;
         }
         Ok(())
     }
 
     pub fn flush(&mut self) -> Result<(), String> {
-        self.out.flush().map_err(|e| format!("capture {}: {e}", self.path))
+        self.out
+            .flush()
+            .map_err(|e| format!("capture {}: {e}", self.path))
     }
 }
 
@@ -101,10 +115,14 @@ pub fn load_replay(path: &Path) -> Result<(ReplayKind, Vec<ReplayRecord>), Strin
     let name = path.display().to_string();
     let data = std::fs::read(path).map_err(|e| format!("replay {name}: {e}"))?;
     if data.starts_with(CAPTURE_MAGIC.as_bytes()) {
-        let text = std::str::from_utf8(&data).map_err(|_| format!("{name}: capture is not UTF-8 text"))?;
+        let text =
+            std::str::from_utf8(&data).map_err(|_| format!("{name}: capture is not UTF-8 text"))?;
         Ok((ReplayKind::Capture, parse_capture(&name, text)?))
     } else {
-        Ok((ReplayKind::RawStream, split_raw_stream(skip_comment_header(&data))))
+        Ok((
+            ReplayKind::RawStream,
+            split_raw_stream(skip_comment_header(&data)),
+        ))
     }
 }
 
@@ -119,15 +137,25 @@ pub fn parse_capture(file: &str, text: &str) -> Result<Vec<ReplayRecord>, String
             continue;
         }
         let n = i + 1;
-        let (t, hex) = l.split_once(' ').ok_or_else(|| format!("{file}:{n}: expected `<t_ns> <hex bytes>`"))?;
-        let t: u64 = t.parse().map_err(|_| format!("{file}:{n}: timestamp {t:?} is not an integer number of ns"))?;
-        let bytes = agriloc_producer_runtime::capture::decode_hex(hex.trim()).map_err(|m| format!("{file}:{n}: {m}"))?;
+        let (t, hex) = l
+            .split_once(' ')
+            .ok_or_else(|| format!("{file}:{n}: expected `<t_ns> <hex bytes>`"))?;
+        let t: u64 = t
+            .parse()
+            .map_err(|_| format!("{file}:{n}: timestamp {t:?} is not an integer number of ns"))?;
+        let bytes = agriloc_producer_runtime::capture::decode_hex(hex.trim())
+            .map_err(|m| format!("{file}:{n}: {m}"))?;
         if t < t_prev {
-            return Err(format!("{file}:{n}: timestamp goes backwards ({t} < {t_prev})"));
+            return Err(format!(
+                "{file}:{n}: timestamp goes backwards ({t} < {t_prev})"
+            ));
         }
         t_prev = t;
         let t0 = *t_first.get_or_insert(t);
-        out.push(ReplayRecord { t_rel_ns: t - t0, bytes });
+        out.push(ReplayRecord {
+            t_rel_ns: t - t0,
+            bytes,
+        });
     }
     Ok(out)
 }
@@ -140,7 +168,12 @@ pub fn split_raw_stream(data: &[u8]) -> Vec<ReplayRecord> {
     fr.push(0, data, &mut |ev, info| {
         if let FramerEvent::Frame(f) = ev {
             let (len, itow) = match f {
-                Frame::Ubx(u) => (u.bytes.len(), nav::decode(u.class, u.id, u.payload).ok().and_then(|m| m.itow_ms())),
+                Frame::Ubx(u) => (
+                    u.bytes.len(),
+                    nav::decode(u.class, u.id, u.payload)
+                        .ok()
+                        .and_then(|m| m.itow_ms()),
+                ),
                 Frame::Rtcm3(r) => (r.bytes.len(), None),
                 Frame::Nmea(n) => (n.sentence.len(), None),
             };
@@ -161,12 +194,18 @@ pub fn split_raw_stream(data: &[u8]) -> Vec<ReplayRecord> {
             }
         }
         if end > start && end <= data.len() {
-            out.push(ReplayRecord { t_rel_ns: t_rel, bytes: data[start..end].to_vec() });
+            out.push(ReplayRecord {
+                t_rel_ns: t_rel,
+                bytes: data[start..end].to_vec(),
+            });
             start = end;
         }
     }
     if start < data.len() {
-        out.push(ReplayRecord { t_rel_ns: t_rel, bytes: data[start..].to_vec() });
+        out.push(ReplayRecord {
+            t_rel_ns: t_rel,
+            bytes: data[start..].to_vec(),
+        });
     }
     out
 }
@@ -178,19 +217,33 @@ mod tests {
     #[test]
     fn capture_round_trips_exactly() {
         let dir = std::env::temp_dir().join(format!("agriloc-gnss-cap-{}", std::process::id()));
-        let mut w = CaptureFile::create(&dir, &[("backend", "hw".into()), ("baud", "115200".into())]).unwrap();
+        let mut w =
+            CaptureFile::create(&dir, &[("backend", "hw".into()), ("baud", "115200".into())])
+                .unwrap();
         w.record(1000, &[0xB5, 0x62, 0x00]).unwrap();
         w.record(1500, &[]).unwrap();
         w.record(2500, &[0xff; 5]).unwrap();
         drop(w);
         let text = std::fs::read_to_string(&dir).unwrap();
-        assert_eq!(text, "# agriloc-capture v1 gnss backend=hw baud=115200\n1000 b56200\n2500 ffffffffff\n");
+        assert_eq!(
+            text,
+            "# agriloc-capture v1 gnss backend=hw baud=115200\n1000 b56200\n2500 ffffffffff\n"
+        );
         let (kind, recs) = load_replay(&dir).unwrap();
         assert_eq!(kind, ReplayKind::Capture);
-        assert_eq!(recs, vec![
-            ReplayRecord { t_rel_ns: 0, bytes: vec![0xB5, 0x62, 0x00] },
-            ReplayRecord { t_rel_ns: 1500, bytes: vec![0xff; 5] },
-        ]);
+        assert_eq!(
+            recs,
+            vec![
+                ReplayRecord {
+                    t_rel_ns: 0,
+                    bytes: vec![0xB5, 0x62, 0x00]
+                },
+                ReplayRecord {
+                    t_rel_ns: 1500,
+                    bytes: vec![0xff; 5]
+                },
+            ]
+        );
         std::fs::remove_file(&dir).unwrap();
         let e = parse_capture("c", "# agriloc-capture v1 gnss\n5 00\n4 00\n").unwrap_err();
         assert!(e.starts_with("c:3: timestamp goes backwards"), "{e}");
@@ -200,7 +253,10 @@ mod tests {
 
     #[test]
     fn raw_streams_are_split_at_frames_and_timed_by_itow() {
-        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared/data/ubx/gpsd/ublox-neo-m8p.log");
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../../shared/data/ubx/gpsd/ublox-neo-m8p.log"
+        );
         let (kind, recs) = load_replay(Path::new(path)).unwrap();
         assert_eq!(kind, ReplayKind::RawStream);
         let data = std::fs::read(path).unwrap();
@@ -208,6 +264,10 @@ mod tests {
         let joined: Vec<u8> = recs.iter().flat_map(|r| r.bytes.iter().copied()).collect();
         assert_eq!(joined, body, "every byte is replayed, in order");
         assert!(recs.windows(2).all(|w| w[0].t_rel_ns <= w[1].t_rel_ns));
-        assert_eq!(recs.last().unwrap().t_rel_ns, 58 * 250_000_000, "59 epochs at 4 Hz");
+        assert_eq!(
+            recs.last().unwrap().t_rel_ns,
+            58 * 250_000_000,
+            "59 epochs at 4 Hz"
+        );
     }
 }

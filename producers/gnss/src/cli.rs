@@ -144,7 +144,10 @@ pub fn decode(file: &std::path::Path, as_json: bool) -> Result<(), String> {
     } else {
         vec![(0, skip_comment_header(&data).to_vec())]
     };
-    let mut dec = GnssDecoder::new(EpochConfig::default(), EnuResolver::new(OriginMode::FirstFix));
+    let mut dec = GnssDecoder::new(
+        EpochConfig::default(),
+        EnuResolver::new(OriginMode::FirstFix),
+    );
     let stdout = std::io::stdout();
     let mut out = std::io::BufWriter::new(stdout.lock());
     let stderr = std::io::stderr();
@@ -169,7 +172,10 @@ pub fn decode(file: &std::path::Path, as_json: bool) -> Result<(), String> {
                     f.height_m,
                     f.h_acc_m,
                     if f.has(GnssFix::FLAG_RELPOS_VALID) {
-                        format!(" relpos N {:.4} E {:.4} D {:.4} m", f.relpos_ned_m[0], f.relpos_ned_m[1], f.relpos_ned_m[2])
+                        format!(
+                            " relpos N {:.4} E {:.4} D {:.4} m",
+                            f.relpos_ned_m[0], f.relpos_ned_m[1], f.relpos_ned_m[2]
+                        )
                     } else {
                         String::new()
                     }
@@ -220,11 +226,23 @@ fn configure(target: ConfigureTarget) -> Result<(), String> {
             })?;
             (port, steps)
         }
-        ConfigureTarget::Base { port, survey_min_s, survey_acc_m, fixed, fixed_acc_m } => {
+        ConfigureTarget::Base {
+            port,
+            survey_min_s,
+            survey_acc_m,
+            fixed,
+            fixed_acc_m,
+        } => {
             let mode = match fixed.as_deref() {
-                Some([lat, lon, h]) => BaseMode::Fixed { position: Geodetic::new(*lat, *lon, *h), accuracy_m: fixed_acc_m },
+                Some([lat, lon, h]) => BaseMode::Fixed {
+                    position: Geodetic::new(*lat, *lon, *h),
+                    accuracy_m: fixed_acc_m,
+                },
                 Some(_) => return Err("--fixed takes lat_deg,lon_deg,height_m".into()),
-                None => BaseMode::SurveyIn { min_duration_s: survey_min_s, accuracy_limit_m: survey_acc_m },
+                None => BaseMode::SurveyIn {
+                    min_duration_s: survey_min_s,
+                    accuracy_limit_m: survey_acc_m,
+                },
             };
             let steps = configure::base_steps(&BaseOptions {
                 current_baud: port.baud,
@@ -237,12 +255,15 @@ fn configure(target: ConfigureTarget) -> Result<(), String> {
     };
     let mut link = SerialLink::open(&port.device, port.baud, Duration::from_millis(50))?;
     let n = steps.len();
-    configure::run_steps(&mut link, &steps, Duration::from_millis(port.timeout_ms), &mut |i, step, answer| {
-        match answer {
+    configure::run_steps(
+        &mut link,
+        &steps,
+        Duration::from_millis(port.timeout_ms),
+        &mut |i, step, answer| match answer {
             Answer::Ack => println!("[{}/{n}] {}: ACK", i + 1, step.name),
             Answer::Version(v) => println!("[{}/{n}] {}: {v}", i + 1, step.name),
-        }
-    })?;
+        },
+    )?;
     println!("{}: configured ({n} steps acknowledged)", port.device);
     Ok(())
 }

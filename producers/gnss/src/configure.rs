@@ -13,17 +13,19 @@
 
 use std::time::Duration;
 
+use ublox::UbxPacketRequest;
 use ublox::cfg_msg::CfgMsgAllPortsBuilder;
-use ublox::cfg_prt::{CfgPrtUartBuilder, DataBits, InProtoMask, OutProtoMask, Parity, StopBits, UartMode, UartPortId};
+use ublox::cfg_prt::{
+    CfgPrtUartBuilder, DataBits, InProtoMask, OutProtoMask, Parity, StopBits, UartMode, UartPortId,
+};
 use ublox::cfg_rate::{AlignmentToReferenceTime, CfgRateBuilder};
 use ublox::mon_ver::MonVer;
 use ublox::nav_hp_pos_llh::NavHpPosLlh;
+use ublox::nav_other::NavEoe;
 use ublox::nav_pvt::proto23::NavPvt;
 use ublox::nav_rel_pos_ned::proto23::NavRelPosNed;
 use ublox::nav_sat::NavSat;
 use ublox::rxm_rtcm::RxmRtcm;
-use ublox::UbxPacketRequest;
-use ublox::nav_other::NavEoe;
 
 use shm_types::clock::monotonic_ns;
 
@@ -57,7 +59,12 @@ pub struct Step {
 impl Step {
     fn ack(name: impl Into<String>, frame: &[u8]) -> Self {
         let (class, id) = (frame[2], frame[3]);
-        Self { name: name.into(), frame: frame.to_vec(), expect: Expect::Ack { class, id }, switch_baud: None }
+        Self {
+            name: name.into(),
+            frame: frame.to_vec(),
+            expect: Expect::Ack { class, id },
+            switch_baud: None,
+        }
     }
 }
 
@@ -87,9 +94,13 @@ pub fn cfg_prt_uart1(baud: u32, in_proto: InProtoMask, out_proto: OutProtoMask) 
 
 /// CFG-RATE: measurement period, one solution per measurement, aligned to GPS time.
 pub fn cfg_rate(period_ms: u16) -> Vec<u8> {
-    CfgRateBuilder { measure_rate_ms: period_ms, nav_rate: 1, time_ref: AlignmentToReferenceTime::Gps }
-        .into_packet_bytes()
-        .to_vec()
+    CfgRateBuilder {
+        measure_rate_ms: period_ms,
+        nav_rate: 1,
+        time_ref: AlignmentToReferenceTime::Gps,
+    }
+    .into_packet_bytes()
+    .to_vec()
 }
 
 /// CFG-MSG (all ports) for any class/id, hand-framed.
@@ -119,7 +130,10 @@ pub fn cfg_save() -> Vec<u8> {
 pub enum BaseMode {
     /// Survey-in: at least `min_duration_s`, until the mean position's 3-D accuracy is below
     /// `accuracy_limit_m` (the study used 1 m).
-    SurveyIn { min_duration_s: u32, accuracy_limit_m: f64 },
+    SurveyIn {
+        min_duration_s: u32,
+        accuracy_limit_m: f64,
+    },
     /// A known antenna position with its 3-D accuracy.
     Fixed { position: Geodetic, accuracy_m: f64 },
 }
@@ -127,16 +141,24 @@ pub enum BaseMode {
 /// CFG-TMODE3 (40 bytes), hand-framed (see the module notes for the crate's defects).
 pub fn cfg_tmode3(mode: BaseMode) -> Vec<u8> {
     let mut p = [0u8; 40];
-    let put_i32 = |p: &mut [u8; 40], o: usize, v: i32| p[o..o + 4].copy_from_slice(&v.to_le_bytes());
-    let put_u32 = |p: &mut [u8; 40], o: usize, v: u32| p[o..o + 4].copy_from_slice(&v.to_le_bytes());
+    let put_i32 =
+        |p: &mut [u8; 40], o: usize, v: i32| p[o..o + 4].copy_from_slice(&v.to_le_bytes());
+    let put_u32 =
+        |p: &mut [u8; 40], o: usize, v: u32| p[o..o + 4].copy_from_slice(&v.to_le_bytes());
     let to_01mm = |m: f64| (m * 1e4).round().clamp(0.0, u32::MAX as f64) as u32;
     match mode {
-        BaseMode::SurveyIn { min_duration_s, accuracy_limit_m } => {
+        BaseMode::SurveyIn {
+            min_duration_s,
+            accuracy_limit_m,
+        } => {
             p[2..4].copy_from_slice(&1u16.to_le_bytes()); // mode 1 = survey-in
             put_u32(&mut p, 24, min_duration_s);
             put_u32(&mut p, 28, to_01mm(accuracy_limit_m));
         }
-        BaseMode::Fixed { position, accuracy_m } => {
+        BaseMode::Fixed {
+            position,
+            accuracy_m,
+        } => {
             p[2..4].copy_from_slice(&(2u16 | 1 << 8).to_le_bytes()); // mode 2 = fixed, LLA
             let split = |v: i64, k: i64| {
                 let (q, r) = (v.div_euclid(k), v.rem_euclid(k));
@@ -160,14 +182,25 @@ pub fn cfg_tmode3(mode: BaseMode) -> Vec<u8> {
 fn mon_ver_step() -> Step {
     Step {
         name: "MON-VER poll (is a u-blox receiver answering?)".into(),
-        frame: UbxPacketRequest::request_for::<MonVer>().into_packet_bytes().to_vec(),
+        frame: UbxPacketRequest::request_for::<MonVer>()
+            .into_packet_bytes()
+            .to_vec(),
         expect: Expect::MonVer,
         switch_baud: None,
     }
 }
 
-fn prt_step(name: &str, current_baud: u32, baud: u32, in_proto: InProtoMask, out_proto: OutProtoMask) -> Step {
-    let mut s = Step::ack(format!("CFG-PRT {name}"), &cfg_prt_uart1(baud, in_proto, out_proto));
+fn prt_step(
+    name: &str,
+    current_baud: u32,
+    baud: u32,
+    in_proto: InProtoMask,
+    out_proto: OutProtoMask,
+) -> Step {
+    let mut s = Step::ack(
+        format!("CFG-PRT {name}"),
+        &cfg_prt_uart1(baud, in_proto, out_proto),
+    );
     if baud != current_baud {
         s.switch_baud = Some(baud);
     }
@@ -190,10 +223,14 @@ pub struct RoverOptions {
 /// RXM-RTCM; RTK fixed allowed; nav rate; save.
 pub fn rover_steps(o: &RoverOptions) -> Result<Vec<Step>, String> {
     if !(o.rate_hz.is_finite() && o.rate_hz > 0.0 && o.rate_hz <= 8.0) {
-        return Err(format!("rate {} Hz: the NEO-M8P rover runs at most 8 Hz (5 Hz with two constellations)", o.rate_hz));
+        return Err(format!(
+            "rate {} Hz: the NEO-M8P rover runs at most 8 Hz (5 Hz with two constellations)",
+            o.rate_hz
+        ));
     }
     let period_ms = (1000.0 / o.rate_hz).round() as u16;
-    let rate = |name: &str, frame: [u8; 16]| Step::ack(format!("CFG-MSG {name} on UART1+USB"), &frame);
+    let rate =
+        |name: &str, frame: [u8; 16]| Step::ack(format!("CFG-MSG {name} on UART1+USB"), &frame);
     let mut steps = vec![
         mon_ver_step(),
         prt_step(
@@ -203,13 +240,34 @@ pub fn rover_steps(o: &RoverOptions) -> Result<Vec<Step>, String> {
             InProtoMask::UBLOX | InProtoMask::RTCM3,
             OutProtoMask::UBLOX,
         ),
-        Step::ack(format!("CFG-RATE {period_ms} ms ({} Hz)", o.rate_hz), &cfg_rate(period_ms)),
-        rate("NAV-PVT", CfgMsgAllPortsBuilder::set_rate_for::<NavPvt>(PORT_RATES).into_packet_bytes()),
-        rate("NAV-HPPOSLLH", CfgMsgAllPortsBuilder::set_rate_for::<NavHpPosLlh>(PORT_RATES).into_packet_bytes()),
-        rate("NAV-RELPOSNED", CfgMsgAllPortsBuilder::set_rate_for::<NavRelPosNed>(PORT_RATES).into_packet_bytes()),
-        rate("NAV-SAT", CfgMsgAllPortsBuilder::set_rate_for::<NavSat>(PORT_RATES).into_packet_bytes()),
-        rate("NAV-EOE", CfgMsgAllPortsBuilder::set_rate_for::<NavEoe>(PORT_RATES).into_packet_bytes()),
-        rate("RXM-RTCM", CfgMsgAllPortsBuilder::set_rate_for::<RxmRtcm>(PORT_RATES).into_packet_bytes()),
+        Step::ack(
+            format!("CFG-RATE {period_ms} ms ({} Hz)", o.rate_hz),
+            &cfg_rate(period_ms),
+        ),
+        rate(
+            "NAV-PVT",
+            CfgMsgAllPortsBuilder::set_rate_for::<NavPvt>(PORT_RATES).into_packet_bytes(),
+        ),
+        rate(
+            "NAV-HPPOSLLH",
+            CfgMsgAllPortsBuilder::set_rate_for::<NavHpPosLlh>(PORT_RATES).into_packet_bytes(),
+        ),
+        rate(
+            "NAV-RELPOSNED",
+            CfgMsgAllPortsBuilder::set_rate_for::<NavRelPosNed>(PORT_RATES).into_packet_bytes(),
+        ),
+        rate(
+            "NAV-SAT",
+            CfgMsgAllPortsBuilder::set_rate_for::<NavSat>(PORT_RATES).into_packet_bytes(),
+        ),
+        rate(
+            "NAV-EOE",
+            CfgMsgAllPortsBuilder::set_rate_for::<NavEoe>(PORT_RATES).into_packet_bytes(),
+        ),
+        rate(
+            "RXM-RTCM",
+            CfgMsgAllPortsBuilder::set_rate_for::<RxmRtcm>(PORT_RATES).into_packet_bytes(),
+        ),
         Step::ack("CFG-DGNSS RTK fixed allowed (mode 3)", &cfg_dgnss(3)),
     ];
     if o.save {
@@ -234,22 +292,39 @@ pub const BASE_RTCM3: [(u16, u8); 4] = [(1005, 0x05), (1077, 0x4D), (1087, 0x57)
 /// 1005/1077/1087/1230 and NAV-SVIN (progress) + NAV-PVT out; save.
 pub fn base_steps(o: &BaseOptions) -> Result<Vec<Step>, String> {
     match o.mode {
-        BaseMode::SurveyIn { min_duration_s, accuracy_limit_m } => {
+        BaseMode::SurveyIn {
+            min_duration_s,
+            accuracy_limit_m,
+        } => {
             if min_duration_s == 0 || !(accuracy_limit_m.is_finite() && accuracy_limit_m > 0.0) {
-                return Err("survey-in needs a minimum duration > 0 s and an accuracy limit > 0 m".into());
+                return Err(
+                    "survey-in needs a minimum duration > 0 s and an accuracy limit > 0 m".into(),
+                );
             }
         }
-        BaseMode::Fixed { position, accuracy_m } => {
+        BaseMode::Fixed {
+            position,
+            accuracy_m,
+        } => {
             if !position.is_valid() || !(accuracy_m.is_finite() && accuracy_m > 0.0) {
-                return Err("fixed base position: lat/lon/height must be valid and the accuracy > 0 m".into());
+                return Err(
+                    "fixed base position: lat/lon/height must be valid and the accuracy > 0 m"
+                        .into(),
+                );
             }
         }
     }
     let mode_name = match o.mode {
-        BaseMode::SurveyIn { min_duration_s, accuracy_limit_m } => {
+        BaseMode::SurveyIn {
+            min_duration_s,
+            accuracy_limit_m,
+        } => {
             format!("CFG-TMODE3 survey-in (min {min_duration_s} s, limit {accuracy_limit_m} m)")
         }
-        BaseMode::Fixed { position, accuracy_m } => format!(
+        BaseMode::Fixed {
+            position,
+            accuracy_m,
+        } => format!(
             "CFG-TMODE3 fixed {:.9}, {:.9}, {:.4} m (accuracy {accuracy_m} m)",
             position.lat_deg, position.lon_deg, position.height_m
         ),
@@ -267,9 +342,15 @@ pub fn base_steps(o: &BaseOptions) -> Result<Vec<Step>, String> {
         Step::ack(mode_name, &cfg_tmode3(o.mode)),
     ];
     for (number, id) in BASE_RTCM3 {
-        steps.push(Step::ack(format!("CFG-MSG RTCM3 {number} on UART1+USB"), &cfg_msg(0xF5, id, PORT_RATES)));
+        steps.push(Step::ack(
+            format!("CFG-MSG RTCM3 {number} on UART1+USB"),
+            &cfg_msg(0xF5, id, PORT_RATES),
+        ));
     }
-    steps.push(Step::ack("CFG-MSG NAV-SVIN on UART1+USB", &cfg_msg(nav::CLASS_NAV, nav::ID_NAV_SVIN, PORT_RATES)));
+    steps.push(Step::ack(
+        "CFG-MSG NAV-SVIN on UART1+USB",
+        &cfg_msg(nav::CLASS_NAV, nav::ID_NAV_SVIN, PORT_RATES),
+    ));
     steps.push(Step::ack(
         "CFG-MSG NAV-PVT on UART1+USB",
         &CfgMsgAllPortsBuilder::set_rate_for::<NavPvt>(PORT_RATES).into_packet_bytes(),
@@ -300,7 +381,8 @@ pub fn run_steps(
     let mut buf = [0u8; 1024];
     for (i, step) in steps.iter().enumerate() {
         let label = format!("step {}/{} {}", i + 1, steps.len(), step.name);
-        link.write_all(&step.frame).map_err(|e| format!("{label}: {e}"))?;
+        link.write_all(&step.frame)
+            .map_err(|e| format!("{label}: {e}"))?;
         if let Some(b) = step.switch_baud {
             link.set_baud(b).map_err(|e| format!("{label}: {e}"))?;
         }
@@ -361,26 +443,56 @@ mod tests {
     use crate::framer::ubx_checksum;
 
     fn hex(s: &str) -> Vec<u8> {
-        s.split_whitespace().map(|b| u8::from_str_radix(b, 16).unwrap()).collect()
+        s.split_whitespace()
+            .map(|b| u8::from_str_radix(b, 16).unwrap())
+            .collect()
     }
 
     #[test]
     fn frames_match_the_verified_bytes() {
-        assert_eq!(cfg_rate(200), hex("B5 62 06 08 06 00 C8 00 01 00 01 00 DE 6A"));
-        assert_eq!(cfg_rate(125), hex("B5 62 06 08 06 00 7D 00 01 00 01 00 93 A8"));
         assert_eq!(
-            CfgMsgAllPortsBuilder::set_rate_for::<NavPvt>(PORT_RATES).into_packet_bytes().to_vec(),
+            cfg_rate(200),
+            hex("B5 62 06 08 06 00 C8 00 01 00 01 00 DE 6A")
+        );
+        assert_eq!(
+            cfg_rate(125),
+            hex("B5 62 06 08 06 00 7D 00 01 00 01 00 93 A8")
+        );
+        assert_eq!(
+            CfgMsgAllPortsBuilder::set_rate_for::<NavPvt>(PORT_RATES)
+                .into_packet_bytes()
+                .to_vec(),
             hex("B5 62 06 01 08 00 01 07 00 01 00 01 00 00 19 E4")
         );
-        assert_eq!(cfg_msg(0x01, 0x14, [0, 1, 0, 0, 0, 0]), hex("B5 62 06 01 08 00 01 14 00 01 00 00 00 00 25 3C"));
-        assert_eq!(cfg_msg(0x01, 0x61, [0, 1, 0, 0, 0, 0]), hex("B5 62 06 01 08 00 01 61 00 01 00 00 00 00 72 57"));
         assert_eq!(
-            cfg_prt_uart1(115_200, InProtoMask::UBLOX | InProtoMask::RTCM, OutProtoMask::UBLOX),
-            hex("B5 62 06 00 14 00 01 00 00 00 C0 08 00 00 00 C2 01 00 05 00 01 00 00 00 00 00 AC 62")
+            cfg_msg(0x01, 0x14, [0, 1, 0, 0, 0, 0]),
+            hex("B5 62 06 01 08 00 01 14 00 01 00 00 00 00 25 3C")
         );
-        assert_eq!(cfg_save(), hex("B5 62 06 09 0D 00 00 00 00 00 FF FF 00 00 00 00 00 00 17 31 BF"));
+        assert_eq!(
+            cfg_msg(0x01, 0x61, [0, 1, 0, 0, 0, 0]),
+            hex("B5 62 06 01 08 00 01 61 00 01 00 00 00 00 72 57")
+        );
+        assert_eq!(
+            cfg_prt_uart1(
+                115_200,
+                InProtoMask::UBLOX | InProtoMask::RTCM,
+                OutProtoMask::UBLOX
+            ),
+            hex(
+                "B5 62 06 00 14 00 01 00 00 00 C0 08 00 00 00 C2 01 00 05 00 01 00 00 00 00 00 AC 62"
+            )
+        );
+        assert_eq!(
+            cfg_save(),
+            hex("B5 62 06 09 0D 00 00 00 00 00 FF FF 00 00 00 00 00 00 17 31 BF")
+        );
         assert_eq!(cfg_dgnss(3), hex("B5 62 06 70 04 00 03 00 00 00 7D 64"));
-        assert_eq!(UbxPacketRequest::request_for::<MonVer>().into_packet_bytes().to_vec(), hex("B5 62 0A 04 00 00 0E 34"));
+        assert_eq!(
+            UbxPacketRequest::request_for::<MonVer>()
+                .into_packet_bytes()
+                .to_vec(),
+            hex("B5 62 0A 04 00 00 0E 34")
+        );
     }
 
     /// The crate's CFG-TMODE3 mode values are wrong (its SURVEY_IN = 2 = fixed mode): ours
@@ -388,35 +500,71 @@ mod tests {
     #[test]
     fn defect_tmode3_mode_values_are_hand_framed_correctly() {
         use ublox::cfg_tmode3::CfgTmode3RcvrMode;
-        assert_eq!(CfgTmode3RcvrMode::SURVEY_IN.bits(), 2, "crate defect still present");
-        let f = cfg_tmode3(BaseMode::SurveyIn { min_duration_s: 300, accuracy_limit_m: 1.0 });
+        assert_eq!(
+            CfgTmode3RcvrMode::SURVEY_IN.bits(),
+            2,
+            "crate defect still present"
+        );
+        let f = cfg_tmode3(BaseMode::SurveyIn {
+            min_duration_s: 300,
+            accuracy_limit_m: 1.0,
+        });
         assert_eq!(f.len(), 48);
         let p = &f[6..46];
         assert_eq!(u16::from_le_bytes([p[2], p[3]]), 1, "survey-in");
         assert_eq!(u32::from_le_bytes(p[24..28].try_into().unwrap()), 300);
-        assert_eq!(u32::from_le_bytes(p[28..32].try_into().unwrap()), 10_000, "1 m in 0.1 mm");
+        assert_eq!(
+            u32::from_le_bytes(p[28..32].try_into().unwrap()),
+            10_000,
+            "1 m in 0.1 mm"
+        );
         assert_eq!(ubx_checksum(&f[2..46]), (f[46], f[47]));
-        let f = cfg_tmode3(BaseMode::Fixed { position: Geodetic::new(48.402_315_123, -11.739_812_987, 486.123_45), accuracy_m: 0.02 });
+        let f = cfg_tmode3(BaseMode::Fixed {
+            position: Geodetic::new(48.402_315_123, -11.739_812_987, 486.123_45),
+            accuracy_m: 0.02,
+        });
         let p = &f[6..46];
         assert_eq!(u16::from_le_bytes([p[2], p[3]]), 0x0102, "fixed + LLA");
         let lat = i32::from_le_bytes(p[4..8].try_into().unwrap()) as i64 * 100 + p[16] as i8 as i64;
-        let lon = i32::from_le_bytes(p[8..12].try_into().unwrap()) as i64 * 100 + p[17] as i8 as i64;
-        let alt = i32::from_le_bytes(p[12..16].try_into().unwrap()) as i64 * 100 + p[18] as i8 as i64;
-        assert_eq!((lat, lon, alt), (48_402_315_123, -11_739_812_987, 4_861_235));
+        let lon =
+            i32::from_le_bytes(p[8..12].try_into().unwrap()) as i64 * 100 + p[17] as i8 as i64;
+        let alt =
+            i32::from_le_bytes(p[12..16].try_into().unwrap()) as i64 * 100 + p[18] as i8 as i64;
+        assert_eq!(
+            (lat, lon, alt),
+            (48_402_315_123, -11_739_812_987, 4_861_235)
+        );
         assert_eq!(u32::from_le_bytes(p[20..24].try_into().unwrap()), 200);
     }
 
     #[test]
     fn step_lists() {
-        let r = rover_steps(&RoverOptions { current_baud: 9600, baud: 115_200, rate_hz: 5.0, save: true }).unwrap();
+        let r = rover_steps(&RoverOptions {
+            current_baud: 9600,
+            baud: 115_200,
+            rate_hz: 5.0,
+            save: true,
+        })
+        .unwrap();
         assert_eq!(r.len(), 11);
         assert_eq!(r[1].switch_baud, Some(115_200));
         assert_eq!(r[2].frame, cfg_rate(200));
-        assert!(rover_steps(&RoverOptions { current_baud: 9600, baud: 9600, rate_hz: 10.0, save: true }).is_err());
+        assert!(
+            rover_steps(&RoverOptions {
+                current_baud: 9600,
+                baud: 9600,
+                rate_hz: 10.0,
+                save: true
+            })
+            .is_err()
+        );
         let b = base_steps(&BaseOptions {
             current_baud: 115_200,
             baud: 115_200,
-            mode: BaseMode::SurveyIn { min_duration_s: 60, accuracy_limit_m: 1.0 },
+            mode: BaseMode::SurveyIn {
+                min_duration_s: 60,
+                accuracy_limit_m: 1.0,
+            },
             save: false,
         })
         .unwrap();

@@ -126,9 +126,19 @@ impl GnssDecoder {
         on_epoch: &mut dyn FnMut(&Epoch),
         on_diag: &mut dyn FnMut(Diagnostic),
     ) {
-        let Self { framer, epochs, stats, sat, svin, last } = self;
+        let Self {
+            framer,
+            epochs,
+            stats,
+            sat,
+            svin,
+            last,
+        } = self;
         framer.push(t_ns, bytes, &mut |ev, info| match ev {
-            FramerEvent::Corrupt(what) => on_diag(Diagnostic::Corrupt { offset: info.offset, what }),
+            FramerEvent::Corrupt(what) => on_diag(Diagnostic::Corrupt {
+                offset: info.offset,
+                what,
+            }),
             FramerEvent::Frame(Frame::Ubx(u)) => match nav::decode(u.class, u.id, u.payload) {
                 Ok(msg) => {
                     match msg {
@@ -144,7 +154,8 @@ impl GnssDecoder {
                         _ => {}
                     }
                     epochs.push(&msg, info.t_first_byte_ns, &mut |e: &Epoch| {
-                        *last = Some((e.fix.fix_type, e.fix.carr_soln, e.fix.num_sv, e.fix.h_acc_m));
+                        *last =
+                            Some((e.fix.fix_type, e.fix.carr_soln, e.fix.num_sv, e.fix.h_acc_m));
                         on_epoch(e);
                     });
                 }
@@ -153,7 +164,10 @@ impl GnssDecoder {
                     if matches!(what, DecodeError::UnsupportedVersion { .. }) {
                         stats.unsupported_version += 1;
                     }
-                    on_diag(Diagnostic::Decode { offset: info.offset, what });
+                    on_diag(Diagnostic::Decode {
+                        offset: info.offset,
+                        what,
+                    });
                 }
             },
             // RTCM3 and NMEA are framed and counted (by the framer); the rover's fix does not
@@ -239,7 +253,11 @@ impl GnssDecoder {
                 sv.dur_s,
                 sv.mean_acc_m(),
                 sv.obs,
-                if sv.active { "active" } else { "stopped, not valid" }
+                if sv.active {
+                    "active"
+                } else {
+                    "stopped, not valid"
+                }
             );
             return s;
         }

@@ -27,7 +27,10 @@ pub struct EpochConfig {
 
 impl Default for EpochConfig {
     fn default() -> Self {
-        Self { receiver_latency_ns: 100_000_000, timeout_ns: 500_000_000 }
+        Self {
+            receiver_latency_ns: 100_000_000,
+            timeout_ns: 500_000_000,
+        }
     }
 }
 
@@ -87,7 +90,12 @@ pub struct EpochAssembler {
 
 impl EpochAssembler {
     pub fn new(config: EpochConfig, enu: EnuResolver) -> Self {
-        Self { config, enu, open: None, stats: EpochStats::default() }
+        Self {
+            config,
+            enu,
+            open: None,
+            stats: EpochStats::default(),
+        }
     }
 
     pub fn stats(&self) -> &EpochStats {
@@ -100,7 +108,8 @@ impl EpochAssembler {
 
     /// When the open epoch times out, if one is open.
     pub fn deadline_ns(&self) -> Option<u64> {
-        self.open.map(|o| o.t_first_byte_ns.saturating_add(self.config.timeout_ns))
+        self.open
+            .map(|o| o.t_first_byte_ns.saturating_add(self.config.timeout_ns))
     }
 
     /// Takes one decoded message whose frame's first byte arrived at `t_ns`.
@@ -168,7 +177,9 @@ impl EpochAssembler {
 
     fn build(&mut self, open: &Open, pvt: NavPvt, why: CloseReason) -> Epoch {
         let mut f = GnssFix::zeroed();
-        f.header.t_meas_ns = open.t_first_byte_ns.saturating_sub(self.config.receiver_latency_ns);
+        f.header.t_meas_ns = open
+            .t_first_byte_ns
+            .saturating_sub(self.config.receiver_latency_ns);
         f.itow_ms = pvt.itow_ms;
         f.fix_type = pvt.fix_type;
         f.carr_soln = match pvt.carr_soln_raw() {

@@ -305,7 +305,12 @@ impl Framer {
     /// 64 chunk boundaries are remembered inside the held bytes; beyond that, newer chunks are
     /// attributed to the newest remembered stamp (only possible while a long false candidate
     /// holds the buffer).
-    pub fn push(&mut self, t_ns: u64, mut data: &[u8], sink: &mut dyn FnMut(FramerEvent<'_>, EventInfo)) {
+    pub fn push(
+        &mut self,
+        t_ns: u64,
+        mut data: &[u8],
+        sink: &mut dyn FnMut(FramerEvent<'_>, EventInfo),
+    ) {
         self.stats.bytes_in += data.len() as u64;
         while !data.is_empty() {
             let room = BUF_LEN - self.len;
@@ -594,7 +599,11 @@ mod tests {
                 vec![('R', 1005, 7), ('N', 0, 13), ('X', 0, 0), ('U', 0x0161, 4)],
                 "chunk {chunk}"
             );
-            assert_eq!(fr.stats().junk_bytes, 2 + 13, "\"xx\" + the rejected 13-byte sentence");
+            assert_eq!(
+                fr.stats().junk_bytes,
+                2 + 13,
+                "\"xx\" + the rejected 13-byte sentence"
+            );
             assert_eq!(fr.stats().nmea_bad_checksum, 1);
         }
     }

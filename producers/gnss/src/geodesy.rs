@@ -36,7 +36,11 @@ pub struct Geodetic {
 
 impl Geodetic {
     pub const fn new(lat_deg: f64, lon_deg: f64, height_m: f64) -> Self {
-        Self { lat_deg, lon_deg, height_m }
+        Self {
+            lat_deg,
+            lon_deg,
+            height_m,
+        }
     }
 
     /// Finite and within ±90° / ±180°.
@@ -77,7 +81,8 @@ pub fn ecef_to_geodetic(x: [f64; 3]) -> Geodetic {
     let mut lat = 0.0;
     for _ in 0..10 {
         let (sb, cb) = beta.sin_cos();
-        let new_lat = (x[2] + ep2 * WGS84_B * sb * sb * sb).atan2(p - WGS84_E2 * WGS84_A * cb * cb * cb);
+        let new_lat =
+            (x[2] + ep2 * WGS84_B * sb * sb * sb).atan2(p - WGS84_E2 * WGS84_A * cb * cb * cb);
         let done = (new_lat - lat).abs() < 1e-14;
         lat = new_lat;
         beta = ((1.0 - WGS84_F) * lat.sin()).atan2(lat.cos());
@@ -163,7 +168,10 @@ pub enum OriginMode {
     /// At the RTK base; `base` is its known position, if configured (else learned).
     Base { base: Option<Geodetic> },
     /// At a configured datum; `base` is the RTK base's position (default: the datum).
-    Datum { datum: Geodetic, base: Option<Geodetic> },
+    Datum {
+        datum: Geodetic,
+        base: Option<Geodetic>,
+    },
     /// At the first valid fix.
     FirstFix,
 }
@@ -188,12 +196,19 @@ impl EnuResolver {
                 let b = base.map(LocalFrame::new);
                 (b, b)
             }
-            OriginMode::Datum { datum, base } => {
-                (Some(LocalFrame::new(datum)), Some(LocalFrame::new(base.unwrap_or(datum))))
-            }
+            OriginMode::Datum { datum, base } => (
+                Some(LocalFrame::new(datum)),
+                Some(LocalFrame::new(base.unwrap_or(datum))),
+            ),
             OriginMode::FirstFix => (None, None),
         };
-        Self { mode, frame, base, base_learned: false, learned_from_carr: 0 }
+        Self {
+            mode,
+            frame,
+            base,
+            base_learned: false,
+            learned_from_carr: 0,
+        }
     }
 
     pub fn mode(&self) -> OriginMode {
@@ -244,7 +259,9 @@ impl EnuResolver {
     /// Base = rover − relative vector, when the base's position was not configured. Learned
     /// once, replaced only by an epoch with a better carrier solution (fixed over float).
     fn learn_base(&mut self, rover: Geodetic, ned: [f64; 3], carr: u8) {
-        let OriginMode::Base { base: None } = self.mode else { return };
+        let OriginMode::Base { base: None } = self.mode else {
+            return;
+        };
         if self.base.is_some() && (!self.base_learned || carr <= self.learned_from_carr) {
             return;
         }
@@ -289,7 +306,10 @@ mod tests {
             }
         }
         assert!(worst < 1e-4, "worst ECEF round trip {worst} m");
-        assert!(worst < 1e-6, "the iteration should converge far below 0.1 mm: {worst}");
+        assert!(
+            worst < 1e-6,
+            "the iteration should converge far below 0.1 mm: {worst}"
+        );
     }
 
     #[test]
@@ -302,13 +322,20 @@ mod tests {
         // gpsd's m8p TPV: lat 50.135085, lon 14.4299466, altHAE 348.839 ↔ ecef
         // (3967331.89, 1020848.29, 4872701.45) (POSECEF, cm resolution).
         let x = geodetic_to_ecef(Geodetic::new(50.135_085, 14.429_946_6, 348.839));
-        assert!(dist(x, [3_967_331.89, 1_020_848.29, 4_872_701.45]) < 0.03, "{x:?}");
+        assert!(
+            dist(x, [3_967_331.89, 1_020_848.29, 4_872_701.45]) < 0.03,
+            "{x:?}"
+        );
     }
 
     #[test]
     fn enu_round_trip_and_axes() {
         let f = LocalFrame::new(Geodetic::new(48.402_315, 11.739_812, 486.0));
-        for enu in [[0.0, 0.0, 0.0], [100.0, -250.0, 1.5], [-3000.0, 4000.0, -20.0]] {
+        for enu in [
+            [0.0, 0.0, 0.0],
+            [100.0, -250.0, 1.5],
+            [-3000.0, 4000.0, -20.0],
+        ] {
             let g = f.enu_to_geodetic(enu);
             let back = f.geodetic_to_enu(g);
             assert!(dist(enu, back) < 1e-4, "{enu:?} -> {back:?}");
@@ -317,7 +344,11 @@ mod tests {
         let n = f.geodetic_to_enu(Geodetic::new(48.402_325, 11.739_812, 486.0));
         assert!(n[0].abs() < 1e-6 && (n[1] - 1.1118).abs() < 1e-3, "{n:?}");
         // Curvature: 1 km east at constant height drops about 78 mm below the tangent plane.
-        let g = Geodetic::new(48.402_315, 11.739_812 + 1000.0 / (111_320.0 * 0.6638), 486.0);
+        let g = Geodetic::new(
+            48.402_315,
+            11.739_812 + 1000.0 / (111_320.0 * 0.6638),
+            486.0,
+        );
         let e = f.geodetic_to_enu(g);
         assert!(e[2] < -0.07 && e[2] > -0.09, "{e:?}");
     }
@@ -344,7 +375,10 @@ mod tests {
     fn datum_origin_and_first_fix() {
         let datum = Geodetic::new(48.4, 11.7, 500.0);
         let base = LocalFrame::new(datum).enu_to_geodetic([-50.0, 20.0, 0.0]);
-        let mut r = EnuResolver::new(OriginMode::Datum { datum, base: Some(base) });
+        let mut r = EnuResolver::new(OriginMode::Datum {
+            datum,
+            base: Some(base),
+        });
         let (enu, code) = r.resolve(None, Some(([1.0, 2.0, 0.0], 2))).unwrap();
         assert_eq!(code, GnssFix::ENU_DATUM);
         // base (−50, 20) + (E 2, N 1), up to the tiny axis rotation over 54 m.

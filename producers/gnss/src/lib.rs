@@ -119,17 +119,24 @@ fn geodetic(v: [f64; 3], key: &str) -> Result<Geodetic, String> {
     if g.is_valid() {
         Ok(g)
     } else {
-        Err(format!("gnss setting {key}: [lat_deg, lon_deg, height_m] must be finite, |lat| <= 90, |lon| <= 180"))
+        Err(format!(
+            "gnss setting {key}: [lat_deg, lon_deg, height_m] must be finite, |lat| <= 90, |lon| <= 180"
+        ))
     }
 }
 
 impl GnssSettings {
     /// Checks ranges; errors name the key.
     pub fn validate(&self) -> Result<(), String> {
-        if !(self.receiver_latency_ms.is_finite() && (0.0..=2000.0).contains(&self.receiver_latency_ms)) {
+        if !(self.receiver_latency_ms.is_finite()
+            && (0.0..=2000.0).contains(&self.receiver_latency_ms))
+        {
             return Err("gnss setting receiver_latency_ms: must be within 0..2000".into());
         }
-        if !(self.epoch_timeout_ms.is_finite() && self.epoch_timeout_ms > 0.0 && self.epoch_timeout_ms <= 10_000.0) {
+        if !(self.epoch_timeout_ms.is_finite()
+            && self.epoch_timeout_ms > 0.0
+            && self.epoch_timeout_ms <= 10_000.0)
+        {
             return Err("gnss setting epoch_timeout_ms: must be within (0, 10000]".into());
         }
         if !(1..=1000).contains(&self.read_timeout_ms) {
@@ -139,7 +146,9 @@ impl GnssSettings {
             return Err("gnss setting baud: must be > 0".into());
         }
         if self.origin == OriginSetting::Datum && self.datum.is_none() {
-            return Err("gnss setting origin=datum needs datum=[lat_deg, lon_deg, height_m]".into());
+            return Err(
+                "gnss setting origin=datum needs datum=[lat_deg, lon_deg, height_m]".into(),
+            );
         }
         if let Some(d) = self.datum {
             geodetic(d, "datum")?;
@@ -175,20 +184,33 @@ impl GnssSettings {
         Ok(match self.origin {
             OriginSetting::Base => OriginMode::Base { base },
             OriginSetting::Datum => {
-                let d = self.datum.ok_or("gnss setting origin=datum needs datum=[lat_deg, lon_deg, height_m]")?;
-                OriginMode::Datum { datum: geodetic(d, "datum")?, base }
+                let d = self
+                    .datum
+                    .ok_or("gnss setting origin=datum needs datum=[lat_deg, lon_deg, height_m]")?;
+                OriginMode::Datum {
+                    datum: geodetic(d, "datum")?,
+                    base,
+                }
             }
             OriginSetting::First => OriginMode::FirstFix,
         })
     }
 
     fn decoder(&self, sim_base: Option<Geodetic>) -> Result<GnssDecoder, String> {
-        Ok(GnssDecoder::new(self.epoch_config(), EnuResolver::new(self.origin_mode(sim_base)?)))
+        Ok(GnssDecoder::new(
+            self.epoch_config(),
+            EnuResolver::new(self.origin_mode(sim_base)?),
+        ))
     }
 
     fn capture_file(&self, backend: &str) -> Result<Option<CaptureFile>, String> {
-        let Some(path) = &self.capture else { return Ok(None) };
-        let mut keys = vec![("backend", backend.to_owned()), ("baud", self.baud.to_string())];
+        let Some(path) = &self.capture else {
+            return Ok(None);
+        };
+        let mut keys = vec![
+            ("backend", backend.to_owned()),
+            ("baud", self.baud.to_string()),
+        ];
         if let Some(d) = &self.device {
             keys.push(("device", d.clone()));
         }
@@ -199,7 +221,10 @@ impl GnssSettings {
 /// The simulated receiver through the production decoder, for the producer and for offline
 /// tools (the accuracy benchmark drives it with a virtual clock: it reads no clock itself).
 /// The base is the scenario datum, so fixes land in the trajectory's ENU frame.
-pub fn sim_source(ctx: &SimContext, settings: &GnssSettings) -> Result<impl SensorSource<Sample = GnssFix> + use<>, String> {
+pub fn sim_source(
+    ctx: &SimContext,
+    settings: &GnssSettings,
+) -> Result<impl SensorSource<Sample = GnssFix> + use<>, String> {
     settings.validate()?;
     let d = ctx.scenario.datum;
     let decoder = settings.decoder(Some(Geodetic::new(d.lat_deg, d.lon_deg, d.height_m)))?;
@@ -216,12 +241,28 @@ pub fn run(args: &ProducerArgs) -> Result<(), String> {
             let ctx = args.sim_context().map_err(|e| e.to_string())?;
             let mut src = sim_source(&ctx, &settings)?;
             let ipc = agriloc_producer_runtime::producer::open_ipc(args, Role::Gnss)?;
-            run_producer(&ipc, &shm_types::service::GNSS, Backend::Sim, &mut src, stop).map(|_| ())
+            run_producer(
+                &ipc,
+                &shm_types::service::GNSS,
+                Backend::Sim,
+                &mut src,
+                stop,
+            )
+            .map(|_| ())
         }
         BackendSetting::Hw => {
             let device = settings.device.clone().unwrap_or_default();
-            let link = SerialLink::open(&device, settings.baud, Duration::from_millis(settings.read_timeout_ms))?;
-            let mut src = HwSource::new(link, |l| *l.stats(), settings.decoder(None)?, settings.capture_file("hw")?);
+            let link = SerialLink::open(
+                &device,
+                settings.baud,
+                Duration::from_millis(settings.read_timeout_ms),
+            )?;
+            let mut src = HwSource::new(
+                link,
+                |l| *l.stats(),
+                settings.decoder(None)?,
+                settings.capture_file("hw")?,
+            );
             let ipc = agriloc_producer_runtime::producer::open_ipc(args, Role::Gnss)?;
             run_producer(&ipc, &shm_types::service::GNSS, Backend::Hw, &mut src, stop).map(|_| ())
         }
@@ -237,7 +278,14 @@ pub fn run(args: &ProducerArgs) -> Result<(), String> {
             };
             let mut src = ReplaySource::new(kind, records, speed, settings.decoder(None)?);
             let ipc = agriloc_producer_runtime::producer::open_ipc(args, Role::Gnss)?;
-            run_producer(&ipc, &shm_types::service::GNSS, Backend::Replay, &mut src, stop).map(|_| ())
+            run_producer(
+                &ipc,
+                &shm_types::service::GNSS,
+                Backend::Replay,
+                &mut src,
+                stop,
+            )
+            .map(|_| ())
         }
     }
 }
@@ -260,7 +308,8 @@ mod tests {
         assert_eq!(s.backend, BackendSetting::Hw);
         assert_eq!(s.epoch_config().receiver_latency_ns, 80_000_000);
         s.validate().unwrap();
-        let e = from_pairs::<GnssSettings>(&["backend=hw".into(), "baudrate=9600".into()]).unwrap_err();
+        let e =
+            from_pairs::<GnssSettings>(&["backend=hw".into(), "baudrate=9600".into()]).unwrap_err();
         assert_eq!(e.field.as_deref(), Some("baudrate"));
         let e = from_pairs::<GnssSettings>(&["backend=usb".into()]).unwrap_err();
         assert!(e.to_string().contains("backend"), "{e}");
@@ -274,8 +323,17 @@ mod tests {
 
     #[test]
     fn an_absent_device_is_a_one_line_error() {
-        let e = SerialLink::open("/dev/agriloc-no-such-tty", 115_200, Duration::from_millis(10)).err().unwrap();
-        assert!(e.starts_with("cannot open serial port /dev/agriloc-no-such-tty at 115200 Bd"), "{e}");
+        let e = SerialLink::open(
+            "/dev/agriloc-no-such-tty",
+            115_200,
+            Duration::from_millis(10),
+        )
+        .err()
+        .unwrap();
+        assert!(
+            e.starts_with("cannot open serial port /dev/agriloc-no-such-tty at 115200 Bd"),
+            "{e}"
+        );
         assert!(!e.contains('\n'));
     }
 }

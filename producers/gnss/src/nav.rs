@@ -17,8 +17,8 @@
 //!
 //! No allocation, no `std`.
 
-use ublox::proto23::{PacketRef, Proto23};
 use ublox::UbxProtocol;
+use ublox::proto23::{PacketRef, Proto23};
 
 pub const CLASS_NAV: u8 = 0x01;
 pub const CLASS_RXM: u8 = 0x02;
@@ -98,7 +98,8 @@ impl NavPvt {
     /// UTC of the epoch in ms since 1970-01-01, rounded to the ms; `None` unless date and time
     /// are flagged valid and in range.
     pub fn utc_unix_ms(&self) -> Option<i64> {
-        if self.valid & (Self::VALID_DATE | Self::VALID_TIME) != (Self::VALID_DATE | Self::VALID_TIME)
+        if self.valid & (Self::VALID_DATE | Self::VALID_TIME)
+            != (Self::VALID_DATE | Self::VALID_TIME)
         {
             return None;
         }
@@ -318,13 +319,24 @@ pub enum UbxMessage<'a> {
     NavRelPosNed(NavRelPosNed),
     NavSat(NavSatSummary),
     NavSvin(NavSvin),
-    NavEoe { itow_ms: u32 },
-    AckAck { class: u8, id: u8 },
-    AckNak { class: u8, id: u8 },
+    NavEoe {
+        itow_ms: u32,
+    },
+    AckAck {
+        class: u8,
+        id: u8,
+    },
+    AckNak {
+        class: u8,
+        id: u8,
+    },
     MonVer(MonVer<'a>),
     RxmRtcm(RxmRtcm),
     /// A valid frame we do not decode (NAV-DOP, NAV-TIMEGPS, ...).
-    Other { class: u8, id: u8 },
+    Other {
+        class: u8,
+        id: u8,
+    },
 }
 
 impl UbxMessage<'_> {
@@ -346,7 +358,12 @@ impl UbxMessage<'_> {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum DecodeError {
     /// The payload length does not match the message.
-    BadLength { class: u8, id: u8, len: usize, expected: usize },
+    BadLength {
+        class: u8,
+        id: u8,
+        len: usize,
+        expected: usize,
+    },
     /// A message version this decoder does not read (e.g. NAV-RELPOSNED v1 from an F9).
     UnsupportedVersion { class: u8, id: u8, version: u8 },
     /// The crate rejected the payload (invalid field content).
@@ -356,7 +373,12 @@ pub enum DecodeError {
 impl core::fmt::Display for DecodeError {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
         match *self {
-            Self::BadLength { class, id, len, expected } => write!(
+            Self::BadLength {
+                class,
+                id,
+                len,
+                expected,
+            } => write!(
                 f,
                 "{}: payload of {len} bytes, expected {expected}",
                 MsgName(class, id)
@@ -421,7 +443,12 @@ fn expect_len(class: u8, id: u8, payload: &[u8], expected: usize) -> Result<(), 
     if payload.len() == expected {
         Ok(())
     } else {
-        Err(DecodeError::BadLength { class, id, len: payload.len(), expected })
+        Err(DecodeError::BadLength {
+            class,
+            id,
+            len: payload.len(),
+            expected,
+        })
     }
 }
 
@@ -468,7 +495,11 @@ pub fn decode(class: u8, id: u8, payload: &[u8]) -> Result<UbxMessage<'_>, Decod
         (CLASS_NAV, ID_NAV_HPPOSLLH) => {
             expect_len(class, id, payload, 36)?;
             if payload[0] != 0 {
-                return Err(DecodeError::UnsupportedVersion { class, id, version: payload[0] });
+                return Err(DecodeError::UnsupportedVersion {
+                    class,
+                    id,
+                    version: payload[0],
+                });
             }
             let Ok(PacketRef::NavHpPosLlh(h)) = Proto23::match_packet(class, id, payload) else {
                 return Err(invalid);
@@ -502,7 +533,11 @@ pub fn decode(class: u8, id: u8, payload: &[u8]) -> Result<UbxMessage<'_>, Decod
             Ok(UbxMessage::NavRelPosNed(NavRelPosNed {
                 ref_station_id: r.ref_station_id(),
                 itow_ms: r.itow(),
-                rel_pos_cm: [r.rel_pos_n_cm_raw(), r.rel_pos_e_cm_raw(), r.rel_pos_d_cm_raw()],
+                rel_pos_cm: [
+                    r.rel_pos_n_cm_raw(),
+                    r.rel_pos_e_cm_raw(),
+                    r.rel_pos_d_cm_raw(),
+                ],
                 rel_pos_hp_01mm: [
                     r.rel_pos_hp_n_mm_raw(),
                     r.rel_pos_hp_e_mm_raw(),
@@ -524,7 +559,10 @@ pub fn decode(class: u8, id: u8, payload: &[u8]) -> Result<UbxMessage<'_>, Decod
             let Ok(PacketRef::NavSat(s)) = Proto23::match_packet(class, id, payload) else {
                 return Err(invalid);
             };
-            let mut sum = NavSatSummary { itow_ms: s.itow(), ..Default::default() };
+            let mut sum = NavSatSummary {
+                itow_ms: s.itow(),
+                ..Default::default()
+            };
             for sv in s.svs() {
                 let used = sv.flags_raw() & 0x08 != 0;
                 let good = sv.cno() >= CNO_GOOD_DBHZ;
@@ -539,14 +577,22 @@ pub fn decode(class: u8, id: u8, payload: &[u8]) -> Result<UbxMessage<'_>, Decod
         (CLASS_NAV, ID_NAV_SVIN) => {
             expect_len(class, id, payload, 40)?;
             if payload[0] != 0 {
-                return Err(DecodeError::UnsupportedVersion { class, id, version: payload[0] });
+                return Err(DecodeError::UnsupportedVersion {
+                    class,
+                    id,
+                    version: payload[0],
+                });
             }
             let hp = |o: usize| payload[o] as i8;
             Ok(UbxMessage::NavSvin(NavSvin {
                 version: payload[0],
                 itow_ms: le_u32(payload, 4),
                 dur_s: le_u32(payload, 8),
-                mean_ecef_cm: [le_i32(payload, 12), le_i32(payload, 16), le_i32(payload, 20)],
+                mean_ecef_cm: [
+                    le_i32(payload, 12),
+                    le_i32(payload, 16),
+                    le_i32(payload, 20),
+                ],
                 mean_ecef_hp_01mm: [hp(24), hp(25), hp(26)],
                 mean_acc_01mm: le_u32(payload, 28),
                 obs: le_u32(payload, 32),
@@ -564,18 +610,25 @@ pub fn decode(class: u8, id: u8, payload: &[u8]) -> Result<UbxMessage<'_>, Decod
         (CLASS_ACK, ID_ACK_ACK) | (CLASS_ACK, ID_ACK_NAK) => {
             expect_len(class, id, payload, 2)?;
             match Proto23::match_packet(class, id, payload) {
-                Ok(PacketRef::AckAck(a)) => {
-                    Ok(UbxMessage::AckAck { class: a.class(), id: a.msg_id() })
-                }
-                Ok(PacketRef::AckNak(a)) => {
-                    Ok(UbxMessage::AckNak { class: a.class(), id: a.msg_id() })
-                }
+                Ok(PacketRef::AckAck(a)) => Ok(UbxMessage::AckAck {
+                    class: a.class(),
+                    id: a.msg_id(),
+                }),
+                Ok(PacketRef::AckNak(a)) => Ok(UbxMessage::AckNak {
+                    class: a.class(),
+                    id: a.msg_id(),
+                }),
                 _ => Err(invalid),
             }
         }
         (CLASS_MON, ID_MON_VER) => {
             if payload.len() < 40 || (payload.len() - 40) % 30 != 0 {
-                return Err(DecodeError::BadLength { class, id, len: payload.len(), expected: 40 });
+                return Err(DecodeError::BadLength {
+                    class,
+                    id,
+                    len: payload.len(),
+                    expected: 40,
+                });
             }
             // The crate validates the strings; its accessors borrow the packet, so the strings
             // are cut from the payload here.
@@ -586,7 +639,12 @@ pub fn decode(class: u8, id: u8, payload: &[u8]) -> Result<UbxMessage<'_>, Decod
             else {
                 return Err(invalid);
             };
-            let mut out = MonVer { software, hardware, extensions: [""; 8], n_extensions: 0 };
+            let mut out = MonVer {
+                software,
+                hardware,
+                extensions: [""; 8],
+                n_extensions: 0,
+            };
             for chunk in payload[40..].chunks(30) {
                 match cstr(chunk) {
                     Some(e) if !e.is_empty() && out.n_extensions < 8 => {
@@ -682,11 +740,21 @@ impl NavHpPosLlh {
 
     /// Splits exact values (1e-9 deg, 0.1 mm) into the message's coarse and HP parts the way
     /// a receiver does: coarse part rounded to nearest, HP part within ±50 resp. ±5.
-    pub fn from_exact(itow_ms: u32, lat_e9: i64, lon_e9: i64, height_01mm: i64, hmsl_01mm: i64) -> Self {
+    pub fn from_exact(
+        itow_ms: u32,
+        lat_e9: i64,
+        lon_e9: i64,
+        height_01mm: i64,
+        hmsl_01mm: i64,
+    ) -> Self {
         // Round to the nearest coarse unit: the HP part stays within ±k/2.
         let split = |v: i64, k: i64| {
             let (q, r) = (v.div_euclid(k), v.rem_euclid(k));
-            if 2 * r >= k { ((q + 1) as i32, (r - k) as i8) } else { (q as i32, r as i8) }
+            if 2 * r >= k {
+                ((q + 1) as i32, (r - k) as i8)
+            } else {
+                (q as i32, r as i8)
+            }
         };
         let (lat_e7, lat_hp_e9) = split(lat_e9, 100);
         let (lon_e7, lon_hp_e9) = split(lon_e9, 100);
@@ -741,8 +809,10 @@ mod tests {
     use super::*;
     use crate::framer::{Frame, Framer, FramerEvent};
 
-    const NAVHPPOS: &str =
-        concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared/data/ubx/pyubx2/pygpsdata-NAVHPPOS.log");
+    const NAVHPPOS: &str = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../../shared/data/ubx/pyubx2/pygpsdata-NAVHPPOS.log"
+    );
 
     fn first_hppos_payload() -> Vec<u8> {
         let data = std::fs::read(NAVHPPOS).unwrap();
@@ -758,7 +828,11 @@ mod tests {
     }
 
     fn relposned_with_flags(flags: u32) -> [u8; 40] {
-        let mut r = NavRelPosNed { itow_ms: 1000, flags, ..Default::default() };
+        let mut r = NavRelPosNed {
+            itow_ms: 1000,
+            flags,
+            ..Default::default()
+        };
         r.set_rel_pos_01mm([123_456, -7_891, 5]);
         r.to_payload()
     }
@@ -772,8 +846,13 @@ mod tests {
                 let _ = r.flags().carr_soln();
             }
         });
-        assert!(crate_result.is_err(), "the crate defect is gone: the workaround can be revisited");
-        let Ok(UbxMessage::NavRelPosNed(r)) = decode(0x01, 0x3C, &payload) else { panic!() };
+        assert!(
+            crate_result.is_err(),
+            "the crate defect is gone: the workaround can be revisited"
+        );
+        let Ok(UbxMessage::NavRelPosNed(r)) = decode(0x01, 0x3C, &payload) else {
+            panic!()
+        };
         assert_eq!(r.carr_soln_raw(), 3);
         assert!(r.rel_pos_valid());
         assert_eq!(r.rel_pos_01mm(), [123_456, -7_891, 5]);
@@ -785,13 +864,21 @@ mod tests {
     #[test]
     fn defect_hpposllh_units_in_the_crate_are_worked_around() {
         let payload = first_hppos_payload();
-        let Ok(PacketRef::NavHpPosLlh(h)) = Proto23::match_packet(0x01, 0x14, &payload) else { panic!() };
+        let Ok(PacketRef::NavHpPosLlh(h)) = Proto23::match_packet(0x01, 0x14, &payload) else {
+            panic!()
+        };
         // The crate's "meters" HP accessors return mm, its accuracies mm.
         assert!((h.height_hp_msl() - h.height_hp_msl_raw() as f64 * 0.1).abs() < 1e-12);
         assert!((h.horizontal_accuracy() - 335.0).abs() < 1e-9, "mm, not m");
         let lla = ublox::PositionLLA::from(&h);
-        assert!((lla.alt - 233.5227).abs() > 0.2, "the crate's altitude adds mm to m: {}", lla.alt);
-        let Ok(UbxMessage::NavHpPosLlh(ours)) = decode(0x01, 0x14, &payload) else { panic!() };
+        assert!(
+            (lla.alt - 233.5227).abs() > 0.2,
+            "the crate's altitude adds mm to m: {}",
+            lla.alt
+        );
+        let Ok(UbxMessage::NavHpPosLlh(ours)) = decode(0x01, 0x14, &payload) else {
+            panic!()
+        };
         assert!((ours.hmsl_m() - 233.5227).abs() < 1e-9);
         assert!((ours.height_m() - 281.7858).abs() < 1e-9);
         assert!((ours.h_acc_m() - 0.3350).abs() < 1e-12);
@@ -800,11 +887,22 @@ mod tests {
     /// Defect 3: `PositionLLA` from NAV-PVT puts hMSL (not the ellipsoid height) in `alt`.
     #[test]
     fn defect_position_lla_altitude_is_msl_not_ellipsoidal() {
-        let pvt = NavPvt { itow_ms: 5, lat_e7: 484_023_150, lon_e7: 117_398_120, height_mm: 486_000, hmsl_mm: 438_500, ..Default::default() };
+        let pvt = NavPvt {
+            itow_ms: 5,
+            lat_e7: 484_023_150,
+            lon_e7: 117_398_120,
+            height_mm: 486_000,
+            hmsl_mm: 438_500,
+            ..Default::default()
+        };
         let payload = pvt.to_payload();
-        let Ok(PacketRef::NavPvt(p)) = Proto23::match_packet(0x01, 0x07, &payload) else { panic!() };
+        let Ok(PacketRef::NavPvt(p)) = Proto23::match_packet(0x01, 0x07, &payload) else {
+            panic!()
+        };
         assert_eq!(ublox::PositionLLA::from(&p).alt, 438.5, "crate: alt = hMSL");
-        let Ok(UbxMessage::NavPvt(ours)) = decode(0x01, 0x07, &payload) else { panic!() };
+        let Ok(UbxMessage::NavPvt(ours)) = decode(0x01, 0x07, &payload) else {
+            panic!()
+        };
         assert_eq!(ours, pvt, "every field round-trips through the wire layout");
         assert_eq!((ours.height_mm, ours.hmsl_mm), (486_000, 438_500));
     }
@@ -816,20 +914,44 @@ mod tests {
         v1[0] = 1;
         assert_eq!(
             decode(0x01, 0x3C, &v1),
-            Err(DecodeError::UnsupportedVersion { class: 1, id: 0x3C, version: 1 })
+            Err(DecodeError::UnsupportedVersion {
+                class: 1,
+                id: 0x3C,
+                version: 1
+            })
         );
-        assert!(matches!(decode(0x01, 0x07, &[0; 91]), Err(DecodeError::BadLength { expected: 92, .. })));
-        assert!(matches!(decode(0x01, 0x35, &[0; 9]), Err(DecodeError::BadLength { .. })));
-        assert!(matches!(decode(0x0A, 0x04, &[0xFF; 40]), Err(DecodeError::Invalid { .. })));
-        assert_eq!(decode(0x01, 0x04, &[0; 18]), Ok(UbxMessage::Other { class: 1, id: 4 }));
+        assert!(matches!(
+            decode(0x01, 0x07, &[0; 91]),
+            Err(DecodeError::BadLength { expected: 92, .. })
+        ));
+        assert!(matches!(
+            decode(0x01, 0x35, &[0; 9]),
+            Err(DecodeError::BadLength { .. })
+        ));
+        assert!(matches!(
+            decode(0x0A, 0x04, &[0xFF; 40]),
+            Err(DecodeError::Invalid { .. })
+        ));
+        assert_eq!(
+            decode(0x01, 0x04, &[0; 18]),
+            Ok(UbxMessage::Other { class: 1, id: 4 })
+        );
     }
 
     #[test]
     fn hp_split_round_trips_including_negative_values() {
-        for (lat, lon, h) in [(48_402_315_123i64, 11_739_812_987i64, 4_860_123i64), (-33_123_456_789, -70_987_654_321, -12_345)] {
+        for (lat, lon, h) in [
+            (48_402_315_123i64, 11_739_812_987i64, 4_860_123i64),
+            (-33_123_456_789, -70_987_654_321, -12_345),
+        ] {
             let hp = NavHpPosLlh::from_exact(7, lat, lon, h, h - 475_000);
-            let Ok(UbxMessage::NavHpPosLlh(d)) = decode(0x01, 0x14, &hp.to_payload()) else { panic!() };
-            assert_eq!((d.lat_e9(), d.lon_e9(), d.height_01mm(), d.hmsl_01mm()), (lat, lon, h, h - 475_000));
+            let Ok(UbxMessage::NavHpPosLlh(d)) = decode(0x01, 0x14, &hp.to_payload()) else {
+                panic!()
+            };
+            assert_eq!(
+                (d.lat_e9(), d.lon_e9(), d.height_01mm(), d.hmsl_01mm()),
+                (lat, lon, h, h - 475_000)
+            );
             assert!(d.lat_hp_e9.abs() <= 99 && d.height_hp_01mm.abs() <= 9);
         }
     }
@@ -841,10 +963,22 @@ mod tests {
         p[28..32].copy_from_slice(&13_250u32.to_le_bytes());
         p[32..36].copy_from_slice(&125u32.to_le_bytes());
         p[37] = 1;
-        let Ok(UbxMessage::NavSvin(s)) = decode(0x01, 0x3B, &p) else { panic!() };
+        let Ok(UbxMessage::NavSvin(s)) = decode(0x01, 0x3B, &p) else {
+            panic!()
+        };
         assert_eq!((s.dur_s, s.obs, s.valid, s.active), (125, 125, false, true));
         assert!((s.mean_acc_m() - 1.325).abs() < 1e-12);
-        let pvt = NavPvt { year: 2021, month: 6, day: 10, hour: 18, min: 18, sec: 55, nano_ns: 749_999_123, valid: 0x07, ..Default::default() };
+        let pvt = NavPvt {
+            year: 2021,
+            month: 6,
+            day: 10,
+            hour: 18,
+            min: 18,
+            sec: 55,
+            nano_ns: 749_999_123,
+            valid: 0x07,
+            ..Default::default()
+        };
         let ms = pvt.utc_unix_ms().unwrap();
         assert_eq!(ms % 86_400_000, ((18 * 60 + 18) * 60 + 55) * 1000 + 750);
         assert_eq!(civil_from_days(ms.div_euclid(86_400_000)), (2021, 6, 10));

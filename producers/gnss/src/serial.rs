@@ -58,7 +58,11 @@ pub struct SerialLink {
     stats: LinkStats,
 }
 
-fn open_port(path: &str, baud: u32, timeout: Duration) -> Result<Box<dyn serialport::SerialPort>, String> {
+fn open_port(
+    path: &str,
+    baud: u32,
+    timeout: Duration,
+) -> Result<Box<dyn serialport::SerialPort>, String> {
     serialport::new(path, baud)
         .timeout(timeout)
         .open()
@@ -94,7 +98,11 @@ impl SerialLink {
         self.port = None;
         self.stats.disconnects += 1;
         self.next_open_ns = monotonic_ns() + self.backoff_ns;
-        ReadOutcome::Lost(format!("{}: {why}; reopening in {} ms", self.path, self.backoff_ns / 1_000_000))
+        ReadOutcome::Lost(format!(
+            "{}: {why}; reopening in {} ms",
+            self.path,
+            self.backoff_ns / 1_000_000
+        ))
     }
 }
 
@@ -126,7 +134,14 @@ impl ByteLink for SerialLink {
         match port.read(buf) {
             Ok(0) => self.lose("end of file (device unplugged?)".into()),
             Ok(n) => ReadOutcome::Data(n),
-            Err(e) if matches!(e.kind(), std::io::ErrorKind::TimedOut | std::io::ErrorKind::WouldBlock | std::io::ErrorKind::Interrupted) => {
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::TimedOut
+                        | std::io::ErrorKind::WouldBlock
+                        | std::io::ErrorKind::Interrupted
+                ) =>
+            {
                 ReadOutcome::Idle
             }
             Err(e) => {
@@ -139,7 +154,9 @@ impl ByteLink for SerialLink {
     fn set_baud(&mut self, baud: u32) -> Result<(), String> {
         self.baud = baud;
         match &mut self.port {
-            Some(p) => p.set_baud_rate(baud).map_err(|e| format!("{}: cannot set {baud} Bd: {e}", self.path)),
+            Some(p) => p
+                .set_baud_rate(baud)
+                .map_err(|e| format!("{}: cannot set {baud} Bd: {e}", self.path)),
             None => Ok(()),
         }
     }
@@ -148,6 +165,8 @@ impl ByteLink for SerialLink {
         let Some(port) = &mut self.port else {
             return Err(format!("{}: device not open", self.path));
         };
-        port.write_all(data).and_then(|()| port.flush()).map_err(|e| format!("{}: write failed: {e}", self.path))
+        port.write_all(data)
+            .and_then(|()| port.flush())
+            .map_err(|e| format!("{}: write failed: {e}", self.path))
     }
 }

@@ -161,7 +161,12 @@ impl SimReceiver {
             RtkState::Fixed => (3, 0x83, self.model.num_sv, self.model.fixed_h_acc_m),
             RtkState::Float => (3, 0x43, self.model.num_sv, self.model.float_h_acc_m),
             RtkState::Gnss3d => (3, 0x01, self.model.num_sv, self.model.gnss3d_h_acc_m),
-            RtkState::NoFix => (0, 0x00, self.model.num_sv.min(3), 20.0 * self.model.gnss3d_h_acc_m),
+            RtkState::NoFix => (
+                0,
+                0x00,
+                self.model.num_sv.min(3),
+                20.0 * self.model.gnss3d_h_acc_m,
+            ),
         };
         let v_acc_m = 2.0 * h_acc_m;
 
@@ -215,7 +220,10 @@ impl SimReceiver {
             self.put(out, nav::CLASS_NAV, nav::ID_NAV_HPPOSLLH, &hp.to_payload());
         }
         if self.model.relposned {
-            let mut r = NavRelPosNed { itow_ms, ..Default::default() };
+            let mut r = NavRelPosNed {
+                itow_ms,
+                ..Default::default()
+            };
             match state {
                 RtkState::Fixed | RtkState::Float => {
                     let carr = if state == RtkState::Fixed { 2 } else { 1 };

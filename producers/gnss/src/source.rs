@@ -50,8 +50,21 @@ pub struct HwSource<L: ByteLink> {
 }
 
 impl<L: ByteLink> HwSource<L> {
-    pub fn new(link: L, link_stats: fn(&L) -> LinkStats, decoder: GnssDecoder, capture: Option<CaptureFile>) -> Self {
-        Self { link, link_stats, decoder, capture, capture_errors: 0, buf: Box::new([0; 4096]), lost: None }
+    pub fn new(
+        link: L,
+        link_stats: fn(&L) -> LinkStats,
+        decoder: GnssDecoder,
+        capture: Option<CaptureFile>,
+    ) -> Self {
+        Self {
+            link,
+            link_stats,
+            decoder,
+            capture,
+            capture_errors: 0,
+            buf: Box::new([0; 4096]),
+            lost: None,
+        }
     }
 }
 
@@ -70,7 +83,8 @@ impl<L: ByteLink> SensorSource for HwSource<L> {
                 self.lost = None;
                 let bytes = &self.buf[..n.min(4096)];
                 record(&mut self.capture, t, bytes, &mut self.capture_errors);
-                self.decoder.feed(t, bytes, &mut emit_fix(emit), &mut |_| {});
+                self.decoder
+                    .feed(t, bytes, &mut emit_fix(emit), &mut |_| {});
             }
             ReadOutcome::Idle => {}
             ReadOutcome::Reopened => {
@@ -152,10 +166,16 @@ impl SensorSource for SimSource {
         while self.rx.next_available_ns() <= now_ns {
             self.bytes.clear();
             let (t_avail, _) = self.rx.produce(&mut self.bytes);
-            record(&mut self.capture, t_avail, &self.bytes, &mut self.capture_errors);
+            record(
+                &mut self.capture,
+                t_avail,
+                &self.bytes,
+                &mut self.capture_errors,
+            );
             // Timeouts due before these bytes arrived close first.
             self.decoder.poll(t_avail, &mut emit_fix(emit));
-            self.decoder.feed(t_avail, &self.bytes, &mut emit_fix(emit), &mut |_| {});
+            self.decoder
+                .feed(t_avail, &self.bytes, &mut emit_fix(emit), &mut |_| {});
         }
         self.decoder.poll(now_ns, &mut emit_fix(emit));
         Ok(())
@@ -194,8 +214,22 @@ pub struct ReplaySource {
 }
 
 impl ReplaySource {
-    pub fn new(kind: ReplayKind, records: Vec<ReplayRecord>, speed: Speed, decoder: GnssDecoder) -> Self {
-        Self { records, kind, next: 0, speed, start_ns: None, last_poll_ns: 0, decoder, done: false }
+    pub fn new(
+        kind: ReplayKind,
+        records: Vec<ReplayRecord>,
+        speed: Speed,
+        decoder: GnssDecoder,
+    ) -> Self {
+        Self {
+            records,
+            kind,
+            next: 0,
+            speed,
+            start_ns: None,
+            last_poll_ns: 0,
+            decoder,
+            done: false,
+        }
     }
 
     pub fn decoder(&self) -> &GnssDecoder {
@@ -207,7 +241,9 @@ impl SensorSource for ReplaySource {
     type Sample = GnssFix;
 
     fn next_due_ns(&self) -> Option<u64> {
-        let Some(start) = self.start_ns else { return Some(0) };
+        let Some(start) = self.start_ns else {
+            return Some(0);
+        };
         match (self.speed, self.records.get(self.next)) {
             (Speed::Max, _) | (_, None) => Some(self.last_poll_ns),
             (Speed::Real, Some(r)) => {
@@ -228,7 +264,8 @@ impl SensorSource for ReplaySource {
                 break;
             }
             self.decoder.poll(t, &mut emit_fix(emit));
-            self.decoder.feed(t, &r.bytes, &mut emit_fix(emit), &mut |_| {});
+            self.decoder
+                .feed(t, &r.bytes, &mut emit_fix(emit), &mut |_| {});
             self.next += 1;
             fed += 1;
         }
@@ -245,7 +282,10 @@ impl SensorSource for ReplaySource {
         self.decoder.report(h);
         h.set_counter("replay_pieces", self.records.len() as i64);
         h.set_counter("replay_played", self.next as i64);
-        h.set_counter("replay_is_capture", (self.kind == ReplayKind::Capture) as i64);
+        h.set_counter(
+            "replay_is_capture",
+            (self.kind == ReplayKind::Capture) as i64,
+        );
         h.set_message(&self.decoder.status_line());
     }
 

@@ -27,7 +27,11 @@ fn mon_ver() -> Vec<u8> {
 
 /// A fake receiver on the master side: answers each configuration frame (in order) per
 /// `answer(i)`: Some(true) ACK, Some(false) NAK, None silence. Returns the frames it received.
-fn fake_receiver(mut master: TTYPort, expected: Vec<Vec<u8>>, answer: fn(usize) -> Option<bool>) -> mpsc::Receiver<Vec<Vec<u8>>> {
+fn fake_receiver(
+    mut master: TTYPort,
+    expected: Vec<Vec<u8>>,
+    answer: fn(usize) -> Option<bool>,
+) -> mpsc::Receiver<Vec<Vec<u8>>> {
     let (tx, rx) = mpsc::channel();
     std::thread::spawn(move || {
         let mut got: Vec<Vec<u8>> = Vec::new();
@@ -81,22 +85,58 @@ fn frames(steps: &[Step]) -> Vec<Vec<u8>> {
 
 #[test]
 fn rover_configuration_sends_the_exact_frames_and_waits_for_each_ack() {
-    let steps = configure::rover_steps(&RoverOptions { current_baud: 115_200, baud: 115_200, rate_hz: 5.0, save: true }).unwrap();
+    let steps = configure::rover_steps(&RoverOptions {
+        current_baud: 115_200,
+        baud: 115_200,
+        rate_hz: 5.0,
+        save: true,
+    })
+    .unwrap();
     let (master, mut link) = link();
     let got = fake_receiver(master, frames(&steps), |_| Some(true));
     let mut answers = Vec::new();
-    run_steps(&mut link, &steps, Duration::from_secs(3), &mut |i, _, a| answers.push((i, a.clone()))).unwrap();
+    run_steps(&mut link, &steps, Duration::from_secs(3), &mut |i, _, a| {
+        answers.push((i, a.clone()))
+    })
+    .unwrap();
     let got = got.recv_timeout(Duration::from_secs(20)).unwrap();
-    assert_eq!(got, frames(&steps), "the receiver saw exactly these frames, in order");
+    assert_eq!(
+        got,
+        frames(&steps),
+        "the receiver saw exactly these frames, in order"
+    );
     assert_eq!(answers.len(), steps.len());
-    assert_eq!(answers[0].1, Answer::Version("ROM CORE 3.0 / 00080000 / FWVER=HPG 1.40REF".into()));
+    assert_eq!(
+        answers[0].1,
+        Answer::Version("ROM CORE 3.0 / 00080000 / FWVER=HPG 1.40REF".into())
+    );
     assert!(answers[1..].iter().all(|(_, a)| *a == Answer::Ack));
     // Spot checks of the bytes on the wire (verified frames from sensors.md).
-    assert_eq!(got[2], [0xB5, 0x62, 0x06, 0x08, 0x06, 0x00, 0xC8, 0x00, 0x01, 0x00, 0x01, 0x00, 0xDE, 0x6A]);
-    assert_eq!(got[3], [0xB5, 0x62, 0x06, 0x01, 0x08, 0x00, 0x01, 0x07, 0x00, 0x01, 0x00, 0x01, 0x00, 0x00, 0x19, 0xE4]);
+    assert_eq!(
+        got[2],
+        [
+            0xB5, 0x62, 0x06, 0x08, 0x06, 0x00, 0xC8, 0x00, 0x01, 0x00, 0x01, 0x00, 0xDE, 0x6A
+        ]
+    );
+    assert_eq!(
+        got[3],
+        [
+            0xB5, 0x62, 0x06, 0x01, 0x08, 0x00, 0x01, 0x07, 0x00, 0x01, 0x00, 0x01, 0x00, 0x00,
+            0x19, 0xE4
+        ]
+    );
     // CFG-PRT: UART1, 8N1, 115200, in UBX+RTCM3 (0x21), out UBX.
-    assert_eq!(&got[1][6..26], &[1, 0, 0, 0, 0xC0, 0x08, 0, 0, 0x00, 0xC2, 0x01, 0x00, 0x21, 0, 0x01, 0, 0, 0, 0, 0]);
-    assert_eq!(got.last().unwrap()[..4], [0xB5, 0x62, 0x06, 0x09], "saved to flash last");
+    assert_eq!(
+        &got[1][6..26],
+        &[
+            1, 0, 0, 0, 0xC0, 0x08, 0, 0, 0x00, 0xC2, 0x01, 0x00, 0x21, 0, 0x01, 0, 0, 0, 0, 0
+        ]
+    );
+    assert_eq!(
+        got.last().unwrap()[..4],
+        [0xB5, 0x62, 0x06, 0x09],
+        "saved to flash last"
+    );
 }
 
 #[test]
@@ -104,7 +144,10 @@ fn a_nak_stops_the_run_and_names_the_step() {
     let steps = configure::base_steps(&BaseOptions {
         current_baud: 115_200,
         baud: 115_200,
-        mode: BaseMode::SurveyIn { min_duration_s: 120, accuracy_limit_m: 1.0 },
+        mode: BaseMode::SurveyIn {
+            min_duration_s: 120,
+            accuracy_limit_m: 1.0,
+        },
         save: true,
     })
     .unwrap();
@@ -112,20 +155,45 @@ fn a_nak_stops_the_run_and_names_the_step() {
     // NAK the 4th frame: CFG-TMODE3 (a rover-only NEO-M8P-0 refuses base mode).
     let _got = fake_receiver(master, frames(&steps)[..4].to_vec(), |i| Some(i != 3));
     let mut acked = 0;
-    let e = run_steps(&mut link, &steps, Duration::from_secs(3), &mut |_, _, _| acked += 1).unwrap_err();
+    let e = run_steps(&mut link, &steps, Duration::from_secs(3), &mut |_, _, _| {
+        acked += 1
+    })
+    .unwrap_err();
     assert_eq!(acked, 3);
     assert!(e.starts_with("step 4/"), "{e}");
-    assert!(e.contains("CFG-TMODE3 survey-in") && e.contains("ACK-NAK"), "{e}");
+    assert!(
+        e.contains("CFG-TMODE3 survey-in") && e.contains("ACK-NAK"),
+        "{e}"
+    );
 }
 
 #[test]
 fn a_silent_receiver_times_out_plainly() {
-    let steps = configure::rover_steps(&RoverOptions { current_baud: 9600, baud: 9600, rate_hz: 5.0, save: false }).unwrap();
+    let steps = configure::rover_steps(&RoverOptions {
+        current_baud: 9600,
+        baud: 9600,
+        rate_hz: 5.0,
+        save: false,
+    })
+    .unwrap();
     let (master, mut link) = link();
     let got = fake_receiver(master, frames(&steps)[..1].to_vec(), |_| None);
     let t = Instant::now();
-    let e = run_steps(&mut link, &steps, Duration::from_millis(400), &mut |_, _, _| {}).unwrap_err();
+    let e = run_steps(
+        &mut link,
+        &steps,
+        Duration::from_millis(400),
+        &mut |_, _, _| {},
+    )
+    .unwrap_err();
     assert!(t.elapsed() >= Duration::from_millis(400));
-    assert!(e.starts_with("step 1/10 MON-VER poll") && e.contains("no answer within 400 ms"), "{e}");
-    assert_eq!(got.recv_timeout(Duration::from_secs(20)).unwrap(), frames(&steps)[..1].to_vec(), "the poll was sent");
+    assert!(
+        e.starts_with("step 1/10 MON-VER poll") && e.contains("no answer within 400 ms"),
+        "{e}"
+    );
+    assert_eq!(
+        got.recv_timeout(Duration::from_secs(20)).unwrap(),
+        frames(&steps)[..1].to_vec(),
+        "the poll was sent"
+    );
 }

@@ -35,14 +35,25 @@ fn frame_run(data: &[u8], chunk: usize) -> Run {
             }
             FramerEvent::Frame(Frame::Rtcm3(r)) => frames.push(('R', r.msg_type, r.payload.len())),
             FramerEvent::Frame(Frame::Nmea(n)) => frames.push(('N', 0, n.sentence.len())),
-            FramerEvent::Corrupt(what) => diags.push(Diagnostic::Corrupt { offset: info.offset, what }),
+            FramerEvent::Corrupt(what) => diags.push(Diagnostic::Corrupt {
+                offset: info.offset,
+                what,
+            }),
         });
     }
-    Run { frames, diags, stats: *fr.stats(), pending: fr.pending() }
+    Run {
+        frames,
+        diags,
+        stats: *fr.stats(),
+        pending: fr.pending(),
+    }
 }
 
 fn decode(data: &[u8], chunk: usize) -> (Vec<Epoch>, GnssDecoder, Vec<Diagnostic>) {
-    let mut d = GnssDecoder::new(EpochConfig::default(), EnuResolver::new(OriginMode::FirstFix));
+    let mut d = GnssDecoder::new(
+        EpochConfig::default(),
+        EnuResolver::new(OriginMode::FirstFix),
+    );
     let mut epochs = Vec::new();
     let mut diags = Vec::new();
     for c in data.chunks(chunk) {
@@ -54,7 +65,10 @@ fn decode(data: &[u8], chunk: usize) -> (Vec<Epoch>, GnssDecoder, Vec<Diagnostic
 
 fn count(run: &Run, kind: char, class: u8, id: u8) -> usize {
     let key = (class as u16) << 8 | id as u16;
-    run.frames.iter().filter(|f| f.0 == kind && f.1 == key).count()
+    run.frames
+        .iter()
+        .filter(|f| f.0 == kind && f.1 == key)
+        .count()
 }
 
 const ALL: [&str; 17] = [
@@ -83,13 +97,20 @@ fn every_log_gives_the_same_output_for_any_chunking() {
         let data = read(name);
         let whole = frame_run(&data, data.len().max(1));
         for chunk in [1, 2, 7, 37, 256] {
-            assert_eq!(frame_run(&data, chunk), whole, "{name}: framing differs for {chunk}-byte chunks");
+            assert_eq!(
+                frame_run(&data, chunk),
+                whole,
+                "{name}: framing differs for {chunk}-byte chunks"
+            );
         }
         let (e_whole, _, d_whole) = decode(&data, data.len().max(1));
         for chunk in [1, 37] {
             let (e, _, d) = decode(&data, chunk);
             assert_eq!(e, e_whole, "{name}: epochs differ for {chunk}-byte chunks");
-            assert_eq!(d, d_whole, "{name}: diagnostics differ for {chunk}-byte chunks");
+            assert_eq!(
+                d, d_whole,
+                "{name}: diagnostics differ for {chunk}-byte chunks"
+            );
         }
     }
 }
@@ -105,8 +126,14 @@ fn neo_m8p_log_frames_and_epochs() {
     assert_eq!(count(&run, 'U', 0x02, 0x32), 12);
     assert_eq!(run.stats.ubx_frames, 59 * 8 + 12);
     assert_eq!(run.stats.corrupt(), 0);
-    assert_eq!(run.stats.junk_bytes, 598, "the gpsd JSON block before the first B5 62");
-    assert_eq!(run.pending, 17, "the cut-off final NAV-PVT is held, not emitted");
+    assert_eq!(
+        run.stats.junk_bytes, 598,
+        "the gpsd JSON block before the first B5 62"
+    );
+    assert_eq!(
+        run.pending, 17,
+        "the cut-off final NAV-PVT is held, not emitted"
+    );
 
     let (epochs, d, diags) = decode(&data, 37);
     assert!(diags.is_empty(), "{diags:?}");
@@ -120,12 +147,21 @@ fn neo_m8p_log_frames_and_epochs() {
         assert_eq!(e.closed_by, CloseReason::Eoe);
         let f = &e.fix;
         assert!(f.has(GnssFix::FLAG_CLOSED_BY_EOE) && f.has(GnssFix::FLAG_GNSS_FIX_OK));
-        assert!(f.has(GnssFix::FLAG_HAS_RELPOS), "every epoch has a RELPOSNED v0");
-        assert!(!f.has(GnssFix::FLAG_RELPOS_VALID), "relPosValid = 0: no base link");
+        assert!(
+            f.has(GnssFix::FLAG_HAS_RELPOS),
+            "every epoch has a RELPOSNED v0"
+        );
+        assert!(
+            !f.has(GnssFix::FLAG_RELPOS_VALID),
+            "relPosValid = 0: no base link"
+        );
         assert_eq!((f.fix_type, f.carr_soln, f.num_sv), (3, 0, 9));
         assert!((2.42..=2.52).contains(&f.h_acc_m), "{}", f.h_acc_m);
         assert!((f.p_dop - 2.48).abs() < 0.05, "pDOP {}", f.p_dop);
-        assert!(!f.has(GnssFix::FLAG_HIGH_PRECISION), "no HPPOSLLH in this log");
+        assert!(
+            !f.has(GnssFix::FLAG_HIGH_PRECISION),
+            "no HPPOSLLH in this log"
+        );
     }
     // The NAV-SAT summary reaches the health counters.
     let sat = d.sat().unwrap();
@@ -137,9 +173,17 @@ fn neo_m8p_log_frames_and_epochs() {
 fn other_gpsd_logs_frame_exactly() {
     let m8n = frame_run(&read("gpsd/ublox-neo-m8n.log"), 37);
     assert_eq!(count(&m8n, 'U', 0x01, 0x07), 24);
-    assert_eq!(count(&m8n, 'U', 0x01, 0x20), 23, "+1 truncated NAV-TIMEGPS held");
+    assert_eq!(
+        count(&m8n, 'U', 0x01, 0x20),
+        23,
+        "+1 truncated NAV-TIMEGPS held"
+    );
     assert_eq!(count(&m8n, 'U', 0x01, 0x35), 5);
-    assert_eq!((m8n.stats.junk_bytes, m8n.pending), (3, 23), "0A E0 00 before the first frame");
+    assert_eq!(
+        (m8n.stats.junk_bytes, m8n.pending),
+        (3, 23),
+        "0A E0 00 before the first frame"
+    );
     let rtk = frame_run(&read("gpsd/ublox-zed-f9p-rtk.log"), 37);
     assert_eq!(rtk.stats.ubx_frames, 70);
     let hp = frame_run(&read("gpsd/ublox-zed-f9p-hp.log"), 37);
@@ -153,17 +197,31 @@ fn other_gpsd_logs_frame_exactly() {
 
 #[test]
 fn rtcm3_frames_are_crc_checked_in_order_and_no_ubx_frame_is_lost() {
-    let types = |r: &Run| r.frames.iter().filter(|f| f.0 == 'R').map(|f| f.1).collect::<Vec<_>>();
+    let types = |r: &Run| {
+        r.frames
+            .iter()
+            .filter(|f| f.0 == 'R')
+            .map(|f| f.1)
+            .collect::<Vec<_>>()
+    };
     let mixed = frame_run(&read("pyubx2/pygpsdata-MIXED-RTCM3.log"), 1);
     assert_eq!(types(&mixed), [1005, 4072, 1077, 1087, 1097, 1127, 1230]);
     assert_eq!((mixed.stats.ubx_frames, mixed.stats.nmea_frames), (1, 2));
     assert_eq!(mixed.stats.frames(), 10);
 
     let bad = frame_run(&read("pyubx2/pygpsdata-MIXED-RTCM3BADCRC.log"), 1);
-    assert_eq!(types(&bad), [4072, 1077, 1087, 1097, 1127, 1230], "the corrupted 1005 is rejected");
+    assert_eq!(
+        types(&bad),
+        [4072, 1077, 1087, 1097, 1127, 1230],
+        "the corrupted 1005 is rejected"
+    );
     assert_eq!(bad.stats.rtcm3_bad_crc, 1);
     assert_eq!((bad.stats.ubx_frames, bad.stats.nmea_frames), (1, 2));
-    assert_eq!(bad.stats.junk_bytes, 19 + 6, "the rejected 1005 frame's bytes");
+    assert_eq!(
+        bad.stats.junk_bytes,
+        19 + 6,
+        "the rejected 1005 frame's bytes"
+    );
 
     let name = "gpsd/ublox-f9p-rtcm.log";
     let run = frame_run(&read(name), 37);
@@ -207,20 +265,38 @@ fn corrupt_pyubx2_streams_lose_only_the_corrupt_frames() {
     ] {
         let r = frame_run(&read(name), 1);
         assert_eq!(
-            (r.stats.ubx_frames, r.stats.nmea_frames, r.stats.ubx_bad_checksum, r.stats.junk_bytes, r.pending),
+            (
+                r.stats.ubx_frames,
+                r.stats.nmea_frames,
+                r.stats.ubx_bad_checksum,
+                r.stats.junk_bytes,
+                r.pending
+            ),
             (ubx, nmea, bad, junk, pending),
             "{name}"
         );
-        assert_eq!(r.diags.len() as u64, bad, "{name}: one diagnostic per rejected frame");
+        assert_eq!(
+            r.diags.len() as u64,
+            bad,
+            "{name}: one diagnostic per rejected frame"
+        );
     }
     // BADCK2's diagnostics point at the corrupt NAV-SAT (file offset 758).
     let r = frame_run(&read("pyubx2/pygpsdata-BADCK2.log"), 1);
-    assert!(matches!(r.diags[0], Diagnostic::Corrupt { offset: 758, .. }), "{:?}", r.diags);
+    assert!(
+        matches!(r.diags[0], Diagnostic::Corrupt { offset: 758, .. }),
+        "{:?}",
+        r.diags
+    );
     // The MIXED stream decodes into its 39 epochs of 1 Hz.
     let (epochs, _, diags) = decode(&read("pyubx2/pygpsdata-MIXED.log"), 37);
     assert_eq!(epochs.len(), 39);
     assert!(diags.is_empty());
-    assert!(epochs.windows(2).all(|w| w[1].fix.itow_ms - w[0].fix.itow_ms == 1000));
+    assert!(
+        epochs
+            .windows(2)
+            .all(|w| w[1].fix.itow_ms - w[0].fix.itow_ms == 1000)
+    );
 }
 
 #[test]
@@ -230,12 +306,18 @@ fn relposned_v1_is_never_read_as_v0() {
     assert_eq!(d.stats().unsupported_version, 2);
     assert_eq!(diags.len(), 2);
     for g in &diags {
-        assert!(g.to_string().contains("NAV-RELPOSNED: message version 1"), "{g}");
+        assert!(
+            g.to_string().contains("NAV-RELPOSNED: message version 1"),
+            "{g}"
+        );
     }
     assert_eq!(epochs.len(), 2);
     for e in &epochs {
         assert!(!e.fix.has(GnssFix::FLAG_HAS_RELPOS));
-        assert!(e.fix.has(GnssFix::FLAG_HIGH_PRECISION), "its HPPOSLLH is used");
+        assert!(
+            e.fix.has(GnssFix::FLAG_HIGH_PRECISION),
+            "its HPPOSLLH is used"
+        );
     }
 }
 
@@ -255,7 +337,11 @@ fn hpposllh_integer_arithmetic_reproduces_the_check_values() {
     assert_eq!(h.lat_e9(), 53_337_816_927);
     assert_eq!(h.lon_e9(), -2_056_673_696);
     assert_eq!(h.height_01mm(), 2_817_858);
-    assert_eq!(h.hmsl_01mm(), 2_335_227, "233.5227 m, not the crate's 233.223");
+    assert_eq!(
+        h.hmsl_01mm(),
+        2_335_227,
+        "233.5227 m, not the crate's 233.223"
+    );
     assert_eq!(h.h_acc_01mm, 3350);
     assert!((h.hmsl_m() - 233.5227).abs() < 1e-9);
     assert!((h.lat_deg() - 53.337_816_927).abs() < 1e-12);
@@ -268,7 +354,12 @@ fn parse_iso_ms(s: &str) -> i64 {
     let n = |a: usize, b: usize| s[a..b].parse::<i64>().unwrap();
     let days = nav::days_from_civil(n(0, 4), n(5, 7), n(8, 10));
     let frac = s[19..].trim_end_matches('Z');
-    let ms = if frac.is_empty() { 0 } else { (frac[1..].parse::<f64>().unwrap() * 10f64.powi(-(frac.len() as i32 - 1)) * 1000.0).round() as i64 };
+    let ms = if frac.is_empty() {
+        0
+    } else {
+        (frac[1..].parse::<f64>().unwrap() * 10f64.powi(-(frac.len() as i32 - 1)) * 1000.0).round()
+            as i64
+    };
     days * 86_400_000 + n(11, 13) * 3_600_000 + n(14, 16) * 60_000 + n(17, 19) * 1000 + ms
 }
 
@@ -305,15 +396,32 @@ fn every_gpsd_log_matches_gpsd_tpv_reports() {
                 .find(|e| e.pvt.utc_unix_ms() == Some(ms))
                 .unwrap_or_else(|| panic!("{name}: no epoch at {}", t["time"]));
             let f = &e.fix;
-            let num = |k: &str| t[k].as_f64().unwrap_or_else(|| panic!("{name}: {k} missing"));
-            assert!((f.lat_deg - num("lat")).abs() <= 1e-9, "{name} lat {} {}", f.lat_deg, num("lat"));
+            let num = |k: &str| {
+                t[k].as_f64()
+                    .unwrap_or_else(|| panic!("{name}: {k} missing"))
+            };
+            assert!(
+                (f.lat_deg - num("lat")).abs() <= 1e-9,
+                "{name} lat {} {}",
+                f.lat_deg,
+                num("lat")
+            );
             assert!((f.lon_deg - num("lon")).abs() <= 1e-9, "{name} lon");
             assert!((f.height_m - num("altHAE")).abs() <= 1e-3, "{name} altHAE");
             let msl_tol = if hp { 1e-3 } else { 5e-4 };
             assert!((f.hmsl_m - num("altMSL")).abs() <= msl_tol, "{name} altMSL");
-            assert!((e.pvt.h_acc_mm as f64 * 1e-3 - num("eph")).abs() <= 1e-3, "{name} eph");
-            assert!((f.h_acc_m - num("eph")).abs() <= 1e-3, "{name} eph vs fix h_acc");
-            assert!((e.pvt.g_speed_mmps as f64 * 1e-3 - num("speed")).abs() <= 1e-3, "{name} speed");
+            assert!(
+                (e.pvt.h_acc_mm as f64 * 1e-3 - num("eph")).abs() <= 1e-3,
+                "{name} eph"
+            );
+            assert!(
+                (f.h_acc_m - num("eph")).abs() <= 1e-3,
+                "{name} eph vs fix h_acc"
+            );
+            assert!(
+                (e.pvt.g_speed_mmps as f64 * 1e-3 - num("speed")).abs() <= 1e-3,
+                "{name} speed"
+            );
             let mode = match f.fix_type {
                 2 => 2,
                 3 | 4 => 3,
