@@ -75,7 +75,7 @@ impl CaptureFile {
             .write_all(self.line.as_bytes())
             .map_err(|e| format!("capture {}: {e}", self.path))?;
         // Flushed every few reads so a crash loses little (SIGTERM exits cleanly and flushes).
-        if self.reads % 16 == 0 {
+        if self.reads.is_multiple_of(16) {
             self.out
                 .flush()
                 .map_err(|e| format!("capture {}: {e}", self.path))?;

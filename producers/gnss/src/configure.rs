@@ -306,7 +306,7 @@ pub fn base_steps(o: &BaseOptions) -> Result<Vec<Step>, String> {
             position,
             accuracy_m,
         } => {
-            if !position.is_valid() || !(accuracy_m.is_finite() && accuracy_m > 0.0) {
+            if !(position.is_valid() && accuracy_m.is_finite() && accuracy_m > 0.0) {
                 return Err(
                     "fixed base position: lat/lon/height must be valid and the accuracy > 0 m"
                         .into(),

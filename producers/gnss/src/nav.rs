@@ -548,7 +548,7 @@ pub fn decode(class: u8, id: u8, payload: &[u8]) -> Result<UbxMessage<'_>, Decod
             }))
         }
         (CLASS_NAV, ID_NAV_SAT) => {
-            if payload.len() < 8 || (payload.len() - 8) % 12 != 0 {
+            if payload.len() < 8 || !(payload.len() - 8).is_multiple_of(12) {
                 return Err(DecodeError::BadLength {
                     class,
                     id,
@@ -622,7 +622,7 @@ pub fn decode(class: u8, id: u8, payload: &[u8]) -> Result<UbxMessage<'_>, Decod
             }
         }
         (CLASS_MON, ID_MON_VER) => {
-            if payload.len() < 40 || (payload.len() - 40) % 30 != 0 {
+            if payload.len() < 40 || !(payload.len() - 40).is_multiple_of(30) {
                 return Err(DecodeError::BadLength {
                     class,
                     id,
@@ -795,8 +795,8 @@ impl NavRelPosNed {
 
     /// Splits an exact vector (0.1 mm) into cm + HP parts (rounded, HP within ±50).
     pub fn set_rel_pos_01mm(&mut self, v: [i64; 3]) {
-        for i in 0..3 {
-            let (q, r) = (v[i].div_euclid(100), v[i].rem_euclid(100));
+        for (i, x) in v.into_iter().enumerate() {
+            let (q, r) = (x.div_euclid(100), x.rem_euclid(100));
             let (q, r) = if r >= 50 { (q + 1, r - 100) } else { (q, r) };
             self.rel_pos_cm[i] = q as i32;
             self.rel_pos_hp_01mm[i] = r as i8;
@@ -818,10 +818,11 @@ mod tests {
         let data = std::fs::read(NAVHPPOS).unwrap();
         let mut out = None;
         Framer::new().push(0, &data, &mut |ev, _| {
-            if let FramerEvent::Frame(Frame::Ubx(u)) = ev {
-                if (u.class, u.id) == (CLASS_NAV, ID_NAV_HPPOSLLH) && out.is_none() {
-                    out = Some(u.payload.to_vec());
-                }
+            if let FramerEvent::Frame(Frame::Ubx(u)) = ev
+                && (u.class, u.id) == (CLASS_NAV, ID_NAV_HPPOSLLH)
+                && out.is_none()
+            {
+                out = Some(u.payload.to_vec());
             }
         });
         out.unwrap()

@@ -24,10 +24,10 @@ fn emit_fix(emit: &mut dyn FnMut(GnssFix)) -> impl FnMut(&Epoch) + '_ {
 }
 
 fn record(capture: &mut Option<CaptureFile>, t_ns: u64, bytes: &[u8], errors: &mut u64) {
-    if let Some(c) = capture {
-        if c.record(t_ns, bytes).is_err() {
-            *errors += 1;
-        }
+    if let Some(c) = capture
+        && c.record(t_ns, bytes).is_err()
+    {
+        *errors += 1;
     }
 }
 

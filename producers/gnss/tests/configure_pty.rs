@@ -40,10 +40,7 @@ fn fake_receiver(
         let deadline = Instant::now() + Duration::from_secs(20);
         let _ = master.set_timeout(Duration::from_millis(20));
         while got.len() < expected.len() && Instant::now() < deadline {
-            let n = match master.read(&mut buf) {
-                Ok(n) => n,
-                Err(_) => 0,
-            };
+            let n: usize = master.read(&mut buf).unwrap_or_default();
             let mut replies: Vec<Vec<u8>> = Vec::new();
             framer.push(0, &buf[..n], &mut |ev, _| {
                 if let FramerEvent::Frame(Frame::Ubx(u)) = ev {

@@ -326,10 +326,10 @@ fn hpposllh_integer_arithmetic_reproduces_the_check_values() {
     let data = read("pyubx2/pygpsdata-NAVHPPOS.log");
     let mut hp = Vec::new();
     Framer::new().push(0, &data, &mut |ev, _| {
-        if let FramerEvent::Frame(Frame::Ubx(u)) = ev {
-            if let Ok(UbxMessage::NavHpPosLlh(h)) = nav::decode(u.class, u.id, u.payload) {
-                hp.push(h);
-            }
+        if let FramerEvent::Frame(Frame::Ubx(u)) = ev
+            && let Ok(UbxMessage::NavHpPosLlh(h)) = nav::decode(u.class, u.id, u.payload)
+        {
+            hp.push(h);
         }
     });
     assert_eq!(hp.len(), 2);
