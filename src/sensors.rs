@@ -24,6 +24,10 @@ pub fn validate_settings(sensor: Source, table: toml::Table) -> Result<(), Confi
         }
         None => return Err(err("backend", "missing".into())),
     }
-    let _ = sensor;
-    Ok(())
+    let origin = agriloc_producer_runtime::settings::COMMAND_LINE;
+    use agriloc_producer_runtime::settings::from_table;
+    match sensor {
+        Source::Gnss => from_table::<agriloc_gnss::GnssSettings>(table, origin).map(|_| ()),
+        _ => Ok(()),
+    }
 }
