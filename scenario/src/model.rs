@@ -309,6 +309,12 @@ pub struct MagModel {
     pub gain_lsb_per_gauss: u32,
     #[serde(rename = "disturbance")]
     pub disturbances: Vec<MagDisturbance>,
+    /// Probability that one I2C transaction with the simulated chip is not acknowledged (a
+    /// flaky bus, long wires): exercises the driver's bounded retries.
+    pub nack_probability: f64,
+    /// The self-test strap field relative to the datasheet's nominal 1.16 / 1.16 / 1.08 Ga
+    /// (a part-to-part spread; a dead strap would be 0).
+    pub bias_field_scale: f64,
 }
 
 impl Default for MagModel {
@@ -324,6 +330,8 @@ impl Default for MagModel {
             noise_gauss: 0.0015,
             gain_lsb_per_gauss: 1090,
             disturbances: Vec::new(),
+            nack_probability: 0.0,
+            bias_field_scale: 1.0,
         }
     }
 }

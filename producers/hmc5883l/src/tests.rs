@@ -1,0 +1,362 @@
+//! Tests of the assembled backends: sources, settings, the calibration workflow.
+
+use std::path::PathBuf;
+
+use agriloc_producer_runtime::settings::from_pairs;
+use agriloc_producer_runtime::{SensorSource, SimContext, VirtualClock};
+use agriloc_scenario::Scenario;
+use shm_types::{Health, MagSample, Message};
+
+use super::*;
+use crate::calibration::MatrixRoot;
+use crate::cli::{RootArg, calibrate, check, self_test_sim, simulate_capture_file};
+
+struct TempDir(PathBuf);
+
+impl TempDir {
+    fn new(name: &str) -> Self {
+        let p = std::env::temp_dir().join(format!("agriloc-mag-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&p);
+        std::fs::create_dir_all(&p).unwrap();
+        Self(p)
+    }
+    fn path(&self, f: &str) -> PathBuf {
+        self.0.join(f)
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// Polls a source at its due times until `until_ns` (as the producer loop and the benchmark do).
+fn drive<S: SensorSource>(src: &mut S, until_ns: u64) -> Vec<S::Sample> {
+    let mut out = Vec::new();
+    while let Some(due) = src.next_due_ns() {
+        if due > until_ns || src.finished() {
+            break;
+        }
+        let _ = src.poll(due, &mut |s| out.push(s));
+    }
+    out
+}
+
+fn demo_ctx(seed: u64) -> SimContext {
+    SimContext::new(Scenario::default(), Some(seed), 10_000_000_000)
+}
+
+fn heading_err_deg(s: &MagSample, ctx: &SimContext, declination_deg: f64) -> f64 {
+    let truth = ctx.truth_at_ns(s.header.t_meas_ns);
+    let true_compass = (90.0 - truth.heading_rad.to_degrees()).rem_euclid(360.0);
+    let h = (s.heading_mag_rad.to_degrees() + declination_deg).rem_euclid(360.0);
+    (h - true_compass + 540.0).rem_euclid(360.0) - 180.0
+}
+
+#[test]
+fn the_sim_pipeline_path_is_calibrated_and_meets_the_heading_target() {
+    let dir = TempDir::new("pipeline");
+    let ctx = demo_ctx(1);
+    let cal = dir.path("sim-cal.toml");
+    let report = calibrate_sim(&ctx, &cal).unwrap();
+    assert!(
+        report.check.heading_err_after_deg < 1.0,
+        "{:?}",
+        report.check
+    );
+    assert!(
+        report.check.heading_err_before_deg > 5.0,
+        "{:?}",
+        report.check
+    );
+
+    let settings = MagSettings {
+        calibration: Some(cal.clone()),
+        ..MagSettings::default()
+    };
+    let mut src = sim_source(&ctx, &settings).unwrap();
+    assert_eq!(
+        src.next_due_ns(),
+        Some(ctx.t0_ns),
+        "first read on scenario time 0"
+    );
+    let end = ctx.end_ns();
+    let samples = drive(&mut src, end);
+    let period = DataRate::Hz75.period_ns();
+    assert_eq!(samples.len() as u64, (end - ctx.t0_ns) / period + 1);
+    for w in samples.windows(2) {
+        assert_eq!(w[1].header.t_meas_ns - w[0].header.t_meas_ns, period);
+    }
+    let decl = ctx.scenario.mag.declination_deg;
+    let errs: Vec<f64> = samples
+        .iter()
+        .map(|s| {
+            assert!(s.has(MagSample::FLAG_CALIBRATED));
+            assert!(!s.has(MagSample::FLAG_OVERFLOW));
+            assert!((s.field_norm - 1.0).abs() < 0.02, "|w| = {}", s.field_norm);
+            assert_eq!(s.gain_lsb_per_gauss, 1090);
+            heading_err_deg(s, &ctx, decl)
+        })
+        .collect();
+    let mean_abs = errs.iter().map(|e| e.abs()).sum::<f64>() / errs.len() as f64;
+    let max_abs = errs.iter().fold(0.0f64, |a, e| a.max(e.abs()));
+    // No offset removed here: this is the absolute heading error of the published samples
+    // over the whole demo run, turns included (the chip's measurement lags the read by up to
+    // one 13 ms period).
+    assert!(
+        mean_abs < 1.0,
+        "mean |heading error| {mean_abs:.3}° (max {max_abs:.3}°)"
+    );
+    let mut h = Health::zeroed();
+    src.report(&mut h);
+    assert_eq!(h.counter("samples"), Some(samples.len() as i64));
+    assert_eq!(h.counter("i2c_failures"), Some(0));
+    assert!(h.message().contains("calibrated"), "{}", h.message());
+
+    // Without the calibration the same run is off by degrees (hard iron).
+    let mut raw = sim_source(&ctx, &MagSettings::default()).unwrap();
+    let raw_samples = drive(&mut raw, end);
+    let raw_mean = raw_samples
+        .iter()
+        .map(|s| heading_err_deg(s, &ctx, decl).abs())
+        .sum::<f64>()
+        / raw_samples.len() as f64;
+    assert!(raw_mean > 5.0, "{raw_mean}");
+    assert!(
+        raw_samples
+            .iter()
+            .all(|s| !s.has(MagSample::FLAG_CALIBRATED))
+    );
+}
+
+#[test]
+fn sim_runs_are_deterministic() {
+    let run = |seed| {
+        let ctx = demo_ctx(seed);
+        let mut src = sim_source(&ctx, &MagSettings::default()).unwrap();
+        drive(&mut src, ctx.t0_ns + 3_000_000_000)
+            .iter()
+            .map(|s| s.as_bytes().to_vec())
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(run(3), run(3));
+    assert_ne!(run(3), run(4));
+}
+
+#[test]
+fn capture_then_replay_gives_identical_samples() {
+    let dir = TempDir::new("roundtrip");
+    let ctx = demo_ctx(2);
+    let cap = dir.path("run.cap");
+    let r = MagSettings::default()
+        .resolve(Some(&ctx.scenario.mag))
+        .unwrap();
+    let clock = VirtualClock::new(ctx.t0_ns - 1_000_000_000);
+    let world = MagWorld::new(ctx.clone(), SimMotion::Scenario, r.remap);
+    let mut driver = Hmc5883l::new(SimHmc5883l::new(clock.clone(), world.clone(), ctx.seed));
+    driver.init(r.config).unwrap();
+    let writer = CaptureWriter::create(
+        &cap,
+        &capture::header(&r.config, 0x1e, "sim").with("declination_deg", r.declination_deg),
+    )
+    .unwrap();
+    let inner = I2cMagSource::new(driver, r.decoder(1090), ctx.t0_ns)
+        .with_capture(writer)
+        .with_reference(world);
+    let mut live = VirtualSimSource::new(clock, inner);
+    let until = ctx.t0_ns + 20_000_000_000;
+    let live_samples = drive(&mut live, until);
+    drop(live); // flushes the capture
+
+    let settings = MagSettings {
+        backend: BackendKind::Replay,
+        file: Some(cap.clone()),
+        ..MagSettings::default()
+    };
+    let mut replay = replay_source(&settings, ctx.t0_ns).unwrap();
+    let replayed = drive(&mut replay, u64::MAX);
+    assert!(replay.finished());
+    assert_eq!(live_samples.len(), replayed.len());
+    for (a, b) in live_samples.iter().zip(&replayed) {
+        assert_eq!(a.as_bytes(), b.as_bytes());
+    }
+    // The capture carries the true heading (from the simulated world) on every line.
+    let c = crate::capture::read_mag_capture(&cap).unwrap();
+    assert!(c.records.iter().all(|r| r.reference_deg.is_some()));
+    assert_eq!(c.gain_lsb_per_gauss, 1090);
+}
+
+#[test]
+fn a_brown_out_is_noticed_and_the_configuration_restored() {
+    let ctx = demo_ctx(5);
+    let r = MagSettings::default()
+        .resolve(Some(&ctx.scenario.mag))
+        .unwrap();
+    let clock = VirtualClock::new(ctx.t0_ns - 1_000_000_000);
+    let world = MagWorld::new(ctx.clone(), SimMotion::Scenario, r.remap);
+    let mut driver = Hmc5883l::new(SimHmc5883l::new(clock.clone(), world, ctx.seed));
+    driver.init(r.config).unwrap();
+    let inner = I2cMagSource::new(driver, r.decoder(1090), ctx.t0_ns).with_config_check_every(75);
+    let mut src = VirtualSimSource::new(clock, inner);
+    let before = drive(&mut src, ctx.t0_ns + 500_000_000);
+    src.inner_mut().driver_mut().bus_mut().power_cycle();
+    let after = drive(&mut src, ctx.t0_ns + 3_000_000_000);
+    assert_eq!(src.inner_mut().counters().reconfigured, 1);
+    // After the restore, readings are at the configured gain again: |m| ≈ the distorted field.
+    let last = after.last().unwrap();
+    let n = decode::norm(last.field_body_gauss);
+    assert!((0.35..0.65).contains(&n), "{n}");
+    assert!(!before.is_empty());
+}
+
+#[test]
+fn a_flaky_bus_is_retried_and_counted_never_fatal() {
+    let mut sc = Scenario::default();
+    sc.mag.nack_probability = 0.2;
+    let ctx = SimContext::new(sc, Some(1), 10_000_000_000);
+    let mut src = sim_source(&ctx, &MagSettings::default()).unwrap();
+    let mut errors = 0;
+    let mut n = 0;
+    let until = ctx.t0_ns + 20_000_000_000;
+    while let Some(due) = src.next_due_ns() {
+        if due > until {
+            break;
+        }
+        match src.poll(due, &mut |_| n += 1) {
+            Ok(()) => {}
+            Err(e) => {
+                assert!(!e.fatal);
+                assert!(e.message.contains("HMC5883L"), "{e}");
+                errors += 1;
+            }
+        }
+    }
+    let mut h = Health::zeroed();
+    src.report(&mut h);
+    let retries = h.counter("i2c_retries").unwrap();
+    let failures = h.counter("i2c_failures").unwrap();
+    // 1500 reads: ≈ 0.2/0.8 retries per read; all four attempts fail with p = 0.2⁴.
+    assert!(retries > 250, "{retries}");
+    assert_eq!(failures, errors);
+    assert!(errors < 10, "{errors}");
+    assert_eq!(n + errors as u64, 1501);
+}
+
+#[test]
+fn settings_errors_name_the_key() {
+    let s: MagSettings = from_pairs(&["backend=hw".into(), "bus=1".into()]).unwrap();
+    assert_eq!(s.backend, BackendKind::Hw);
+    assert_eq!(s.bus.path(), PathBuf::from("/dev/i2c-1"));
+    let s: MagSettings = from_pairs(&[
+        "bus=/dev/i2c-3".into(),
+        "axis_remap=[\"x\", \"-y\", \"-z\"]".into(),
+        "rate_hz=15".into(),
+        "gain_lsb_per_gauss=390".into(),
+    ])
+    .unwrap();
+    assert_eq!(s.bus.path(), PathBuf::from("/dev/i2c-3"));
+    let r = s.resolve(None).unwrap();
+    assert_eq!(r.config.rate, DataRate::Hz15);
+    assert_eq!(r.config.gain, Gain::Ga4_7);
+    assert_eq!(r.remap.names(), ["x", "-y", "-z"]);
+    let e = from_pairs::<MagSettings>(&["baud=9600".into()]).unwrap_err();
+    assert_eq!(e.field.as_deref(), Some("baud"));
+    for (pair, key) in [
+        ("rate_hz=100", "rate_hz"),
+        ("gain_lsb_per_gauss=1000", "gain_lsb_per_gauss"),
+        ("averaging=3", "averaging"),
+        ("axis_remap=[\"x\", \"y\", \"-z\"]", "axis_remap"),
+        ("calibration=/nonexistent/cal.toml", "calibration"),
+    ] {
+        let s: MagSettings = from_pairs(&[pair.into()]).unwrap();
+        let e = s.resolve(None).unwrap_err();
+        assert!(e.contains(key), "{pair}: {e}");
+    }
+    let e = replay_source(&MagSettings::default(), 0).err().unwrap();
+    assert!(e.contains("file="), "{e}");
+    // The sim defaults come from the scenario.
+    let r = MagSettings::default()
+        .resolve(Some(&Scenario::default().mag))
+        .unwrap();
+    assert_eq!(r.config.rate, DataRate::Hz75);
+    assert_eq!(r.declination_deg, 3.5);
+}
+
+#[test]
+fn hw_backend_without_a_bus_fails_with_one_clear_line() {
+    let args = ProducerArgs {
+        ns: Some(format!("t-mag-hw-{}", std::process::id())),
+        settings: vec!["backend=hw".into(), "bus=/nonexistent/i2c-4".into()],
+        ..ProducerArgs::default()
+    };
+    let e = run(&args).unwrap_err();
+    assert!(
+        e.contains("/nonexistent/i2c-4") && e.contains("does not exist"),
+        "{e}"
+    );
+}
+
+#[test]
+fn grid_alignment() {
+    assert_eq!(grid_after(100, 10, 50), 100);
+    assert_eq!(grid_after(100, 10, 100), 100);
+    assert_eq!(grid_after(100, 10, 101), 110);
+    assert_eq!(grid_after(100, 10, 120), 120);
+}
+
+#[test]
+fn the_command_line_workflow_reaches_the_target() {
+    let dir = TempDir::new("cli");
+    let rot = dir.path("rot.cap");
+    let turn = dir.path("turn.cap");
+    let cal = dir.path("cal.toml");
+    let n = simulate_capture_file(
+        "demo",
+        Some(1),
+        SimCaptureKind::Rotations { duration_s: 60.0 },
+        None,
+        None,
+        &rot,
+    )
+    .unwrap();
+    assert_eq!(n, 4500);
+    simulate_capture_file(
+        "demo",
+        Some(2),
+        SimCaptureKind::LevelTurn {
+            turns: 1.0,
+            rate_dps: 10.0,
+            pitch_deg: 0.0,
+            roll_deg: 0.0,
+        },
+        None,
+        None,
+        &turn,
+    )
+    .unwrap();
+    let text = calibrate(&rot, Some(&cal), RootArg::Symmetric, false).unwrap();
+    assert!(text.contains("hard iron"), "{text}");
+    let f = CalibrationFile::load(&cal).unwrap();
+    assert_eq!(f.root, MatrixRoot::Symmetric);
+    // The scenario's hard iron is recovered (quantisation 0.92 mG, noise 0.5 mG).
+    let hi = Scenario::default().mag.hard_iron_gauss;
+    for (c, h) in f.centre_gauss.iter().zip(hi) {
+        assert!((c - h).abs() < 1e-3, "{:?}", f.centre_gauss);
+    }
+    let json = calibrate(&rot, None, RootArg::Symmetric, true).unwrap();
+    let v: serde_json::Value = serde_json::from_str(&json).unwrap();
+    assert_eq!(v["readings"], 4500);
+    let r = check(&turn, &cal, None, "x,y,z").unwrap();
+    assert!(r.heading_err_before_deg > 5.0, "{r:?}");
+    assert!(r.heading_err_after_deg < 1.0, "{r:?}");
+    assert_eq!(r.declination_deg, 3.5, "taken from the capture header");
+    // A level turn cannot calibrate in 3-D.
+    let e = calibrate(&turn, None, RootArg::Symmetric, false).unwrap_err();
+    assert!(e.contains("planar"), "{e}");
+    // A rotation capture has no reference headings to check against.
+    let e = check(&rot, &cal, None, "x,y,z").unwrap_err();
+    assert!(e.contains("reference"), "{e}");
+    // The sim chip passes its self-test.
+    assert!(self_test_sim("demo", Some(1)).unwrap().passed());
+}
