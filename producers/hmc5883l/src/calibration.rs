@@ -74,6 +74,8 @@ pub mod limits {
     /// warn below the second value.
     pub const MIN_SPAN: f64 = 0.3;
     pub const WARN_SPAN: f64 = 0.7;
+    /// Octants of the sphere that must hold ≥ 0.5 % of the directions.
+    pub const MIN_OCTANTS: u8 = 6;
     /// Ellipsoid axis ratio: reject above, warn above the second value.
     pub const MAX_AXIS_RATIO: f64 = 3.0;
     pub const WARN_AXIS_RATIO: f64 = 1.5;
@@ -82,6 +84,8 @@ pub mod limits {
     pub const WARN_RADIUS_GAUSS: (f64, f64) = (0.2, 0.7);
     /// Residual RMS of |w| − 1: "< 1 % excellent, < 5 % fine for a compass".
     pub const WARN_RESIDUAL_RMS: f64 = 0.05;
+    /// Above this the points do not lie on an ellipsoid at all.
+    pub const MAX_RESIDUAL_RMS: f64 = 0.10;
 }
 
 /// Why a capture cannot be calibrated.
@@ -91,7 +95,7 @@ pub enum CalibrationError {
     NoMotion { spread_gauss: f64 },
     Planar { thickness: f64 },
     NotAnEllipsoid { detail: String },
-    PoorCoverage { span: [f64; 3] },
+    PoorCoverage { span: [f64; 3], octants: u8 },
     Implausible { detail: String },
 }
 
@@ -118,14 +122,16 @@ impl fmt::Display for CalibrationError {
                 f,
                 "the fit is not an ellipsoid ({detail}): the data do not cover enough orientations or are corrupt"
             ),
-            Self::PoorCoverage { span } => write!(
+            Self::PoorCoverage { span, octants } => write!(
                 f,
-                "poor coverage: the calibrated directions span only {:.2} / {:.2} / {:.2} of the sphere on X / Y / Z \
-                 (each must reach at least {}): rotate the sensor through more orientations",
+                "poor coverage: the calibrated directions span {:.2} / {:.2} / {:.2} of the sphere on X / Y / Z \
+                 (each must reach {}) and visit {octants} of 8 octants (at least {} needed): rotate the sensor \
+                 through more orientations",
                 span[0],
                 span[1],
                 span[2],
-                limits::MIN_SPAN
+                limits::MIN_SPAN,
+                limits::MIN_OCTANTS
             ),
             Self::Implausible { detail } => write!(f, "implausible calibration: {detail}"),
         }
@@ -229,7 +235,11 @@ fn li_griffiths(points: &[Vector3<f64>]) -> Result<(Vector3<f64>, Matrix3<f64>),
         })?;
     let s_tilde = s11 - s12 * s22_inv * s12.transpose();
     let s_tilde = (s_tilde + s_tilde.transpose()) * 0.5;
+    // Noise-free points on an exact ellipsoid make S̃ singular (zero residual); a ridge far
+    // below any noise keeps the factorisation defined without moving the solution.
+    let ridge = 1e-12 * s_tilde.trace().abs().max(f64::MIN_POSITIVE);
     let l = nalgebra::Cholesky::new(s_tilde)
+        .or_else(|| nalgebra::Cholesky::new(s_tilde + Matrix6::identity() * ridge))
         .ok_or_else(|| CalibrationError::NotAnEllipsoid {
             detail: "the quadratic scatter matrix is not positive definite".into(),
         })?
@@ -393,8 +403,17 @@ fn fit_points(
     let need = (ws.len() / 200).max(1);
     let octants = octant_counts.iter().filter(|&&c| c >= need).count() as u8;
 
-    if span.iter().any(|&s| s < limits::MIN_SPAN) {
-        return Err(CalibrationError::PoorCoverage { span });
+    if span.iter().any(|&s| s < limits::MIN_SPAN) || octants < limits::MIN_OCTANTS {
+        return Err(CalibrationError::PoorCoverage { span, octants });
+    }
+    if rms > limits::MAX_RESIDUAL_RMS {
+        return Err(CalibrationError::NotAnEllipsoid {
+            detail: format!(
+                "|w| residual RMS {:.1} % > {:.0} %: strong disturbances, saturation or a magnet moving nearby",
+                rms * 100.0,
+                limits::MAX_RESIDUAL_RMS * 100.0
+            ),
+        });
     }
     if axis_ratio > limits::MAX_AXIS_RATIO {
         return Err(CalibrationError::Implausible {
@@ -1023,17 +1042,33 @@ mod tests {
             .collect();
         let e = fit(&rest, &FitOptions::default()).unwrap_err();
         assert!(matches!(e, CalibrationError::NoMotion { .. }), "{e}");
-        // One hemisphere only (z > 0.3): poor coverage or an unconstrained fit, never a result.
-        let cap: Vec<[f64; 3]> = sphere_directions(600)
-            .into_iter()
-            .filter(|d| d[2] > 0.3)
-            .map(|d| apply_a(&a, c, d.map(|v| v * F)))
-            .collect();
-        let r = fit(&cap, &FitOptions::default());
-        match r {
-            Err(_) => {}
-            Ok(cal) => panic!("a cap must not calibrate: {:?}", cal.stats),
+        // Caps of the sphere: a hemisphere or less is refused for coverage, noisy or not.
+        let mut rng = Rng::new(15);
+        for zmin in [0.3, 0.0] {
+            let cap: Vec<[f64; 3]> = sphere_directions(600)
+                .into_iter()
+                .filter(|d| d[2] > zmin)
+                .map(|d| apply_a(&a, c, d.map(|v| v * F)).map(|v| v + rng.normal(0.002)))
+                .collect();
+            let e = fit(&cap, &FitOptions::default()).unwrap_err();
+            assert!(
+                matches!(e, CalibrationError::PoorCoverage { octants: 4, .. }),
+                "z > {zmin}: {e}"
+            );
+            assert!(e.to_string().contains("4 of 8 octants"), "{e}");
         }
+        // Points on a hyperboloid are no ellipsoid.
+        let hyp: Vec<[f64; 3]> = (0..400)
+            .map(|i| {
+                let t = i as f64 * 0.1;
+                let z = ((i % 20) as f64 - 10.0) / 10.0;
+                let r = (1.0 + z * z).sqrt();
+                [0.3 * r * t.cos(), 0.3 * r * t.sin(), 0.3 * z]
+            })
+            .collect();
+        let e = fit(&hyp, &FitOptions::default()).unwrap_err();
+        assert!(matches!(e, CalibrationError::NotAnEllipsoid { .. }), "{e}");
+        assert!(e.to_string().contains("residual"), "{e}");
         // NaNs are dropped, not fitted.
         let mut with_nan = synthetic(&a, c, 300, 10);
         with_nan.push([f64::NAN, 0.0, 0.0]);

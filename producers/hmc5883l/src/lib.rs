@@ -172,6 +172,12 @@ impl ResolvedSettings {
 impl MagSettings {
     /// Validates the settings; `model` gives the sim defaults. Errors name the key.
     pub fn resolve(&self, model: Option<&MagModel>) -> Result<ResolvedSettings, String> {
+        if self.address > 0x7F {
+            return Err(format!(
+                "address = {:#04x}: a 7-bit I2C address is at most 0x7f (the HMC5883L is 0x1e)",
+                self.address
+            ));
+        }
         let rate_hz = self.rate_hz.or(model.map(|m| m.rate_hz)).unwrap_or(75.0);
         let rate = DataRate::from_hz(rate_hz).ok_or_else(|| {
             format!(

@@ -268,6 +268,7 @@ fn settings_errors_name_the_key() {
         ("averaging=3", "averaging"),
         ("axis_remap=[\"x\", \"y\", \"-z\"]", "axis_remap"),
         ("calibration=/nonexistent/cal.toml", "calibration"),
+        ("address=0x9e", "address"),
     ] {
         let s: MagSettings = from_pairs(&[pair.into()]).unwrap();
         let e = s.resolve(None).unwrap_err();
@@ -359,4 +360,79 @@ fn the_command_line_workflow_reaches_the_target() {
     assert!(e.contains("reference"), "{e}");
     // The sim chip passes its self-test.
     assert!(self_test_sim("demo", Some(1)).unwrap().passed());
+}
+
+#[test]
+fn the_producer_publishes_replayed_samples_on_sensor_mag() {
+    let dir = TempDir::new("publish");
+    let ctx = demo_ctx(7);
+    let cfg = scenario_config(&ctx).unwrap();
+    let cap = simulate_capture(
+        &ctx,
+        SimCaptureKind::LevelTurn {
+            turns: 2.0 / 36.0, // 2 s
+            rate_dps: 10.0,
+            pitch_deg: 0.0,
+            roll_deg: 0.0,
+        },
+        cfg,
+        AxisRemap::IDENTITY,
+    )
+    .unwrap();
+    let file = dir.path("short.cap");
+    capture::write_mag_capture(&file, &cap).unwrap();
+    let cal = dir.path("cal.toml");
+    calibrate_sim(&ctx, &cal).unwrap();
+
+    let ns = format!("t-mag-publish-{}", std::process::id());
+    let ipc = shm_types::Ipc::open(&shm_types::Namespace::new(&ns).unwrap(), Role::Status).unwrap();
+    let sub = ipc.subscriber(&shm_types::service::MAG, 256).unwrap();
+    let args = ProducerArgs {
+        ns: Some(ns.clone()),
+        settings: vec![
+            "backend=replay".into(),
+            format!("file={}", file.display()),
+            format!("calibration={}", cal.display()),
+        ],
+        ..ProducerArgs::default()
+    };
+    let producer = std::thread::spawn(move || run(&args));
+    let mut got = Vec::new();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+    loop {
+        while let Some(s) = sub.receive().unwrap() {
+            got.push(*s);
+        }
+        if producer.is_finished() || std::time::Instant::now() > deadline {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    while let Some(s) = sub.receive().unwrap() {
+        got.push(*s);
+    }
+    producer.join().unwrap().unwrap();
+    assert_eq!(got.len(), cap.records.len());
+    let dec = MagSettings {
+        calibration: Some(cal),
+        ..MagSettings::default()
+    }
+    .resolve(None)
+    .unwrap()
+    .decoder(1090);
+    for (k, (s, r)) in got.iter().zip(&cap.records).enumerate() {
+        assert_eq!(s.header.seq, k as u64);
+        assert_eq!(s.header.backend(), Backend::Replay);
+        assert!(s.has(MagSample::FLAG_CALIBRATED));
+        let d = dec.decode(&r.bytes).unwrap();
+        assert_eq!(s.raw_counts, d.counts.as_array());
+        assert_eq!(s.field_calibrated, d.field_calibrated);
+        // Re-stamped onto the live clock with the recorded spacing.
+        if k > 0 {
+            assert_eq!(
+                s.header.t_meas_ns - got[k - 1].header.t_meas_ns,
+                r.t_ns - cap.records[k - 1].t_ns
+            );
+        }
+    }
 }
