@@ -22,6 +22,19 @@
 //! y right, z down; `axis_remap` maps the chip onto it. Heading is clockwise from magnetic
 //! north, `atan2(−w_y, w_x)` for a level sensor, in [0, 2π); true heading = magnetic heading +
 //! declination (east positive). The fusion's ENU yaw is π/2 − true heading.
+//!
+//! ## Tilt (no accelerometer yet)
+//! The level formula takes the sensor's z as vertical. A pitch θ mixes the large vertical
+//! component F·sin I into the horizontal plane: the heading error is atan(tan I · sin θ · sin ψ)
+//! ≈ θ·tan I·sin ψ (nose-up θ, FRD; a roll φ gives ≈ −φ·tan I·cos ψ). At I = 64° (tan I =
+//! 2.05) every degree of tilt costs up to 2° of heading: 1° → 2.05°, 2° → 4.1°, 5° → 10.1°,
+//! 10° → 19.6° at worst (east/west for pitch), 0.64× that averaged over a turn.
+//! [`decode::heading_tilt_compensated_rad`] removes it once roll and pitch are known.
+//!
+//! ## Calibration on the simulator
+//! [`calibrate_sim`] is what the launcher calls at demo start: it captures free rotations from
+//! the same simulated chip the sim producer runs, fits, and writes the calibration file that
+//! the producer then loads with `calibration=FILE`.
 
 pub mod calibration;
 pub mod capture;

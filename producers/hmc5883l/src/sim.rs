@@ -811,6 +811,45 @@ mod tests {
     }
 
     #[test]
+    fn tilt_errors_have_the_documented_size_and_sign() {
+        // Through the chip and the driver: nose-up pitch at east → +atan(tan I sin θ);
+        // right-wing-down roll at north → −atan(tan I sin φ). I = 64°, θ = φ = 2° → 4.09°.
+        for (heading, pitch, roll, expect) in [(90.0, 2.0, 0.0, 4.09), (0.0, 0.0, 2.0, -4.09)] {
+            let mut model = clean_model();
+            model.gain_lsb_per_gauss = 1370;
+            let sc = Scenario {
+                mag: model,
+                ..Scenario::default()
+            };
+            let world = MagWorld::new(
+                SimContext::new(sc, Some(1), 0),
+                SimMotion::LevelTurn {
+                    start_ns: 0,
+                    start_heading_deg: heading,
+                    rate_dps: 0.0,
+                    pitch_deg: pitch,
+                    roll_deg: roll,
+                },
+                AxisRemap::IDENTITY,
+            );
+            let clock = VirtualClock::new(0);
+            let mut d = Hmc5883l::new(SimHmc5883l::new(clock.clone(), world, 1));
+            d.init(Config {
+                gain: Gain::Ga0_88,
+                ..Config::default()
+            })
+            .unwrap();
+            clock.advance(d.settle_ns());
+            let r = MagDecoder::new(1370, AxisRemap::IDENTITY).reading(d.read_counts().unwrap());
+            let err = (r.heading_mag_rad.to_degrees() - heading + 540.0).rem_euclid(360.0) - 180.0;
+            assert!(
+                (err - expect).abs() < 0.2,
+                "{heading} {pitch} {roll}: {err}"
+            );
+        }
+    }
+
+    #[test]
     fn disturbances_add_near_the_object_only() {
         let mut sc = Scenario::builtin("stress").unwrap();
         sc.mag.noise_gauss = 0.0;

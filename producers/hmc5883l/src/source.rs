@@ -49,6 +49,8 @@ pub struct MagCounters {
     pub capture_errors: u64,
     /// Capture lines that were not 6-byte reads (replay).
     pub bad_records: u64,
+    /// Capture lines whose time went backwards (replay: skipped).
+    pub out_of_order: u64,
 }
 
 fn report_counters(c: &MagCounters, health: &mut Health) {
@@ -61,6 +63,7 @@ fn report_counters(c: &MagCounters, health: &mut Health) {
     health.set_counter("reconfigured", c.reconfigured as i64);
     health.set_counter("capture_errors", c.capture_errors as i64);
     health.set_counter("bad_records", c.bad_records as i64);
+    health.set_counter("out_of_order", c.out_of_order as i64);
 }
 
 /// Reads the chip over I2C once per output period.
@@ -271,6 +274,7 @@ pub struct ReplayMagSource {
     offset_ns: i128,
     decoder: MagDecoder,
     counters: MagCounters,
+    last_t_rec: Option<u64>,
     status: String,
 }
 
@@ -288,6 +292,7 @@ impl ReplayMagSource {
             offset_ns: start_ns as i128 - first as i128,
             decoder,
             counters,
+            last_t_rec: None,
         }
     }
 
@@ -318,6 +323,13 @@ impl SensorSource for ReplayMagSource {
                 break;
             }
             self.next += 1;
+            // A capture whose time goes backwards (edited, concatenated) must not make
+            // t_meas go backwards downstream: skip and count.
+            if self.last_t_rec.is_some_and(|last| r.t_ns < last) {
+                self.counters.out_of_order += 1;
+                continue;
+            }
+            self.last_t_rec = Some(r.t_ns);
             self.counters.reads += 1;
             match self.decoder.decode(&r.bytes) {
                 Ok(d) => {

@@ -436,3 +436,35 @@ fn the_producer_publishes_replayed_samples_on_sensor_mag() {
         }
     }
 }
+
+#[test]
+fn replay_skips_corrupt_and_out_of_order_lines_and_counts_them() {
+    let dir = TempDir::new("replay-bad");
+    let file = dir.path("bad.cap");
+    std::fs::write(
+        &file,
+        "# agriloc-capture v1 hmc5883l gain_lsb_per_gauss=1090\n\
+         1000 00d9000000db\n\
+         2000 7fff00000000\n\
+         3000 00d9f00000db\n\
+         2500 00d9000000db\n\
+         4000 0000\n\
+         5000 00d9000000db\n",
+    )
+    .unwrap();
+    let settings = MagSettings {
+        backend: BackendKind::Replay,
+        file: Some(file),
+        ..MagSettings::default()
+    };
+    let mut src = replay_source(&settings, 10_000).unwrap();
+    let got = drive(&mut src, u64::MAX);
+    let c = src.counters();
+    assert_eq!(got.len(), 3, "1000, 3000 (overflow, flagged) and 5000");
+    assert_eq!((c.decode_errors, c.out_of_order, c.bad_records), (1, 1, 1));
+    assert_eq!(c.overflows, 1);
+    assert!(got[1].has(MagSample::FLAG_OVERFLOW));
+    assert_eq!(got[1].heading_mag_rad, 0.0);
+    let t: Vec<u64> = got.iter().map(|s| s.header.t_meas_ns).collect();
+    assert_eq!(t, [10_000, 12_000, 14_000]);
+}
