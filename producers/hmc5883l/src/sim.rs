@@ -811,6 +811,74 @@ mod tests {
     }
 
     #[test]
+    fn output_rate_and_averaging_are_honoured() {
+        // Turning at 90°/s: every new measurement changes the bytes. Poll every 1 ms for 1.01 s.
+        for (rate, expect) in [(DataRate::Hz15, 15), (DataRate::Hz75, 75)] {
+            let sc = Scenario {
+                mag: clean_model(),
+                ..Scenario::default()
+            };
+            let world = MagWorld::new(
+                SimContext::new(sc, Some(1), 0),
+                SimMotion::LevelTurn {
+                    start_ns: 0,
+                    start_heading_deg: 0.0,
+                    rate_dps: 90.0,
+                    pitch_deg: 0.0,
+                    roll_deg: 0.0,
+                },
+                AxisRemap::IDENTITY,
+            );
+            let clock = VirtualClock::new(0);
+            let mut d = Hmc5883l::new(SimHmc5883l::new(clock.clone(), world, 1));
+            d.init(Config {
+                rate,
+                ..Config::default()
+            })
+            .unwrap();
+            clock.advance(d.settle_ns());
+            let mut last = d.read_data_registers().unwrap();
+            let mut changes = 0;
+            for _ in 0..1010 {
+                clock.advance(1_000_000);
+                let b = d.read_data_registers().unwrap();
+                changes += (b != last) as u32;
+                last = b;
+            }
+            assert_eq!(changes, expect, "{rate:?}");
+        }
+        // Noise: σ/√n. At rest, 400 readings at 1 and at 8 samples averaged.
+        let sd = |avg: crate::registers::SamplesAveraged| {
+            let model = MagModel {
+                noise_gauss: 0.01,
+                ..clean_model()
+            };
+            let clock = VirtualClock::new(0);
+            let mut d = Hmc5883l::new(SimHmc5883l::new(clock.clone(), level_world(0.0, model), 9));
+            d.init(Config {
+                averaging: avg,
+                gain: Gain::Ga0_88,
+                ..Config::default()
+            })
+            .unwrap();
+            clock.advance(d.settle_ns());
+            let xs: Vec<f64> = (0..400)
+                .map(|_| {
+                    clock.advance(DataRate::Hz75.period_ns());
+                    d.read_counts().unwrap().y as f64
+                })
+                .collect();
+            let m = xs.iter().sum::<f64>() / xs.len() as f64;
+            (xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / xs.len() as f64).sqrt()
+        };
+        let one = sd(crate::registers::SamplesAveraged::One);
+        let eight = sd(crate::registers::SamplesAveraged::Eight);
+        // 0.01 G · 1370 = 13.7 counts; /√8 = 4.8.
+        assert!((one - 13.7).abs() < 1.5, "{one}");
+        assert!((eight - 4.84).abs() < 0.6, "{eight}");
+    }
+
+    #[test]
     fn tilt_errors_have_the_documented_size_and_sign() {
         // Through the chip and the driver: nose-up pitch at east → +atan(tan I sin θ);
         // right-wing-down roll at north → −atan(tan I sin φ). I = 64°, θ = φ = 2° → 4.09°.
