@@ -260,6 +260,15 @@ fn settings_errors_name_the_key() {
     assert_eq!(r.config.rate, DataRate::Hz15);
     assert_eq!(r.config.gain, Gain::Ga4_7);
     assert_eq!(r.remap.names(), ["x", "-y", "-z"]);
+    // A pipeline file's [sensors.mag] table, as the launcher validates it.
+    let table: toml::Table = "backend = \"hw\"\nbus = 1\naddress = 0x1e\nrate_hz = 75.0\n\
+                              calibration = \"mag-cal.toml\"\naxis_remap = [\"x\", \"-y\", \"-z\"]\n"
+        .parse()
+        .unwrap();
+    let s: MagSettings =
+        agriloc_producer_runtime::settings::from_table(table, "pipeline.toml").unwrap();
+    assert_eq!(s.bus, BusSpec::Number(1));
+    assert_eq!(s.calibration, Some(PathBuf::from("mag-cal.toml")));
     let e = from_pairs::<MagSettings>(&["baud=9600".into()]).unwrap_err();
     assert_eq!(e.field.as_deref(), Some("baud"));
     for (pair, key) in [
