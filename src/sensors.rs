@@ -28,6 +28,7 @@ pub fn validate_settings(sensor: Source, table: toml::Table) -> Result<(), Confi
     use agriloc_producer_runtime::settings::from_table;
     match sensor {
         Source::Gnss => from_table::<agriloc_gnss::GnssSettings>(table, origin).map(|_| ()),
+        Source::Mag => from_table::<agriloc_hmc5883l::MagSettings>(table, origin).map(|_| ()),
         _ => Ok(()),
     }
 }

@@ -415,6 +415,7 @@ impl Supervisor {
         let early: Vec<Role> = self.children.iter().map(|m| m.role).collect();
         self.wait_ready(&early)?;
 
+        self.calibrate_sim_mag()?;
         self.t0_ns = monotonic_ns() + T0_MARGIN_NS;
         if self.spec.simulated() {
             let mut a = vec!["producer".into(), "truth".into()];
@@ -434,6 +435,41 @@ impl Supervisor {
             self.children.len(),
             self.spec.scenario
         );
+        Ok(())
+    }
+
+    /// A simulated magnetometer goes through the calibration path like a real one: fit hard and
+    /// soft iron to a simulated free-rotation capture of the same distorted chip, then start the
+    /// producer with that calibration file (unless the pipeline names one).
+    fn calibrate_sim_mag(&mut self) -> Result<(), String> {
+        let Some(i) = self.spec.sensors.iter().position(|s| s.sensor == Source::Mag && s.backend == "sim") else {
+            return Ok(());
+        };
+        let named_in_file = self.spec.config_file.as_ref().is_some_and(|f| {
+            std::fs::read_to_string(f)
+                .ok()
+                .and_then(|t| t.parse::<toml::Table>().ok())
+                .and_then(|d| d.get("sensors")?.get("mag")?.get("calibration").cloned())
+                .is_some()
+        });
+        if named_in_file || self.spec.sensors[i].settings.iter().any(|kv| kv.starts_with("calibration=")) {
+            return Ok(());
+        }
+        let scenario = agriloc_scenario::Scenario::load(&self.spec.scenario).map_err(|e| e.to_string())?;
+        let ctx = agriloc_producer_runtime::SimContext::new(scenario, self.spec.seed, 0);
+        let path = match &self.spec.log {
+            Some(log) => log.with_extension("mag-cal.toml"),
+            None => std::env::temp_dir().join(format!("agriloc-{}-{}-mag-cal.toml", self.spec.ns, std::process::id())),
+        };
+        let report = agriloc_hmc5883l::calibrate_sim(&ctx, &path).map_err(|e| format!("magnetometer calibration: {e}"))?;
+        eprintln!(
+            "[supervisor] magnetometer calibrated on a simulated rotation capture: heading error {:.2}° → {:.2}° (mean, level turn); {}",
+            report.check.heading_err_before_deg,
+            report.check.heading_err_after_deg,
+            path.display()
+        );
+        self.events.push(format!("mag calibration {}", path.display()));
+        self.spec.sensors[i].settings.push(format!("calibration={}", path.display()));
         Ok(())
     }
 
