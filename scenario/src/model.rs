@@ -232,6 +232,21 @@ pub struct FlowModel {
     pub quality_nominal: u8,
     /// Quality lost per rad/s of yaw rate (motion blur).
     pub quality_loss_per_rps: f64,
+    /// Per-frame quality scatter (1σ, quality units).
+    pub quality_jitter: f64,
+    /// Mean per-frame quality in a `bad_light` window.
+    pub bad_light_quality: u8,
+    /// Pixel-noise multiplier in a `bad_light` window.
+    pub bad_light_noise_factor: f64,
+    /// Fraction of frames in a `bad_light` window whose block matching fails (quality 0).
+    pub bad_light_invalid_fraction: f64,
+    /// Gyro die temperature reported in the integral frame (°C).
+    pub gyro_temperature_c: f64,
+    /// Probability that a bus transaction is not acknowledged (firmware busy, EMI).
+    pub i2c_nack_probability: f64,
+    /// Probability that a read returns one flipped bit (the Raspberry Pi clock-stretching bug
+    /// corrupts data silently, without a bus error).
+    pub i2c_corrupt_probability: f64,
     #[serde(rename = "window")]
     pub windows: Vec<FlowWindow>,
 }
@@ -254,6 +269,13 @@ impl Default for FlowModel {
             sonar_rate_hz: 20.0,
             quality_nominal: 180,
             quality_loss_per_rps: 60.0,
+            quality_jitter: 8.0,
+            bad_light_quality: 40,
+            bad_light_noise_factor: 4.0,
+            bad_light_invalid_fraction: 0.25,
+            gyro_temperature_c: 32.0,
+            i2c_nack_probability: 0.0,
+            i2c_corrupt_probability: 0.0,
             windows: vec![FlowWindow {
                 from_s: 25.0,
                 to_s: 26.0,
@@ -345,6 +367,11 @@ pub struct OdomModel {
     /// Fraction of each magnet sector during which the sensor output is high.
     pub duty_cycle: f64,
     pub edge_jitter_us: f64,
+    /// Probability that an edge bounces (a short extra pulse right after it: a weak magnet at the
+    /// switching threshold, vibration).
+    pub bounce_probability: f64,
+    /// How long after the edge a bounce ends (µs).
+    pub bounce_width_us: f64,
     #[serde(rename = "slip")]
     pub slips: Vec<SlipWindow>,
 }
@@ -359,6 +386,8 @@ impl Default for OdomModel {
             wheel_lateral_m: 0.0,
             duty_cycle: 0.5,
             edge_jitter_us: 30.0,
+            bounce_probability: 0.0,
+            bounce_width_us: 60.0,
             slips: vec![SlipWindow {
                 from_s: 60.0,
                 to_s: 65.0,
