@@ -1,0 +1,451 @@
+//! The flow producer's [`SensorSource`]: integral frames from a bus (the real one or the
+//! simulated device) or a capture file, through the plausibility checks and the decoder, into
+//! [`FlowSample`]s.
+//!
+//! Time-driven at the read rate; the source never reads a clock: reads are stamped with the
+//! `now_ns` it is polled at, and `t_meas = t_read − T/2`.
+
+use std::path::Path;
+
+use embedded_hal::i2c::I2c;
+
+use agriloc_producer_runtime::SensorSource;
+use agriloc_producer_runtime::SourceError;
+use agriloc_producer_runtime::capture::{
+    CaptureEvent, CaptureHeader, CaptureSensor, CaptureWriter, read_capture,
+};
+use shm_types::{Backend, FlowSample, Health};
+
+use crate::driver::Px4Flow;
+use crate::frame::{Corruption, FrameCheck, IntegralFrame};
+use crate::registers::INTEGRAL_FRAME_SIZE;
+use crate::velocity::FlowDecoder;
+
+/// A raw 28-byte integral frame.
+pub type RawFrame = [u8; INTEGRAL_FRAME_SIZE];
+
+/// Where integral frames come from.
+pub trait FrameInput {
+    /// Absolute time of the next read.
+    fn next_due_ns(&self) -> u64;
+    /// Does the reads due at `now_ns`, handing each frame with its read time to `frame`.
+    fn read(
+        &mut self,
+        now_ns: u64,
+        frame: &mut dyn FnMut(u64, &RawFrame),
+    ) -> Result<(), SourceError>;
+    /// Backend-specific counters.
+    fn report(&self, health: &mut Health);
+    fn finished(&self) -> bool {
+        false
+    }
+}
+
+/// A fixed-rate read schedule. With an anchor (simulation: scenario time 0) the reads sit on
+/// the grid `anchor + k·period`; without one the grid starts at the first read.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Pacer {
+    period_ns: u64,
+    anchor_ns: Option<u64>,
+    next_due_ns: u64,
+    started: bool,
+    /// Whole periods skipped because a read came too late.
+    pub skipped: u64,
+}
+
+impl Pacer {
+    pub fn new(period_ns: u64, anchor_ns: Option<u64>) -> Self {
+        Self {
+            period_ns: period_ns.max(1),
+            anchor_ns,
+            next_due_ns: anchor_ns.unwrap_or(0),
+            started: false,
+            skipped: 0,
+        }
+    }
+
+    pub fn period_ns(&self) -> u64 {
+        self.period_ns
+    }
+
+    pub fn due(&self) -> u64 {
+        self.next_due_ns
+    }
+
+    /// Schedules the read after one done at `now_ns`.
+    pub fn advance(&mut self, now_ns: u64) {
+        let p = self.period_ns;
+        let mut next = if self.started {
+            self.next_due_ns + p
+        } else {
+            self.started = true;
+            match self.anchor_ns {
+                Some(a) if now_ns >= a => a + ((now_ns - a) / p + 1) * p,
+                Some(a) => a,
+                None => now_ns + p,
+            }
+        };
+        if next <= now_ns {
+            // More than a period late: skip the missed slots instead of bursting.
+            let behind = (now_ns - next) / p + 1;
+            self.skipped += behind;
+            next += behind * p;
+        }
+        self.next_due_ns = next;
+    }
+}
+
+/// Frames read over I2C through the driver (the real bus, or the simulated device).
+pub struct I2cInput<I2C> {
+    driver: Px4Flow<I2C>,
+    pacer: Pacer,
+    describe: String,
+}
+
+impl<I2C: I2c> I2cInput<I2C> {
+    pub fn new(driver: Px4Flow<I2C>, pacer: Pacer, describe: impl Into<String>) -> Self {
+        Self {
+            driver,
+            pacer,
+            describe: describe.into(),
+        }
+    }
+    pub fn driver(&self) -> &Px4Flow<I2C> {
+        &self.driver
+    }
+    pub fn driver_mut(&mut self) -> &mut Px4Flow<I2C> {
+        &mut self.driver
+    }
+}
+
+impl<I2C: I2c> FrameInput for I2cInput<I2C> {
+    fn next_due_ns(&self) -> u64 {
+        self.pacer.due()
+    }
+
+    fn read(
+        &mut self,
+        now_ns: u64,
+        frame: &mut dyn FnMut(u64, &RawFrame),
+    ) -> Result<(), SourceError> {
+        let result = self.driver.read_integral_raw();
+        self.pacer.advance(now_ns);
+        match result {
+            Ok(raw) => {
+                frame(now_ns, &raw);
+                Ok(())
+            }
+            Err(e) => Err(SourceError::transient(format!(
+                "{}: read failed: {e}",
+                self.describe
+            ))),
+        }
+    }
+
+    fn report(&self, health: &mut Health) {
+        let s = self.driver.stats();
+        for (name, v) in [
+            ("bus_reads", s.reads),
+            ("bus_errors", s.errors),
+            ("bus_retries", s.retries),
+            ("bus_failed_reads", s.failed_reads),
+            ("bus_nack_address", s.nack_address),
+            ("bus_nack_data", s.nack_data + s.nack_unknown),
+            ("bus_arbitration_loss", s.arbitration_loss),
+            ("bus_error_other", s.bus_error + s.overrun + s.other),
+            ("skipped_reads", self.pacer.skipped),
+        ] {
+            health.set_counter(name, v as i64);
+        }
+    }
+}
+
+/// Frames played back from an `agriloc-capture v1` file.
+pub struct ReplayInput {
+    records: Vec<(u64, RawFrame)>,
+    next: usize,
+    /// Added to recorded times (set at the first poll).
+    shift_ns: Option<i128>,
+    restamp: bool,
+    /// Lines that were not a 28-byte integral frame (skipped).
+    pub bad_records: u64,
+}
+
+impl ReplayInput {
+    /// Loads a capture; returns it with its header.
+    pub fn load(path: &Path, restamp: bool) -> Result<(Self, CaptureHeader), String> {
+        let (header, records) = read_capture(path).map_err(|e| e.to_string())?;
+        if header.sensor != CaptureSensor::Px4flow {
+            return Err(format!(
+                "{}: a {} capture, not px4flow",
+                path.display(),
+                header.sensor.name()
+            ));
+        }
+        let mut frames = Vec::with_capacity(records.len());
+        let mut bad = 0;
+        for r in records {
+            match r.event {
+                CaptureEvent::Bytes(b) if b.len() == INTEGRAL_FRAME_SIZE => {
+                    let mut raw = [0u8; INTEGRAL_FRAME_SIZE];
+                    raw.copy_from_slice(&b);
+                    frames.push((r.t_ns, raw));
+                }
+                _ => bad += 1,
+            }
+        }
+        Ok((Self::from_records(frames, restamp, bad), header))
+    }
+
+    pub fn from_records(records: Vec<(u64, RawFrame)>, restamp: bool, bad_records: u64) -> Self {
+        Self {
+            records,
+            next: 0,
+            shift_ns: None,
+            restamp,
+            bad_records,
+        }
+    }
+
+    fn due_of(&self, i: usize) -> u64 {
+        let t = self.records.get(i).map_or(u64::MAX, |r| r.0);
+        match self.shift_ns {
+            Some(s) => (t as i128 + s).clamp(0, u64::MAX as i128) as u64,
+            None => 0,
+        }
+    }
+}
+
+impl FrameInput for ReplayInput {
+    fn next_due_ns(&self) -> u64 {
+        self.due_of(self.next)
+    }
+
+    fn read(
+        &mut self,
+        now_ns: u64,
+        frame: &mut dyn FnMut(u64, &RawFrame),
+    ) -> Result<(), SourceError> {
+        if self.shift_ns.is_none() {
+            let first = self.records.first().map_or(now_ns, |r| r.0);
+            // Re-stamp onto the live clock keeping the recorded spacing, or keep the recorded
+            // times (offline analysis).
+            self.shift_ns = Some(if self.restamp {
+                now_ns as i128 - first as i128
+            } else {
+                0
+            });
+        }
+        while self.next < self.records.len() && self.due_of(self.next) <= now_ns {
+            let t = self.due_of(self.next);
+            let raw = self.records[self.next].1;
+            frame(t, &raw);
+            self.next += 1;
+        }
+        Ok(())
+    }
+
+    fn report(&self, health: &mut Health) {
+        health.set_counter(
+            "replay_frames_left",
+            (self.records.len() - self.next) as i64,
+        );
+        health.set_counter("replay_bad_records", self.bad_records as i64);
+    }
+
+    fn finished(&self) -> bool {
+        self.next >= self.records.len()
+    }
+}
+
+/// Counters of the decoding stage.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct FlowCounters {
+    /// Samples emitted.
+    pub frames: u64,
+    pub stale: u64,
+    pub quality_zero: u64,
+    pub sonar_invalid: u64,
+    pub bad_interval: u64,
+    /// Frames that failed the plausibility checks (skipped).
+    pub corrupt: u64,
+    /// Frames identical to the previous read (two reads within one firmware frame).
+    pub repeated: u64,
+    pub capture_lines: u64,
+    pub capture_errors: u64,
+}
+
+/// Marks the status line this source writes into the health message.
+const STATUS_PREFIX: &str = "status: ";
+
+/// How many frames between capture flushes (≈ 1 s at 250 Hz).
+const CAPTURE_FLUSH_EVERY: u64 = 250;
+
+/// The flow source: input → checks → decoder → samples.
+pub struct FlowSource<In: FrameInput> {
+    input: In,
+    decoder: FlowDecoder,
+    check: FrameCheck,
+    backend: Backend,
+    capture: Option<CaptureWriter>,
+    counters: FlowCounters,
+    last_raw: Option<RawFrame>,
+    last_corruption: Option<Corruption>,
+    last_sample: Option<FlowSample>,
+    capture_error: Option<String>,
+    describe: String,
+}
+
+impl<In: FrameInput> FlowSource<In> {
+    pub fn new(
+        input: In,
+        decoder: FlowDecoder,
+        check: FrameCheck,
+        backend: Backend,
+        describe: impl Into<String>,
+    ) -> Self {
+        Self {
+            input,
+            decoder,
+            check,
+            backend,
+            capture: None,
+            counters: FlowCounters::default(),
+            last_raw: None,
+            last_corruption: None,
+            last_sample: None,
+            capture_error: None,
+            describe: describe.into(),
+        }
+    }
+
+    /// Writes every frame read (before any check) to `capture`.
+    pub fn with_capture(mut self, capture: CaptureWriter) -> Self {
+        self.capture = Some(capture);
+        self
+    }
+
+    pub fn counters(&self) -> &FlowCounters {
+        &self.counters
+    }
+    pub fn decoder_config(&self) -> &crate::velocity::DecoderConfig {
+        self.decoder.config()
+    }
+    pub fn input(&self) -> &In {
+        &self.input
+    }
+    pub fn input_mut(&mut self) -> &mut In {
+        &mut self.input
+    }
+
+    /// Flushes the capture file (also done on drop).
+    pub fn flush_capture(&mut self) -> std::io::Result<()> {
+        match &mut self.capture {
+            Some(c) => c.flush(),
+            None => Ok(()),
+        }
+    }
+}
+
+impl<In: FrameInput> SensorSource for FlowSource<In> {
+    type Sample = FlowSample;
+
+    fn next_due_ns(&self) -> Option<u64> {
+        Some(self.input.next_due_ns())
+    }
+
+    fn poll(&mut self, now_ns: u64, emit: &mut dyn FnMut(FlowSample)) -> Result<(), SourceError> {
+        let Self {
+            input,
+            decoder,
+            check,
+            backend,
+            capture,
+            counters,
+            last_raw,
+            last_corruption,
+            last_sample,
+            capture_error,
+            ..
+        } = self;
+        input.read(now_ns, &mut |t_read_ns, raw| {
+            if let Some(c) = capture.as_mut() {
+                match c.bytes(t_read_ns, raw, None) {
+                    Ok(()) => {
+                        counters.capture_lines += 1;
+                        if counters.capture_lines % CAPTURE_FLUSH_EVERY == 0 {
+                            let _ = c.flush();
+                        }
+                    }
+                    Err(e) => {
+                        counters.capture_errors += 1;
+                        if capture_error.is_none() {
+                            *capture_error = Some(format!("capture write failed: {e}"));
+                        }
+                    }
+                }
+            }
+            let frame = IntegralFrame::from_bytes(raw);
+            if let Err(c) = check.check(raw, &frame) {
+                counters.corrupt += 1;
+                *last_corruption = Some(c);
+                return;
+            }
+            if last_raw.as_ref() == Some(raw) {
+                counters.repeated += 1;
+            }
+            *last_raw = Some(*raw);
+            let mut s = decoder.decode(&frame, t_read_ns);
+            s.header.backend = *backend as u8;
+            counters.frames += 1;
+            counters.stale += s.has(FlowSample::FLAG_STALE) as u64;
+            counters.quality_zero += s.has(FlowSample::FLAG_QUALITY_ZERO) as u64;
+            counters.sonar_invalid += s.has(FlowSample::FLAG_SONAR_INVALID) as u64;
+            counters.bad_interval += s.has(FlowSample::FLAG_BAD_INTERVAL) as u64;
+            *last_sample = Some(s);
+            emit(s);
+        })
+    }
+
+    fn report(&self, health: &mut Health) {
+        let c = &self.counters;
+        for (name, v) in [
+            ("frames", c.frames),
+            ("stale_frames", c.stale),
+            ("quality_zero", c.quality_zero),
+            ("sonar_invalid", c.sonar_invalid),
+            ("bad_interval", c.bad_interval),
+            ("corrupt_frames", c.corrupt),
+            ("repeated_frames", c.repeated),
+            ("capture_lines", c.capture_lines),
+            ("capture_errors", c.capture_errors),
+        ] {
+            health.set_counter(name, v as i64);
+        }
+        self.input.report(health);
+        // The producer loop puts the last poll error in the message; do not hide it.
+        let current = health.message();
+        if !(current.is_empty() || current.starts_with(STATUS_PREFIX)) {
+            return;
+        }
+        let mut msg = format!("{STATUS_PREFIX}{}", self.describe);
+        if let Some(s) = &self.last_sample {
+            msg.push_str(&format!(
+                ": q {} h {:.3} m v {:+.2} {:+.2} m/s",
+                s.quality, s.ground_distance_m, s.velocity_body_mps[0], s.velocity_body_mps[1]
+            ));
+        }
+        if let Some(c) = self.last_corruption {
+            msg.push_str(&format!("; last corrupt frame: {}", c.as_str()));
+        }
+        if let Some(e) = &self.capture_error {
+            msg.push_str("; ");
+            msg.push_str(e);
+        }
+        health.set_message(&msg);
+    }
+
+    fn finished(&self) -> bool {
+        self.input.finished()
+    }
+}
