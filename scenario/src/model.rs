@@ -223,8 +223,9 @@ pub struct FlowModel {
     pub flow_noise_px: f64,
     /// True scale error of the flow (lens focal length / height error): measured = k × true.
     pub scale_true: f64,
+    /// Gyro white noise per flow frame (rad/s, 1σ, each axis).
     pub gyro_noise_rps: f64,
-    /// Gyro bias about x, y, z (rad/s).
+    /// Gyro bias about the body axes x, y, z (FLU, rad/s; z positive counter-clockwise).
     pub gyro_bias_rps: [f64; 3],
     pub sonar_noise_m: f64,
     pub sonar_rate_hz: f64,
