@@ -29,6 +29,8 @@ pub fn validate_settings(sensor: Source, table: toml::Table) -> Result<(), Confi
     match sensor {
         Source::Gnss => from_table::<agriloc_gnss::GnssSettings>(table, origin).map(|_| ()),
         Source::Mag => from_table::<agriloc_hmc5883l::MagSettings>(table, origin).map(|_| ()),
+        Source::Flow => from_table::<agriloc_px4flow::FlowSettings>(table, origin).map(|_| ()),
+        Source::Odom => from_table::<agriloc_odometer::OdomSettings>(table, origin).map(|_| ()),
         _ => Ok(()),
     }
 }

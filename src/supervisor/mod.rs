@@ -108,9 +108,17 @@ pub fn demo(args: &DemoArgs) -> Result<(), String> {
     } else {
         Some(args.log.clone().unwrap_or_else(|| default_log(&ns)))
     };
-    let spec = PipelineSpec::demo(ns, &args.scenario, args.seed, args.duration, log);
-    // Fail fast on a bad scenario, before any process starts.
-    agriloc_scenario::Scenario::load(&spec.scenario).map_err(|e| e.to_string())?;
+    let mut spec = PipelineSpec::demo(ns, &args.scenario, args.seed, args.duration, log);
+    // Fail fast on a bad scenario, before any process starts; leave out the sensors it disables
+    // (thesis-straight has no wheel odometer, as in the study).
+    let scenario = agriloc_scenario::Scenario::load(&spec.scenario).map_err(|e| e.to_string())?;
+    spec.sensors.retain(|s| match s.sensor {
+        Source::Gnss => scenario.gnss.enabled,
+        Source::Flow => scenario.flow.enabled,
+        Source::Mag => scenario.mag.enabled,
+        Source::Odom => scenario.odom.enabled,
+        _ => true,
+    });
     Supervisor::new(spec, args.json, args.quiet)?.run()
 }
 
@@ -442,7 +450,12 @@ impl Supervisor {
     /// soft iron to a simulated free-rotation capture of the same distorted chip, then start the
     /// producer with that calibration file (unless the pipeline names one).
     fn calibrate_sim_mag(&mut self) -> Result<(), String> {
-        let Some(i) = self.spec.sensors.iter().position(|s| s.sensor == Source::Mag && s.backend == "sim") else {
+        let Some(i) = self
+            .spec
+            .sensors
+            .iter()
+            .position(|s| s.sensor == Source::Mag && s.backend == "sim")
+        else {
             return Ok(());
         };
         let named_in_file = self.spec.config_file.as_ref().is_some_and(|f| {
@@ -452,24 +465,38 @@ impl Supervisor {
                 .and_then(|d| d.get("sensors")?.get("mag")?.get("calibration").cloned())
                 .is_some()
         });
-        if named_in_file || self.spec.sensors[i].settings.iter().any(|kv| kv.starts_with("calibration=")) {
+        if named_in_file
+            || self.spec.sensors[i]
+                .settings
+                .iter()
+                .any(|kv| kv.starts_with("calibration="))
+        {
             return Ok(());
         }
-        let scenario = agriloc_scenario::Scenario::load(&self.spec.scenario).map_err(|e| e.to_string())?;
+        let scenario =
+            agriloc_scenario::Scenario::load(&self.spec.scenario).map_err(|e| e.to_string())?;
         let ctx = agriloc_producer_runtime::SimContext::new(scenario, self.spec.seed, 0);
         let path = match &self.spec.log {
             Some(log) => log.with_extension("mag-cal.toml"),
-            None => std::env::temp_dir().join(format!("agriloc-{}-{}-mag-cal.toml", self.spec.ns, std::process::id())),
+            None => std::env::temp_dir().join(format!(
+                "agriloc-{}-{}-mag-cal.toml",
+                self.spec.ns,
+                std::process::id()
+            )),
         };
-        let report = agriloc_hmc5883l::calibrate_sim(&ctx, &path).map_err(|e| format!("magnetometer calibration: {e}"))?;
+        let report = agriloc_hmc5883l::calibrate_sim(&ctx, &path)
+            .map_err(|e| format!("magnetometer calibration: {e}"))?;
         eprintln!(
             "[supervisor] magnetometer calibrated on a simulated rotation capture: heading error {:.2}° → {:.2}° (mean, level turn); {}",
             report.check.heading_err_before_deg,
             report.check.heading_err_after_deg,
             path.display()
         );
-        self.events.push(format!("mag calibration {}", path.display()));
-        self.spec.sensors[i].settings.push(format!("calibration={}", path.display()));
+        self.events
+            .push(format!("mag calibration {}", path.display()));
+        self.spec.sensors[i]
+            .settings
+            .push(format!("calibration={}", path.display()));
         Ok(())
     }
 

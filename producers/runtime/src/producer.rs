@@ -138,6 +138,8 @@ pub fn run_producer<S: SensorSource>(
     let mut meas_to_pub = LatencyHistogram::new("meas_to_pub");
     let mut sum = RunSummary::default();
     let mut last_error = String::new();
+    // Health is DEGRADED while errors keep coming, RUNNING again 5 s after the last one.
+    let mut last_error_ns: u64 = 0;
     let result = loop {
         if stop_requested() || source.finished() {
             break Ok(());
@@ -171,16 +173,19 @@ pub fn run_producer<S: SensorSource>(
             if e.fatal {
                 break Err(e.message);
             }
+            last_error_ns = now;
             if e.message != last_error {
                 last_error = e.message;
                 health.set_message(&last_error);
             }
         }
         if health.maybe_publish(now) {
-            fill_health(&mut health, source, &sum, &meas_to_pub, &last_error);
+            let failing = last_error_ns > 0 && now.saturating_sub(last_error_ns) < RECOVERY_NS;
+            fill_health(&mut health, source, &sum, &meas_to_pub, failing);
         }
     };
-    fill_health(&mut health, source, &sum, &meas_to_pub, &last_error);
+    let failing = last_error_ns > 0 && monotonic_ns().saturating_sub(last_error_ns) < RECOVERY_NS;
+    fill_health(&mut health, source, &sum, &meas_to_pub, failing);
     if let Err(e) = &result {
         health.set_message(e);
     }
@@ -188,22 +193,25 @@ pub fn run_producer<S: SensorSource>(
     result.map(|()| sum)
 }
 
+/// Time without a poll error after which a producer reports RUNNING again.
+const RECOVERY_NS: u64 = 5_000_000_000;
+
 fn fill_health<S: SensorSource>(
     health: &mut HealthReporter,
     source: &S,
     sum: &RunSummary,
     meas_to_pub: &LatencyHistogram,
-    last_error: &str,
+    failing: bool,
 ) {
     health.set_counter("published", sum.published as i64);
     health.set_counter("poll_errors", sum.poll_errors as i64);
     health.set_counter("publish_errors", sum.publish_errors as i64);
     health.set_counter("late_polls", sum.late_polls as i64);
     health.set_latency(meas_to_pub);
-    health.set_state(if last_error.is_empty() {
-        Health::STATE_RUNNING
-    } else {
+    health.set_state(if failing {
         Health::STATE_DEGRADED
+    } else {
+        Health::STATE_RUNNING
     });
     source.report(health.report());
 }
