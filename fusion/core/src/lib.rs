@@ -4,9 +4,355 @@
 //! a file or shared memory, never iterates a `HashMap`, and uses fixed-size matrices and `libm`
 //! transcendentals, so the same ordered inputs give bit-identical poses live, replayed or
 //! shuffled within the delay window.
+//!
+//! ## Use
+//! ```
+//! use agriloc_fusion::{Fusion, FusionConfig, Trigger};
+//! let mut fusion = Fusion::new(FusionConfig::default()).expect("valid config");
+//! // for every sample received: fusion.push(&measurement) (refusals are counted, not fatal)
+//! // on every flow sample (or the 4 ms fallback timer):
+//! let out = fusion.step(1_000_000_000, Trigger::Flow);
+//! assert!(!out.is_valid()); // nothing fused yet
+//! ```
+//!
+//! ## Design
+//! * **State** `[x, y, ψ, v, ω, b_g, k_f, k_w, b_ψ]` ([`state`]): planar pose, speed and yaw
+//!   rate (states, not inputs, so every sensor can be gated against them), plus the slowly
+//!   varying terms that decide outage accuracy: flow-gyro bias, flow scale, wheel scale,
+//!   magnetometer heading bias.
+//! * **Prediction** ([`ekf`]): unicycle with midpoint heading on a fixed 4 ms grid, plus exact
+//!   sub-steps to every measurement time; analytic Jacobian; `P = F P Fᵀ + Q·Δt`.
+//! * **Update** ([`ekf`]): Joseph form per scalar, forced symmetry, variance limits, and a
+//!   covariance reset (counted) on any numerical fault.
+//! * **Aiding** ([`aid`], one file per source): GNSS position with lever arm and σ floors per
+//!   carrier state, GNSS velocity; PX4Flow velocity at the sensor point (ω × r modelled) and
+//!   gyro; magnetometer heading with bias; wheel speed with slip detection.
+//! * **Delayed horizon** ([`horizon`], [`buffer`]): the filter state lives at `t_now − H`;
+//!   inputs wait in an ordered buffer and are fused there in the total order
+//!   `(t_meas, sensor, generation, seq)`, predicting exactly to each measurement time.
+//! * **Output predictor** ([`predictor`]): the delayed state carried to `t_now` with the flow
+//!   samples of the last `H`, corrections spread over τ = 0.25 s.
+//!
+//! ## Timing contract
+//! * [`Fusion::push`] every received measurement, in any interleaving of the streams (each
+//!   stream in its own order, as iceoryx2 delivers it).
+//! * [`Fusion::step`] at each flow sample with `t_now = its t_meas` ([`Trigger::Flow`]), or from
+//!   the 4 ms fallback timer with the clock time ([`Trigger::Timer`]).
+//! * The output at a step is a function of the measurements with `t ≤ t_now − H`, the flow
+//!   samples in `(t_now − H, t_now]` and the step times. Anything pushed after the horizon
+//!   passed its time is refused as late and counted.
 
+// `!(x <= limit)` is deliberate throughout: it is true for NaN, which must be refused.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
+pub mod aid;
+pub mod baseline;
+pub mod buffer;
+pub mod config;
+pub mod ekf;
+pub mod horizon;
 pub mod input;
 pub mod output;
+pub mod predictor;
+pub mod state;
+pub mod validate;
 
+pub use config::{ConfigInvalid, FusionConfig};
+pub use horizon::AidRecords;
 pub use input::{FlowMeas, GnssMeas, MagMeas, Measurement, MeasurementKind, Sensor, WheelMeas};
-pub use output::{Output, Status};
+pub use output::{Output, Status, flags};
+pub use validate::{InvalidReason, Rejection};
+
+use buffer::{Entry, InputBuffer};
+use config::s_to_ns;
+use horizon::DelayedFilter;
+use predictor::OutputPredictor;
+use state::{Mat9, N, Vec9};
+use validate::StreamTracker;
+
+/// What triggered a step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Trigger {
+    /// A flow sample arrived (the 250 Hz heartbeat); `t_now` = its measurement time.
+    Flow,
+    /// The 4 ms fallback timer fired (no flow): the output is dead-reckoned.
+    Timer,
+}
+
+/// The fusion core.
+#[derive(Debug, Clone)]
+pub struct Fusion {
+    config: FusionConfig,
+    horizon_ns: i64,
+    max_future_ns: i64,
+    contrib_ns: i64,
+    lost_ns: i64,
+    dead_reckoning_ns: i64,
+    q: [f64; N],
+    buffer: InputBuffer,
+    filter: DelayedFilter,
+    predictor: OutputPredictor,
+    streams: [StreamTracker; 4],
+    was_initialised: bool,
+    /// Newest step time.
+    t_last_step_ns: i64,
+    /// Newest measurement time received per sensor (valid inputs, even late ones).
+    last_seen_ns: [i64; 4],
+    invalid: [u32; 4],
+    late: [u32; 4],
+    overflow: [u32; 4],
+}
+
+impl Fusion {
+    /// A filter with `config` (checked: the error names the key).
+    pub fn new(config: FusionConfig) -> Result<Self, ConfigInvalid> {
+        config.validate()?;
+        let horizon_ns = i64::from(config.horizon_ms) * 1_000_000;
+        let max_future_ns = i64::from(config.max_future_ms) * 1_000_000;
+        let p = &config.process;
+        let sq = |v: f64| v * v;
+        let q = [
+            sq(p.position_mps_rthz),
+            sq(p.position_mps_rthz),
+            0.0,
+            sq(p.accel_mps2_rthz),
+            sq(p.yaw_accel_rps2_rthz),
+            sq(p.gyro_bias_rps_rthz),
+            sq(p.flow_scale_rthz),
+            sq(p.wheel_scale_rthz),
+            sq(p.mag_bias_rad_rthz),
+        ];
+        Ok(Self {
+            horizon_ns,
+            max_future_ns,
+            contrib_ns: s_to_ns(config.status.contrib_timeout_s),
+            lost_ns: s_to_ns(config.status.lost_timeout_s),
+            dead_reckoning_ns: s_to_ns(config.status.dead_reckoning_after_s),
+            q,
+            buffer: InputBuffer::with_capacity(InputBuffer::capacity_for(
+                horizon_ns + max_future_ns,
+            )),
+            filter: DelayedFilter::new(&config),
+            predictor: OutputPredictor::new(config.output_tau_s),
+            streams: [StreamTracker::default(); 4],
+            was_initialised: false,
+            t_last_step_ns: i64::MIN,
+            last_seen_ns: [i64::MIN; 4],
+            invalid: [0; 4],
+            late: [0; 4],
+            overflow: [0; 4],
+            config,
+        })
+    }
+
+    pub fn config(&self) -> &FusionConfig {
+        &self.config
+    }
+
+    /// The time a measurement is fused at: its measurement time, except that a wheel speed
+    /// averaged over an edge interval is exact at the interval's midpoint.
+    fn fuse_time(&self, m: &Measurement) -> i64 {
+        match &m.kind {
+            MeasurementKind::Wheel(w) if !w.upper_bound && w.interval_s > 0.0 => {
+                let half = s_to_ns(0.5 * w.interval_s)
+                    .min(s_to_ns(self.config.wheel.max_midpoint_shift_s));
+                m.t_meas_ns - half
+            }
+            _ => m.t_meas_ns,
+        }
+    }
+
+    /// Buffers one measurement for fusion at its time. Refusals are counted in the next
+    /// output's [`Status`] (`invalid`, `late`, `overflow`) and never reach the filter.
+    pub fn push(&mut self, m: &Measurement) -> Result<(), Rejection> {
+        let i = m.sensor().index();
+        if let Err(why) = validate::check_values(m) {
+            self.invalid[i] = self.invalid[i].saturating_add(1);
+            return Err(Rejection::Invalid(why));
+        }
+        if self.t_last_step_ns != i64::MIN
+            && m.t_meas_ns > self.t_last_step_ns.saturating_add(self.max_future_ns)
+        {
+            self.invalid[i] = self.invalid[i].saturating_add(1);
+            return Err(Rejection::Invalid(InvalidReason::FromTheFuture));
+        }
+        // Only samples that pass the value checks advance their stream (a late one does: it
+        // is a real sample, just too old to fuse).
+        if let Err(why) = self.streams[i].accept(m) {
+            self.invalid[i] = self.invalid[i].saturating_add(1);
+            return Err(Rejection::Invalid(why));
+        }
+        self.last_seen_ns[i] = self.last_seen_ns[i].max(m.t_meas_ns);
+        let t_fuse = self.fuse_time(m);
+        if t_fuse <= self.filter.t_consumed_ns {
+            self.late[i] = self.late[i].saturating_add(1);
+            return Err(Rejection::Late);
+        }
+        if self
+            .buffer
+            .insert(Entry {
+                t_fuse_ns: t_fuse,
+                m: *m,
+            })
+            .is_err()
+        {
+            self.overflow[i] = self.overflow[i].saturating_add(1);
+            return Err(Rejection::BufferFull);
+        }
+        Ok(())
+    }
+
+    /// Advances the delayed horizon to `t_now − H`, fusing everything due, and publishes the
+    /// pose predicted to `t_now`. Step times should not go backwards; if they do, the horizon
+    /// stays where it is.
+    pub fn step(&mut self, t_now_ns: i64, trigger: Trigger) -> Output {
+        let t_h = t_now_ns.saturating_sub(self.horizon_ns);
+        let due = self.buffer.due(t_h);
+        for k in 0..due {
+            if let Some(e) = self.buffer.get(k).copied() {
+                self.filter.process(&e);
+            }
+        }
+        self.buffer.consume(due);
+        self.filter.advance_to_horizon(t_h);
+        self.t_last_step_ns = self.t_last_step_ns.max(t_now_ns);
+        let (correction, _reset) = self.filter.take_correction();
+        if self.filter.initialised && !self.was_initialised {
+            self.predictor.clear();
+        }
+        self.was_initialised = self.filter.initialised;
+        let t_out = t_now_ns.max(self.filter.ekf.t_ns);
+        let mut out = if self.filter.initialised {
+            let recent = self.filter.recent_flow().map(|(t, m)| (*t, m));
+            let buffered = self.buffer.iter().filter_map(|e| match &e.m.kind {
+                MeasurementKind::Flow(f) => Some((e.t_fuse_ns, f)),
+                _ => None,
+            });
+            let pose = self.predictor.predict(
+                &self.filter,
+                self.filter.flow.config(),
+                &self.q,
+                recent.chain(buffered),
+                t_out,
+                correction,
+            );
+            if pose.t_last_flow_ns != i64::MIN {
+                let w = &mut self.filter.watermark_ns[Sensor::Flow.index()];
+                *w = (*w).max(pose.t_last_flow_ns);
+            }
+            Output {
+                t_ns: t_out,
+                t_horizon_ns: self.filter.ekf.t_ns,
+                x_m: pose.x_m,
+                y_m: pose.y_m,
+                heading_rad: pose.heading_rad,
+                speed_mps: pose.speed_mps,
+                yaw_rate_rps: pose.yaw_rate_rps,
+                cov: pose.cov,
+                status: Status::default(),
+            }
+        } else {
+            Output::uninitialised(t_now_ns, self.filter.t_consumed_ns)
+        };
+        out.status = self.status(t_now_ns, trigger, &out);
+        out
+    }
+
+    fn status(&self, t_now_ns: i64, trigger: Trigger, out: &Output) -> Status {
+        let f = &self.filter;
+        let t_state = f.ekf.t_ns;
+        let mut s = Status {
+            rtk_state: f.gnss.rtk_state,
+            invalid: self.invalid,
+            late: self.late,
+            overflow: self.overflow,
+            cov_resets: f.cov_resets,
+            pos_resets: f.gnss.resets,
+            last_reset_delta: f.gnss.last_reset_delta,
+            t_last_abs_fix_ns: f.t_last_abs_fix_ns,
+            watermark_ns: f.watermark_ns,
+            ..Status::default()
+        };
+        for sensor in Sensor::ALL {
+            let r = f.primary_record(sensor);
+            let i = sensor.index();
+            s.fused[i] = r.fused;
+            s.rejected[i] = r.rejected;
+            s.unusable[i] = r.unusable;
+            s.source_state[i] = if self.last_seen_ns[i] == i64::MIN {
+                flags::SOURCE_ABSENT
+            } else if t_now_ns.saturating_sub(self.last_seen_ns[i]) > self.lost_ns {
+                flags::SOURCE_LOST
+            } else if f.initialised && r.contributing(t_state, self.contrib_ns) {
+                flags::SOURCE_OK
+            } else {
+                flags::SOURCE_REJECTING
+            };
+        }
+        if !f.initialised {
+            if trigger == Trigger::Timer {
+                s.flags |= flags::MODE_TIMER_TICK;
+            }
+            return s;
+        }
+        let c = self.contrib_ns;
+        for (record, bit) in [
+            (&f.gnss.pos, flags::CONTRIB_GNSS_POS),
+            (&f.gnss.vel, flags::CONTRIB_GNSS_VEL),
+            (&f.flow.flow, flags::CONTRIB_FLOW),
+            (&f.flow.gyro, flags::CONTRIB_GYRO),
+            (&f.mag.record, flags::CONTRIB_MAG),
+            (&f.wheel.record, flags::CONTRIB_WHEEL),
+        ] {
+            if record.contributing(t_state, c) {
+                s.flags |= bit;
+            }
+        }
+        let abs_recent = f.t_last_abs_fix_ns != i64::MIN
+            && t_state.saturating_sub(f.t_last_abs_fix_ns) <= self.dead_reckoning_ns;
+        if !abs_recent {
+            s.flags |= flags::MODE_DEAD_RECKONING;
+        }
+        s.flags |= flags::MODE_YAW_ALIGNED;
+        let motion_aided =
+            s.flags & (flags::CONTRIB_FLOW | flags::CONTRIB_WHEEL | flags::CONTRIB_GNSS_POS) != 0;
+        if motion_aided && out.sigma_xy_m() <= self.config.status.valid_max_sigma_xy_m {
+            s.flags |= flags::MODE_OUTPUT_VALID;
+        }
+        if trigger == Trigger::Timer {
+            s.flags |= flags::MODE_TIMER_TICK;
+        }
+        if out.speed_mps.abs() < self.config.status.at_rest_speed_mps
+            && out.yaw_rate_rps.abs() < self.config.status.at_rest_yaw_rate_rps
+        {
+            s.flags |= flags::MODE_AT_REST;
+        }
+        s
+    }
+
+    /// Every aiding source's record (innovations, test ratios, counts), for health reports.
+    pub fn aid_records(&self) -> AidRecords {
+        self.filter.records()
+    }
+
+    /// The delayed state, its covariance and its time (`None` before initialisation).
+    pub fn delayed_state(&self) -> Option<(Vec9, Mat9, i64)> {
+        let e = &self.filter.ekf;
+        self.filter.initialised.then_some((e.x, e.p, e.t_ns))
+    }
+
+    /// Slip rejections of the wheel (a subset of its `rejected` count).
+    pub fn wheel_slip_rejections(&self) -> u32 {
+        self.filter.wheel.slip_rejections
+    }
+
+    /// Full restarts (non-finite state, or a minute without input).
+    pub fn restarts(&self) -> u32 {
+        self.filter.restarts
+    }
+
+    /// Measurements waiting in the buffer.
+    pub fn buffered(&self) -> usize {
+        self.buffer.len()
+    }
+}

@@ -30,10 +30,20 @@ pub struct Status {
     pub source_state: [u8; 4],
     /// Carrier solution of the last fused GNSS fix.
     pub rtk_state: u8,
+    /// Innovation-gate, plausibility and slip rejections per sensor (samples).
     pub rejected: [u32; 4],
+    /// Inputs refused by `Fusion::push` as invalid: NaN/inf, out of range, time going
+    /// backwards, duplicate sequence numbers, older generation, from the future.
     pub invalid: [u32; 4],
+    /// Inputs that arrived after the delayed horizon had passed their time (never fused).
     pub late: [u32; 4],
+    /// Samples fused per sensor (flow: samples, fused 5 at a time; gnss: epochs).
     pub fused: [u32; 4],
+    /// Valid inputs not fused because of their quality (no fix, bad light, stale, sonar,
+    /// disturbed field, …) or because the filter was not yet initialised.
+    pub unusable: [u32; 4],
+    /// Inputs refused because the buffer was full.
+    pub overflow: [u32; 4],
     pub cov_resets: u32,
     pub pos_resets: u32,
     /// Δx, Δy (m), Δψ (rad) of the last reset.
@@ -61,4 +71,39 @@ pub struct Output {
     /// Row-major 5×5 covariance over [x, y, ψ, v, ω].
     pub cov: [f64; 25],
     pub status: Status,
+}
+
+impl Output {
+    /// The output before the filter has a position and heading: zero pose, huge covariance,
+    /// not valid.
+    pub fn uninitialised(t_ns: i64, t_horizon_ns: i64) -> Self {
+        let mut cov = [0.0; 25];
+        for (k, v) in [1e6, 1e6, 10.0, 100.0, 100.0].into_iter().enumerate() {
+            cov[k * 5 + k] = v;
+        }
+        Self {
+            t_ns,
+            t_horizon_ns,
+            x_m: 0.0,
+            y_m: 0.0,
+            heading_rad: 0.0,
+            speed_mps: 0.0,
+            yaw_rate_rps: 0.0,
+            cov,
+            status: Status::default(),
+        }
+    }
+
+    /// `MODE_OUTPUT_VALID` is set.
+    pub fn is_valid(&self) -> bool {
+        self.status.flags & flags::MODE_OUTPUT_VALID != 0
+    }
+
+    /// 1-σ horizontal uncertainty (m): sqrt of the larger eigenvalue of the xy block.
+    pub fn sigma_xy_m(&self) -> f64 {
+        let (a, b, d) = (self.cov[0], self.cov[1], self.cov[6]);
+        let tr = 0.5 * (a + d);
+        let det = a * d - b * b;
+        libm::sqrt((tr + libm::sqrt((tr * tr - det).max(0.0))).max(0.0))
+    }
 }

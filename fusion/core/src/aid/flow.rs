@@ -1,0 +1,389 @@
+//! PX4Flow: metric ground velocity of the sensor point, and its gyro z as yaw rate.
+//!
+//! * Velocity model (fusion.md §2.3b, metric form): `h = k_f·[v − ω·r_y, ω·r_x]` in FLU: the
+//!   `ω × r` term is what makes flow "bad during rotation" when it is ignored.
+//! * Noise: PX4's quality interpolation `σ_LOS = n_min·w + n_max·(1 − w)`, times the ground
+//!   distance for the metric form.
+//! * Checks per sample: stale frame, sonar, quality (bad light), integration window,
+//!   line-of-sight rate. Usable samples are averaged `decimation` at a time (250 → 50 Hz).
+//! * Gate: 3 SD per axis on the prior; if either axis fails, both are rejected (PX4). Axes are
+//!   fused sequentially, Y re-evaluated after X.
+//! * Gyro: `h = ω + b_g`, fused at the full rate by default.
+
+use crate::aid::{AidRecord, Outcome, Unusable, fuse_scalar, row};
+use crate::config::FlowConfig;
+use crate::ekf::{Ekf, NumericalFault};
+use crate::input::FlowMeas;
+use crate::state::{BG, KF, PSI, PX, PY, V, W, wrap_pi};
+
+/// Per-sample flow checks; the velocity σ per axis (m/s) when usable.
+pub fn check_flow(cfg: &FlowConfig, m: &FlowMeas) -> Result<f64, Unusable> {
+    if m.stale {
+        return Err(Unusable::Stale);
+    }
+    let d = m.ground_distance_m;
+    if m.sonar_invalid || !(d >= cfg.min_ground_distance_m && d <= cfg.max_ground_distance_m) {
+        return Err(Unusable::Sonar);
+    }
+    if m.quality < cfg.min_quality {
+        return Err(Unusable::LowQuality);
+    }
+    let (lo, hi) = (
+        cfg.nominal_interval_s * (1.0 - cfg.interval_tolerance),
+        cfg.nominal_interval_s * (1.0 + cfg.interval_tolerance),
+    );
+    if !(m.integration_s >= lo && m.integration_s <= hi) {
+        return Err(Unusable::Interval);
+    }
+    let [vx, vy] = m.velocity_body_mps;
+    let v_max = cfg.max_los_rate_rps * d;
+    if !(vx * vx + vy * vy <= v_max * v_max) {
+        return Err(Unusable::TooFast);
+    }
+    let qmin = f64::from(cfg.min_quality);
+    let w = ((f64::from(m.quality) - qmin) / (255.0 - qmin).max(1.0)).clamp(0.0, 1.0);
+    let sigma_los = cfg.los_noise_min_rps * w + cfg.los_noise_max_rps * (1.0 - w);
+    Ok(sigma_los * d)
+}
+
+/// Per-sample gyro checks (the gyro integrates even in bad light, but not in a stale frame).
+pub fn check_gyro(cfg: &FlowConfig, m: &FlowMeas) -> Result<(), Unusable> {
+    if m.stale {
+        return Err(Unusable::Stale);
+    }
+    if !(m.integration_s > 0.0 && m.integration_s <= 0.2) {
+        return Err(Unusable::Interval);
+    }
+    if !(m.yaw_rate_rps.abs() <= cfg.max_yaw_rate_rps) {
+        return Err(Unusable::TooFast);
+    }
+    Ok(())
+}
+
+/// Running mean of usable samples.
+#[derive(Debug, Clone, Copy, Default)]
+struct Accumulator {
+    n: u32,
+    sum: [f64; 2],
+    sum_var: f64,
+    t_last_ns: i64,
+}
+
+impl Accumulator {
+    fn add(&mut self, z: [f64; 2], var: f64, t_ns: i64) {
+        self.n += 1;
+        self.sum[0] += z[0];
+        self.sum[1] += z[1];
+        self.sum_var += var;
+        self.t_last_ns = t_ns;
+    }
+    /// Mean and variance of the mean.
+    fn take(&mut self) -> ([f64; 2], f64, u32) {
+        let n = f64::from(self.n.max(1));
+        let out = (
+            [self.sum[0] / n, self.sum[1] / n],
+            self.sum_var / (n * n),
+            self.n,
+        );
+        *self = Self::default();
+        out
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct FlowAid {
+    cfg: FlowConfig,
+    pub flow: AidRecord,
+    pub gyro: AidRecord,
+    flow_acc: Accumulator,
+    gyro_acc: Accumulator,
+    /// Reference-point speed from the last fused flow measurement (time, m/s), the wheel's
+    /// slip reference.
+    pub speed_ref: Option<(i64, f64)>,
+}
+
+impl FlowAid {
+    pub fn new(cfg: &FlowConfig) -> Self {
+        Self {
+            cfg: cfg.clone(),
+            flow: AidRecord::default(),
+            gyro: AidRecord::default(),
+            flow_acc: Accumulator::default(),
+            gyro_acc: Accumulator::default(),
+            speed_ref: None,
+        }
+    }
+
+    pub fn config(&self) -> &FlowConfig {
+        &self.cfg
+    }
+
+    /// Counts a sample that arrived before the filter was initialised.
+    pub fn not_initialised(&mut self) {
+        self.flow.unusable(Unusable::NotInitialised, 1);
+        self.gyro.unusable(Unusable::NotInitialised, 1);
+    }
+
+    /// Processes one sample at the filter time `t_ns` (the state is already predicted there).
+    /// Returns the change of [x, y, ψ] caused by what was fused.
+    /// `scale_observable`: an independent speed (GNSS) was fused recently, so the flow scale
+    /// may be estimated.
+    pub fn process(
+        &mut self,
+        ekf: &mut Ekf,
+        m: &FlowMeas,
+        t_ns: i64,
+        scale_observable: bool,
+    ) -> [f64; 3] {
+        let before = [ekf.x[PX], ekf.x[PY], ekf.x[PSI]];
+        if !self.cfg.enabled {
+            self.flow.unusable(Unusable::Disabled, 1);
+            self.gyro.unusable(Unusable::Disabled, 1);
+            return [0.0; 3];
+        }
+        match check_gyro(&self.cfg, m) {
+            Ok(()) => {
+                let var = self.cfg.gyro_noise_rps * self.cfg.gyro_noise_rps;
+                self.gyro_acc.add([m.yaw_rate_rps, 0.0], var, t_ns);
+                if self.gyro_acc.n >= self.cfg.gyro_decimation {
+                    self.fuse_gyro(ekf, t_ns);
+                }
+            }
+            Err(why) => self.gyro.unusable(why, 1),
+        }
+        let gap_ns = (3.0 * self.cfg.nominal_interval_s * 1e9) as i64;
+        match check_flow(&self.cfg, m) {
+            Ok(sigma) => {
+                if self.flow_acc.n > 0 && t_ns - self.flow_acc.t_last_ns > gap_ns {
+                    self.fuse_flow(ekf, t_ns, scale_observable);
+                }
+                self.flow_acc.add(m.velocity_body_mps, sigma * sigma, t_ns);
+                if self.flow_acc.n >= self.cfg.decimation {
+                    self.fuse_flow(ekf, t_ns, scale_observable);
+                }
+            }
+            Err(why) => {
+                self.flow.unusable(why, 1);
+                // Fuse what was gathered before the sample went bad.
+                if self.flow_acc.n > 0 {
+                    self.fuse_flow(ekf, t_ns, scale_observable);
+                }
+            }
+        }
+        [
+            ekf.x[PX] - before[0],
+            ekf.x[PY] - before[1],
+            wrap_pi(ekf.x[PSI] - before[2]),
+        ]
+    }
+
+    fn fuse_gyro(&mut self, ekf: &mut Ekf, t_ns: i64) {
+        let (z, r, n) = self.gyro_acc.take();
+        let h = row(&[(W, 1.0), (BG, 1.0)]);
+        let nu = z[0] - (ekf.x[W] + ekf.x[BG]);
+        let s = ekf.innovation_variance(&h, r);
+        let gate = self.cfg.gyro_gate_sd;
+        let ratio = nu * nu / (gate * gate * s);
+        self.gyro
+            .tested(t_ns, [z[0], 0.0], [r, 0.0], [nu, 0.0], [s, 0.0], ratio);
+        if !(ratio <= 1.0) {
+            self.gyro.rejected(t_ns, Outcome::Gate, n);
+            return;
+        }
+        match fuse_scalar(ekf, &h, nu, r, &[]) {
+            Ok(()) => self.gyro.fused(t_ns, n),
+            Err(NumericalFault) => self.gyro.fault(),
+        }
+    }
+
+    fn model(&self, ekf: &Ekf) -> ([f64; 2], crate::state::Vec9, crate::state::Vec9) {
+        let [rx, ry] = self.cfg.position_m;
+        let (v, w, k) = (ekf.x[V], ekf.x[W], ekf.x[KF]);
+        let vs = [v - w * ry, w * rx];
+        let hx = row(&[(V, k), (W, -k * ry), (KF, vs[0])]);
+        let hy = row(&[(W, k * rx), (KF, vs[1])]);
+        ([k * vs[0], k * vs[1]], hx, hy)
+    }
+
+    fn fuse_flow(&mut self, ekf: &mut Ekf, t_ns: i64, scale_observable: bool) {
+        let (z, r, n) = self.flow_acc.take();
+        let (h, hx, hy) = self.model(ekf);
+        let nu = [z[0] - h[0], z[1] - h[1]];
+        let sx = ekf.innovation_variance(&hx, r);
+        let sy = ekf.innovation_variance(&hy, r);
+        let g2 = self.cfg.gate_sd * self.cfg.gate_sd;
+        let ratio = (nu[0] * nu[0] / (g2 * sx)).max(nu[1] * nu[1] / (g2 * sy));
+        self.flow.tested(t_ns, z, [r, r], nu, [sx, sy], ratio);
+        if !(ratio <= 1.0) {
+            // Either axis failing rejects both (PX4).
+            self.flow.rejected(t_ns, Outcome::Gate, n);
+            return;
+        }
+        // Without an independent speed only the product k_f·v is observable, yet a first-order
+        // EKF linearised at the noisy speed estimate "learns" the scale (and, through the
+        // position–scale correlation, moves the position) with a bias of the order of the
+        // speed variance per update: a drift of cm/s when the scale is uncalibrated. So the
+        // scale and the position are then consider states (Schmidt): their uncertainty is
+        // carried and updated exactly by the Joseph form, their gain is zero.
+        let consider: &[usize] = if scale_observable { &[] } else { &[KF, PX, PY] };
+        let fused = fuse_scalar(ekf, &hx, nu[0], r, consider).and_then(|()| {
+            let (h, _, hy) = self.model(ekf);
+            fuse_scalar(ekf, &hy, z[1] - h[1], r, consider)
+        });
+        match fused {
+            Ok(()) => {
+                self.flow.fused(t_ns, n);
+                let [_, ry] = self.cfg.position_m;
+                self.speed_ref = Some((t_ns, z[0] / ekf.x[KF] + ekf.x[W] * ry));
+            }
+            Err(NumericalFault) => self.flow.fault(),
+        }
+    }
+}
+
+/// The reference-point speed and yaw rate a flow sample implies under the current scale and
+/// bias estimates (the output predictor's input): `None` for a part that is not usable.
+pub fn sample_motion(
+    cfg: &FlowConfig,
+    m: &FlowMeas,
+    k_f: f64,
+    b_g: f64,
+) -> (Option<f64>, Option<f64>) {
+    let w = check_gyro(cfg, m).ok().map(|()| m.yaw_rate_rps - b_g);
+    let v = check_flow(cfg, m).ok().map(|_| {
+        // v_s,x = k_f (v − ω r_y)  ⇒  v = v_s,x / k_f + ω r_y
+        let w_for_arm = w.unwrap_or(0.0);
+        m.velocity_body_mps[0] / k_f + w_for_arm * cfg.position_m[1]
+    });
+    (v, w)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::state::{Mat9, Vec9};
+
+    pub(crate) fn sample(v: [f64; 2], w: f64, q: u8) -> FlowMeas {
+        FlowMeas {
+            velocity_body_mps: v,
+            yaw_rate_rps: w,
+            quality: q,
+            ground_distance_m: 0.3,
+            integration_s: 0.004,
+            stale: false,
+            sonar_invalid: false,
+        }
+    }
+
+    fn ekf(v: f64, w: f64) -> Ekf {
+        let mut x = Vec9::zeros();
+        x[V] = v;
+        x[W] = w;
+        x[KF] = 1.0;
+        x[7] = 1.0;
+        let mut p = Mat9::identity() * 1e-4;
+        p[(V, V)] = 0.25;
+        p[(W, W)] = 0.25;
+        p[(KF, KF)] = 0.0025;
+        Ekf::new(x, p, 0)
+    }
+
+    #[test]
+    fn noise_follows_quality_and_bad_samples_are_refused() {
+        let cfg = FlowConfig::default();
+        let good = check_flow(&cfg, &sample([0.5, 0.0], 0.0, 255)).unwrap();
+        let poor = check_flow(&cfg, &sample([0.5, 0.0], 0.0, 1)).unwrap();
+        assert!((good - cfg.los_noise_min_rps * 0.3).abs() < 1e-12);
+        assert!((poor - cfg.los_noise_max_rps * 0.3).abs() < 1e-12);
+        assert_eq!(
+            check_flow(&cfg, &sample([0.5, 0.0], 0.0, 0)),
+            Err(Unusable::LowQuality)
+        );
+        let mut s = sample([0.5, 0.0], 0.0, 200);
+        s.stale = true;
+        assert_eq!(check_flow(&cfg, &s), Err(Unusable::Stale));
+        assert_eq!(check_gyro(&cfg, &s), Err(Unusable::Stale));
+        let mut s = sample([0.5, 0.0], 0.0, 200);
+        s.sonar_invalid = true;
+        assert_eq!(check_flow(&cfg, &s), Err(Unusable::Sonar));
+        assert!(
+            check_gyro(&cfg, &s).is_ok(),
+            "the gyro does not need the sonar"
+        );
+        let mut s = sample([0.5, 0.0], 0.0, 200);
+        s.integration_s = 0.008;
+        assert_eq!(check_flow(&cfg, &s), Err(Unusable::Interval));
+        assert_eq!(
+            check_flow(&cfg, &sample([1.2, 0.0], 0.0, 200)),
+            Err(Unusable::TooFast)
+        );
+    }
+
+    #[test]
+    fn rotation_about_an_offset_sensor_is_modelled_not_rejected() {
+        // Turning on the spot at 0.5 rad/s: the sensor 0.25 m ahead moves left at 0.125 m/s.
+        let cfg = FlowConfig::default();
+        let mut a = FlowAid::new(&cfg);
+        let mut e = ekf(0.0, 0.5);
+        for i in 0..cfg.decimation {
+            a.process(
+                &mut e,
+                &sample([0.0, 0.125], 0.5, 200),
+                i64::from(i) * 4_000_000,
+                true,
+            );
+        }
+        assert_eq!(a.flow.last_outcome, Outcome::Fused);
+        assert_eq!(a.flow.fused, cfg.decimation);
+        assert!(a.flow.innovation[1].abs() < 1e-9, "{:?}", a.flow.innovation);
+    }
+
+    #[test]
+    fn one_bad_axis_rejects_both() {
+        let cfg = FlowConfig::default();
+        let mut a = FlowAid::new(&cfg);
+        let mut e = ekf(0.5, 0.0);
+        e.p[(V, V)] = 1e-6;
+        e.p[(W, W)] = 1e-6;
+        e.p[(KF, KF)] = 1e-8;
+        let v_before = e.x[V];
+        for i in 0..cfg.decimation {
+            // Forward speed right, lateral 0.3 m/s impossible without yaw rate.
+            a.process(
+                &mut e,
+                &sample([0.5, 0.3], 0.0, 255),
+                i64::from(i) * 4_000_000,
+                true,
+            );
+        }
+        assert_eq!(a.flow.last_outcome, Outcome::Gate);
+        assert_eq!(a.flow.rejected, cfg.decimation);
+        assert!(a.flow.test_ratio > 1.0);
+        assert_eq!(e.x[V], v_before, "the good axis was not fused either");
+    }
+
+    #[test]
+    fn gyro_estimates_its_bias_against_a_known_rate() {
+        let cfg = FlowConfig::default();
+        let mut a = FlowAid::new(&cfg);
+        let mut e = ekf(0.0, 0.0);
+        e.p[(W, W)] = 1e-8; // yaw rate known to be zero
+        e.p[(BG, BG)] = 4e-4;
+        for i in 0..500 {
+            a.process(&mut e, &sample([0.0, 0.0], 0.004, 200), i * 4_000_000, true);
+        }
+        assert!((e.x[BG] - 0.004).abs() < 5e-4, "{}", e.x[BG]);
+    }
+
+    #[test]
+    fn sample_motion_undoes_scale_bias_and_lever_arm() {
+        let cfg = FlowConfig {
+            position_m: [0.25, 0.1],
+            ..FlowConfig::default()
+        };
+        let m = sample([0.5 * 1.02 - 0.0, 0.0], 0.2 + 0.01, 200);
+        let (v, w) = sample_motion(&cfg, &m, 1.02, 0.01);
+        assert!((w.unwrap() - 0.2).abs() < 1e-12);
+        assert!((v.unwrap() - (0.5 + 0.2 * 0.1)).abs() < 1e-12);
+    }
+}

@@ -1,0 +1,691 @@
+//! Filter configuration: every tunable with its unit in its name.
+//!
+//! Defaults follow `fusion.md` §8 (PX4 EKF2 / ArduPilot EKF3 values where they fit a 1 m/s
+//! ground robot, project proposals where they do not); the reason for each is on the field. A
+//! pipeline file's `[fusion]` table deserializes into [`FusionConfig`]; unknown keys are errors,
+//! and [`FusionConfig::validate`] names the key of any out-of-range value.
+
+use core::fmt;
+
+use serde::Deserialize;
+
+/// The whole filter configuration.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FusionConfig {
+    /// Fixed prediction step (µs). 4 ms = the PX4Flow's 250 Hz read rate, the filter's heartbeat.
+    pub step_us: u32,
+    /// Delayed-fusion horizon (ms): the filter state lives at `t_now − horizon`. Must exceed
+    /// the largest input latency (GNSS ≈ 100–120 ms) plus jitter; PX4 `EKF2_DELAY_MAX` = 200 ms.
+    pub horizon_ms: u32,
+    /// Inputs stamped more than this after the newest step time are refused as "from the
+    /// future" (a clock fault); they would otherwise sit in the buffer forever.
+    pub max_future_ms: u32,
+    /// Time constant (s) over which the output predictor spreads the corrections the delayed
+    /// filter makes, so the published pose never jumps by a whole correction (PX4
+    /// `EKF2_TAU_POS` = 0.25 s). 0 applies corrections at once.
+    pub output_tau_s: f64,
+    /// The flow and wheel scales are estimated only while GNSS speed information (an RTK-fixed
+    /// position or a GNSS velocity) was fused within this time. Without it only their product
+    /// with the speed is observable, and a first-order EKF would drift them; they are then
+    /// consider states (carried, not corrected).
+    pub scale_estimation_window_s: f64,
+    /// … and only above this speed: near standstill the speed estimate is noise around zero,
+    /// and a linearisation at that noise would "observe" the scale from nothing.
+    pub scale_estimation_min_speed_mps: f64,
+    pub init: InitConfig,
+    pub process: ProcessNoise,
+    pub gnss: GnssConfig,
+    pub flow: FlowConfig,
+    pub mag: MagConfig,
+    pub wheel: WheelConfig,
+    pub status: StatusConfig,
+}
+
+impl Default for FusionConfig {
+    fn default() -> Self {
+        Self {
+            step_us: 4000,
+            horizon_ms: 200,
+            max_future_ms: 1000,
+            output_tau_s: 0.25,
+            scale_estimation_window_s: 2.0,
+            scale_estimation_min_speed_mps: 0.1,
+            init: InitConfig::default(),
+            process: ProcessNoise::default(),
+            gnss: GnssConfig::default(),
+            flow: FlowConfig::default(),
+            mag: MagConfig::default(),
+            wheel: WheelConfig::default(),
+            status: StatusConfig::default(),
+        }
+    }
+}
+
+/// Initial 1-σ uncertainties of the states that are not initialised from a measurement.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct InitConfig {
+    /// Speed and yaw rate start at 0 (the robot may already move).
+    pub speed_sigma_mps: f64,
+    pub yaw_rate_sigma_rps: f64,
+    /// PX4Flow L3GD20 zero-rate offset after its start-up calibration.
+    pub gyro_bias_sigma_rps: f64,
+    /// Flow scale (lens focal length, sonar height): a few percent before calibration.
+    pub flow_scale_sigma: f64,
+    /// Wheel scale (effective radius on this soil).
+    pub wheel_scale_sigma: f64,
+    /// Magnetometer heading bias (declination error + residual calibration rotation).
+    pub mag_bias_sigma_rad: f64,
+    /// Heading σ when initialised from an *uncalibrated* magnetometer (coarse alignment only).
+    pub uncalibrated_heading_sigma_rad: f64,
+    /// Heading σ when initialised from the GNSS course over ground (no magnetometer).
+    pub course_heading_sigma_rad: f64,
+    /// Minimum antenna speed for a course-over-ground heading initialisation.
+    pub course_min_speed_mps: f64,
+}
+
+impl Default for InitConfig {
+    fn default() -> Self {
+        Self {
+            speed_sigma_mps: 1.0,
+            yaw_rate_sigma_rps: 0.5,
+            gyro_bias_sigma_rps: 0.02,
+            flow_scale_sigma: 0.05,
+            wheel_scale_sigma: 0.03,
+            mag_bias_sigma_rad: 0.1,
+            uncalibrated_heading_sigma_rad: 0.5,
+            course_heading_sigma_rad: 0.2,
+            course_min_speed_mps: 0.3,
+        }
+    }
+}
+
+/// Process noise as spectral densities (σ per √s); the filter adds `σ²·Δt` per step.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ProcessNoise {
+    /// Unmodelled position motion (lateral slip, crabbing), m/√s.
+    pub position_mps_rthz: f64,
+    /// Speed random walk (m/s)/√s: how fast the speed may change unannounced.
+    pub accel_mps2_rthz: f64,
+    /// Yaw-rate random walk (rad/s)/√s.
+    pub yaw_accel_rps2_rthz: f64,
+    /// Gyro-bias random walk (rad/s)/√s (fusion.md: 1e-4; PX4 gyro-bias noise 1e-3 rad/s²
+    /// is for a flying IMU with temperature swings).
+    pub gyro_bias_rps_rthz: f64,
+    pub flow_scale_rthz: f64,
+    pub wheel_scale_rthz: f64,
+    /// Magnetometer-bias random walk rad/√s on a straight line (slow: declination error and
+    /// vehicle field hardly change).
+    pub mag_bias_rad_rthz: f64,
+    /// Extra magnetometer-bias random walk per radian turned (rad/√rad): the residual error
+    /// of a hard/soft-iron calibration depends on the heading, so after a headland turn the
+    /// bias must be able to take a new value, while on a row it stays put.
+    pub mag_bias_turn_rad_rtrad: f64,
+}
+
+impl Default for ProcessNoise {
+    fn default() -> Self {
+        Self {
+            position_mps_rthz: 0.005,
+            accel_mps2_rthz: 0.5,
+            yaw_accel_rps2_rthz: 0.5,
+            gyro_bias_rps_rthz: 1e-4,
+            flow_scale_rthz: 1e-4,
+            wheel_scale_rthz: 3e-4,
+            mag_bias_rad_rthz: 3e-4,
+            mag_bias_turn_rad_rtrad: 0.02,
+        }
+    }
+}
+
+/// u-blox NEO-M8P RTK position (and velocity).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GnssConfig {
+    pub enabled: bool,
+    /// Antenna position in the body frame (forward, left) relative to the reference point.
+    /// Default: the scenario's default antenna mounting.
+    pub lever_arm_m: [f64; 2],
+    /// σ floors per carrier state. u-blox reports hAcc ≈ 3 mm when fixed; a gate on that alone
+    /// rejects every fix after 1 cm of drift (fusioncore PR #15), hence 2 cm (C94-M8P guide:
+    /// "typically less than 2 cm"). Float ≈ dm; plain 3-D GNSS ≈ m. Never PX4's 0.5 m floor:
+    /// it throws RTK away.
+    pub fixed_floor_m: f64,
+    pub float_floor_m: f64,
+    pub gnss3d_floor_m: f64,
+    /// After any transition into RTK fixed, the fix must stay fixed this long before the fixed
+    /// floor is used (a fresh fix can be a wrong integer ambiguity); until then it counts as float.
+    pub fixed_hold_s: f64,
+    /// Degraded fixes (float, 3-D) carry errors correlated over tens of seconds; fused at 5 Hz
+    /// as if white they would drag a centimetre dead-reckoned estimate to their decimetre bias.
+    /// So they are fused only while the filter's own horizontal σ exceeds their floor times
+    /// this factor: they then bound the error growth without overruling better dead reckoning.
+    pub degraded_fuse_sigma_ratio: f64,
+    /// Quality checks (PX4 EKF2_REQ_*): satellites, PDOP, reported hAcc.
+    pub min_num_sv: u8,
+    pub max_p_dop: f64,
+    pub max_h_acc_m: f64,
+    /// 2-D NIS gate (χ²₂ 99.9 %).
+    pub pos_gate_nis: f64,
+    /// Physical-plausibility bound on the innovation (fusioncore #64):
+    /// `max_speed·gap + margin + k·σ_fix + k·σ_filter`; catches spikes the NIS gate passes
+    /// when P is large.
+    pub plausibility_max_speed_mps: f64,
+    pub plausibility_margin_m: f64,
+    pub plausibility_k_sigma: f64,
+    /// Usable fixes rejected continuously for this long reset the position to GNSS (PX4 7 s;
+    /// a 1 m/s robot cannot wait that long). Counted, and the reset delta is reported.
+    pub reset_after_s: f64,
+    /// Fuse the receiver's velocity (helps heading observability at speed).
+    pub vel_enabled: bool,
+    /// Velocity σ floor (PX4's 0.3 m/s floor is for consumer receivers).
+    pub vel_floor_mps: f64,
+    /// 2-D NIS gate for the velocity.
+    pub vel_gate_nis: f64,
+    /// Maximum accepted sAcc.
+    pub max_s_acc_mps: f64,
+}
+
+impl Default for GnssConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            lever_arm_m: [0.30, 0.0],
+            fixed_floor_m: 0.02,
+            float_floor_m: 0.15,
+            gnss3d_floor_m: 1.5,
+            fixed_hold_s: 1.0,
+            degraded_fuse_sigma_ratio: 1.0,
+            min_num_sv: 6,
+            max_p_dop: 2.5,
+            max_h_acc_m: 3.0,
+            pos_gate_nis: 13.8,
+            plausibility_max_speed_mps: 2.0,
+            plausibility_margin_m: 0.1,
+            plausibility_k_sigma: 5.0,
+            reset_after_s: 3.0,
+            vel_enabled: true,
+            vel_floor_mps: 0.05,
+            vel_gate_nis: 13.8,
+            max_s_acc_mps: 0.5,
+        }
+    }
+}
+
+/// PX4Flow metric flow and its gyro z.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FlowConfig {
+    pub enabled: bool,
+    /// Sensor position in the body frame (forward, left); default the scenario's mounting.
+    pub position_m: [f64; 2],
+    /// Samples averaged into one fused measurement: 250 Hz / 5 = 50 Hz, PX4's aiding rate, so
+    /// the white-noise assumption holds; averaging (rather than dropping) keeps the information.
+    pub decimation: u32,
+    /// Line-of-sight rate noise per sample (rad/s) at full and at minimum quality, interpolated
+    /// by quality as PX4 does (`EKF2_OF_N_MIN`/`N_MAX` shape); metric σ = that × ground distance.
+    /// Calibrated to the PX4Flow read at 250 Hz (≈ 0.07 rad/s per 4 ms frame at good light);
+    /// PX4's 0.15/0.5 rad/s are for 10–50 Hz flight data with vibration.
+    pub los_noise_min_rps: f64,
+    pub los_noise_max_rps: f64,
+    /// Quality below this is not fused (bad light, no texture).
+    pub min_quality: u8,
+    /// |velocity / ground distance| above this is beyond what the sensor measures (PX4Flow:
+    /// 8.5 px search at 400 fps with a 16 mm lens ≈ 3.2 rad/s; PX4's 2.5 would cap a 0.3 m
+    /// mounting at 0.75 m/s, below row speed).
+    pub max_los_rate_rps: f64,
+    /// Sanity bounds on the sonar distance (m); the decoder flags the sensor's own range.
+    pub min_ground_distance_m: f64,
+    pub max_ground_distance_m: f64,
+    /// Expected integration window (s) and the accepted fraction around it (ECL [0.7, 1.3]).
+    pub nominal_interval_s: f64,
+    pub interval_tolerance: f64,
+    /// Per-axis innovation gate in SD; both axes rejected when one fails (PX4 `EKF2_OF_GATE`).
+    pub gate_sd: f64,
+    /// Gyro samples averaged into one fused yaw rate. 1: every 250 Hz sample is fused, so a
+    /// yaw-rate step at a turn entry is followed within 4 ms (each integral frame's noise is
+    /// independent, so the white-noise assumption holds at the full rate).
+    pub gyro_decimation: u32,
+    /// Gyro z noise per sample (rad/s); PX4 `EKF2_GYR_NOISE` 0.015.
+    pub gyro_noise_rps: f64,
+    /// The gyro drives the yaw rate, as PX4's IMU drives its prediction (never gated): a
+    /// turn entry is a yaw-rate step far beyond any statistical gate on the slowly varying
+    /// yaw-rate state. So this gate only refuses physically impossible jumps.
+    pub gyro_gate_sd: f64,
+    /// L3GD20 at ±250 °/s.
+    pub max_yaw_rate_rps: f64,
+}
+
+impl Default for FlowConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            position_m: [0.25, 0.0],
+            decimation: 5,
+            los_noise_min_rps: 0.07,
+            los_noise_max_rps: 0.3,
+            min_quality: 1,
+            max_los_rate_rps: 3.0,
+            min_ground_distance_m: 0.1,
+            max_ground_distance_m: 4.0,
+            nominal_interval_s: 0.004,
+            interval_tolerance: 0.3,
+            gate_sd: 3.0,
+            gyro_decimation: 1,
+            gyro_noise_rps: 0.015,
+            gyro_gate_sd: 100.0,
+            max_yaw_rate_rps: 4.3,
+        }
+    }
+}
+
+/// HMC5883L heading from the calibrated field.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MagConfig {
+    pub enabled: bool,
+    /// Magnetic declination, east positive (deg): set it for the site (WMM); the bias state
+    /// absorbs what is left.
+    pub declination_deg: f64,
+    /// Samples whose field vectors are averaged into one heading (75 Hz / 15 = 5 Hz): the
+    /// magnetometer's errors are correlated (calibration residual, vehicle field), so fusing
+    /// it faster would only overweight them.
+    pub decimation: u32,
+    /// Heading σ of one fused (averaged) heading, on top of the bias state (fusion.md:
+    /// 0.1–0.3 rad for an unmodelled bias; with the bias estimated, the residual is ≈ 3°).
+    pub heading_noise_rad: f64,
+    /// Gate in SD (PX4 `EKF2_HDG_GATE` 2.6, ArduPilot 3).
+    pub gate_sd: f64,
+    /// Reject a sample when the calibrated |w| differs from 1 by more than this (a nearby
+    /// metal object or motor current changes the field strength).
+    pub norm_tolerance: f64,
+    /// Disturbance detector: the difference "magnetic heading − filter heading" only changes
+    /// slowly (bias, calibration residual); a metal object rotates the field without the robot
+    /// rotating. If that difference moves by more than this within `disturbance_window_s`,
+    /// the magnetometer is disturbed and not fused until the difference is back within this
+    /// of its value before the disturbance (or `disturbance_max_s` passed).
+    pub disturbance_threshold_rad: f64,
+    pub disturbance_window_s: f64,
+    pub disturbance_max_s: f64,
+}
+
+impl Default for MagConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            declination_deg: 0.0,
+            decimation: 15,
+            heading_noise_rad: 0.05,
+            gate_sd: 3.0,
+            norm_tolerance: 0.15,
+            disturbance_threshold_rad: 0.026,
+            disturbance_window_s: 2.0,
+            disturbance_max_s: 30.0,
+        }
+    }
+}
+
+/// Hall wheel odometer.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct WheelConfig {
+    pub enabled: bool,
+    /// Wheel position across the body (left positive): it rolls at `v − ω·lateral`.
+    pub lateral_m: f64,
+    /// σ² = σ_quantisation² + (base + per_speed·|v|)² (fusion.md §2.3e; ArduPilot 0.1 m/s).
+    pub noise_base_mps: f64,
+    pub noise_per_speed: f64,
+    /// χ²₁ 99 % gate.
+    pub gate_nis: f64,
+    /// Slip ratio |v_wheel − v_ref| / max(|v_ref|, min_ref_speed) against the flow (or GNSS)
+    /// speed: above `slip_inflate_ratio` the noise is inflated by `slip_inflate_factor`, above
+    /// `slip_reject_ratio` the sample is rejected. After the wheel scale is estimated, a
+    /// residual of more than 10 % is slip, not scale.
+    pub slip_inflate_ratio: f64,
+    pub slip_reject_ratio: f64,
+    pub slip_inflate_factor: f64,
+    pub slip_min_ref_speed_mps: f64,
+    /// A speed averaged over an edge interval is exact at the interval's midpoint; it is fused
+    /// there, but never more than this before the edge (so it cannot fall behind the horizon).
+    pub max_midpoint_shift_s: f64,
+    /// Heartbeats ("no edge for a while: speed ≤ bound") are fused as speed uniform in
+    /// [0, bound] when the bound is below this.
+    pub heartbeat_max_bound_mps: f64,
+    /// Edge intervals longer than this carry no current speed information.
+    pub max_interval_s: f64,
+}
+
+impl Default for WheelConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            lateral_m: 0.0,
+            noise_base_mps: 0.02,
+            noise_per_speed: 0.05,
+            gate_nis: 6.63,
+            slip_inflate_ratio: 0.05,
+            slip_reject_ratio: 0.10,
+            slip_inflate_factor: 4.0,
+            slip_min_ref_speed_mps: 0.1,
+            max_midpoint_shift_s: 0.1,
+            heartbeat_max_bound_mps: 0.3,
+            max_interval_s: 1.0,
+        }
+    }
+}
+
+/// Timeouts behind the status flags.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct StatusConfig {
+    /// A source "contributes" if it fused within this time of the horizon (PX4
+    /// `no_aid_timeout_max` 1 s).
+    pub contrib_timeout_s: f64,
+    /// A source is "lost" when nothing arrived for this long.
+    pub lost_timeout_s: f64,
+    /// Without a fused absolute position for this long the pose is dead-reckoned.
+    pub dead_reckoning_after_s: f64,
+    /// The output is valid while the horizontal 1-σ stays below this.
+    pub valid_max_sigma_xy_m: f64,
+    /// At rest: |speed| and |yaw rate| below these.
+    pub at_rest_speed_mps: f64,
+    pub at_rest_yaw_rate_rps: f64,
+}
+
+impl Default for StatusConfig {
+    fn default() -> Self {
+        Self {
+            contrib_timeout_s: 1.0,
+            lost_timeout_s: 1.0,
+            dead_reckoning_after_s: 1.0,
+            valid_max_sigma_xy_m: 0.5,
+            at_rest_speed_mps: 0.02,
+            at_rest_yaw_rate_rps: 0.01,
+        }
+    }
+}
+
+/// A configuration value out of range; `key` is the dotted key in the `[fusion]` table.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ConfigInvalid {
+    pub key: &'static str,
+    pub message: &'static str,
+}
+
+impl fmt::Display for ConfigInvalid {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "fusion.{}: {}", self.key, self.message)
+    }
+}
+
+impl std::error::Error for ConfigInvalid {}
+
+impl FusionConfig {
+    /// Checks every range; the error names the key.
+    pub fn validate(&self) -> Result<(), ConfigInvalid> {
+        fn bad(key: &'static str, message: &'static str) -> Result<(), ConfigInvalid> {
+            Err(ConfigInvalid { key, message })
+        }
+        let pos = |v: f64| v.is_finite() && v > 0.0;
+        let nonneg = |v: f64| v.is_finite() && v >= 0.0;
+        if !(500..=100_000).contains(&self.step_us) {
+            return bad("step_us", "must be within 500..=100000 µs");
+        }
+        if u64::from(self.horizon_ms) * 1000 < u64::from(self.step_us) || self.horizon_ms > 2000 {
+            return bad(
+                "horizon_ms",
+                "must be at least one step and at most 2000 ms",
+            );
+        }
+        if self.max_future_ms == 0 || self.max_future_ms > 10_000 {
+            return bad("max_future_ms", "must be within 1..=10000 ms");
+        }
+        if !nonneg(self.output_tau_s) || self.output_tau_s > 10.0 {
+            return bad("output_tau_s", "must be within 0..=10 s");
+        }
+        if !nonneg(self.scale_estimation_window_s) {
+            return bad("scale_estimation_window_s", "must be >= 0");
+        }
+        if !nonneg(self.scale_estimation_min_speed_mps) {
+            return bad("scale_estimation_min_speed_mps", "must be >= 0");
+        }
+        let i = &self.init;
+        for (k, v) in [
+            ("init.speed_sigma_mps", i.speed_sigma_mps),
+            ("init.yaw_rate_sigma_rps", i.yaw_rate_sigma_rps),
+            ("init.gyro_bias_sigma_rps", i.gyro_bias_sigma_rps),
+            ("init.flow_scale_sigma", i.flow_scale_sigma),
+            ("init.wheel_scale_sigma", i.wheel_scale_sigma),
+            ("init.mag_bias_sigma_rad", i.mag_bias_sigma_rad),
+            (
+                "init.uncalibrated_heading_sigma_rad",
+                i.uncalibrated_heading_sigma_rad,
+            ),
+            ("init.course_heading_sigma_rad", i.course_heading_sigma_rad),
+            ("init.course_min_speed_mps", i.course_min_speed_mps),
+        ] {
+            if !pos(v) {
+                return bad(k, "must be > 0");
+            }
+        }
+        let p = &self.process;
+        for (k, v) in [
+            ("process.position_mps_rthz", p.position_mps_rthz),
+            ("process.accel_mps2_rthz", p.accel_mps2_rthz),
+            ("process.yaw_accel_rps2_rthz", p.yaw_accel_rps2_rthz),
+            ("process.gyro_bias_rps_rthz", p.gyro_bias_rps_rthz),
+            ("process.flow_scale_rthz", p.flow_scale_rthz),
+            ("process.wheel_scale_rthz", p.wheel_scale_rthz),
+            ("process.mag_bias_rad_rthz", p.mag_bias_rad_rthz),
+            ("process.mag_bias_turn_rad_rtrad", p.mag_bias_turn_rad_rtrad),
+        ] {
+            if !nonneg(v) {
+                return bad(k, "must be >= 0");
+            }
+        }
+        let g = &self.gnss;
+        if !(g
+            .lever_arm_m
+            .iter()
+            .all(|v| v.is_finite() && v.abs() <= 10.0))
+        {
+            return bad("gnss.lever_arm_m", "must be finite and within ±10 m");
+        }
+        for (k, v) in [
+            ("gnss.fixed_floor_m", g.fixed_floor_m),
+            ("gnss.float_floor_m", g.float_floor_m),
+            ("gnss.gnss3d_floor_m", g.gnss3d_floor_m),
+            ("gnss.max_p_dop", g.max_p_dop),
+            ("gnss.max_h_acc_m", g.max_h_acc_m),
+            ("gnss.pos_gate_nis", g.pos_gate_nis),
+            (
+                "gnss.plausibility_max_speed_mps",
+                g.plausibility_max_speed_mps,
+            ),
+            ("gnss.plausibility_k_sigma", g.plausibility_k_sigma),
+            ("gnss.reset_after_s", g.reset_after_s),
+            ("gnss.vel_floor_mps", g.vel_floor_mps),
+            ("gnss.vel_gate_nis", g.vel_gate_nis),
+            ("gnss.max_s_acc_mps", g.max_s_acc_mps),
+            (
+                "gnss.degraded_fuse_sigma_ratio",
+                g.degraded_fuse_sigma_ratio,
+            ),
+        ] {
+            if !pos(v) {
+                return bad(k, "must be > 0");
+            }
+        }
+        if !nonneg(g.fixed_hold_s) {
+            return bad("gnss.fixed_hold_s", "must be >= 0");
+        }
+        if !nonneg(g.plausibility_margin_m) {
+            return bad("gnss.plausibility_margin_m", "must be >= 0");
+        }
+        let f = &self.flow;
+        if !(f
+            .position_m
+            .iter()
+            .all(|v| v.is_finite() && v.abs() <= 10.0))
+        {
+            return bad("flow.position_m", "must be finite and within ±10 m");
+        }
+        if !(1..=50).contains(&f.decimation) {
+            return bad("flow.decimation", "must be within 1..=50");
+        }
+        if !(1..=50).contains(&f.gyro_decimation) {
+            return bad("flow.gyro_decimation", "must be within 1..=50");
+        }
+        for (k, v) in [
+            ("flow.los_noise_min_rps", f.los_noise_min_rps),
+            ("flow.los_noise_max_rps", f.los_noise_max_rps),
+            ("flow.max_los_rate_rps", f.max_los_rate_rps),
+            ("flow.max_ground_distance_m", f.max_ground_distance_m),
+            ("flow.nominal_interval_s", f.nominal_interval_s),
+            ("flow.gate_sd", f.gate_sd),
+            ("flow.gyro_noise_rps", f.gyro_noise_rps),
+            ("flow.gyro_gate_sd", f.gyro_gate_sd),
+            ("flow.max_yaw_rate_rps", f.max_yaw_rate_rps),
+        ] {
+            if !pos(v) {
+                return bad(k, "must be > 0");
+            }
+        }
+        if f.los_noise_max_rps < f.los_noise_min_rps {
+            return bad(
+                "flow.los_noise_max_rps",
+                "must be >= flow.los_noise_min_rps",
+            );
+        }
+        if !nonneg(f.min_ground_distance_m) || f.min_ground_distance_m >= f.max_ground_distance_m {
+            return bad(
+                "flow.min_ground_distance_m",
+                "must be >= 0 and below flow.max_ground_distance_m",
+            );
+        }
+        if !(f.interval_tolerance.is_finite() && (0.0..1.0).contains(&f.interval_tolerance)) {
+            return bad("flow.interval_tolerance", "must be within [0, 1)");
+        }
+        let m = &self.mag;
+        if !(m.declination_deg.is_finite() && m.declination_deg.abs() <= 180.0) {
+            return bad("mag.declination_deg", "must be within ±180°");
+        }
+        if !(1..=50).contains(&m.decimation) {
+            return bad("mag.decimation", "must be within 1..=50");
+        }
+        if !pos(m.heading_noise_rad) {
+            return bad("mag.heading_noise_rad", "must be > 0");
+        }
+        if !pos(m.gate_sd) {
+            return bad("mag.gate_sd", "must be > 0");
+        }
+        if !(pos(m.norm_tolerance) && m.norm_tolerance < 1.0) {
+            return bad("mag.norm_tolerance", "must be within (0, 1)");
+        }
+        for (k, v) in [
+            ("mag.disturbance_threshold_rad", m.disturbance_threshold_rad),
+            ("mag.disturbance_window_s", m.disturbance_window_s),
+            ("mag.disturbance_max_s", m.disturbance_max_s),
+        ] {
+            if !pos(v) {
+                return bad(k, "must be > 0");
+            }
+        }
+        let w = &self.wheel;
+        if !(w.lateral_m.is_finite() && w.lateral_m.abs() <= 10.0) {
+            return bad("wheel.lateral_m", "must be finite and within ±10 m");
+        }
+        for (k, v) in [
+            ("wheel.noise_base_mps", w.noise_base_mps),
+            ("wheel.gate_nis", w.gate_nis),
+            ("wheel.slip_reject_ratio", w.slip_reject_ratio),
+            ("wheel.slip_min_ref_speed_mps", w.slip_min_ref_speed_mps),
+            ("wheel.heartbeat_max_bound_mps", w.heartbeat_max_bound_mps),
+            ("wheel.max_interval_s", w.max_interval_s),
+        ] {
+            if !pos(v) {
+                return bad(k, "must be > 0");
+            }
+        }
+        if !nonneg(w.noise_per_speed) {
+            return bad("wheel.noise_per_speed", "must be >= 0");
+        }
+        if !nonneg(w.slip_inflate_ratio) || w.slip_inflate_ratio > w.slip_reject_ratio {
+            return bad(
+                "wheel.slip_inflate_ratio",
+                "must be >= 0 and at most wheel.slip_reject_ratio",
+            );
+        }
+        if !(w.slip_inflate_factor.is_finite() && w.slip_inflate_factor >= 1.0) {
+            return bad("wheel.slip_inflate_factor", "must be >= 1");
+        }
+        if !nonneg(w.max_midpoint_shift_s)
+            || w.max_midpoint_shift_s * 1000.0 >= f64::from(self.horizon_ms)
+        {
+            return bad(
+                "wheel.max_midpoint_shift_s",
+                "must be >= 0 and shorter than the horizon",
+            );
+        }
+        let s = &self.status;
+        for (k, v) in [
+            ("status.contrib_timeout_s", s.contrib_timeout_s),
+            ("status.lost_timeout_s", s.lost_timeout_s),
+            ("status.dead_reckoning_after_s", s.dead_reckoning_after_s),
+            ("status.valid_max_sigma_xy_m", s.valid_max_sigma_xy_m),
+            ("status.at_rest_speed_mps", s.at_rest_speed_mps),
+            ("status.at_rest_yaw_rate_rps", s.at_rest_yaw_rate_rps),
+        ] {
+            if !pos(v) {
+                return bad(k, "must be > 0");
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Seconds → integer nanoseconds (rounded), the only place f64 time becomes `i64`.
+pub(crate) fn s_to_ns(s: f64) -> i64 {
+    libm::round(s * 1e9) as i64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_valid_and_match_the_scenario_mounting() {
+        let c = FusionConfig::default();
+        c.validate().unwrap();
+        assert_eq!(c.gnss.lever_arm_m, [0.30, 0.0]);
+        assert_eq!(c.flow.position_m, [0.25, 0.0]);
+        assert_eq!((c.step_us, c.horizon_ms), (4000, 200));
+    }
+
+    #[test]
+    fn bad_values_name_their_key() {
+        let mut c = FusionConfig::default();
+        c.gnss.fixed_floor_m = 0.0;
+        assert_eq!(c.validate().unwrap_err().key, "gnss.fixed_floor_m");
+        let c = FusionConfig {
+            horizon_ms: 0,
+            ..FusionConfig::default()
+        };
+        assert_eq!(c.validate().unwrap_err().key, "horizon_ms");
+        let mut c = FusionConfig::default();
+        c.flow.los_noise_max_rps = 0.01;
+        let e = c.validate().unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "fusion.flow.los_noise_max_rps: must be >= flow.los_noise_min_rps"
+        );
+        let mut c = FusionConfig::default();
+        c.wheel.max_midpoint_shift_s = 0.5;
+        assert_eq!(c.validate().unwrap_err().key, "wheel.max_midpoint_shift_s");
+        let mut c = FusionConfig::default();
+        c.mag.declination_deg = f64::NAN;
+        assert_eq!(c.validate().unwrap_err().key, "mag.declination_deg");
+    }
+}

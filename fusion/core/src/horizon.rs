@@ -1,0 +1,451 @@
+//! The delayed horizon: the EKF state lives at `t_now − H` and every measurement is fused
+//! there, in the total input order, after predicting exactly to its time.
+//!
+//! Predictions split at the fixed grid (multiples of the step) and at measurement times only,
+//! never at step times, so the delayed state after consuming a set of measurements does not
+//! depend on when the steps happened: the same inputs give the same state, bit for bit.
+
+use crate::aid::flow::FlowAid;
+use crate::aid::gnss::GnssAid;
+use crate::aid::mag::MagAid;
+use crate::aid::wheel::WheelAid;
+use crate::aid::{AidRecord, Outcome, Unusable};
+use crate::buffer::Entry;
+use crate::config::{FusionConfig, s_to_ns};
+use crate::ekf::Ekf;
+use crate::input::{FlowMeas, GnssMeas, MeasurementKind, Sensor};
+use crate::state::{BG, BPSI, KF, KW, Mat9, N, PSI, PX, PY, V, Vec9, W, sin_cos, wrap_pi};
+
+/// A single prediction longer than this means the input stopped for a minute: the filter
+/// starts over instead of dead-reckoning blind (and instead of spinning through the grid).
+const MAX_PREDICT_GAP_NS: i64 = 60_000_000_000;
+
+/// Flow samples consumed at the horizon that the output predictor may still need (those
+/// between the state time and the horizon time: at most one step's worth).
+pub const RECENT_FLOW: usize = 16;
+
+/// The filter at the horizon and everything that feeds it.
+#[derive(Debug, Clone)]
+pub struct DelayedFilter {
+    step_ns: i64,
+    /// Process noise spectral densities squared, per state.
+    q: [f64; N],
+    /// Magnetometer-bias noise per radian turned (rad²/rad).
+    q_bpsi_turn: f64,
+    /// Variances used when a numerical fault forces a covariance reset.
+    fallback_var: [f64; N],
+    init_cfg: crate::config::InitConfig,
+    mag_noise_rad: f64,
+    pub ekf: Ekf,
+    pub initialised: bool,
+    /// Time up to which measurements have been consumed (≥ `ekf.t_ns`).
+    pub t_consumed_ns: i64,
+    pub gnss: GnssAid,
+    pub flow: FlowAid,
+    pub mag: MagAid,
+    pub wheel: WheelAid,
+    /// Change of [x, y, ψ] made by updates since the last [`DelayedFilter::take_correction`].
+    correction: [f64; 3],
+    /// Position resets since the last take (their jump is reported, not smoothed).
+    reset_happened: bool,
+    pub cov_resets: u32,
+    /// Full restarts (non-finite state, or a minute without input).
+    pub restarts: u32,
+    pub t_last_abs_fix_ns: i64,
+    /// Last fusion of GNSS speed information (fixed position or velocity).
+    t_last_gnss_speed_ns: i64,
+    scale_window_ns: i64,
+    scale_min_speed_mps: f64,
+    gnss_speed_ref: Option<(i64, f64)>,
+    /// Newest measurement time consumed per sensor.
+    pub watermark_ns: [i64; 4],
+    recent_flow: [(i64, FlowMeas); RECENT_FLOW],
+    recent_len: usize,
+    recent_head: usize,
+}
+
+impl DelayedFilter {
+    pub fn new(cfg: &FusionConfig) -> Self {
+        let p = &cfg.process;
+        let sq = |v: f64| v * v;
+        let q = [
+            sq(p.position_mps_rthz),
+            sq(p.position_mps_rthz),
+            0.0,
+            sq(p.accel_mps2_rthz),
+            sq(p.yaw_accel_rps2_rthz),
+            sq(p.gyro_bias_rps_rthz),
+            sq(p.flow_scale_rthz),
+            sq(p.wheel_scale_rthz),
+            sq(p.mag_bias_rad_rthz),
+        ];
+        let i = &cfg.init;
+        let fallback_var = [
+            1.0,
+            1.0,
+            sq(i.course_heading_sigma_rad),
+            sq(i.speed_sigma_mps),
+            sq(i.yaw_rate_sigma_rps),
+            sq(i.gyro_bias_sigma_rps),
+            sq(i.flow_scale_sigma),
+            sq(i.wheel_scale_sigma),
+            sq(i.mag_bias_sigma_rad),
+        ];
+        let idle_flow = FlowMeas {
+            velocity_body_mps: [0.0; 2],
+            yaw_rate_rps: 0.0,
+            quality: 0,
+            ground_distance_m: 0.0,
+            integration_s: 0.0,
+            stale: true,
+            sonar_invalid: true,
+        };
+        Self {
+            step_ns: i64::from(cfg.step_us) * 1000,
+            q,
+            q_bpsi_turn: sq(p.mag_bias_turn_rad_rtrad),
+            fallback_var,
+            init_cfg: cfg.init.clone(),
+            mag_noise_rad: cfg.mag.heading_noise_rad,
+            ekf: Ekf::new(Vec9::zeros(), Mat9::identity(), i64::MIN),
+            initialised: false,
+            t_consumed_ns: i64::MIN,
+            gnss: GnssAid::new(&cfg.gnss),
+            flow: FlowAid::new(&cfg.flow),
+            mag: MagAid::new(&cfg.mag),
+            wheel: WheelAid::new(&cfg.wheel),
+            correction: [0.0; 3],
+            reset_happened: false,
+            cov_resets: 0,
+            restarts: 0,
+            t_last_abs_fix_ns: i64::MIN,
+            t_last_gnss_speed_ns: i64::MIN,
+            scale_window_ns: s_to_ns(cfg.scale_estimation_window_s),
+            scale_min_speed_mps: cfg.scale_estimation_min_speed_mps,
+            gnss_speed_ref: None,
+            watermark_ns: [i64::MIN; 4],
+            recent_flow: [(i64::MIN, idle_flow); RECENT_FLOW],
+            recent_len: 0,
+            recent_head: 0,
+        }
+    }
+
+    /// The corrections made since the last call, and whether a position reset happened.
+    pub fn take_correction(&mut self) -> ([f64; 3], bool) {
+        let c = self.correction;
+        let r = self.reset_happened;
+        self.correction = [0.0; 3];
+        self.reset_happened = false;
+        (c, r)
+    }
+
+    fn add_correction(&mut self, d: [f64; 3]) {
+        self.correction[0] += d[0];
+        self.correction[1] += d[1];
+        self.correction[2] += d[2];
+    }
+
+    /// Consumed flow samples newer than the state time, oldest first.
+    pub fn recent_flow(&self) -> impl Iterator<Item = &(i64, FlowMeas)> {
+        let start = (self.recent_head + RECENT_FLOW - self.recent_len) % RECENT_FLOW;
+        let t_state = self.ekf.t_ns;
+        (0..self.recent_len)
+            .map(move |i| &self.recent_flow[(start + i) % RECENT_FLOW])
+            .filter(move |(t, _)| *t > t_state)
+    }
+
+    fn remember_flow(&mut self, t_ns: i64, m: &FlowMeas) {
+        self.recent_flow[self.recent_head] = (t_ns, *m);
+        self.recent_head = (self.recent_head + 1) % RECENT_FLOW;
+        self.recent_len = (self.recent_len + 1).min(RECENT_FLOW);
+    }
+
+    /// Predicts the state to `t_ns` along the grid (no-op before initialisation).
+    pub fn predict_to(&mut self, t_ns: i64) {
+        if !self.initialised || t_ns <= self.ekf.t_ns {
+            return;
+        }
+        if t_ns - self.ekf.t_ns > MAX_PREDICT_GAP_NS {
+            self.restart();
+            return;
+        }
+        while self.ekf.t_ns < t_ns {
+            let next_grid = (self.ekf.t_ns.div_euclid(self.step_ns) + 1) * self.step_ns;
+            let end = next_grid.min(t_ns);
+            let dt = (end - self.ekf.t_ns) as f64 * 1e-9;
+            let mut q = self.q;
+            q[BPSI] += self.q_bpsi_turn * self.ekf.x[W].abs();
+            self.ekf.predict(dt, &q);
+            self.ekf.t_ns = end;
+            if self.ekf.condition().is_err() {
+                self.numerical_fault();
+                if !self.initialised {
+                    return;
+                }
+            }
+        }
+    }
+
+    /// Advances the state to the last grid point at or before `t_ns` (the horizon), so that
+    /// the state time never depends on the step times.
+    pub fn advance_to_horizon(&mut self, t_ns: i64) {
+        self.t_consumed_ns = self.t_consumed_ns.max(t_ns);
+        let grid = t_ns.div_euclid(self.step_ns) * self.step_ns;
+        self.predict_to(grid);
+    }
+
+    fn numerical_fault(&mut self) {
+        self.cov_resets = self.cov_resets.saturating_add(1);
+        if self.ekf.x.iter().all(|v| v.is_finite()) {
+            self.ekf.reset_covariance(&self.fallback_var);
+        } else {
+            self.restart();
+        }
+    }
+
+    /// Forgets the state; the next usable GNSS fix initialises again.
+    fn restart(&mut self) {
+        self.restarts = self.restarts.saturating_add(1);
+        self.initialised = false;
+        self.t_last_abs_fix_ns = i64::MIN;
+        self.recent_len = 0;
+    }
+
+    fn faults(&self) -> u32 {
+        self.gnss.pos.faults
+            + self.gnss.vel.faults
+            + self.flow.flow.faults
+            + self.flow.gyro.faults
+            + self.mag.record.faults
+            + self.wheel.record.faults
+    }
+
+    /// Consumes one measurement: predicts to its fuse time, then fuses it.
+    pub fn process(&mut self, e: &Entry) {
+        let t = e.t_fuse_ns;
+        let sensor = e.m.sensor();
+        let w = &mut self.watermark_ns[sensor.index()];
+        *w = (*w).max(e.m.t_meas_ns);
+        self.t_consumed_ns = self.t_consumed_ns.max(t);
+        self.predict_to(t);
+        let faults_before = self.faults();
+        match &e.m.kind {
+            MeasurementKind::Gnss(g) => self.process_gnss(g, t),
+            MeasurementKind::Flow(f) => {
+                if self.initialised {
+                    let obs = self.scales_observable(t);
+                    let d = self.flow.process(&mut self.ekf, f, t, obs);
+                    self.add_correction(d);
+                    self.remember_flow(t, f);
+                } else {
+                    self.flow.not_initialised();
+                }
+            }
+            MeasurementKind::Mag(m) => {
+                if self.initialised {
+                    let d = self.mag.process(&mut self.ekf, m, t);
+                    self.add_correction(d);
+                } else {
+                    self.mag.observe_for_init(m, t);
+                }
+            }
+            MeasurementKind::Wheel(wm) => {
+                if self.initialised {
+                    let speed_ref = self.speed_ref(t);
+                    let obs = self.scales_observable(t);
+                    let d = self.wheel.process(&mut self.ekf, wm, t, speed_ref, obs);
+                    self.add_correction(d);
+                } else {
+                    self.wheel.record.unusable(Unusable::NotInitialised, 1);
+                }
+            }
+        }
+        if self.faults() != faults_before {
+            self.numerical_fault();
+        }
+    }
+
+    fn scales_observable(&self, t_ns: i64) -> bool {
+        self.t_last_gnss_speed_ns != i64::MIN
+            && t_ns - self.t_last_gnss_speed_ns <= self.scale_window_ns
+            && self.ekf.x[V].abs() >= self.scale_min_speed_mps
+    }
+
+    /// An independent speed of the reference point for the wheel's slip check: the last fused
+    /// flow speed (≤ 0.2 s old), else the last GNSS velocity (≤ 0.5 s old).
+    fn speed_ref(&self, t_ns: i64) -> Option<f64> {
+        let fresh = |r: Option<(i64, f64)>, max_ns: i64| {
+            r.filter(|(tr, _)| t_ns - tr <= max_ns).map(|(_, v)| v)
+        };
+        fresh(self.flow.speed_ref, 200_000_000).or(fresh(self.gnss_speed_ref, 500_000_000))
+    }
+
+    fn process_gnss(&mut self, g: &GnssMeas, t: i64) {
+        let class = self.gnss.classify(g, t);
+        if !self.initialised {
+            match class {
+                Ok((_, sigma)) => {
+                    if !self.try_initialise(g, sigma, t) {
+                        self.gnss.pos.unusable(Unusable::NotInitialised, 1);
+                    }
+                }
+                Err(why) => self.gnss.pos.unusable(why, 1),
+            }
+            return;
+        }
+        let (class, sigma) = match class {
+            Ok(c) => c,
+            Err(why) => {
+                self.gnss.pos.unusable(why, 1);
+                return;
+            }
+        };
+        use crate::aid::gnss::PositionResult as R;
+        match self.gnss.fuse_position(&mut self.ekf, g, class, sigma, t) {
+            R::Fused(d) => {
+                self.add_correction(d);
+                self.t_last_abs_fix_ns = t;
+                if class == crate::aid::gnss::FixClass::Fixed
+                    && self.ekf.x[V].abs() >= self.scale_min_speed_mps
+                {
+                    self.t_last_gnss_speed_ns = t;
+                }
+            }
+            R::Reset(_) => {
+                self.reset_happened = true;
+                self.t_last_abs_fix_ns = t;
+            }
+            R::NotNeeded | R::Rejected | R::Fault => {}
+        }
+        if let Some(d) = self.gnss.fuse_velocity(&mut self.ekf, g, t) {
+            self.add_correction(d);
+            if self.ekf.x[V].abs() >= self.scale_min_speed_mps {
+                self.t_last_gnss_speed_ns = t;
+            }
+            if let Some(ve) = g.vel_en_mps {
+                // Forward speed of the reference point: R(ψ)ᵀ v_antenna, plus ω·l_y.
+                let (s, c) = sin_cos(self.ekf.x[PSI]);
+                let ly = self.gnss.lever_arm_m()[1];
+                let fwd = c * ve[0] + s * ve[1] + self.ekf.x[W] * ly;
+                self.gnss_speed_ref = Some((t, fwd));
+            }
+        }
+    }
+
+    /// Initialises position and heading from a usable fix plus a heading source: the
+    /// magnetometer if it was seen within 2 s, else the course over ground at speed.
+    fn try_initialise(&mut self, g: &GnssMeas, sigma: f64, t: i64) -> bool {
+        let ic = self.init_cfg.clone();
+        let sq = |v: f64| v * v;
+        let mag = self.mag.candidate.filter(|c| t - c.t_ns <= 2_000_000_000);
+        let (psi, var_psi, cov_psi_bpsi) = if let Some(c) = mag {
+            let n = if c.calibrated {
+                self.mag_noise_rad
+            } else {
+                ic.uncalibrated_heading_sigma_rad
+            };
+            let b = sq(ic.mag_bias_sigma_rad);
+            // ψ̂ = ψ_mag − b̂_ψ with b̂_ψ = 0: its error is b_ψ + noise, anti-correlated with
+            // the bias estimate's error −b_ψ.
+            (c.heading_rad, b + sq(n), -b)
+        } else if let Some(ve) = g.vel_en_mps {
+            if libm::hypot(ve[0], ve[1]) < ic.course_min_speed_mps {
+                return false;
+            }
+            (
+                libm::atan2(ve[1], ve[0]),
+                sq(ic.course_heading_sigma_rad),
+                0.0,
+            )
+        } else {
+            return false;
+        };
+        let z = [g.enu_m[0], g.enu_m[1]];
+        let p0 = self.gnss.reference_point(z, psi);
+        let mut x = Vec9::zeros();
+        x[PX] = p0[0];
+        x[PY] = p0[1];
+        x[PSI] = wrap_pi(psi);
+        x[KF] = 1.0;
+        x[KW] = 1.0;
+        let mut p = Mat9::zeros();
+        // p = z − R(ψ) l: the heading uncertainty leaks into the position through the lever arm.
+        let (s, c) = sin_cos(psi);
+        let [lx, ly] = self.gnss.lever_arm_m();
+        let j = [-lx * s - ly * c, lx * c - ly * s];
+        let r = sq(sigma);
+        p[(PX, PX)] = r + j[0] * j[0] * var_psi;
+        p[(PY, PY)] = r + j[1] * j[1] * var_psi;
+        p[(PX, PY)] = j[0] * j[1] * var_psi;
+        p[(PY, PX)] = p[(PX, PY)];
+        p[(PSI, PSI)] = var_psi;
+        for (k, jk) in [(PX, j[0]), (PY, j[1])] {
+            p[(k, PSI)] = -jk * var_psi;
+            p[(PSI, k)] = -jk * var_psi;
+            p[(k, BPSI)] = -jk * cov_psi_bpsi;
+            p[(BPSI, k)] = -jk * cov_psi_bpsi;
+        }
+        p[(PSI, BPSI)] = cov_psi_bpsi;
+        p[(BPSI, PSI)] = cov_psi_bpsi;
+        p[(V, V)] = sq(ic.speed_sigma_mps);
+        p[(W, W)] = sq(ic.yaw_rate_sigma_rps);
+        p[(BG, BG)] = sq(ic.gyro_bias_sigma_rps);
+        p[(KF, KF)] = sq(ic.flow_scale_sigma);
+        p[(KW, KW)] = sq(ic.wheel_scale_sigma);
+        p[(BPSI, BPSI)] = sq(ic.mag_bias_sigma_rad);
+        self.ekf = Ekf::new(x, p, t);
+        if self.ekf.condition().is_err() {
+            return false;
+        }
+        self.initialised = true;
+        self.t_last_abs_fix_ns = t;
+        self.gnss.pos.fused(t, 1);
+        self.recent_len = 0;
+        true
+    }
+
+    /// Records of every aiding source.
+    pub fn records(&self) -> AidRecords {
+        AidRecords {
+            gnss_pos: self.gnss.pos,
+            gnss_vel: self.gnss.vel,
+            flow: self.flow.flow,
+            gyro: self.flow.gyro,
+            mag: self.mag.record,
+            wheel: self.wheel.record,
+        }
+    }
+
+    /// The record that stands for a sensor in the per-sensor counters.
+    pub fn primary_record(&self, s: Sensor) -> &AidRecord {
+        match s {
+            Sensor::Gnss => &self.gnss.pos,
+            Sensor::Flow => &self.flow.flow,
+            Sensor::Mag => &self.mag.record,
+            Sensor::Wheel => &self.wheel.record,
+        }
+    }
+
+    /// Whether the last outcome of a source was a rejection.
+    pub fn rejecting(r: &AidRecord) -> bool {
+        matches!(
+            r.last_outcome,
+            Outcome::Gate | Outcome::Plausibility | Outcome::Slip | Outcome::Unusable(_)
+        )
+    }
+
+    pub fn contrib_timeout_ns(cfg: &FusionConfig) -> i64 {
+        s_to_ns(cfg.status.contrib_timeout_s)
+    }
+}
+
+/// Every aiding source's status record (PX4 `estimator_aid_src_*`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AidRecords {
+    pub gnss_pos: AidRecord,
+    pub gnss_vel: AidRecord,
+    pub flow: AidRecord,
+    pub gyro: AidRecord,
+    pub mag: AidRecord,
+    pub wheel: AidRecord,
+}
