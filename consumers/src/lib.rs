@@ -1,4 +1,28 @@
 //! # agriloc-consumers — the reading side of the pipeline
+//!
+//! * [`guidance`]: cross-track and heading error of the fused pose to the current crop row,
+//!   computed on the loaned sample in shared memory (nothing is copied out), event-driven;
+//! * [`logger`]: every sample of every service into an MCAP file, losslessly (raw `#[repr(C)]`
+//!   bytes), with a writer thread so the receive loop never blocks on I/O; [`logfile`] is the file
+//!   format and the reader API ([`logfile::read_log`]) used to replay a log;
+//! * [`status`]: the live status view (rates, ages, latencies, filter status) and the evaluation
+//!   of the fused pose against ground truth ([`truth_eval`]);
+//! * [`board`]: [`board::HealthBoard`], the latest health report of every process, and the run
+//!   summary JSON the supervisor prints.
+
+pub mod board;
+pub mod guidance;
+pub mod logfile;
+pub mod logger;
+pub mod record_queue;
+pub mod status;
+pub mod stream_stats;
+pub mod truth_eval;
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use shm_types::clock::{monotonic_ns, stop_requested};
 
 /// Common arguments of the consumer roles.
 #[derive(Debug, Clone, Default, clap::Args)]
@@ -12,30 +36,70 @@ pub struct ConsumerArgs {
     /// Exit after this many seconds (default: run until SIGINT/SIGTERM).
     #[arg(long)]
     pub duration: Option<f64>,
+    /// status: do not draw the live view on stderr (evaluation and health reports only).
+    #[arg(long)]
+    pub quiet: bool,
 }
 
-pub mod guidance {
-    pub fn run(_args: &super::ConsumerArgs) -> Result<(), String> {
-        Err("guidance is not implemented yet".into())
+impl ConsumerArgs {
+    pub fn namespace(&self) -> Result<shm_types::Namespace, String> {
+        shm_types::Namespace::resolve(self.ns.as_deref())
     }
 }
 
-pub mod logger {
-    #[derive(Debug, Clone, clap::Args)]
-    pub struct LoggerArgs {
-        #[command(flatten)]
-        pub common: super::ConsumerArgs,
-        /// MCAP file to write.
-        #[arg(long, default_value = "agriloc.mcap")]
-        pub out: std::path::PathBuf,
+/// When a consumer loop stops: SIGINT/SIGTERM (always), an optional deadline, and an optional
+/// flag (tests run a loop in a thread and stop it through the flag).
+#[derive(Debug, Clone, Default)]
+pub struct RunControl {
+    stop_at_ns: Option<u64>,
+    flag: Option<Arc<AtomicBool>>,
+}
+
+impl RunControl {
+    /// Stops on a signal only.
+    pub fn until_signal() -> Self {
+        Self::default()
     }
-    pub fn run(_args: &LoggerArgs) -> Result<(), String> {
-        Err("the logger is not implemented yet".into())
+
+    /// Stops on a signal or after `duration_s` seconds from now (ignored unless finite and > 0).
+    pub fn with_duration(duration_s: Option<f64>) -> Self {
+        Self {
+            stop_at_ns: duration_s
+                .filter(|d| d.is_finite() && *d > 0.0)
+                .map(|d| monotonic_ns().saturating_add((d * 1e9) as u64)),
+            flag: None,
+        }
+    }
+
+    /// Also stops once `flag` is set.
+    pub fn with_flag(mut self, flag: Arc<AtomicBool>) -> Self {
+        self.flag = Some(flag);
+        self
+    }
+
+    pub fn should_stop(&self) -> bool {
+        stop_requested()
+            || self.stop_at_ns.is_some_and(|t| monotonic_ns() >= t)
+            || self
+                .flag
+                .as_ref()
+                .is_some_and(|f| f.load(Ordering::Relaxed))
     }
 }
 
-pub mod status {
-    pub fn run(_args: &super::ConsumerArgs) -> Result<(), String> {
-        Err("the status view is not implemented yet".into())
+/// Maps an iceoryx2 WaitSet result to "keep going?": a termination signal seen by the WaitSet is
+/// latched so every other part of the process sees it too.
+pub(crate) fn waitset_continues(
+    r: Result<iceoryx2::waitset::WaitSetRunResult, iceoryx2::waitset::WaitSetRunError>,
+    what: &str,
+) -> Result<bool, String> {
+    use iceoryx2::waitset::WaitSetRunResult;
+    match r {
+        Ok(WaitSetRunResult::TerminationRequest) | Ok(WaitSetRunResult::Interrupt) => {
+            shm_types::clock::request_stop();
+            Ok(false)
+        }
+        Ok(_) => Ok(true),
+        Err(e) => Err(format!("{what}: waiting on the WaitSet failed: {e:?}")),
     }
 }

@@ -1,0 +1,622 @@
+//! The agriloc MCAP log format: writer and reader.
+//!
+//! # Format
+//! * One MCAP channel per service. The topic is the service path without the namespace
+//!   (`sensor/gnss`, `fusion/pose`, `health/fusion`, …); channel metadata holds the namespace,
+//!   the full iceoryx2 service name, the type name and its size in bytes.
+//! * Message encoding [`MESSAGE_ENCODING`] (`agriloc-repr-c`): each message is the exact bytes of
+//!   the `#[repr(C)]` sample as it lay in shared memory ([`shm_types::Message::as_bytes`]; the
+//!   types are padding-free, so every byte is defined), in the writer's byte order (recorded in the
+//!   `agriloc.run` metadata as `endianness`; little-endian on x86-64 and aarch64). Decode with
+//!   [`shm_types::Message::from_bytes`] or [`LogRecord::decode`].
+//! * Schema: name = the pinned, versioned type name (`agriloc::FusedPose/v1`), encoding
+//!   [`SCHEMA_ENCODING`], data = a short text naming the type, its size and alignment and where it
+//!   is defined (`shm-types/src/msg.rs`). A layout change bumps the `/vN` suffix.
+//! * Message header: `log_time` = the logger's receive time, `publish_time` = the sample's
+//!   `t_pub_ns`, both CLOCK_MONOTONIC ns (the `agriloc.run` metadata gives the wall-clock time of
+//!   a monotonic instant to convert); `sequence` = the low 32 bits of the sample's `seq` (the full
+//!   64-bit value is in the bytes).
+//! * Metadata `agriloc.run` (at the start): namespace, agriloc version, start time (monotonic,
+//!   Unix and UTC), logger pid, endianness. Metadata `agriloc.logger.summary` (at the end): per
+//!   service the samples received, written, dropped (queue overflow) and sequence gaps.
+//! * Chunks are zstd-compressed by default (`--compression none|lz4|zstd`), with CRCs.
+
+use std::borrow::Cow;
+use std::collections::BTreeMap;
+use std::io::{Seek, Write};
+use std::path::Path;
+use std::sync::Arc;
+
+use mcap::records::{MessageHeader, Metadata, Record};
+use mcap::{Compression, WriteOptions};
+use shm_types::service::{FLOW, GNSS, MAG, ODOM, POSE, ServiceSpec, TRUTH, health};
+use shm_types::{Message, Role};
+
+/// Message encoding of every channel: the raw bytes of the `#[repr(C)]` sample.
+pub const MESSAGE_ENCODING: &str = "agriloc-repr-c";
+/// Encoding of the schema records (a text description of the type).
+pub const SCHEMA_ENCODING: &str = "agriloc-repr-c-layout";
+/// MCAP profile of the file header.
+pub const PROFILE: &str = "agriloc";
+/// Name of the metadata record written at the start.
+pub const METADATA_RUN: &str = "agriloc.run";
+/// Name of the metadata record written at the end.
+pub const METADATA_SUMMARY: &str = "agriloc.logger.summary";
+
+/// A service the logger records.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LoggedService {
+    /// Path below the namespace: the MCAP topic.
+    pub path: &'static str,
+    pub type_name: &'static str,
+    pub size_bytes: usize,
+}
+
+impl LoggedService {
+    pub fn of<T: Message>(spec: &ServiceSpec<T>) -> Self {
+        Self {
+            path: spec.path,
+            type_name: T::TYPE_NAME,
+            size_bytes: size_of::<T>(),
+        }
+    }
+}
+
+/// Every service of the pipeline: the six streams, then `health/<role>` for every role.
+pub fn logged_services() -> Vec<LoggedService> {
+    let mut v = vec![
+        LoggedService::of(&GNSS),
+        LoggedService::of(&FLOW),
+        LoggedService::of(&MAG),
+        LoggedService::of(&ODOM),
+        LoggedService::of(&POSE),
+        LoggedService::of(&TRUTH),
+    ];
+    v.extend(Role::ALL.iter().map(|r| LoggedService::of(&health(*r))));
+    v
+}
+
+/// Chunk compression.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum LogCompression {
+    None,
+    Lz4,
+    #[default]
+    Zstd,
+}
+
+impl std::str::FromStr for LogCompression {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "none" => Ok(Self::None),
+            "lz4" => Ok(Self::Lz4),
+            "zstd" => Ok(Self::Zstd),
+            other => Err(format!(
+                "unknown compression {other:?}: use none, lz4 or zstd"
+            )),
+        }
+    }
+}
+
+/// Writes the agriloc MCAP format to any seekable sink.
+pub struct LogWriter<W: Write + Seek> {
+    mcap: mcap::Writer<W>,
+    /// MCAP channel id per logged-service index.
+    channels: Vec<u16>,
+}
+
+impl<W: Write + Seek> LogWriter<W> {
+    /// Writes the header, one schema per type, one channel per service and the `agriloc.run`
+    /// metadata (`run` entries are added to the standard ones).
+    pub fn new(
+        sink: W,
+        compression: LogCompression,
+        namespace: &str,
+        services: &[LoggedService],
+        run: &BTreeMap<String, String>,
+    ) -> Result<Self, String> {
+        let opts = WriteOptions::new()
+            .profile(PROFILE)
+            .library(format!(
+                "agriloc-logger/{} {}",
+                env!("CARGO_PKG_VERSION"),
+                mcap::LIBRARY_IDENTIFIER
+            ))
+            .compression(match compression {
+                LogCompression::None => None,
+                LogCompression::Lz4 => Some(Compression::Lz4),
+                LogCompression::Zstd => Some(Compression::Zstd),
+            })
+            // Compress in the writer thread itself: the machine's cores belong to the pipeline.
+            .compression_threads(0);
+        let mut mcap = opts.create(sink).map_err(|e| format!("MCAP header: {e}"))?;
+        let mut channels = Vec::with_capacity(services.len());
+        for s in services {
+            let schema = mcap
+                .add_schema(s.type_name, SCHEMA_ENCODING, schema_text(s).as_bytes())
+                .map_err(|e| format!("MCAP schema {}: {e}", s.type_name))?;
+            let mut meta = BTreeMap::new();
+            meta.insert("namespace".to_owned(), namespace.to_owned());
+            meta.insert("service".to_owned(), format!("{namespace}/{}", s.path));
+            meta.insert("type_name".to_owned(), s.type_name.to_owned());
+            meta.insert("size_bytes".to_owned(), s.size_bytes.to_string());
+            let id = mcap
+                .add_channel(schema, s.path, MESSAGE_ENCODING, &meta)
+                .map_err(|e| format!("MCAP channel {}: {e}", s.path))?;
+            channels.push(id);
+        }
+        let mut metadata = run_metadata(namespace);
+        metadata.extend(run.iter().map(|(k, v)| (k.clone(), v.clone())));
+        mcap.write_metadata(&Metadata {
+            name: METADATA_RUN.to_owned(),
+            metadata,
+        })
+        .map_err(|e| format!("MCAP metadata: {e}"))?;
+        Ok(Self { mcap, channels })
+    }
+
+    /// Appends one sample of the service with index `service` (into the `services` given to
+    /// [`LogWriter::new`]).
+    pub fn write(
+        &mut self,
+        service: usize,
+        log_time_ns: u64,
+        publish_time_ns: u64,
+        seq: u64,
+        bytes: &[u8],
+    ) -> Result<(), String> {
+        let channel_id = *self
+            .channels
+            .get(service)
+            .ok_or_else(|| format!("no logged service with index {service}"))?;
+        self.mcap
+            .write_to_known_channel(
+                &MessageHeader {
+                    channel_id,
+                    sequence: seq as u32, // low 32 bits; the full seq is in the bytes
+                    log_time: log_time_ns,
+                    publish_time: publish_time_ns,
+                },
+                bytes,
+            )
+            .map_err(|e| format!("MCAP write: {e}"))
+    }
+
+    /// Closes the current chunk and flushes it to the sink: a crash after this loses nothing
+    /// written before.
+    pub fn flush(&mut self) -> Result<(), String> {
+        self.mcap.flush().map_err(|e| format!("MCAP flush: {e}"))
+    }
+
+    /// Writes the `agriloc.logger.summary` metadata, the summary section and the footer; returns
+    /// the sink.
+    pub fn finish(mut self, summary: BTreeMap<String, String>) -> Result<W, String> {
+        self.mcap
+            .write_metadata(&Metadata {
+                name: METADATA_SUMMARY.to_owned(),
+                metadata: summary,
+            })
+            .map_err(|e| format!("MCAP summary metadata: {e}"))?;
+        self.mcap
+            .finish()
+            .map_err(|e| format!("MCAP finish: {e}"))?;
+        Ok(self.mcap.into_inner())
+    }
+}
+
+fn schema_text(s: &LoggedService) -> String {
+    format!(
+        "{name}\nencoding: {MESSAGE_ENCODING} (the raw bytes of the #[repr(C)] struct, \
+         no padding, host byte order)\nsize_bytes: {size}\nalign: 8\n\
+         definition: shm-types/src/msg.rs of agriloc {ver}; decode with \
+         shm_types::Message::from_bytes\n",
+        name = s.type_name,
+        size = s.size_bytes,
+        ver = env!("CARGO_PKG_VERSION"),
+    )
+}
+
+fn run_metadata(namespace: &str) -> BTreeMap<String, String> {
+    let mono = shm_types::clock::monotonic_ns();
+    let unix_ns = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0);
+    let mut m = BTreeMap::new();
+    m.insert("namespace".to_owned(), namespace.to_owned());
+    m.insert(
+        "agriloc_version".to_owned(),
+        env!("CARGO_PKG_VERSION").to_owned(),
+    );
+    m.insert("start_monotonic_ns".to_owned(), mono.to_string());
+    m.insert("start_unix_ns".to_owned(), unix_ns.to_string());
+    m.insert("start_time_utc".to_owned(), utc_rfc3339(unix_ns));
+    m.insert("logger_pid".to_owned(), std::process::id().to_string());
+    m.insert(
+        "endianness".to_owned(),
+        if cfg!(target_endian = "little") {
+            "little"
+        } else {
+            "big"
+        }
+        .to_owned(),
+    );
+    m.insert("message_encoding".to_owned(), MESSAGE_ENCODING.to_owned());
+    m.insert("time_base".to_owned(), "CLOCK_MONOTONIC ns".to_owned());
+    m
+}
+
+/// `YYYY-MM-DDThh:mm:ss.mmmZ` of a Unix time in ns.
+pub fn utc_rfc3339(unix_ns: u64) -> String {
+    let secs = unix_ns / 1_000_000_000;
+    let ms = (unix_ns / 1_000_000) % 1000;
+    let days = (secs / 86_400) as i64;
+    let sod = secs % 86_400;
+    // Howard Hinnant's civil_from_days.
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!(
+        "{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}.{ms:03}Z",
+        sod / 3600,
+        (sod / 60) % 60,
+        sod % 60
+    )
+}
+
+// ---------------------------------------------------------------------------------------------
+// Reading
+// ---------------------------------------------------------------------------------------------
+
+/// One logged sample, in file order.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LogRecord {
+    /// Service path without the namespace (the MCAP topic), e.g. `sensor/gnss`.
+    pub service: Arc<str>,
+    /// The schema name: the pinned type name, e.g. `agriloc::GnssFix/v1`.
+    pub type_name: Arc<str>,
+    /// The logger's receive time (CLOCK_MONOTONIC ns).
+    pub log_time_ns: u64,
+    /// The sample's `t_pub_ns`.
+    pub publish_time_ns: u64,
+    /// Low 32 bits of the sample's `seq`.
+    pub sequence: u32,
+    /// The sample's bytes, exactly as they were in shared memory.
+    pub bytes: Vec<u8>,
+}
+
+impl LogRecord {
+    /// The sample as `T`, if this record holds a `T` (type name and size must match).
+    pub fn decode<T: Message>(&self) -> Option<T> {
+        if &*self.type_name != T::TYPE_NAME {
+            return None;
+        }
+        T::from_bytes(&self.bytes)
+    }
+}
+
+/// A channel of the file.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LogChannel {
+    pub service: Arc<str>,
+    pub type_name: Arc<str>,
+    pub message_encoding: String,
+    pub metadata: BTreeMap<String, String>,
+}
+
+/// A whole log in memory.
+#[derive(Debug, Clone, Default)]
+pub struct LogReader {
+    /// Every message, in file order (= the logger's receive order).
+    pub records: Vec<LogRecord>,
+    /// Every metadata record (name, entries), in file order.
+    pub metadata: Vec<(String, BTreeMap<String, String>)>,
+    /// Channels by MCAP channel id.
+    pub channels: BTreeMap<u16, LogChannel>,
+}
+
+/// Reads a complete agriloc MCAP log (chunk CRCs checked). A file that was not finished cleanly
+/// (the logger was killed) is an error; use [`read_log_recover`] for what it holds.
+pub fn read_log(path: impl AsRef<Path>) -> Result<LogReader, String> {
+    let path = path.as_ref();
+    let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    LogReader::from_bytes(&bytes).map_err(|e| format!("{}: {e}", path.display()))
+}
+
+/// Reads what an unfinished log holds: every record up to the first damaged one, and the reason
+/// reading stopped (`None` for a complete file).
+pub fn read_log_recover(path: impl AsRef<Path>) -> Result<(LogReader, Option<String>), String> {
+    let path = path.as_ref();
+    let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    Ok(LogReader::parse(&bytes, true))
+}
+
+impl LogReader {
+    /// Parses a complete log held in memory.
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self, String> {
+        match Self::parse(bytes, false) {
+            (r, None) => Ok(r),
+            (r, Some(e)) => Err(format!("{e} (after {} messages)", r.records.len())),
+        }
+    }
+
+    fn parse(bytes: &[u8], lenient: bool) -> (Self, Option<String>) {
+        use mcap::read::{ChunkFlattener, Options};
+        let mut out = Self::default();
+        let options = if lenient {
+            Options::ValidateChunkCrcs | Options::IgnoreEndMagic
+        } else {
+            Options::ValidateChunkCrcs.into()
+        };
+        let reader = match ChunkFlattener::new_with_options(bytes, options) {
+            Ok(r) => r,
+            Err(e) => return (out, Some(format!("not an MCAP file: {e}"))),
+        };
+        let mut schemas: BTreeMap<u16, Arc<str>> = BTreeMap::new();
+        for rec in reader {
+            let rec = match rec {
+                Ok(r) => r,
+                Err(e) => return (out, Some(format!("damaged record: {e}"))),
+            };
+            match rec {
+                Record::Schema { header, .. } => {
+                    schemas
+                        .entry(header.id)
+                        .or_insert_with(|| Arc::from(header.name.as_str()));
+                }
+                Record::Channel(c) => {
+                    if out.channels.contains_key(&c.id) {
+                        continue; // repeated in the summary section
+                    }
+                    let type_name = schemas
+                        .get(&c.schema_id)
+                        .cloned()
+                        .unwrap_or_else(|| Arc::from(""));
+                    out.channels.insert(
+                        c.id,
+                        LogChannel {
+                            service: Arc::from(c.topic.as_str()),
+                            type_name,
+                            message_encoding: c.message_encoding,
+                            metadata: c.metadata,
+                        },
+                    );
+                }
+                Record::Message { header, data } => {
+                    let Some(ch) = out.channels.get(&header.channel_id) else {
+                        return (
+                            out,
+                            Some(format!("message on unknown channel {}", header.channel_id)),
+                        );
+                    };
+                    out.records.push(LogRecord {
+                        service: ch.service.clone(),
+                        type_name: ch.type_name.clone(),
+                        log_time_ns: header.log_time,
+                        publish_time_ns: header.publish_time,
+                        sequence: header.sequence,
+                        bytes: match data {
+                            Cow::Borrowed(b) => b.to_vec(),
+                            Cow::Owned(b) => b,
+                        },
+                    });
+                }
+                Record::Metadata(m) => out.metadata.push((m.name, m.metadata)),
+                _ => {}
+            }
+        }
+        (out, None)
+    }
+
+    /// The first metadata record called `name`.
+    pub fn metadata(&self, name: &str) -> Option<&BTreeMap<String, String>> {
+        self.metadata
+            .iter()
+            .find(|(n, _)| n == name)
+            .map(|(_, m)| m)
+    }
+
+    /// Records of one service, in file order.
+    pub fn records_of<'a>(&'a self, service: &'a str) -> impl Iterator<Item = &'a LogRecord> + 'a {
+        self.records.iter().filter(move |r| &*r.service == service)
+    }
+
+    /// Every sample of `spec`'s service decoded as `T`, in file order. Fails, naming the record,
+    /// if one does not hold a `T`.
+    pub fn samples<T: Message>(&self, spec: &ServiceSpec<T>) -> Result<Vec<T>, String> {
+        self.records
+            .iter()
+            .enumerate()
+            .filter(|(_, r)| &*r.service == spec.path)
+            .map(|(i, r)| {
+                r.decode::<T>().ok_or_else(|| {
+                    format!(
+                        "record {i} on {} is a {} of {} bytes, not a {} of {} bytes",
+                        r.service,
+                        r.type_name,
+                        r.bytes.len(),
+                        T::TYPE_NAME,
+                        size_of::<T>()
+                    )
+                })
+            })
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use shm_types::{
+        Backend, FlowSample, FusedPose, GnssFix, GroundTruth, Health, MagSample, WheelOdom,
+    };
+    use std::io::Cursor;
+
+    /// A sample whose every byte is "random" (so a byte lost or moved shows), with a valid header.
+    fn scrambled<T: Message>(seed: u64) -> T {
+        let mut bytes = vec![0u8; size_of::<T>()];
+        let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        for b in bytes.iter_mut() {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            *b = x as u8;
+        }
+        let mut t = T::from_bytes(&bytes).unwrap();
+        let h = t.header_mut();
+        h.seq = seed;
+        h.t_pub_ns = 1_000 + seed;
+        h.backend = Backend::Sim as u8;
+        t
+    }
+
+    /// (service index, log time, bytes) of every message written.
+    type Written = Vec<(usize, u64, Vec<u8>)>;
+
+    fn write_all(compression: LogCompression) -> (Vec<u8>, Written) {
+        let services = logged_services();
+        let mut w = LogWriter::new(
+            Cursor::new(Vec::new()),
+            compression,
+            "t-ns",
+            &services,
+            &BTreeMap::from([("scenario".to_owned(), "demo".to_owned())]),
+        )
+        .unwrap();
+        let mut expected = Vec::new();
+        let mut put = |w: &mut LogWriter<Cursor<Vec<u8>>>, svc: usize, seq: u64, b: &[u8]| {
+            let log_time = 5_000_000 + expected.len() as u64;
+            w.write(svc, log_time, 1_000 + seq, seq, b).unwrap();
+            expected.push((svc, log_time, b.to_vec()));
+        };
+        for seq in 0..20u64 {
+            put(&mut w, 0, seq, scrambled::<GnssFix>(seq).as_bytes());
+            put(&mut w, 1, seq, scrambled::<FlowSample>(seq).as_bytes());
+            put(&mut w, 2, seq, scrambled::<MagSample>(seq).as_bytes());
+            put(&mut w, 3, seq, scrambled::<WheelOdom>(seq).as_bytes());
+            put(&mut w, 4, seq, scrambled::<FusedPose>(seq).as_bytes());
+            put(&mut w, 5, seq, scrambled::<GroundTruth>(seq).as_bytes());
+            put(
+                &mut w,
+                6 + (seq as usize % 10),
+                seq,
+                scrambled::<Health>(seq).as_bytes(),
+            );
+            if seq == 10 {
+                w.flush().unwrap();
+            }
+        }
+        // seq beyond 32 bits
+        put(
+            &mut w,
+            0,
+            (7u64 << 32) + 3,
+            scrambled::<GnssFix>((7u64 << 32) + 3).as_bytes(),
+        );
+        let out = w
+            .finish(BTreeMap::from([(
+                "sensor/gnss.samples".to_owned(),
+                "21".to_owned(),
+            )]))
+            .unwrap()
+            .into_inner();
+        (out, expected)
+    }
+
+    #[test]
+    fn every_message_type_round_trips_byte_exact() {
+        for compression in [
+            LogCompression::Zstd,
+            LogCompression::Lz4,
+            LogCompression::None,
+        ] {
+            let (file, expected) = write_all(compression);
+            let log = LogReader::from_bytes(&file).unwrap();
+            let services = logged_services();
+            assert_eq!(log.records.len(), expected.len(), "{compression:?}");
+            for (r, (svc, log_time, bytes)) in log.records.iter().zip(&expected) {
+                assert_eq!(&*r.service, services[*svc].path);
+                assert_eq!(&*r.type_name, services[*svc].type_name);
+                assert_eq!(r.log_time_ns, *log_time);
+                assert_eq!(&r.bytes, bytes, "{} not byte-exact", r.service);
+            }
+            // Typed access, with the header fields mapped to the MCAP message header.
+            let poses = log.samples(&POSE).unwrap();
+            assert_eq!(poses.len(), 20);
+            assert_eq!(poses[7], scrambled::<FusedPose>(7));
+            let gnss: Vec<&LogRecord> = log.records_of("sensor/gnss").collect();
+            assert_eq!(gnss[3].sequence, 3);
+            assert_eq!(gnss[3].publish_time_ns, 1_003);
+            assert_eq!(gnss[20].sequence, 3, "low 32 bits of a 64-bit seq");
+            assert_eq!(
+                gnss[20].decode::<GnssFix>().unwrap().header.seq,
+                (7u64 << 32) + 3
+            );
+            assert!(gnss[0].decode::<FusedPose>().is_none(), "type is checked");
+            let h = log.samples(&health(Role::Fusion)).unwrap();
+            assert_eq!(h.len(), 2); // seq 5 and 15
+            assert_eq!(h[1], scrambled::<Health>(15));
+            // Metadata and channel description.
+            let run = log.metadata(METADATA_RUN).unwrap();
+            assert_eq!(run["namespace"], "t-ns");
+            assert_eq!(run["scenario"], "demo");
+            assert_eq!(run["agriloc_version"], env!("CARGO_PKG_VERSION"));
+            assert!(run["start_time_utc"].ends_with('Z'));
+            assert_eq!(
+                log.metadata(METADATA_SUMMARY).unwrap()["sensor/gnss.samples"],
+                "21"
+            );
+            assert_eq!(log.channels.len(), 16);
+            let pose_ch = log
+                .channels
+                .values()
+                .find(|c| &*c.service == "fusion/pose")
+                .unwrap();
+            assert_eq!(pose_ch.message_encoding, MESSAGE_ENCODING);
+            assert_eq!(pose_ch.metadata["service"], "t-ns/fusion/pose");
+            assert_eq!(pose_ch.metadata["size_bytes"], "448");
+            assert_eq!(&*pose_ch.type_name, "agriloc::FusedPose/v1");
+        }
+    }
+
+    #[test]
+    fn a_wrong_type_is_named_and_a_truncated_file_is_recovered() {
+        let (file, expected) = write_all(LogCompression::Zstd);
+        let log = LogReader::from_bytes(&file).unwrap();
+        // Forge a record on the pose topic with GNSS bytes: decoding names the culprit.
+        let mut forged = log.clone();
+        forged.records[4].bytes.truncate(208);
+        let e = forged.samples(&POSE).unwrap_err();
+        assert!(e.contains("record 4 on fusion/pose"), "{e}");
+
+        // Cut the file in the middle of its second chunk: strict reading fails, recovery returns
+        // the first chunk (flushed at seq 10) intact.
+        let cut = &file[..file.len() * 3 / 4];
+        let e = LogReader::from_bytes(cut).unwrap_err();
+        assert!(!e.is_empty());
+        let (part, why) = LogReader::parse(cut, true);
+        assert!(why.is_some());
+        assert!(part.records.len() >= 11 * 7, "{}", part.records.len());
+        for (r, (_, _, bytes)) in part.records.iter().zip(&expected) {
+            assert_eq!(&r.bytes, bytes);
+        }
+        assert!(LogReader::from_bytes(b"not mcap").is_err());
+    }
+
+    #[test]
+    fn utc_formatting() {
+        assert_eq!(utc_rfc3339(0), "1970-01-01T00:00:00.000Z");
+        // 2024-02-29T12:34:56.789Z
+        assert_eq!(
+            utc_rfc3339(1_709_210_096_789_000_000),
+            "2024-02-29T12:34:56.789Z"
+        );
+    }
+}

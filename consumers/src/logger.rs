@@ -1,0 +1,672 @@
+//! The logger: every sample of every service into an MCAP file ([`crate::logfile`]), losslessly.
+//!
+//! The receive loop waits on a WaitSet holding every service's listener (plus a 100 ms timerfd),
+//! drains each subscriber that fired, stamps the receive time, accounts sequence gaps
+//! ([`StreamStats`]) and copies the sample's bytes into a preallocated buffer of the
+//! [`RecordQueue`] — the one copy it makes, and it never touches the file. A writer thread pops
+//! the records in receive order and writes them to the MCAP file (zstd chunks, flushed every
+//! second so a crash loses at most about a second). If the writer falls behind until the queue is
+//! full, the samples that do not fit are counted per service (`dropped`) — never silently lost.
+//! On SIGINT/SIGTERM (or `--duration`) the loop drains what is queued in shared memory, the writer
+//! drains the queue, writes the `agriloc.logger.summary` metadata and finishes the file, and the
+//! logger publishes its final health report.
+//!
+//! Subscribers use the largest buffer the QoS allows (256 samples per stream: ≥ 1 s at 250 Hz;
+//! 16 health reports: 8 s at 2 Hz).
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{BufWriter, Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::thread;
+
+use core::time::Duration;
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::prelude::*;
+use shm_types::clock::{TimerFd, monotonic_ns};
+use shm_types::health::HEALTH_PERIOD_NS;
+use shm_types::latency::LatencyHistogram;
+use shm_types::msg::LatencyStats;
+use shm_types::service::{FLOW, GNSS, MAG, ODOM, POSE, ServiceSpec, TRUTH, health};
+use shm_types::{Backend, Health, HealthReporter, Ipc, Message, Role, Subscriber};
+
+use crate::logfile::{LogCompression, LogWriter, LoggedService, logged_services};
+use crate::record_queue::{RecordMeta, RecordQueue};
+use crate::stream_stats::StreamStats;
+use crate::{RunControl, waitset_continues};
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct LoggerArgs {
+    #[command(flatten)]
+    pub common: super::ConsumerArgs,
+    /// MCAP file to write.
+    #[arg(long, default_value = "agriloc.mcap")]
+    pub out: std::path::PathBuf,
+    /// Chunk compression: none, lz4 or zstd.
+    #[arg(long, default_value = "zstd")]
+    pub compression: LogCompression,
+    /// Buffers between the receive loop and the writer thread for stream samples (448 B each;
+    /// 4096 ≈ 4 s of the whole pipeline).
+    #[arg(long, default_value_t = 4096)]
+    pub queue_slots: usize,
+    /// Seconds between flushes of the MCAP file (each closes a chunk).
+    #[arg(long, default_value_t = 1.0)]
+    pub flush_interval: f64,
+}
+
+/// Logger parameters (the library form of [`LoggerArgs`]).
+#[derive(Debug, Clone)]
+pub struct LoggerConfig {
+    pub out: PathBuf,
+    pub compression: LogCompression,
+    /// Stream-sample buffers (448 B each).
+    pub small_slots: usize,
+    /// Health-report buffers (3704 B each).
+    pub large_slots: usize,
+    pub flush_period_ns: u64,
+    /// Entries added to the file's `agriloc.run` metadata.
+    pub run_metadata: BTreeMap<String, String>,
+}
+
+impl LoggerConfig {
+    pub fn new(out: impl Into<PathBuf>) -> Self {
+        Self {
+            out: out.into(),
+            compression: LogCompression::Zstd,
+            small_slots: 4096,
+            large_slots: 256,
+            flush_period_ns: 1_000_000_000,
+            run_metadata: BTreeMap::new(),
+        }
+    }
+}
+
+/// What the logger did, per service and in total.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct LoggerSummary {
+    /// (service path, received, written, dropped on queue overflow, sequence gaps).
+    pub services: Vec<ServiceSummary>,
+    pub records_written: u64,
+    pub queue_overflow: u64,
+    pub write_errors: u64,
+    pub file_bytes: u64,
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct ServiceSummary {
+    pub service: String,
+    pub received: u64,
+    pub written: u64,
+    pub dropped: u64,
+    pub gaps: u64,
+    pub publishers_seen: u64,
+}
+
+impl LoggerSummary {
+    pub fn service(&self, path: &str) -> Option<&ServiceSummary> {
+        self.services.iter().find(|s| s.service == path)
+    }
+}
+
+/// The `agriloc logger` role.
+pub fn run(args: &LoggerArgs) -> Result<(), String> {
+    let ns = args.common.namespace()?;
+    let ipc = Ipc::open(&ns, Role::Logger).map_err(|e| e.to_string())?;
+    let ctl = RunControl::with_duration(args.common.duration);
+    let mut cfg = LoggerConfig::new(&args.out);
+    cfg.compression = args.compression;
+    cfg.small_slots = args.queue_slots.max(16);
+    if args.flush_interval.is_finite() && args.flush_interval > 0.0 {
+        cfg.flush_period_ns = (args.flush_interval * 1e9) as u64;
+    }
+    cfg.run_metadata
+        .insert("scenario".to_owned(), args.common.scenario.clone());
+    let summary = run_loop(&ipc, &cfg, &ctl)?;
+    if summary.write_errors > 0 {
+        return Err(format!(
+            "{}: {} write errors; the file holds {} of the records received",
+            args.out.display(),
+            summary.write_errors,
+            summary.records_written
+        ));
+    }
+    Ok(())
+}
+
+// ---------------------------------------------------------------------------------------------
+// Receive side
+// ---------------------------------------------------------------------------------------------
+
+/// One subscribed service, type-erased. Holds no mutable state, so WaitSet guards can borrow its
+/// listener while the loop updates the counters kept beside it.
+trait Tap {
+    fn listener(&self) -> &Listener<ipc::Service>;
+    fn drain_events(&self);
+    /// Receives every queued sample into `queue`; returns how many.
+    fn drain(&self, index: u16, queue: &RecordQueue, c: &mut TapCounters) -> u64;
+}
+
+struct TypedTap<T: Message> {
+    sub: Subscriber<T>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct TapCounters {
+    stats: StreamStats,
+    dropped: u64,
+}
+
+impl<T: Message> Tap for TypedTap<T> {
+    fn listener(&self) -> &Listener<ipc::Service> {
+        self.sub.listener()
+    }
+    fn drain_events(&self) {
+        // Publisher up/down/dead need no action: receive() updates the connections itself.
+        self.sub.drain_events(|_| {});
+    }
+    fn drain(&self, index: u16, queue: &RecordQueue, c: &mut TapCounters) -> u64 {
+        let mut n = 0;
+        while let Ok(Some(sample)) = self.sub.receive() {
+            let t_recv = monotonic_ns();
+            let msg: &T = &sample;
+            let h = msg.header();
+            c.stats.observe(h, t_recv);
+            let meta = RecordMeta {
+                service: index,
+                log_time_ns: t_recv,
+                publish_time_ns: h.t_pub_ns,
+                seq: h.seq,
+            };
+            if queue.push(meta, msg.as_bytes()).is_err() {
+                c.dropped += 1;
+            }
+            n += 1;
+        }
+        n
+    }
+}
+
+fn tap<T: Message>(ipc: &Ipc, spec: &ServiceSpec<T>) -> Result<Box<dyn Tap>, String> {
+    let sub = ipc
+        .subscriber(spec, spec.qos.max_buffer)
+        .map_err(|e| e.to_string())?;
+    Ok(Box::new(TypedTap { sub }))
+}
+
+/// Subscribes to every service of [`logged_services`], in that order.
+fn open_taps(ipc: &Ipc) -> Result<Vec<Box<dyn Tap>>, String> {
+    let mut taps = vec![
+        tap(ipc, &GNSS)?,
+        tap(ipc, &FLOW)?,
+        tap(ipc, &MAG)?,
+        tap(ipc, &ODOM)?,
+        tap(ipc, &POSE)?,
+        tap(ipc, &TRUTH)?,
+    ];
+    for r in Role::ALL {
+        taps.push(tap(ipc, &health(r))?);
+    }
+    Ok(taps)
+}
+
+/// Runs the logger until `ctl` says stop, then finishes the file. Publishes health at 2 Hz (with
+/// a `services` entry per logged service) and a final report after the file is closed.
+pub fn run_loop(ipc: &Ipc, cfg: &LoggerConfig, ctl: &RunControl) -> Result<LoggerSummary, String> {
+    let services = logged_services();
+    let shared = Arc::new(WriterShared::new(
+        RecordQueue::new(cfg.small_slots, cfg.large_slots),
+        services.len(),
+    ));
+    let file =
+        File::create(&cfg.out).map_err(|e| format!("cannot create {}: {e}", cfg.out.display()))?;
+    let sink = CountingFile::new(file, shared.file_bytes.clone());
+    let writer = LogWriter::new(
+        sink,
+        cfg.compression,
+        ipc.namespace().as_str(),
+        &services,
+        &cfg.run_metadata,
+    )
+    .map_err(|e| format!("{}: {e}", cfg.out.display()))?;
+
+    let taps = open_taps(ipc)?;
+    debug_assert_eq!(taps.len(), services.len());
+    let now = monotonic_ns();
+    let mut counters: Vec<TapCounters> = services
+        .iter()
+        .map(|s| TapCounters {
+            stats: StreamStats::new(s.path, now),
+            dropped: 0,
+        })
+        .collect();
+
+    let writer_thread = {
+        let shared = shared.clone();
+        let path = cfg.out.clone();
+        let flush = cfg.flush_period_ns;
+        let services = services.clone();
+        thread::Builder::new()
+            .name("mcap-writer".into())
+            .spawn(move || writer_main(writer, &shared, &services, flush, &path))
+            .map_err(|e| format!("cannot start the writer thread: {e}"))?
+    };
+
+    let mut health = HealthReporter::new(ipc, Backend::Derived).map_err(|e| e.to_string())?;
+    let waitset = WaitSetBuilder::new()
+        .create::<ipc::Service>()
+        .map_err(|e| format!("logger: WaitSet: {e:?}"))?;
+    let timer = TimerFd::periodic(Duration::from_millis(100))
+        .map_err(|e| format!("logger: timerfd: {e}"))?;
+    let mut guards = Vec::with_capacity(taps.len());
+    for t in &taps {
+        guards.push(
+            waitset
+                .attach_notification(t.listener())
+                .map_err(|e| format!("logger: attach listener: {e:?}"))?,
+        );
+    }
+    let timer_guard = waitset
+        .attach_notification(&timer)
+        .map_err(|e| format!("logger: attach timer: {e:?}"))?;
+
+    let mut fired = vec![false; taps.len()];
+    let mut tick = false;
+    let mut last_health_ns = 0u64;
+    let mut high_water = 0usize;
+    let mut result = Ok(());
+    while !ctl.should_stop() {
+        let r = waitset.wait_and_process_once_with_timeout(
+            |id| {
+                if id.has_event_from(&timer_guard) {
+                    tick = true;
+                }
+                for (f, g) in fired.iter_mut().zip(&guards) {
+                    if id.has_event_from(g) {
+                        *f = true;
+                    }
+                }
+                CallbackProgression::Continue
+            },
+            Duration::from_millis(250),
+        );
+        match waitset_continues(r, "logger") {
+            Ok(true) => {}
+            Ok(false) => break,
+            Err(e) => {
+                result = Err(e);
+                break;
+            }
+        }
+        if tick {
+            timer.consume();
+        }
+        for (i, t) in taps.iter().enumerate() {
+            // On a tick every subscriber is drained (a safety net for a lost notification).
+            if fired[i] || tick {
+                fired[i] = false;
+                t.drain_events();
+                if t.drain(i as u16, &shared.queue, &mut counters[i]) > 0 {
+                    shared.wake_writer();
+                }
+            }
+        }
+        tick = false;
+        high_water = high_water.max(shared.queue.len());
+
+        let now = monotonic_ns();
+        if now.saturating_sub(last_health_ns) >= HEALTH_PERIOD_NS {
+            last_health_ns = now;
+            fill_health(
+                &mut health,
+                &mut counters,
+                &shared,
+                high_water,
+                &cfg.out,
+                now,
+            );
+            health.publish_now(now);
+        }
+    }
+    // What is already queued in shared memory still goes into the file.
+    for (i, t) in taps.iter().enumerate() {
+        t.drain(i as u16, &shared.queue, &mut counters[i]);
+    }
+    let summary_meta = summary_metadata(&services, &counters, &shared);
+    *lock(&shared.final_summary) = Some(summary_meta);
+    shared.done.store(true, Ordering::Release);
+    shared.wake_writer();
+    let writer_result = writer_thread
+        .join()
+        .unwrap_or_else(|_| Err("the writer thread panicked".to_owned()));
+
+    let now = monotonic_ns();
+    fill_health(
+        &mut health,
+        &mut counters,
+        &shared,
+        high_water,
+        &cfg.out,
+        now,
+    );
+    let summary = logger_summary(&services, &counters, &shared);
+    match (&result, &writer_result) {
+        (Err(e), _) | (_, Err(e)) => {
+            health.set_message(e);
+        }
+        _ => health.set_message(&format!(
+            "closed {}: {} records, {} bytes",
+            cfg.out.display(),
+            summary.records_written,
+            summary.file_bytes
+        )),
+    }
+    health.publish_final();
+    result?;
+    writer_result?;
+    Ok(summary)
+}
+
+fn fill_health(
+    health: &mut HealthReporter,
+    counters: &mut [TapCounters],
+    shared: &WriterShared,
+    high_water: usize,
+    out: &Path,
+    now: u64,
+) {
+    let mut received = 0u64;
+    let mut dropped = 0u64;
+    for c in counters.iter_mut() {
+        c.stats.update_rate(now);
+        received += c.stats.seq.samples;
+        dropped += c.dropped;
+        health.set_service(c.stats.service_stats(now));
+    }
+    let written = shared.records_written.load(Ordering::Relaxed);
+    let write_errors = shared.write_errors.load(Ordering::Relaxed);
+    let bytes = shared.file_bytes.load(Ordering::Relaxed);
+    health.set_counter("records_received", received as i64);
+    health.set_counter("records_written", written as i64);
+    health.set_counter("queue_overflow", dropped as i64);
+    health.set_counter("write_errors", write_errors as i64);
+    health.set_counter("file_bytes", bytes as i64);
+    health.set_counter("queue_depth", shared.queue.len() as i64);
+    health.set_counter("queue_high_water", high_water as i64);
+    health.set_counter("flushes", shared.flushes.load(Ordering::Relaxed) as i64);
+    health.report().set_latency(*lock(&shared.recv_to_write));
+    if write_errors > 0 {
+        health.set_state(Health::STATE_DEGRADED);
+        let e = lock(&shared.error).clone().unwrap_or_default();
+        health.set_message(&e);
+    } else if dropped > 0 {
+        health.set_state(Health::STATE_DEGRADED);
+        health.set_message(&format!(
+            "{dropped} samples dropped: the writer cannot keep up with {}",
+            out.display()
+        ));
+    } else {
+        health.set_state(Health::STATE_RUNNING);
+        health.set_message(&format!(
+            "writing {}: {written} records, {:.1} MB",
+            out.display(),
+            bytes as f64 * 1e-6
+        ));
+    }
+}
+
+fn summary_metadata(
+    services: &[LoggedService],
+    counters: &[TapCounters],
+    shared: &WriterShared,
+) -> BTreeMap<String, String> {
+    let mut m = BTreeMap::new();
+    let mut overflow = 0;
+    for (s, c) in services.iter().zip(counters) {
+        // What was handed to the writer; it adds `<service>.written` when it closes the file.
+        let handed = c.stats.seq.samples - c.dropped;
+        m.insert(
+            format!("{}.received", s.path),
+            c.stats.seq.samples.to_string(),
+        );
+        m.insert(format!("{}.queued", s.path), handed.to_string());
+        m.insert(format!("{}.dropped", s.path), c.dropped.to_string());
+        m.insert(format!("{}.gaps", s.path), c.stats.seq.gaps.to_string());
+        m.insert(
+            format!("{}.publishers_seen", s.path),
+            c.stats.seq.publishers_seen.to_string(),
+        );
+        overflow += c.dropped;
+    }
+    m.insert("queue_overflow".to_owned(), overflow.to_string());
+    m.insert(
+        "write_errors_before_close".to_owned(),
+        shared.write_errors.load(Ordering::Relaxed).to_string(),
+    );
+    m.insert("stop_monotonic_ns".to_owned(), monotonic_ns().to_string());
+    m
+}
+
+fn logger_summary(
+    services: &[LoggedService],
+    counters: &[TapCounters],
+    shared: &WriterShared,
+) -> LoggerSummary {
+    LoggerSummary {
+        services: services
+            .iter()
+            .zip(counters)
+            .zip(&shared.written)
+            .map(|((s, c), w)| ServiceSummary {
+                service: s.path.to_owned(),
+                received: c.stats.seq.samples,
+                written: w.load(Ordering::Relaxed),
+                dropped: c.dropped,
+                gaps: c.stats.seq.gaps,
+                publishers_seen: c.stats.seq.publishers_seen,
+            })
+            .collect(),
+        records_written: shared.records_written.load(Ordering::Relaxed),
+        queue_overflow: counters.iter().map(|c| c.dropped).sum(),
+        write_errors: shared.write_errors.load(Ordering::Relaxed),
+        file_bytes: shared.file_bytes.load(Ordering::Relaxed),
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Writer side
+// ---------------------------------------------------------------------------------------------
+
+struct WriterShared {
+    queue: RecordQueue,
+    /// Set by the receive loop once it will push no more.
+    done: AtomicBool,
+    final_summary: Mutex<Option<BTreeMap<String, String>>>,
+    records_written: AtomicU64,
+    written: Vec<AtomicU64>,
+    write_errors: AtomicU64,
+    file_bytes: Arc<AtomicU64>,
+    flushes: AtomicU64,
+    error: Mutex<Option<String>>,
+    recv_to_write: Mutex<LatencyStats>,
+    writer_thread: Mutex<Option<thread::Thread>>,
+    writer_parked: AtomicBool,
+}
+
+impl WriterShared {
+    fn new(queue: RecordQueue, services: usize) -> Self {
+        Self {
+            queue,
+            done: AtomicBool::new(false),
+            final_summary: Mutex::new(None),
+            records_written: AtomicU64::new(0),
+            written: (0..services).map(|_| AtomicU64::new(0)).collect(),
+            write_errors: AtomicU64::new(0),
+            file_bytes: Arc::new(AtomicU64::new(0)),
+            flushes: AtomicU64::new(0),
+            error: Mutex::new(None),
+            recv_to_write: Mutex::new(LatencyHistogram::new("recv_to_write").stats()),
+            writer_thread: Mutex::new(None),
+            writer_parked: AtomicBool::new(false),
+        }
+    }
+
+    /// Wakes the writer if it sleeps (an atomic load when it does not: no syscall per sample).
+    fn wake_writer(&self) {
+        if self.writer_parked.load(Ordering::SeqCst)
+            && let Some(t) = lock(&self.writer_thread).as_ref()
+        {
+            t.unpark();
+        }
+    }
+}
+
+/// A poisoned lock only means another thread panicked while holding it; the data is counters.
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+fn writer_main(
+    mut writer: LogWriter<CountingFile>,
+    shared: &WriterShared,
+    services: &[LoggedService],
+    flush_period_ns: u64,
+    path: &Path,
+) -> Result<(), String> {
+    *lock(&shared.writer_thread) = Some(thread::current());
+    let mut recv_to_write = LatencyHistogram::new("recv_to_write");
+    let mut last_flush = monotonic_ns();
+    let mut last_stats = last_flush;
+    let mut failed = false;
+    loop {
+        let mut n = 0u64;
+        while let Some(rec) = shared.queue.pop() {
+            let m = rec.meta;
+            if !failed {
+                match writer.write(
+                    m.service as usize,
+                    m.log_time_ns,
+                    m.publish_time_ns,
+                    m.seq,
+                    rec.bytes(),
+                ) {
+                    Ok(()) => {
+                        shared.records_written.fetch_add(1, Ordering::Relaxed);
+                        if let Some(w) = shared.written.get(m.service as usize) {
+                            w.fetch_add(1, Ordering::Relaxed);
+                        }
+                    }
+                    Err(e) => {
+                        // The MCAP writer refuses every write after a failure: stop writing, keep
+                        // draining (so the receive side never stalls) and count what is lost.
+                        failed = true;
+                        *lock(&shared.error) = Some(format!("{}: {e}", path.display()));
+                    }
+                }
+            }
+            if failed {
+                shared.write_errors.fetch_add(1, Ordering::Relaxed);
+            }
+            recv_to_write.record_between(m.log_time_ns, monotonic_ns());
+            shared.queue.recycle(rec);
+            n += 1;
+        }
+        let now = monotonic_ns();
+        if !failed && now.saturating_sub(last_flush) >= flush_period_ns {
+            last_flush = now;
+            if let Err(e) = writer.flush() {
+                failed = true;
+                shared.write_errors.fetch_add(1, Ordering::Relaxed);
+                *lock(&shared.error) = Some(format!("{}: {e}", path.display()));
+            } else {
+                shared.flushes.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+        if now.saturating_sub(last_stats) >= 250_000_000 {
+            last_stats = now;
+            *lock(&shared.recv_to_write) = recv_to_write.stats();
+        }
+        if shared.done.load(Ordering::Acquire) && shared.queue.is_empty() {
+            break;
+        }
+        if n == 0 {
+            shared.writer_parked.store(true, Ordering::SeqCst);
+            // Re-check after announcing the park, so a push in between is not slept through.
+            if shared.queue.is_empty() && !shared.done.load(Ordering::Acquire) {
+                thread::park_timeout(Duration::from_millis(20));
+            }
+            shared.writer_parked.store(false, Ordering::SeqCst);
+        }
+    }
+    *lock(&shared.recv_to_write) = recv_to_write.stats();
+    if failed {
+        return Err(lock(&shared.error).clone().unwrap_or_default());
+    }
+    let mut summary = lock(&shared.final_summary).take().unwrap_or_default();
+    for (s, w) in services.iter().zip(&shared.written) {
+        summary.insert(
+            format!("{}.written", s.path),
+            w.load(Ordering::Relaxed).to_string(),
+        );
+    }
+    let sink = writer
+        .finish(summary)
+        .map_err(|e| format!("{}: {e}", path.display()))?;
+    let file = sink
+        .into_file()
+        .map_err(|e| format!("{}: {e}", path.display()))?;
+    file.sync_all()
+        .map_err(|e| format!("{}: sync: {e}", path.display()))?;
+    shared.file_bytes.store(
+        file.metadata().map(|m| m.len()).unwrap_or(0),
+        Ordering::Relaxed,
+    );
+    Ok(())
+}
+
+/// A buffered file that publishes its size (for the health report).
+struct CountingFile {
+    inner: BufWriter<File>,
+    pos: u64,
+    size: u64,
+    shared_size: Arc<AtomicU64>,
+}
+
+impl CountingFile {
+    fn new(file: File, shared_size: Arc<AtomicU64>) -> Self {
+        Self {
+            inner: BufWriter::with_capacity(256 * 1024, file),
+            pos: 0,
+            size: 0,
+            shared_size,
+        }
+    }
+
+    fn into_file(self) -> std::io::Result<File> {
+        self.inner.into_inner().map_err(|e| e.into_error())
+    }
+}
+
+impl Write for CountingFile {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let n = self.inner.write(buf)?;
+        self.pos += n as u64;
+        if self.pos > self.size {
+            self.size = self.pos;
+            self.shared_size.store(self.size, Ordering::Relaxed);
+        }
+        Ok(n)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.inner.flush()
+    }
+}
+
+impl Seek for CountingFile {
+    fn seek(&mut self, pos: SeekFrom) -> std::io::Result<u64> {
+        self.pos = self.inner.seek(pos)?;
+        Ok(self.pos)
+    }
+}
