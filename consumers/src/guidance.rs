@@ -30,8 +30,9 @@ use shm_types::{
 use crate::stream_stats::StreamStats;
 use crate::{RunControl, waitset_continues};
 
-/// Poses queued per subscriber: 64 ms at 250 Hz, so a scheduling hiccup loses nothing.
-pub const POSE_BUFFER: usize = 16;
+/// Poses queued for guidance: the QoS maximum, 1 s at 250 Hz. Guidance processes every pose in
+/// order, so its gap count measures losses upstream, not its own scheduling hiccups.
+pub const POSE_BUFFER: usize = 256;
 /// A pose older than this (by receive time) makes guidance report DEGRADED.
 pub const POSE_STALE_NS: u64 = 1_000_000_000;
 

@@ -451,6 +451,127 @@ impl LogReader {
     }
 }
 
+/// Per-service statistics of a log, computed from the sample headers in the file.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ServiceInfo {
+    pub service: Arc<str>,
+    pub type_name: Arc<str>,
+    pub records: u64,
+    /// Sequence numbers missing inside one publisher's stream (from the headers in the bytes).
+    pub gaps: u64,
+    pub publishers_seen: u64,
+    pub duplicates: u64,
+    /// Records too short to hold a sample header.
+    pub malformed: u64,
+    pub first_log_time_ns: u64,
+    pub last_log_time_ns: u64,
+}
+
+/// The [`SampleHeader`](shm_types::SampleHeader) every sample starts with, read from its bytes.
+pub fn header_of(bytes: &[u8]) -> Option<shm_types::SampleHeader> {
+    let u64_at = |o: usize| -> Option<u64> {
+        Some(u64::from_ne_bytes(bytes.get(o..o + 8)?.try_into().ok()?))
+    };
+    Some(shm_types::SampleHeader {
+        seq: u64_at(0)?,
+        t_meas_ns: u64_at(8)?,
+        t_pub_ns: u64_at(16)?,
+        producer_pid: u32::from_ne_bytes(bytes.get(24..28)?.try_into().ok()?),
+        backend: *bytes.get(28)?,
+        source: *bytes.get(29)?,
+        _reserved: [*bytes.get(30)?, *bytes.get(31)?],
+    })
+}
+
+impl LogReader {
+    /// Records, gaps and time span per service, in channel order (channels without records
+    /// included).
+    pub fn service_info(&self) -> Vec<ServiceInfo> {
+        let mut out: Vec<(ServiceInfo, shm_types::SeqTracker)> = self
+            .channels
+            .values()
+            .map(|c| {
+                (
+                    ServiceInfo {
+                        service: c.service.clone(),
+                        type_name: c.type_name.clone(),
+                        records: 0,
+                        gaps: 0,
+                        publishers_seen: 0,
+                        duplicates: 0,
+                        malformed: 0,
+                        first_log_time_ns: 0,
+                        last_log_time_ns: 0,
+                    },
+                    shm_types::SeqTracker::default(),
+                )
+            })
+            .collect();
+        for r in &self.records {
+            let Some((info, seq)) = out.iter_mut().find(|(i, _)| i.service == r.service) else {
+                continue;
+            };
+            if info.records == 0 {
+                info.first_log_time_ns = r.log_time_ns;
+            }
+            info.records += 1;
+            info.last_log_time_ns = r.log_time_ns;
+            match header_of(&r.bytes) {
+                Some(h) => {
+                    seq.observe(&h);
+                }
+                None => info.malformed += 1,
+            }
+        }
+        out.into_iter()
+            .map(|(mut i, s)| {
+                i.gaps = s.gaps;
+                i.publishers_seen = s.publishers_seen;
+                i.duplicates = s.duplicates;
+                i
+            })
+            .collect()
+    }
+
+    /// A human-readable description: run metadata, and per service records, gaps, rate.
+    pub fn describe(&self) -> String {
+        use std::fmt::Write as _;
+        let mut s = String::new();
+        for (name, m) in &self.metadata {
+            let _ = writeln!(s, "{name}:");
+            for (k, v) in m {
+                if name == METADATA_SUMMARY && !k.contains('.') || name != METADATA_SUMMARY {
+                    let _ = writeln!(s, "  {k} = {v}");
+                }
+            }
+        }
+        let _ = writeln!(
+            s,
+            "{:<20} {:<26} {:>9} {:>6} {:>5} {:>8} {:>9} {:>8}",
+            "service", "type", "records", "gaps", "pubs", "dropped", "span s", "rate Hz"
+        );
+        let summary = self.metadata(METADATA_SUMMARY);
+        for i in self.service_info() {
+            // Samples the logger received but could not queue (from its summary, if closed).
+            let dropped = summary
+                .and_then(|m| m.get(&format!("{}.dropped", i.service)))
+                .map_or("?", |v| v.as_str());
+            let span = (i.last_log_time_ns - i.first_log_time_ns) as f64 * 1e-9;
+            let rate = if span > 0.0 {
+                (i.records - 1) as f64 / span
+            } else {
+                0.0
+            };
+            let _ = writeln!(
+                s,
+                "{:<20} {:<26} {:>9} {:>6} {:>5} {:>8} {:>9.2} {:>8.1}",
+                i.service, i.type_name, i.records, i.gaps, i.publishers_seen, dropped, span, rate
+            );
+        }
+        s
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -608,6 +729,37 @@ mod tests {
             assert_eq!(&r.bytes, bytes);
         }
         assert!(LogReader::from_bytes(b"not mcap").is_err());
+    }
+
+    #[test]
+    fn service_info_recounts_gaps_from_the_bytes() {
+        let services = logged_services();
+        let mut w = LogWriter::new(
+            Cursor::new(Vec::new()),
+            LogCompression::Zstd,
+            "t",
+            &services,
+            &BTreeMap::new(),
+        )
+        .unwrap();
+        for seq in [0u64, 1, 2, 5, 6, 9] {
+            let mut f = scrambled::<FlowSample>(seq);
+            f.header_mut().producer_pid = 7;
+            w.write(1, 1_000_000_000 + seq * 4_000_000, 0, seq, f.as_bytes())
+                .unwrap();
+        }
+        let log = LogReader::from_bytes(&w.finish(BTreeMap::new()).unwrap().into_inner()).unwrap();
+        let info = log.service_info();
+        assert_eq!(info.len(), 16);
+        let flow = info.iter().find(|i| &*i.service == "sensor/flow").unwrap();
+        assert_eq!((flow.records, flow.gaps, flow.publishers_seen), (6, 4, 1));
+        assert_eq!(flow.last_log_time_ns - flow.first_log_time_ns, 36_000_000);
+        let text = log.describe();
+        assert!(text.contains("sensor/flow"), "{text}");
+        assert!(text.contains("agriloc::FlowSample/v1"), "{text}");
+        let h = header_of(scrambled::<GnssFix>(99).as_bytes()).unwrap();
+        assert_eq!(h, scrambled::<GnssFix>(99).header);
+        assert!(header_of(&[0u8; 31]).is_none());
     }
 
     #[test]

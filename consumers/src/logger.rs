@@ -69,6 +69,10 @@ pub struct LoggerConfig {
     pub flush_period_ns: u64,
     /// Entries added to the file's `agriloc.run` metadata.
     pub run_metadata: BTreeMap<String, String>,
+    /// While set, the writer thread takes nothing from the queue: simulates a stalled disk, to
+    /// check the overflow accounting (tests) and the queue's depth in seconds (benchmarks).
+    /// Ignored once the logger is stopping.
+    pub stall_writer: Option<Arc<AtomicBool>>,
 }
 
 impl LoggerConfig {
@@ -80,6 +84,7 @@ impl LoggerConfig {
             large_slots: 256,
             flush_period_ns: 1_000_000_000,
             run_metadata: BTreeMap::new(),
+            stall_writer: None,
         }
     }
 }
@@ -248,9 +253,10 @@ pub fn run_loop(ipc: &Ipc, cfg: &LoggerConfig, ctl: &RunControl) -> Result<Logge
         let path = cfg.out.clone();
         let flush = cfg.flush_period_ns;
         let services = services.clone();
+        let stall = cfg.stall_writer.clone();
         thread::Builder::new()
             .name("mcap-writer".into())
-            .spawn(move || writer_main(writer, &shared, &services, flush, &path))
+            .spawn(move || writer_main(writer, &shared, &services, flush, &path, stall))
             .map_err(|e| format!("cannot start the writer thread: {e}"))?
     };
 
@@ -534,6 +540,7 @@ fn writer_main(
     services: &[LoggedService],
     flush_period_ns: u64,
     path: &Path,
+    stall: Option<Arc<AtomicBool>>,
 ) -> Result<(), String> {
     *lock(&shared.writer_thread) = Some(thread::current());
     let mut recv_to_write = LatencyHistogram::new("recv_to_write");
@@ -542,7 +549,9 @@ fn writer_main(
     let mut failed = false;
     loop {
         let mut n = 0u64;
-        while let Some(rec) = shared.queue.pop() {
+        let stalled = stall.as_ref().is_some_and(|s| s.load(Ordering::Relaxed))
+            && !shared.done.load(Ordering::Acquire);
+        while let Some(rec) = (!stalled).then(|| shared.queue.pop()).flatten() {
             let m = rec.meta;
             if !failed {
                 match writer.write(

@@ -161,6 +161,74 @@ fn logger_records_exactly_what_was_published_and_counts_gaps() {
     let _ = std::fs::remove_file(&out);
 }
 
+#[test]
+fn logger_counts_what_a_stalled_writer_could_not_take() {
+    let ns = ns("overflow");
+    let out =
+        std::env::temp_dir().join(format!("agriloc-test-overflow-{}.mcap", std::process::id()));
+    let stop = Arc::new(AtomicBool::new(false));
+    let stall = Arc::new(AtomicBool::new(true));
+    let logger_thread = {
+        let (ns, out, stop, stall) = (ns.clone(), out.clone(), stop.clone(), stall.clone());
+        thread::spawn(move || {
+            let ipc = Ipc::open(&ns, Role::Logger).map_err(|e| e.to_string())?;
+            let mut cfg = LoggerConfig::new(out);
+            cfg.small_slots = 50;
+            cfg.stall_writer = Some(stall);
+            logger::run_loop(&ipc, &cfg, &RunControl::until_signal().with_flag(stop))
+        })
+    };
+    let ipc = Ipc::open(&ns, Role::Flow).unwrap();
+    let mut board = HealthBoard::new(&ipc).unwrap();
+    assert!(
+        board
+            .wait_until(DEADLINE, |b| b.get(Role::Logger).is_some())
+            .unwrap()
+    );
+    let mut flow = ipc.publisher(&FLOW, Backend::Sim).unwrap();
+    for _ in 0..200 {
+        flow.publish(&FlowSample::zeroed()).unwrap();
+    }
+    // The receive side took all 200; only 50 buffers exist while the writer is stalled.
+    assert!(
+        board
+            .wait_until(DEADLINE, |b| b
+                .get(Role::Logger)
+                .and_then(|e| e.report.counter("queue_overflow"))
+                == Some(150))
+            .unwrap()
+    );
+    let h = board.get(Role::Logger).unwrap().report;
+    assert_eq!(h.state, shm_types::Health::STATE_DEGRADED);
+    assert!(
+        h.message().contains("150 samples dropped"),
+        "{}",
+        h.message()
+    );
+    stall.store(false, Ordering::Relaxed);
+    stop.store(true, Ordering::Relaxed);
+    let summary = logger_thread.join().unwrap().unwrap();
+    let f = summary.service("sensor/flow").unwrap();
+    assert_eq!(
+        (f.received, f.written, f.dropped, f.gaps),
+        (200, 50, 150, 0)
+    );
+    assert_eq!(summary.queue_overflow, 150);
+    let log = read_log(&out).unwrap();
+    let flows = log.samples(&FLOW).unwrap();
+    assert_eq!(flows.len(), 50);
+    assert!(
+        flows
+            .iter()
+            .enumerate()
+            .all(|(i, s)| s.header.seq == i as u64)
+    );
+    let meta = log.metadata(METADATA_SUMMARY).unwrap();
+    assert_eq!(meta["sensor/flow.dropped"], "150");
+    assert_eq!(meta["sensor/flow.written"], "50");
+    let _ = std::fs::remove_file(&out);
+}
+
 fn pose_at(x: f64, y: f64, heading: f64) -> FusedPose {
     let mut p = FusedPose::zeroed();
     p.header.t_meas_ns = monotonic_ns();
