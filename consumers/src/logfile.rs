@@ -540,7 +540,8 @@ impl LogReader {
         for (name, m) in &self.metadata {
             let _ = writeln!(s, "{name}:");
             for (k, v) in m {
-                if name == METADATA_SUMMARY && !k.contains('.') || name != METADATA_SUMMARY {
+                // Per-service summary entries appear in the table below.
+                if name != METADATA_SUMMARY || !k.contains('.') {
                     let _ = writeln!(s, "  {k} = {v}");
                 }
             }
