@@ -35,7 +35,11 @@ impl Proc {
             if let Some(st) = self.child.try_wait().unwrap() {
                 return st;
             }
-            assert!(monotonic_ns() < end, "{} did not exit after SIGTERM", self.name);
+            assert!(
+                monotonic_ns() < end,
+                "{} did not exit after SIGTERM",
+                self.name
+            );
             std::thread::sleep(Duration::from_millis(5));
         }
     }
@@ -62,7 +66,15 @@ fn consumer_processes_log_guide_evaluate_and_stop_cleanly() {
     let mut board = HealthBoard::new(&ipc).unwrap();
     let mut logger = Proc::spawn(
         "logger",
-        &["logger", "--ns", &ns_name, "--out", &out_s, "--scenario", "demo"],
+        &[
+            "logger",
+            "--ns",
+            &ns_name,
+            "--out",
+            &out_s,
+            "--scenario",
+            "demo",
+        ],
     );
     let mut guidance = Proc::spawn("guidance", &["guidance", "--ns", &ns_name]);
     let mut status = Proc::spawn("status", &["status", "--ns", &ns_name, "--quiet"]);
@@ -130,9 +142,7 @@ fn consumer_processes_log_guide_evaluate_and_stop_cleanly() {
         assert!(st.success(), "{} exited with {st}", p.name);
     }
     assert!(
-        board
-            .wait_until(DEADLINE, |b| b.all_final(&roles))
-            .unwrap(),
+        board.wait_until(DEADLINE, |b| b.all_final(&roles)).unwrap(),
         "final health reports missing"
     );
 
@@ -166,5 +176,77 @@ fn consumer_processes_log_guide_evaluate_and_stop_cleanly() {
     let run = log.metadata(METADATA_RUN).unwrap();
     assert_eq!(run["namespace"], ns_name);
     assert_eq!(run["scenario"], "demo");
+    let _ = std::fs::remove_file(&out);
+}
+
+#[test]
+fn logger_keeps_logging_across_a_killed_and_restarted_producer() {
+    let ns_name = format!("t-consumers-kill-{}", std::process::id());
+    let ns = Namespace::new(&ns_name).unwrap();
+    let out = std::env::temp_dir().join(format!("{ns_name}.mcap"));
+    let out_s = out.to_str().unwrap().to_owned();
+    let ipc = Ipc::open(&ns, Role::Supervisor).unwrap();
+    let mut board = HealthBoard::new(&ipc).unwrap();
+    let mut logger = Proc::spawn("logger", &["logger", "--ns", &ns_name, "--out", &out_s]);
+    assert!(
+        board
+            .wait_until(DEADLINE, |b| b.get(Role::Logger).is_some())
+            .unwrap()
+    );
+
+    let truth_stats = |b: &agriloc_consumers::board::BoardState| {
+        b.get(Role::Logger).and_then(|e| {
+            e.report
+                .services()
+                .iter()
+                .find(|s| s.name.as_str() == "sim/truth")
+                .map(|s| (s.samples, s.gaps, s.publishers_seen))
+        })
+    };
+    let truth_args = ["producer", "truth", "--ns", &ns_name, "--duration", "60"];
+    let mut truth = Proc::spawn("truth", &truth_args);
+    assert!(
+        board
+            .wait_until(DEADLINE, |b| truth_stats(b).is_some_and(|s| s.0 >= 100))
+            .unwrap()
+    );
+    // SIGKILL: no clean exit, no final report; reap it so its lock is released.
+    truth.child.kill().unwrap();
+    truth.child.wait().unwrap();
+    let before = truth_stats(&board).unwrap().0;
+    let mut truth2 = Proc::spawn("truth", &truth_args);
+    assert!(
+        board
+            .wait_until(DEADLINE, |b| truth_stats(b)
+                .is_some_and(|s| s.2 == 2 && s.0 >= before + 100))
+            .unwrap(),
+        "the restarted producer was not picked up: {:?}",
+        truth_stats(&board)
+    );
+    assert!(truth2.terminate().success());
+    assert!(logger.terminate().success());
+    assert!(
+        board
+            .wait_until(DEADLINE, |b| b.is_final(Role::Logger))
+            .unwrap()
+    );
+    let (samples, gaps, pubs) = truth_stats(&board).unwrap();
+    assert_eq!(
+        (gaps, pubs),
+        (0, 2),
+        "a restart is a new publisher, not a gap"
+    );
+
+    let log = read_log(&out).unwrap();
+    let info = log.service_info();
+    let t = info.iter().find(|i| &*i.service == "sim/truth").unwrap();
+    assert_eq!((t.records, t.gaps, t.publishers_seen), (samples, 0, 2));
+    let pids: std::collections::BTreeSet<u32> = log
+        .samples(&TRUTH)
+        .unwrap()
+        .iter()
+        .map(|g| g.header.producer_pid)
+        .collect();
+    assert_eq!(pids.len(), 2);
     let _ = std::fs::remove_file(&out);
 }

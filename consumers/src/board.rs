@@ -134,20 +134,15 @@ impl HealthBoard {
 
     /// Takes every queued report; returns how many arrived.
     pub fn poll(&mut self) -> usize {
-        let mut n = 0;
-        for (role, sub) in &self.subs {
-            sub.drain_events(|_| {});
-            while let Ok(Some(s)) = sub.receive() {
-                let h: &Health = &s;
-                self.state.ingest(*role, h, monotonic_ns());
-                n += 1;
-            }
-        }
-        n
+        poll_subs(&self.subs, &mut self.state)
     }
 
     /// Polls until `done(&state)` holds or `timeout` passes, waking on every report (a WaitSet
     /// on the health listeners, no sleeping). Returns whether `done` held.
+    ///
+    /// A termination signal arriving meanwhile is latched ([`shm_types::clock::request_stop`])
+    /// but does not end the wait: the caller is usually stopping already and waits, bounded by
+    /// `timeout`, for the processes' final reports.
     pub fn wait_until(
         &mut self,
         timeout: Duration,
@@ -177,23 +172,27 @@ impl HealthBoard {
             let left = Duration::from_nanos((deadline - now).min(100_000_000));
             let r =
                 waitset.wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, left);
-            // Reports are drained below whatever woke us.
-            let keep_going = crate::waitset_continues(r, "health board")?;
-            for (role, sub) in &self.subs {
-                sub.drain_events(|_| {});
-                while let Ok(Some(s)) = sub.receive() {
-                    let h: &Health = &s;
-                    self.state.ingest(*role, h, monotonic_ns());
-                }
-            }
+            crate::waitset_continues(r, "health board")?;
+            // Whatever woke us, every queued report is taken (which also drains the listeners).
+            poll_subs(&self.subs, &mut self.state);
             if done(&self.state) {
                 return Ok(true);
             }
-            if !keep_going {
-                return Ok(false);
-            }
         }
     }
+}
+
+fn poll_subs(subs: &[(Role, Subscriber<Health>)], state: &mut BoardState) -> usize {
+    let mut n = 0;
+    for (role, sub) in subs {
+        sub.drain_events(|_| {});
+        while let Ok(Some(s)) = sub.receive() {
+            let h: &Health = &s;
+            state.ingest(*role, h, monotonic_ns());
+            n += 1;
+        }
+    }
+    n
 }
 
 impl core::ops::Deref for HealthBoard {
