@@ -12,6 +12,7 @@
 
 pub mod board;
 pub mod guidance;
+pub mod layout;
 pub mod logfile;
 pub mod logger;
 pub mod record_queue;

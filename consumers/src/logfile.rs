@@ -10,8 +10,10 @@
 //!   `agriloc.run` metadata as `endianness`; little-endian on x86-64 and aarch64). Decode with
 //!   [`shm_types::Message::from_bytes`] or [`LogRecord::decode`].
 //! * Schema: name = the pinned, versioned type name (`agriloc::FusedPose/v1`), encoding
-//!   [`SCHEMA_ENCODING`], data = a short text naming the type, its size and alignment and where it
-//!   is defined (`shm-types/src/msg.rs`). A layout change bumps the `/vN` suffix.
+//!   [`SCHEMA_ENCODING`] (`agriloc-layout-json`), data = the type's byte layout as JSON: every
+//!   field's name, offset, element type and count, and the nested structs' layouts
+//!   ([`crate::layout`]), enough to decode a log without agriloc (e.g. as a numpy structured
+//!   dtype). A layout change bumps the `/vN` suffix.
 //! * Message header: `log_time` = the logger's receive time, `publish_time` = the sample's
 //!   `t_pub_ns`, both CLOCK_MONOTONIC ns (the `agriloc.run` metadata gives the wall-clock time of
 //!   a monotonic instant to convert); `sequence` = the low 32 bits of the sample's `seq` (the full
@@ -34,8 +36,8 @@ use shm_types::{Message, Role};
 
 /// Message encoding of every channel: the raw bytes of the `#[repr(C)]` sample.
 pub const MESSAGE_ENCODING: &str = "agriloc-repr-c";
-/// Encoding of the schema records (a text description of the type).
-pub const SCHEMA_ENCODING: &str = "agriloc-repr-c-layout";
+/// Encoding of the schema records: the type's byte layout as JSON ([`crate::layout`]).
+pub const SCHEMA_ENCODING: &str = "agriloc-layout-json";
 /// MCAP profile of the file header.
 pub const PROFILE: &str = "agriloc";
 /// Name of the metadata record written at the start.
@@ -206,15 +208,12 @@ impl<W: Write + Seek> LogWriter<W> {
 }
 
 fn schema_text(s: &LoggedService) -> String {
-    format!(
-        "{name}\nencoding: {MESSAGE_ENCODING} (the raw bytes of the #[repr(C)] struct, \
-         no padding, host byte order)\nsize_bytes: {size}\nalign: 8\n\
-         definition: shm-types/src/msg.rs of agriloc {ver}; decode with \
-         shm_types::Message::from_bytes\n",
-        name = s.type_name,
-        size = s.size_bytes,
-        ver = env!("CARGO_PKG_VERSION"),
-    )
+    crate::layout::schema_json(s.type_name).unwrap_or_else(|| {
+        format!(
+            "{{\"type_name\": \"{}\", \"size\": {}}}",
+            s.type_name, s.size_bytes
+        )
+    })
 }
 
 fn run_metadata(namespace: &str) -> BTreeMap<String, String> {
@@ -309,6 +308,9 @@ pub struct LogChannel {
     pub type_name: Arc<str>,
     pub message_encoding: String,
     pub metadata: BTreeMap<String, String>,
+    /// The schema record's encoding and data ([`SCHEMA_ENCODING`]: the layout as JSON).
+    pub schema_encoding: String,
+    pub schema: Vec<u8>,
 }
 
 /// A whole log in memory.
@@ -359,26 +361,30 @@ impl LogReader {
             Ok(r) => r,
             Err(e) => return (out, Some(format!("not an MCAP file: {e}"))),
         };
-        let mut schemas: BTreeMap<u16, Arc<str>> = BTreeMap::new();
+        let mut schemas: BTreeMap<u16, (Arc<str>, String, Vec<u8>)> = BTreeMap::new();
         for rec in reader {
             let rec = match rec {
                 Ok(r) => r,
                 Err(e) => return (out, Some(format!("damaged record: {e}"))),
             };
             match rec {
-                Record::Schema { header, .. } => {
-                    schemas
-                        .entry(header.id)
-                        .or_insert_with(|| Arc::from(header.name.as_str()));
+                Record::Schema { header, data } => {
+                    schemas.entry(header.id).or_insert_with(|| {
+                        (
+                            Arc::from(header.name.as_str()),
+                            header.encoding,
+                            data.into_owned(),
+                        )
+                    });
                 }
                 Record::Channel(c) => {
                     if out.channels.contains_key(&c.id) {
                         continue; // repeated in the summary section
                     }
-                    let type_name = schemas
+                    let (type_name, schema_encoding, schema) = schemas
                         .get(&c.schema_id)
                         .cloned()
-                        .unwrap_or_else(|| Arc::from(""));
+                        .unwrap_or_else(|| (Arc::from(""), String::new(), Vec::new()));
                     out.channels.insert(
                         c.id,
                         LogChannel {
@@ -386,6 +392,8 @@ impl LogReader {
                             type_name,
                             message_encoding: c.message_encoding,
                             metadata: c.metadata,
+                            schema_encoding,
+                            schema,
                         },
                     );
                 }
@@ -705,6 +713,10 @@ mod tests {
             assert_eq!(pose_ch.metadata["service"], "t-ns/fusion/pose");
             assert_eq!(pose_ch.metadata["size_bytes"], "448");
             assert_eq!(&*pose_ch.type_name, "agriloc::FusedPose/v1");
+            assert_eq!(pose_ch.schema_encoding, SCHEMA_ENCODING);
+            let layout: serde_json::Value = serde_json::from_slice(&pose_ch.schema).unwrap();
+            assert_eq!(layout["size"], 448);
+            assert_eq!(layout["type_name"], "agriloc::FusedPose/v1");
         }
     }
 
