@@ -565,9 +565,9 @@ impl LogReader {
             let dropped = summary
                 .and_then(|m| m.get(&format!("{}.dropped", i.service)))
                 .map_or("?", |v| v.as_str());
-            let span = (i.last_log_time_ns - i.first_log_time_ns) as f64 * 1e-9;
+            let span = i.last_log_time_ns.saturating_sub(i.first_log_time_ns) as f64 * 1e-9;
             let rate = if span > 0.0 {
-                (i.records - 1) as f64 / span
+                i.records.saturating_sub(1) as f64 / span
             } else {
                 0.0
             };

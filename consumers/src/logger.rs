@@ -201,20 +201,21 @@ fn tap<T: Message>(ipc: &Ipc, spec: &ServiceSpec<T>) -> Result<Box<dyn Tap>, Str
     Ok(Box::new(TypedTap { sub }))
 }
 
-/// Subscribes to every service of [`logged_services`], in that order.
-fn open_taps(ipc: &Ipc) -> Result<Vec<Box<dyn Tap>>, String> {
-    let mut taps = vec![
-        tap(ipc, &GNSS)?,
-        tap(ipc, &FLOW)?,
-        tap(ipc, &MAG)?,
-        tap(ipc, &ODOM)?,
-        tap(ipc, &POSE)?,
-        tap(ipc, &TRUTH)?,
-    ];
-    for r in Role::ALL {
-        taps.push(tap(ipc, &health(r))?);
+/// Subscribes to one logged service (by its path, so the subscriptions follow
+/// [`logged_services`] exactly).
+fn open_tap(ipc: &Ipc, s: &LoggedService) -> Result<Box<dyn Tap>, String> {
+    match s.path {
+        p if p == GNSS.path => tap(ipc, &GNSS),
+        p if p == FLOW.path => tap(ipc, &FLOW),
+        p if p == MAG.path => tap(ipc, &MAG),
+        p if p == ODOM.path => tap(ipc, &ODOM),
+        p if p == POSE.path => tap(ipc, &POSE),
+        p if p == TRUTH.path => tap(ipc, &TRUTH),
+        p => match Role::ALL.into_iter().find(|r| health(*r).path == p) {
+            Some(r) => tap(ipc, &health(r)),
+            None => Err(format!("logger: no subscriber type for service {p}")),
+        },
     }
-    Ok(taps)
 }
 
 /// Runs the logger until `ctl` says stop, then finishes the file. Publishes health at 2 Hz (with
@@ -237,8 +238,10 @@ pub fn run_loop(ipc: &Ipc, cfg: &LoggerConfig, ctl: &RunControl) -> Result<Logge
     )
     .map_err(|e| format!("{}: {e}", cfg.out.display()))?;
 
-    let taps = open_taps(ipc)?;
-    debug_assert_eq!(taps.len(), services.len());
+    let taps = services
+        .iter()
+        .map(|s| open_tap(ipc, s))
+        .collect::<Result<Vec<_>, _>>()?;
     let now = monotonic_ns();
     let mut counters: Vec<TapCounters> = services
         .iter()
