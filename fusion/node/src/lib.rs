@@ -1,6 +1,14 @@
 //! # agriloc-fusion-node — the fusion process
+//!
+//! * [`convert`]: shared-memory samples → core measurements (the one conversion);
+//! * [`runner`]: the core behind the shm types (pure; shared by the process, the benchmark and
+//!   log replay);
+//! * [`process`]: the 250 Hz process loop (epoll on the listeners, 4 ms fallback timer, latency
+//!   histograms per hop, health).
 
 pub mod convert;
+pub mod process;
+pub mod runner;
 
 /// Arguments of the fusion role.
 #[derive(Debug, Clone, Default, clap::Args)]
@@ -11,8 +19,15 @@ pub struct FusionArgs {
     /// Exit after this many seconds (default: run until SIGINT/SIGTERM).
     #[arg(long)]
     pub duration: Option<f64>,
+    /// Read the fusion settings from this file's [fusion] table first.
+    #[arg(long)]
+    pub config: Option<std::path::PathBuf>,
+    /// Fusion settings as key=value (override the file), e.g. `horizon_ms=250`.
+    #[arg(value_name = "KEY=VALUE")]
+    pub settings: Vec<String>,
 }
 
-pub fn run(_args: &FusionArgs) -> Result<(), String> {
-    Err("fusion: not implemented yet".into())
+/// The `agriloc fusion` role.
+pub fn run(args: &FusionArgs) -> Result<(), String> {
+    process::run(args)
 }

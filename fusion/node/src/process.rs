@@ -14,7 +14,8 @@ use shm_types::latency::LatencyHistogram;
 use shm_types::poller::Poller;
 use shm_types::service::{FLOW, GNSS, MAG, ODOM, POSE};
 use shm_types::{
-    Backend, FlowSample, FusedPose, Health, HealthReporter, Ipc, LinkEvent, Message, Namespace, Role, Subscriber,
+    Backend, FlowSample, FusedPose, Health, HealthReporter, Ipc, LinkEvent, Message, Namespace,
+    Role, Subscriber,
 };
 
 use crate::FusionArgs;
@@ -65,14 +66,16 @@ pub fn load_config(args: &FusionArgs) -> Result<FusionConfig, String> {
     if let Some(path) = &args.config {
         let file = path.display().to_string();
         let t = std::fs::read_to_string(path).map_err(|e| format!("{file}: cannot read: {e}"))?;
-        let doc: toml::Table = agriloc_scenario::parse_toml(&file, &t).map_err(|e| e.to_string())?;
+        let doc: toml::Table =
+            agriloc_scenario::parse_toml(&file, &t).map_err(|e| e.to_string())?;
         if let Some(toml::Value::Table(f)) = doc.get("fusion") {
             table = f.clone();
             origin = file;
             text = Some(t);
         }
     }
-    let overrides = agriloc_scenario::config::parse_pairs(&args.settings).map_err(|e| e.to_string())?;
+    let overrides =
+        agriloc_scenario::config::parse_pairs(&args.settings).map_err(|e| e.to_string())?;
     if !overrides.is_empty() {
         origin = agriloc_scenario::config::COMMAND_LINE.to_owned();
         text = None;
@@ -117,7 +120,12 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
     poller.add(odom.listener(), TOKEN_ODOM).map_err(epoll)?;
 
     let mut runner = FusionRunner::new(config)?;
-    let mut hops = [Hop::new("gnss"), Hop::new("flow"), Hop::new("mag"), Hop::new("odom")];
+    let mut hops = [
+        Hop::new("gnss"),
+        Hop::new("flow"),
+        Hop::new("mag"),
+        Hop::new("odom"),
+    ];
     let mut compute = LatencyHistogram::new("compute");
     let mut pose_meas_to_pub = LatencyHistogram::new("pose.meas_to_pub");
     let mut steps: u64 = 0;
@@ -130,7 +138,10 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
     let mut last_step_ns: u64 = 0;
     let mut last_flow_ns: u64 = 0;
     let mut triggers = [(0u64, 0u64); MAX_TRIGGERS];
-    let stop_at = args.duration.filter(|d| *d > 0.0).map(|d| monotonic_ns() + (d * 1e9) as u64);
+    let stop_at = args
+        .duration
+        .filter(|d| *d > 0.0)
+        .map(|d| monotonic_ns() + (d * 1e9) as u64);
     let mut last_message = String::new();
     health.set_message("waiting for sensors");
     health.publish_now(monotonic_ns());
@@ -142,7 +153,10 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
         let mut tick = false;
         let mut link_change = false;
         let mut on_link = |ev: LinkEvent, hop: &mut Hop| {
-            if matches!(ev, LinkEvent::PublisherUp | LinkEvent::PublisherDown | LinkEvent::PublisherDead) {
+            if matches!(
+                ev,
+                LinkEvent::PublisherUp | LinkEvent::PublisherDown | LinkEvent::PublisherDead
+            ) {
                 hop.publisher_events += 1;
                 link_change = true;
             }
@@ -217,7 +231,14 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
                     skipped_triggers += 1;
                     continue;
                 }
-                step_at(t_meas, Trigger::Flow { t_meas_ns: t_meas, t_recv_ns: t_recv }, &mut runner);
+                step_at(
+                    t_meas,
+                    Trigger::Flow {
+                        t_meas_ns: t_meas,
+                        t_recv_ns: t_recv,
+                    },
+                    &mut runner,
+                );
                 last_step_ns = t_meas;
             }
             last_flow_ns = t_wake;
@@ -243,7 +264,15 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
                 &hops,
                 &compute,
                 &pose_meas_to_pub,
-                [steps, timer_steps, skipped_triggers, overruns, publish_errors, allocs_total, allocs_steps_with],
+                [
+                    steps,
+                    timer_steps,
+                    skipped_triggers,
+                    overruns,
+                    publish_errors,
+                    allocs_total,
+                    allocs_steps_with,
+                ],
                 &mut last_message,
             );
         }
@@ -254,7 +283,15 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
         &hops,
         &compute,
         &pose_meas_to_pub,
-        [steps, timer_steps, skipped_triggers, overruns, publish_errors, allocs_total, allocs_steps_with],
+        [
+            steps,
+            timer_steps,
+            skipped_triggers,
+            overruns,
+            publish_errors,
+            allocs_total,
+            allocs_steps_with,
+        ],
         &mut last_message,
     );
     health.publish_final();
@@ -278,7 +315,15 @@ fn fill_health(
     c: [u64; 7],
     last_message: &mut String,
 ) {
-    let [steps, timer_steps, skipped, overruns, publish_errors, allocs_total, allocs_steps] = c;
+    let [
+        steps,
+        timer_steps,
+        skipped,
+        overruns,
+        publish_errors,
+        allocs_total,
+        allocs_steps,
+    ] = c;
     health.set_counter("steps", steps as i64);
     health.set_counter("timer_steps", timer_steps as i64);
     health.set_counter("skipped_triggers", skipped as i64);
@@ -290,7 +335,10 @@ fn fill_health(
     for (i, name) in ["gnss", "flow", "mag", "odom"].iter().enumerate() {
         health.set_counter(&format!("{name}_received"), hops[i].received as i64);
         health.set_counter(&format!("{name}_refused"), runner.refused[i] as i64);
-        health.set_counter(&format!("{name}_link_events"), hops[i].publisher_events as i64);
+        health.set_counter(
+            &format!("{name}_link_events"),
+            hops[i].publisher_events as i64,
+        );
         health.set_latency(&hops[i].pub_to_recv);
         health.set_latency(&hops[i].meas_to_recv);
     }
@@ -302,10 +350,18 @@ fn fill_health(
         .filter(|(i, _)| hops[*i].received == 0)
         .map(|(_, n)| *n)
         .collect();
-    let msg = if missing.is_empty() { String::new() } else { format!("no samples yet from: {}", missing.join(", ")) };
+    let msg = if missing.is_empty() {
+        String::new()
+    } else {
+        format!("no samples yet from: {}", missing.join(", "))
+    };
     if msg != *last_message {
         health.set_message(&msg);
         *last_message = msg;
     }
-    health.set_state(if steps > 0 { Health::STATE_RUNNING } else { Health::STATE_DEGRADED });
+    health.set_state(if steps > 0 {
+        Health::STATE_RUNNING
+    } else {
+        Health::STATE_DEGRADED
+    });
 }

@@ -5,7 +5,9 @@
 //! bit for bit.
 
 use agriloc_fusion::{Fusion, FusionConfig, Output};
-use shm_types::{FlowSample, FusedPose, FusionStatus, GnssFix, MagSample, Message, Source, WheelOdom};
+use shm_types::{
+    FlowSample, FusedPose, FusionStatus, GnssFix, MagSample, Message, Source, WheelOdom,
+};
 
 use crate::convert::{self, GenerationTracker};
 
@@ -32,10 +34,15 @@ impl FusionRunner {
     /// Fails with a one-line reason on an invalid configuration.
     pub fn new(config: FusionConfig) -> Result<Self, String> {
         let core = Fusion::new(config).map_err(|e| format!("invalid fusion configuration: {e}"))?;
-        Ok(Self { core, gens: [GenerationTracker::default(); 4], refused: [0; 4], gnss_without_position: 0 })
+        Ok(Self {
+            core,
+            gens: [GenerationTracker::default(); 4],
+            refused: [0; 4],
+            gnss_without_position: 0,
+        })
     }
 
-    fn gen(&mut self, s: Source, h: &shm_types::SampleHeader) -> u32 {
+    fn generation(&mut self, s: Source, h: &shm_types::SampleHeader) -> u32 {
         let i = s.sensor_index().unwrap_or(0);
         self.gens[i].generation_of(h)
     }
@@ -50,7 +57,7 @@ impl FusionRunner {
 
     /// Queues a GNSS fix; false if it was refused (or carried no position).
     pub fn push_gnss(&mut self, s: &GnssFix) -> bool {
-        let g = self.gen(Source::Gnss, &s.header);
+        let g = self.generation(Source::Gnss, &s.header);
         match convert::gnss(s, g) {
             Some(m) => self.push(0, &m),
             None => {
@@ -61,17 +68,17 @@ impl FusionRunner {
     }
 
     pub fn push_flow(&mut self, s: &FlowSample) -> bool {
-        let g = self.gen(Source::Flow, &s.header);
+        let g = self.generation(Source::Flow, &s.header);
         self.push(1, &convert::flow(s, g))
     }
 
     pub fn push_mag(&mut self, s: &MagSample) -> bool {
-        let g = self.gen(Source::Mag, &s.header);
+        let g = self.generation(Source::Mag, &s.header);
         self.push(2, &convert::mag(s, g))
     }
 
     pub fn push_odom(&mut self, s: &WheelOdom) -> bool {
-        let g = self.gen(Source::Odom, &s.header);
+        let g = self.generation(Source::Odom, &s.header);
         self.push(3, &convert::wheel(s, g))
     }
 
@@ -81,7 +88,9 @@ impl FusionRunner {
             Trigger::Flow { .. } => agriloc_fusion::Trigger::Flow,
             Trigger::Timer => agriloc_fusion::Trigger::Timer,
         };
-        let out = self.core.step(i64::try_from(t_k_ns).unwrap_or(i64::MAX), cause);
+        let out = self
+            .core
+            .step(i64::try_from(t_k_ns).unwrap_or(i64::MAX), cause);
         pose_from(&out, trigger)
     }
 }
@@ -101,7 +110,11 @@ pub fn pose_from(out: &Output, trigger: Trigger) -> FusedPose {
     p.yaw_rate_rps = out.yaw_rate_rps;
     p.cov = out.cov;
     p.t_horizon_ns = ns_u64(out.t_horizon_ns);
-    if let Trigger::Flow { t_meas_ns, t_recv_ns } = trigger {
+    if let Trigger::Flow {
+        t_meas_ns,
+        t_recv_ns,
+    } = trigger
+    {
         p.t_trigger_meas_ns = t_meas_ns;
         p.t_trigger_recv_ns = t_recv_ns;
     }
