@@ -19,14 +19,13 @@ pub enum Output {
     Prefixed,
     /// The child writes straight to our stderr (the live status view).
     Inherit,
+    /// Output discarded (the status view with `--quiet`: it still evaluates and reports).
+    Null,
 }
 
 /// A running (or exited) child.
 pub struct Child {
-    pub name: String,
-    pub args: Vec<String>,
     process: std::process::Child,
-    pub started_ns: u64,
     /// Last line the child wrote on stderr (its one-line error, if it failed).
     last_line: Arc<Mutex<String>>,
     exit: Option<ExitStatus>,
@@ -35,14 +34,9 @@ pub struct Child {
 impl Child {
     /// Starts `exe args…` in its own process group (so a Ctrl-C reaches only the supervisor,
     /// which then stops the children in order), dying with the supervisor (PR_SET_PDEATHSIG).
-    pub fn spawn(
-        exe: &Path,
-        name: &str,
-        args: Vec<String>,
-        output: Output,
-    ) -> std::io::Result<Self> {
+    pub fn spawn(exe: &Path, name: &str, args: &[String], output: Output) -> std::io::Result<Self> {
         let mut cmd = Command::new(exe);
-        cmd.args(&args).stdin(Stdio::null()).process_group(0);
+        cmd.args(args).stdin(Stdio::null()).process_group(0);
         match output {
             Output::Prefixed => {
                 cmd.stdout(Stdio::piped()).stderr(Stdio::piped());
@@ -50,6 +44,9 @@ impl Child {
             Output::Inherit => {
                 cmd.stdout(Stdio::from(dup_stderr()?))
                     .stderr(Stdio::inherit());
+            }
+            Output::Null => {
+                cmd.stdout(Stdio::null()).stderr(Stdio::null());
             }
         }
         // SAFETY: prctl is async-signal-safe; nothing else runs between fork and exec.
@@ -72,10 +69,7 @@ impl Child {
             }
         }
         Ok(Self {
-            name: name.to_owned(),
-            args,
             process,
-            started_ns: monotonic_ns(),
             last_line,
             exit: None,
         })
@@ -98,10 +92,6 @@ impl Child {
             }
         }
         self.exit
-    }
-
-    pub fn is_running(&mut self) -> bool {
-        self.poll_exit().is_none()
     }
 
     /// SIGTERM, then wait up to `grace`; SIGKILL if it is still alive. Always reaps.

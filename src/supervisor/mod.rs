@@ -13,12 +13,9 @@ pub mod pipeline;
 use std::path::PathBuf;
 use std::time::Duration;
 
+use agriloc_consumers::board::{HealthBoard, summary_json, summary_text};
 use shm_types::clock::{monotonic_ns, stop_requested};
-use shm_types::service::health;
-use shm_types::{
-    ControlRequest, ControlResponse, Health, Ipc, Namespace, Role, Source, Subscriber, copy_str,
-    str_of,
-};
+use shm_types::{ControlRequest, ControlResponse, Ipc, Namespace, Role, Source, copy_str, str_of};
 
 use child::{Child, Output, describe};
 use pipeline::{PipelineSpec, Restart, SensorSpec};
@@ -190,54 +187,6 @@ fn default_log(ns: &Namespace) -> PathBuf {
     PathBuf::from(format!("runs/{}-{secs}.mcap", ns.as_str()))
 }
 
-/// Latest health report per role, from the health services.
-struct HealthWatch {
-    subs: Vec<(Role, Subscriber<Health>)>,
-    latest: Vec<(Role, Health)>,
-}
-
-impl HealthWatch {
-    fn new(ipc: &Ipc) -> Result<Self, String> {
-        let mut subs = Vec::new();
-        for role in Role::ALL {
-            if role == Role::Supervisor {
-                continue;
-            }
-            subs.push((
-                role,
-                ipc.subscriber(&health(role), 16)
-                    .map_err(|e| e.to_string())?,
-            ));
-        }
-        Ok(Self {
-            subs,
-            latest: Vec::new(),
-        })
-    }
-
-    fn poll(&mut self) {
-        for (role, sub) in &self.subs {
-            sub.drain_events(|_| {});
-            while let Ok(Some(h)) = sub.receive() {
-                let h: Health = *h;
-                match self.latest.iter_mut().find(|(r, _)| r == role) {
-                    Some((_, slot)) => *slot = h,
-                    None => self.latest.push((*role, h)),
-                }
-            }
-        }
-    }
-
-    fn get(&self, role: Role) -> Option<&Health> {
-        self.latest.iter().find(|(r, _)| *r == role).map(|(_, h)| h)
-    }
-
-    /// True once `role` reported from process `pid`.
-    fn reported_by(&self, role: Role, pid: u32) -> bool {
-        self.get(role).is_some_and(|h| h.pid == pid)
-    }
-}
-
 struct Managed {
     role: Role,
     child: Child,
@@ -256,7 +205,7 @@ struct Supervisor {
     quiet: bool,
     exe: PathBuf,
     ipc: Ipc,
-    watch: HealthWatch,
+    watch: HealthBoard,
     children: Vec<Managed>,
     t0_ns: u64,
     events: Vec<String>,
@@ -273,7 +222,7 @@ impl Supervisor {
                 "[supervisor] removed the resources of {cleaned} dead node(s) left by a crash"
             );
         }
-        let watch = HealthWatch::new(&ipc)?;
+        let watch = HealthBoard::new(&ipc)?;
         Ok(Self {
             spec,
             json,
@@ -316,7 +265,7 @@ impl Supervisor {
     }
 
     fn spawn(&mut self, role: Role, args: Vec<String>, output: Output) -> Result<(), String> {
-        let child = Child::spawn(&self.exe, role.name(), args.clone(), output)
+        let child = Child::spawn(&self.exe, role.name(), &args, output)
             .map_err(|e| format!("cannot start {role}: {e}"))?;
         self.children.push(Managed {
             role,
@@ -345,7 +294,11 @@ impl Supervisor {
                         describe(st)
                     ));
                 }
-                if !self.watch.reported_by(m.role, m.child.pid()) {
+                if !self
+                    .watch
+                    .get(m.role)
+                    .is_some_and(|e| e.report.pid == m.child.pid())
+                {
                     pending.push(m.role.name());
                 }
             }
@@ -402,11 +355,17 @@ impl Supervisor {
             ]);
             self.spawn(Role::Logger, a, Output::Prefixed)?;
         }
-        if self.spec.status && !self.quiet {
+        if self.spec.status {
+            // Always runs: it also evaluates the pose against ground truth for the summary.
             let mut a = vec!["status".into()];
             a.extend(self.common());
             a.extend(["--scenario".into(), sc.clone()]);
-            self.spawn(Role::Status, a, Output::Inherit)?;
+            let out = if self.quiet {
+                Output::Null
+            } else {
+                Output::Inherit
+            };
+            self.spawn(Role::Status, a, out)?;
         }
         if self.spec.guidance {
             let mut a = vec!["guidance".into()];
@@ -631,7 +590,7 @@ impl Supervisor {
             let m = &mut self.children[i];
             if let Some(at) = m.restart_at_ns {
                 if now >= at {
-                    match Child::spawn(&self.exe, m.role.name(), m.args.clone(), m.output) {
+                    match Child::spawn(&self.exe, m.role.name(), &m.args, m.output) {
                         Ok(c) => {
                             m.child = c;
                             m.restarts += 1;
@@ -694,20 +653,56 @@ impl Supervisor {
             }
             self.watch.poll();
         }
-        // Final reports published just before exit.
-        self.watch.poll();
+        // Final reports were published just before each exit; take them all.
+        let roles: Vec<Role> = self.children.iter().map(|m| m.role).collect();
+        let _ = self
+            .watch
+            .wait_until(Duration::from_secs(2), |b| b.all_final(&roles));
     }
 
     fn report(&mut self, error: Option<&String>) -> Result<(), String> {
-        let _ = (self.json, error);
-        for m in &self.children {
-            eprintln!(
-                "[supervisor] {:<9} pid {:>7}  restarts {}  {}",
-                m.role.name(),
-                m.child.pid(),
-                m.restarts,
-                m.last_exit.as_deref().unwrap_or("")
+        let mut summary = summary_json(&self.watch.state);
+        let children: serde_json::Map<String, serde_json::Value> = self
+            .children
+            .iter()
+            .map(|m| {
+                (
+                    m.role.name().to_owned(),
+                    serde_json::json!({
+                        "pid": m.child.pid(),
+                        "restarts": m.restarts,
+                        "exit": m.last_exit,
+                    }),
+                )
+            })
+            .collect();
+        if let Some(obj) = summary.as_object_mut() {
+            obj.insert("namespace".into(), self.spec.ns.as_str().into());
+            obj.insert("scenario".into(), self.spec.scenario.clone().into());
+            let ran_s = if self.t0_ns > 0 {
+                monotonic_ns().saturating_sub(self.t0_ns) as f64 * 1e-9
+            } else {
+                0.0
+            };
+            obj.insert("run_s".into(), ran_s.into());
+            obj.insert(
+                "log".into(),
+                self.spec
+                    .log
+                    .as_ref()
+                    .map(|l| l.display().to_string())
+                    .into(),
             );
+            obj.insert("children".into(), children.into());
+            obj.insert("events".into(), self.events.clone().into());
+            obj.insert("error".into(), error.cloned().into());
+        }
+        let text = summary_text(&summary);
+        if self.json {
+            eprint!("{text}");
+            println!("{summary}");
+        } else {
+            print!("{text}");
         }
         Ok(())
     }
