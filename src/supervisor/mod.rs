@@ -354,6 +354,9 @@ impl Supervisor {
                 log.display().to_string(),
             ]);
             self.spawn(Role::Logger, a, Output::Prefixed)?;
+            // Its first health report comes after it subscribed to every service: only then
+            // may anything publish, or the log would miss the first samples.
+            self.wait_ready(&[Role::Logger])?;
         }
         if self.spec.status {
             // Always runs: it also evaluates the pose against ground truth for the summary.

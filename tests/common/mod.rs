@@ -33,7 +33,11 @@ pub struct Running {
     threads: Vec<std::thread::JoinHandle<()>>,
 }
 
-fn collect(stream: impl Read + Send + 'static, into: Arc<Mutex<String>>, echo: bool) -> std::thread::JoinHandle<()> {
+fn collect(
+    stream: impl Read + Send + 'static,
+    into: Arc<Mutex<String>>,
+    echo: bool,
+) -> std::thread::JoinHandle<()> {
     std::thread::spawn(move || {
         let r = BufReader::new(stream);
         for line in r.lines() {
@@ -60,8 +64,17 @@ impl Running {
         let stdout = Arc::new(Mutex::new(String::new()));
         let stderr = Arc::new(Mutex::new(String::new()));
         let t1 = collect(child.stdout.take().unwrap(), stdout.clone(), false);
-        let t2 = collect(child.stderr.take().unwrap(), stderr.clone(), std::env::var_os("AGRILOC_TEST_ECHO").is_some());
-        Self { child, stdout, stderr, threads: vec![t1, t2] }
+        let t2 = collect(
+            child.stderr.take().unwrap(),
+            stderr.clone(),
+            std::env::var_os("AGRILOC_TEST_ECHO").is_some(),
+        );
+        Self {
+            child,
+            stdout,
+            stderr,
+            threads: vec![t1, t2],
+        }
     }
 
     pub fn pid(&self) -> u32 {
@@ -106,7 +119,10 @@ impl Running {
             None => {
                 self.signal(libc::SIGKILL);
                 let _ = self.child.wait();
-                panic!("agriloc did not finish within {timeout:?}\nstderr:\n{}", self.stderr());
+                panic!(
+                    "agriloc did not finish within {timeout:?}\nstderr:\n{}",
+                    self.stderr()
+                );
             }
         }
     }
@@ -141,8 +157,13 @@ pub fn wait_for<T>(timeout: Duration, what: &str, mut f: impl FnMut() -> Option<
 
 /// The last line of `stdout` parsed as JSON.
 pub fn last_json(stdout: &str) -> serde_json::Value {
-    let line = stdout.lines().rev().find(|l| !l.trim().is_empty()).unwrap_or("");
-    serde_json::from_str(line).unwrap_or_else(|e| panic!("last stdout line is not JSON ({e}): {line:?}"))
+    let line = stdout
+        .lines()
+        .rev()
+        .find(|l| !l.trim().is_empty())
+        .unwrap_or("");
+    serde_json::from_str(line)
+        .unwrap_or_else(|e| panic!("last stdout line is not JSON ({e}): {line:?}"))
 }
 
 /// A scratch directory removed on drop.

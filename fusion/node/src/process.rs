@@ -133,8 +133,12 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
     let mut skipped_triggers: u64 = 0;
     let mut overruns: u64 = 0;
     let mut publish_errors: u64 = 0;
-    let mut allocs_total: u64 = 0;
-    let mut allocs_steps_with: u64 = 0;
+    // Heap allocations in the loop body: agriloc's own work (drain, push, step) must make none;
+    // iceoryx2 0.10 makes exactly one per loan (an `Rc` in ChunkMutSharedState::new,
+    // eclipse-iceoryx/iceoryx2#101), counted apart so the two are never confused.
+    let mut own_allocs: u64 = 0;
+    let mut own_alloc_steps: u64 = 0;
+    let mut ipc_allocs: u64 = 0;
     let mut last_step_ns: u64 = 0;
     let mut last_flow_ns: u64 = 0;
     let mut triggers = [(0u64, 0u64); MAX_TRIGGERS];
@@ -189,6 +193,7 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
         }
 
         let allocs_before = allocations();
+        let ipc_allocs_before = ipc_allocs;
         let t_wake = monotonic_ns();
         // Drain everything; samples are read in place in shared memory.
         drain(&gnss, &mut hops[0], |s| {
@@ -213,7 +218,10 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
             let t0 = monotonic_ns();
             let pose: FusedPose = runner.step(t_k, trigger);
             compute.record_between(t0, monotonic_ns());
-            match pose_pub.publish(&pose) {
+            let a = allocations();
+            let sent = pose_pub.publish(&pose);
+            ipc_allocs += allocations() - a;
+            match sent {
                 Ok(sent) => {
                     if let Trigger::Flow { t_meas_ns, .. } = trigger {
                         pose_meas_to_pub.record_between(t_meas_ns, sent.t_pub_ns);
@@ -250,10 +258,10 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
             last_step_ns = t_k;
             timer_steps += 1;
         }
-        let allocs = allocations() - allocs_before;
+        let allocs = (allocations() - allocs_before).saturating_sub(ipc_allocs - ipc_allocs_before);
         if allocs > 0 {
-            allocs_total += allocs;
-            allocs_steps_with += 1;
+            own_allocs += allocs;
+            own_alloc_steps += 1;
         }
 
         let now = monotonic_ns();
@@ -270,8 +278,9 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
                     skipped_triggers,
                     overruns,
                     publish_errors,
-                    allocs_total,
-                    allocs_steps_with,
+                    own_allocs,
+                    own_alloc_steps,
+                    ipc_allocs,
                 ],
                 &mut last_message,
             );
@@ -289,8 +298,9 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
             skipped_triggers,
             overruns,
             publish_errors,
-            allocs_total,
-            allocs_steps_with,
+            own_allocs,
+            own_alloc_steps,
+            ipc_allocs,
         ],
         &mut last_message,
     );
@@ -312,7 +322,7 @@ fn fill_health(
     hops: &[Hop; 4],
     compute: &LatencyHistogram,
     pose_meas_to_pub: &LatencyHistogram,
-    c: [u64; 7],
+    c: [u64; 8],
     last_message: &mut String,
 ) {
     let [
@@ -321,16 +331,18 @@ fn fill_health(
         skipped,
         overruns,
         publish_errors,
-        allocs_total,
-        allocs_steps,
+        own_allocs,
+        own_alloc_steps,
+        ipc_allocs,
     ] = c;
     health.set_counter("steps", steps as i64);
     health.set_counter("timer_steps", timer_steps as i64);
     health.set_counter("skipped_triggers", skipped as i64);
     health.set_counter("timer_overruns", overruns as i64);
     health.set_counter("publish_errors", publish_errors as i64);
-    health.set_counter("loop_allocations", allocs_total as i64);
-    health.set_counter("steps_that_allocated", allocs_steps as i64);
+    health.set_counter("loop_allocations", own_allocs as i64);
+    health.set_counter("steps_that_allocated", own_alloc_steps as i64);
+    health.set_counter("iceoryx2_loan_allocations", ipc_allocs as i64);
     health.set_counter("gnss_without_position", runner.gnss_without_position as i64);
     for (i, name) in ["gnss", "flow", "mag", "odom"].iter().enumerate() {
         health.set_counter(&format!("{name}_received"), hops[i].received as i64);

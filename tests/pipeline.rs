@@ -37,15 +37,46 @@ fn demo_runs_every_service_at_its_rate_and_follows_the_truth() {
         ("sensor/flow", 250.0),
         ("sensor/gnss", 5.0),
         ("sensor/mag", 75.0),
-        ("fusion/pose", 250.0),
         ("sim/truth", 250.0),
     ] {
-        let n = j["services"][svc]["samples"].as_f64().unwrap_or_else(|| panic!("no {svc} in {j}"));
+        let n = j["services"][svc]["samples"]
+            .as_f64()
+            .unwrap_or_else(|| panic!("no {svc} in {j}"));
         let expected = rate_hz * DEMO_S;
         let tol = (expected * 0.05).max(2.0);
-        assert!((n - expected).abs() <= tol, "{svc}: {n} samples, expected {expected} ± {tol}");
-        assert_eq!(j["services"][svc]["gaps"].as_u64(), Some(0), "{svc} has sequence gaps: {j}");
+        assert!(
+            (n - expected).abs() <= tol,
+            "{svc}: {n} samples, expected {expected} ± {tol}"
+        );
+        assert_eq!(
+            j["services"][svc]["gaps"].as_u64(),
+            Some(0),
+            "{svc} has sequence gaps: {j}"
+        );
     }
+    // Fusion steps on every flow sample (plus 4 ms timer steps while no flow arrives, before the
+    // producers start): one pose per step.
+    let steps = j["processes"]["fusion"]["counters"]["steps"]
+        .as_f64()
+        .unwrap();
+    let timer_steps = j["processes"]["fusion"]["counters"]["timer_steps"]
+        .as_f64()
+        .unwrap();
+    let poses = j["services"]["fusion/pose"]["samples"].as_f64().unwrap();
+    let flows = j["services"]["sensor/flow"]["samples"].as_f64().unwrap();
+    assert_eq!(poses, steps, "one pose per step");
+    assert!(
+        (steps - timer_steps - flows).abs() <= 2.0,
+        "flow-triggered steps {} vs {flows} flow samples",
+        steps - timer_steps
+    );
+    assert_eq!(j["services"]["fusion/pose"]["gaps"].as_u64(), Some(0));
+    assert_eq!(
+        j["processes"]["fusion"]["counters"]["steps_that_allocated"].as_f64(),
+        Some(0.0),
+        "the fusion loop allocated"
+    );
+
     // The wheel reports each magnet edge (~5/s at 0.8 m/s) plus heartbeats while slow.
     let odom = j["services"]["sensor/odom"]["samples"].as_f64().unwrap();
     assert!(odom >= 3.0 * DEMO_S, "odometer: {odom} samples");
@@ -58,9 +89,16 @@ fn demo_runs_every_service_at_its_rate_and_follows_the_truth() {
 
     // Latency percentiles for the hops.
     let e2e = &j["latency_us"]["end_to_end"];
-    let p50 = e2e["p50"].as_f64().unwrap_or_else(|| panic!("no end_to_end latency in {j}"));
+    let p50 = e2e["p50"]
+        .as_f64()
+        .unwrap_or_else(|| panic!("no end_to_end latency in {j}"));
     assert!(p50 > 0.0 && p50 < 20_000.0, "end-to-end p50 {p50} µs");
-    assert!(std::fs::metadata(&log).map(|m| m.len() > 100_000).unwrap_or(false), "no MCAP log");
+    assert!(
+        std::fs::metadata(&log)
+            .map(|m| m.len() > 100_000)
+            .unwrap_or(false),
+        "no MCAP log"
+    );
 }
 
 /// Subscribes to the pose in `ns` and returns the GNSS source state of the newest pose.
@@ -102,14 +140,21 @@ fn a_killed_producer_does_not_stop_fusion_and_its_restart_is_picked_up() {
     let (_, seq_back) = wait_for(Duration::from_secs(60), "GNSS fused again", || {
         gnss_state(&poses).filter(|(s, _)| *s == FusionStatus::SOURCE_OK)
     });
-    assert!(seq_back > seq_lost + 100, "fusion kept publishing: pose seq {seq_lost} → {seq_back}");
-    let new_pid = wait_for(Duration::from_secs(10), "the restarted producer's health", || {
-        let mut p = None;
-        while let Ok(Some(h)) = gnss_health.receive() {
-            p = Some(h.pid);
-        }
-        p.filter(|&p| p != pid)
-    });
+    assert!(
+        seq_back > seq_lost + 100,
+        "fusion kept publishing: pose seq {seq_lost} → {seq_back}"
+    );
+    let new_pid = wait_for(
+        Duration::from_secs(10),
+        "the restarted producer's health",
+        || {
+            let mut p = None;
+            while let Ok(Some(h)) = gnss_health.receive() {
+                p = Some(h.pid);
+            }
+            p.filter(|&p| p != pid)
+        },
+    );
     assert_ne!(new_pid, pid);
 }
 
@@ -126,8 +171,19 @@ fn swap_replaces_one_producer_while_fusion_keeps_running() {
     });
     let (_, seq_before) = gnss_state(&poses).unwrap_or((0, 0));
 
-    let log = concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data/ubx/gpsd/ublox-neo-m8p.log");
-    let r = Running::spawn(&["swap", "gnss", "replay", &format!("file={log}"), "speed=real", "--ns", &ns]);
+    let log = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../shared/data/ubx/gpsd/ublox-neo-m8p.log"
+    );
+    let r = Running::spawn(&[
+        "swap",
+        "gnss",
+        "replay",
+        &format!("file={log}"),
+        "speed=real",
+        "--ns",
+        &ns,
+    ]);
     let (st, out, err) = r.finish(Duration::from_secs(60));
     assert!(st.success(), "swap failed: {err}");
     assert!(out.contains("gnss now runs backend replay"), "{out}");
@@ -142,8 +198,13 @@ fn swap_replaces_one_producer_while_fusion_keeps_running() {
         }
         got
     });
-    let (_, seq_after) = wait_for(Duration::from_secs(10), "poses after the swap", || gnss_state(&poses));
-    assert!(seq_after > seq_before, "pose seq {seq_before} → {seq_after}");
+    let (_, seq_after) = wait_for(Duration::from_secs(10), "poses after the swap", || {
+        gnss_state(&poses)
+    });
+    assert!(
+        seq_after > seq_before,
+        "pose seq {seq_before} → {seq_after}"
+    );
 
     // A bad swap is refused before the running producer is touched.
     let r = Running::spawn(&["swap", "gnss", "replay", "no_such_key=1", "--ns", &ns]);
@@ -156,7 +217,11 @@ fn swap_replaces_one_producer_while_fusion_keeps_running() {
 fn a_bad_pipeline_file_stops_start_up_with_the_line_at_fault() {
     let dir = TempDir::new("badpipe");
     let p = dir.path("bad.toml");
-    std::fs::write(&p, "[pipeline]\nseed = 1\n\n[sensors.gnss]\nbackend = \"sim\"\nbaudrate = 9600\n").unwrap();
+    std::fs::write(
+        &p,
+        "[pipeline]\nseed = 1\n\n[sensors.gnss]\nbackend = \"sim\"\nbaudrate = 9600\n",
+    )
+    .unwrap();
     let r = Running::spawn(&["up", p.to_str().unwrap(), "--ns", &unique_ns("badpipe")]);
     let (st, _, err) = r.finish(Duration::from_secs(30));
     assert!(!st.success());
@@ -172,9 +237,24 @@ fn a_second_supervisor_in_the_same_namespace_is_refused() {
     let _first = Running::spawn(&["demo", "--quiet", "--no-log", "--ns", &ns]);
     let ipc = Ipc::open(&Namespace::new(&ns).unwrap(), Role::Status).unwrap();
     let poses = ipc.subscriber(&POSE, 8).unwrap();
-    wait_for(Duration::from_secs(60), "the first pipeline's poses", || gnss_state(&poses));
-    let r = Running::spawn(&["demo", "--quiet", "--no-log", "--ns", &ns, "--duration", "5"]);
+    wait_for(
+        Duration::from_secs(60),
+        "the first pipeline's poses",
+        || gnss_state(&poses),
+    );
+    let r = Running::spawn(&[
+        "demo",
+        "--quiet",
+        "--no-log",
+        "--ns",
+        &ns,
+        "--duration",
+        "5",
+    ]);
     let (st, _, err) = r.finish(Duration::from_secs(60));
     assert!(!st.success());
-    assert!(err.contains("another agriloc supervisor is running"), "{err}");
+    assert!(
+        err.contains("another agriloc supervisor is running"),
+        "{err}"
+    );
 }
