@@ -98,6 +98,13 @@ fn field_on_line(text: &str, line: usize) -> Option<String> {
 /// Finds the line defining `path` (e.g. `gnss.rate_hz`, `gnss.window[1].to_s`), for errors found
 /// after parsing (validation). Array-of-table indices count `[[…]]` headers.
 pub fn find_key_line(text: &str, path: &str) -> Option<usize> {
+    // The path may name a table itself (`[sensors.lidar]`).
+    for (i, raw) in text.lines().enumerate() {
+        let l = raw.trim();
+        if l == format!("[{path}]") || l == format!("[[{path}]]") {
+            return Some(i + 1);
+        }
+    }
     // Split "a.b[2].c" into table part "a.b", index 2, key "c".
     let (table_part, key) = match path.rfind('.') {
         Some(i) => (&path[..i], &path[i + 1..]),
@@ -206,6 +213,11 @@ mod tests {
         assert_eq!(find_key_line(text, "gnss.rate_hz"), Some(2));
         assert_eq!(find_key_line(text, "gnss.window[0].to_s"), Some(4));
         assert_eq!(find_key_line(text, "gnss.window[1].to_s"), Some(7));
+        assert_eq!(
+            find_key_line(text, "gnss"),
+            Some(1),
+            "a path naming a table finds its header"
+        );
         let e = invalid(
             "s.toml",
             Some(text),

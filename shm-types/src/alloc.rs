@@ -9,23 +9,35 @@ use std::alloc::{GlobalAlloc, Layout, System};
 
 static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
 
+std::thread_local! {
+    // Const-initialised and without a destructor, so reading it never allocates (safe inside
+    // the allocator itself).
+    static THREAD_ALLOCATIONS: core::cell::Cell<u64> = const { core::cell::Cell::new(0) };
+}
+
+fn count_one() {
+    ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+    // `try_with` fails only during thread teardown; that allocation is then not counted per thread.
+    let _ = THREAD_ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
+}
+
 /// The system allocator, counting every allocation and reallocation.
 pub struct CountingAllocator;
 
 // SAFETY: delegates every call to `System` unchanged; only counts.
 unsafe impl GlobalAlloc for CountingAllocator {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        count_one();
         // SAFETY: same contract as the caller's.
         unsafe { System.alloc(layout) }
     }
     unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        count_one();
         // SAFETY: same contract as the caller's.
         unsafe { System.alloc_zeroed(layout) }
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        count_one();
         // SAFETY: same contract as the caller's.
         unsafe { System.realloc(ptr, layout, new_size) }
     }
@@ -39,6 +51,12 @@ unsafe impl GlobalAlloc for CountingAllocator {
 /// see [`counting_installed`]).
 pub fn allocations() -> u64 {
     ALLOCATIONS.load(Ordering::Relaxed)
+}
+
+/// Allocations so far by the calling thread (for a loop that shares its process with other
+/// threads, e.g. the logger's receive loop beside its writer thread).
+pub fn allocations_this_thread() -> u64 {
+    THREAD_ALLOCATIONS.try_with(|c| c.get()).unwrap_or(0)
 }
 
 /// True when the running binary installed [`CountingAllocator`] (checked by allocating once).
