@@ -151,6 +151,10 @@ fn consumer_processes_log_guide_evaluate_and_stop_cleanly() {
     assert_eq!(counter(&board, Role::Guidance, "xte_mm"), Some(20));
     assert_eq!(counter(&board, Role::Guidance, "heading_err_mdeg"), Some(0));
     assert_eq!(counter(&board, Role::Guidance, "gaps"), Some(0));
+    // Guidance's loop does not allocate once connected (the binary installs the counting
+    // allocator); connecting to the publisher did, inside iceoryx2.
+    assert_eq!(counter(&board, Role::Guidance, "loop_allocations"), Some(0));
+    assert!(counter(&board, Role::Guidance, "connect_allocations").is_some());
 
     // The summary the supervisor prints.
     let s = summary_json(&board.state);

@@ -7,9 +7,10 @@
 //! `guidance_computes_on_the_loaned_sample_in_shared_memory` checks that the address guidance
 //! computed on lies in a `/dev/shm` mapping of the process.
 //!
-//! **Event-driven.** The pose subscriber's listener sits in an iceoryx2 WaitSet beside a 100 ms
-//! timerfd (health at 2 Hz, staleness); every wake-up drains the listener and then every queued
-//! pose, so nothing waits for a tick.
+//! **Event-driven.** The pose subscriber's listener sits in an epoll set ([`Poller`], which unlike
+//! iceoryx2's WaitSet does not allocate per wait) beside a 100 ms timerfd (health at 2 Hz,
+//! staleness); every wake-up drains the listener and then every queued pose, so nothing waits
+//! for a tick. Heap allocations during that work are counted (`loop_allocations`, target 0).
 //!
 //! **Robust.** When fusion stops or restarts, guidance keeps running: it reports the pose as
 //! stale (health DEGRADED), cleans up a crashed publisher's resources, and the subscriber connects
@@ -18,21 +19,25 @@
 use core::time::Duration;
 
 use agriloc_scenario::{RowRelation, Scenario, Trajectory};
-use iceoryx2::prelude::*;
+use shm_types::alloc::allocations;
 use shm_types::clock::{TimerFd, monotonic_ns};
 use shm_types::health::HEALTH_PERIOD_NS;
 use shm_types::latency::LatencyHistogram;
+use shm_types::poller::Poller;
 use shm_types::service::POSE;
 use shm_types::{
     Backend, FusedPose, FusionStatus, Health, HealthReporter, Ipc, LinkEvent, Role, Subscriber,
 };
 
+use crate::RunControl;
 use crate::stream_stats::StreamStats;
-use crate::{RunControl, waitset_continues};
 
 /// Poses queued for guidance: the QoS maximum, 1 s at 250 Hz. Guidance processes every pose in
 /// order, so its gap count measures losses upstream, not its own scheduling hiccups.
 pub const POSE_BUFFER: usize = 256;
+const TOKEN_POSE: u64 = 0;
+const TOKEN_TIMER: u64 = 1;
+
 /// A pose older than this (by receive time) makes guidance report DEGRADED.
 pub const POSE_STALE_NS: u64 = 1_000_000_000;
 
@@ -81,6 +86,11 @@ pub struct Guidance {
     pub row_changes: u64,
     pub headland_entries: u64,
     pub xte_abs_max_m: f64,
+    /// Heap allocations while processing wake-ups in the steady state (needs the binary's
+    /// counting allocator), and in wake-ups that connected to a new publisher.
+    pub loop_allocations: u64,
+    pub connect_allocations: u64,
+    pub wakes_that_allocated: u64,
     /// Last output (None before the first pose).
     pub last: Option<GuidanceOutput>,
     current_row: Option<u32>,
@@ -100,6 +110,9 @@ impl Guidance {
             row_changes: 0,
             headland_entries: 0,
             xte_abs_max_m: 0.0,
+            loop_allocations: 0,
+            connect_allocations: 0,
+            wakes_that_allocated: 0,
             last: None,
             current_row: None,
             in_headland: false,
@@ -190,6 +203,9 @@ impl Guidance {
         health.set_counter("row_changes", self.row_changes as i64);
         health.set_counter("headland_entries", self.headland_entries as i64);
         health.set_counter("xte_abs_max_mm", to_milli(self.xte_abs_max_m));
+        health.set_counter("loop_allocations", self.loop_allocations as i64);
+        health.set_counter("wakes_that_allocated", self.wakes_that_allocated as i64);
+        health.set_counter("connect_allocations", self.connect_allocations as i64);
         let (row, xte_mm, head_mdeg, along_mm, remaining_mm, headland, ahead) = match self.last {
             Some(GuidanceOutput::OnRow {
                 rel,
@@ -262,46 +278,57 @@ pub fn run_loop(
     health.set_message("waiting for fusion/pose");
     let timer = TimerFd::periodic(Duration::from_millis(100))
         .map_err(|e| format!("guidance: timerfd: {e}"))?;
-    let waitset = WaitSetBuilder::new()
-        .create::<ipc::Service>()
-        .map_err(|e| format!("guidance: WaitSet: {e:?}"))?;
-    let _pose_guard = waitset
-        .attach_notification(sub.listener())
-        .map_err(|e| format!("guidance: attach pose listener: {e:?}"))?;
-    let _timer_guard = waitset
-        .attach_notification(&timer)
-        .map_err(|e| format!("guidance: attach timer: {e:?}"))?;
+    // An allocation-free epoll set (iceoryx2's WaitSet allocates on every wait).
+    let mut poller = Poller::<2>::new().map_err(|e| format!("guidance: epoll: {e}"))?;
+    poller
+        .add(sub.listener(), TOKEN_POSE)
+        .map_err(|e| format!("guidance: epoll: {e}"))?;
+    poller
+        .add(&timer, TOKEN_TIMER)
+        .map_err(|e| format!("guidance: epoll: {e}"))?;
 
     let mut last_cleanup_ns = 0u64;
     let mut last_health_ns = 0u64;
     let mut publisher_dead = false;
     let mut stale_reported = false;
-    let mut result = Ok(());
     while !ctl.should_stop() {
-        let r = waitset.wait_and_process_once_with_timeout(
-            |_| CallbackProgression::Continue,
-            Duration::from_millis(250),
-        );
-        match waitset_continues(r, "guidance") {
-            Ok(true) => {}
-            Ok(false) => break,
-            Err(e) => {
-                result = Err(e);
-                break;
-            }
+        // Returns on a pose, the timer, or a signal (then `should_stop` sees it).
+        let mut tick = false;
+        for token in poller.wait(250) {
+            tick |= token == TOKEN_TIMER;
         }
-        // Drain on every wake-up: the listener (else the WaitSet fires again at once), the
-        // timer, then every queued pose.
-        timer.consume();
+        if tick {
+            timer.consume();
+            // Connection upkeep (which allocates when a publisher appeared) outside the
+            // measured window below.
+            sub.update_connections();
+        }
+        let allocs_before = allocations();
+        let publishers_before = guidance.stats.seq.publishers_seen;
+        let mut link_event = false;
+        // Drain on every wake-up: the listener (else it stays readable), then every queued pose.
         sub.drain_events(|ev| match ev {
-            LinkEvent::PublisherDead => publisher_dead = true,
+            LinkEvent::PublisherDead | LinkEvent::PublisherDown => {
+                publisher_dead |= ev == LinkEvent::PublisherDead;
+                link_event = true;
+            }
             LinkEvent::PublisherUp => {
                 publisher_dead = false;
+                link_event = true;
                 sub.update_connections();
             }
             _ => {}
         });
         drain_poses(&sub, &mut guidance, &mut observe);
+        let allocs = allocations() - allocs_before;
+        // Connecting to a new publisher maps its segment inside iceoryx2, which allocates; that
+        // is counted apart from the steady state, whose target is zero.
+        if link_event || guidance.stats.seq.publishers_seen != publishers_before {
+            guidance.connect_allocations += allocs;
+        } else if allocs > 0 {
+            guidance.loop_allocations += allocs;
+            guidance.wakes_that_allocated += 1;
+        }
 
         let now = monotonic_ns();
         let stale = guidance
@@ -328,11 +355,8 @@ pub fn run_loop(
     drain_poses(&sub, &mut guidance, &mut observe);
     let now = monotonic_ns();
     fill_health(&mut health, &mut guidance, false, now);
-    if let Err(e) = &result {
-        health.set_message(e);
-    }
     health.publish_final();
-    result.map(|()| guidance)
+    Ok(guidance)
 }
 
 fn drain_poses(

@@ -1,7 +1,7 @@
 //! The logger: every sample of every service into an MCAP file ([`crate::logfile`]), losslessly.
 //!
-//! The receive loop waits on a WaitSet holding every service's listener (plus a 100 ms timerfd),
-//! drains each subscriber that fired, stamps the receive time, accounts sequence gaps
+//! The receive loop waits on an epoll set ([`Poller`]: allocation-free, unlike iceoryx2's WaitSet)
+//! holding every service's listener plus a 100 ms timerfd, drains each subscriber that fired, stamps the receive time, accounts sequence gaps
 //! ([`StreamStats`]) and copies the sample's bytes into a preallocated buffer of the
 //! [`RecordQueue`] — the one copy it makes, and it never touches the file. A writer thread pops
 //! the records in receive order and writes them to the MCAP file (zstd chunks, flushed every
@@ -26,17 +26,19 @@ use core::time::Duration;
 
 use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
+use shm_types::alloc::allocations;
 use shm_types::clock::{TimerFd, monotonic_ns};
 use shm_types::health::HEALTH_PERIOD_NS;
 use shm_types::latency::LatencyHistogram;
 use shm_types::msg::LatencyStats;
+use shm_types::poller::Poller;
 use shm_types::service::{FLOW, GNSS, MAG, ODOM, POSE, ServiceSpec, TRUTH, health};
-use shm_types::{Backend, Health, HealthReporter, Ipc, Message, Role, Subscriber};
+use shm_types::{Backend, Health, HealthReporter, Ipc, LinkEvent, Message, Role, Subscriber};
 
+use crate::RunControl;
 use crate::logfile::{LogCompression, LogWriter, LoggedService, logged_services};
 use crate::record_queue::{RecordMeta, RecordQueue};
 use crate::stream_stats::StreamStats;
-use crate::{RunControl, waitset_continues};
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct LoggerArgs {
@@ -145,11 +147,13 @@ pub fn run(args: &LoggerArgs) -> Result<(), String> {
 // Receive side
 // ---------------------------------------------------------------------------------------------
 
-/// One subscribed service, type-erased. Holds no mutable state, so WaitSet guards can borrow its
-/// listener while the loop updates the counters kept beside it.
+/// One subscribed service, type-erased. Holds no mutable state: the loop keeps the counters
+/// beside it.
 trait Tap {
     fn listener(&self) -> &Listener<ipc::Service>;
-    fn drain_events(&self);
+    /// Drains the listener; true if a publisher appeared, left or died (connections are then
+    /// updated at once).
+    fn drain_events(&self) -> bool;
     /// Receives every queued sample into `queue`; returns how many.
     fn drain(&self, index: u16, queue: &RecordQueue, c: &mut TapCounters) -> u64;
 }
@@ -168,9 +172,13 @@ impl<T: Message> Tap for TypedTap<T> {
     fn listener(&self) -> &Listener<ipc::Service> {
         self.sub.listener()
     }
-    fn drain_events(&self) {
-        // Publisher up/down/dead need no action: receive() updates the connections itself.
-        self.sub.drain_events(|_| {});
+    fn drain_events(&self) -> bool {
+        let mut link = false;
+        self.sub.drain_events(|ev| link |= ev != LinkEvent::Sample);
+        if link {
+            self.sub.update_connections();
+        }
+        link
     }
     fn drain(&self, index: u16, queue: &RecordQueue, c: &mut TapCounters) -> u64 {
         let mut n = 0;
@@ -264,66 +272,64 @@ pub fn run_loop(ipc: &Ipc, cfg: &LoggerConfig, ctl: &RunControl) -> Result<Logge
     };
 
     let mut health = HealthReporter::new(ipc, Backend::Derived).map_err(|e| e.to_string())?;
-    let waitset = WaitSetBuilder::new()
-        .create::<ipc::Service>()
-        .map_err(|e| format!("logger: WaitSet: {e:?}"))?;
     let timer = TimerFd::periodic(Duration::from_millis(100))
         .map_err(|e| format!("logger: timerfd: {e}"))?;
-    let mut guards = Vec::with_capacity(taps.len());
-    for t in &taps {
-        guards.push(
-            waitset
-                .attach_notification(t.listener())
-                .map_err(|e| format!("logger: attach listener: {e:?}"))?,
-        );
+    // An allocation-free epoll set (iceoryx2's WaitSet allocates on every wait): token i is
+    // tap i, the timer comes last.
+    let mut poller = Poller::<32>::new().map_err(|e| format!("logger: epoll: {e}"))?;
+    for (i, t) in taps.iter().enumerate() {
+        poller
+            .add(t.listener(), i as u64)
+            .map_err(|e| format!("logger: epoll: {e}"))?;
     }
-    let timer_guard = waitset
-        .attach_notification(&timer)
-        .map_err(|e| format!("logger: attach timer: {e:?}"))?;
+    let token_timer = taps.len() as u64;
+    poller
+        .add(&timer, token_timer)
+        .map_err(|e| format!("logger: epoll: {e}"))?;
 
     let mut fired = vec![false; taps.len()];
-    let mut tick = false;
     let mut last_health_ns = 0u64;
     let mut high_water = 0usize;
-    let mut result = Ok(());
+    let mut loop_allocations = 0u64;
+    let mut connect_allocations = 0u64;
     while !ctl.should_stop() {
-        let r = waitset.wait_and_process_once_with_timeout(
-            |id| {
-                if id.has_event_from(&timer_guard) {
-                    tick = true;
-                }
-                for (f, g) in fired.iter_mut().zip(&guards) {
-                    if id.has_event_from(g) {
-                        *f = true;
-                    }
-                }
-                CallbackProgression::Continue
-            },
-            Duration::from_millis(250),
-        );
-        match waitset_continues(r, "logger") {
-            Ok(true) => {}
-            Ok(false) => break,
-            Err(e) => {
-                result = Err(e);
-                break;
+        // Returns on a notification, the timer, or a signal (then `should_stop` sees it).
+        let mut tick = false;
+        for token in poller.wait(250) {
+            match fired.get_mut(token as usize) {
+                Some(f) => *f = true,
+                None => tick |= token == token_timer,
             }
         }
+        let allocs_before = allocations();
         if tick {
             timer.consume();
         }
+        let mut connected = false;
         for (i, t) in taps.iter().enumerate() {
             // On a tick every subscriber is drained (a safety net for a lost notification).
             if fired[i] || tick {
                 fired[i] = false;
-                t.drain_events();
-                if t.drain(i as u16, &shared.queue, &mut counters[i]) > 0 {
+                connected |= t.drain_events();
+                let c = &mut counters[i];
+                let publishers_before = c.stats.seq.publishers_seen;
+                if t.drain(i as u16, &shared.queue, c) > 0 {
                     shared.wake_writer();
                 }
+                connected |= c.stats.seq.publishers_seen != publishers_before;
             }
         }
-        tick = false;
         high_water = high_water.max(shared.queue.len());
+        // Connecting to a new publisher maps its segment inside iceoryx2, which allocates; that
+        // is counted apart from the steady state. The count is process-wide, so it also holds
+        // whatever the writer thread allocated meanwhile (MCAP chunk and index buffers): an upper
+        // bound for the receive loop, whose own target is zero.
+        let allocs = allocations() - allocs_before;
+        if connected {
+            connect_allocations += allocs;
+        } else {
+            loop_allocations += allocs;
+        }
 
         let now = monotonic_ns();
         if now.saturating_sub(last_health_ns) >= HEALTH_PERIOD_NS {
@@ -336,6 +342,8 @@ pub fn run_loop(ipc: &Ipc, cfg: &LoggerConfig, ctl: &RunControl) -> Result<Logge
                 &cfg.out,
                 now,
             );
+            health.set_counter("loop_allocs_bound", loop_allocations as i64);
+            health.set_counter("connect_allocations", connect_allocations as i64);
             health.publish_now(now);
         }
     }
@@ -361,11 +369,9 @@ pub fn run_loop(ipc: &Ipc, cfg: &LoggerConfig, ctl: &RunControl) -> Result<Logge
         now,
     );
     let summary = logger_summary(&services, &counters, &shared);
-    match (&result, &writer_result) {
-        (Err(e), _) | (_, Err(e)) => {
-            health.set_message(e);
-        }
-        _ => health.set_message(&format!(
+    match &writer_result {
+        Err(e) => health.set_message(e),
+        Ok(()) => health.set_message(&format!(
             "closed {}: {} records, {} bytes",
             cfg.out.display(),
             summary.records_written,
@@ -373,7 +379,6 @@ pub fn run_loop(ipc: &Ipc, cfg: &LoggerConfig, ctl: &RunControl) -> Result<Logge
         )),
     }
     health.publish_final();
-    result?;
     writer_result?;
     Ok(summary)
 }
