@@ -301,6 +301,38 @@ impl LogRecord {
     }
 }
 
+/// A logged sample, typed by its service.
+#[derive(Debug, Clone, PartialEq)]
+pub enum LoggedSample {
+    Gnss(shm_types::GnssFix),
+    Flow(shm_types::FlowSample),
+    Mag(shm_types::MagSample),
+    Odom(shm_types::WheelOdom),
+    Pose(shm_types::FusedPose),
+    Truth(shm_types::GroundTruth),
+    /// A health report and the role whose `health/<role>` service carried it (boxed: 3.7 KB).
+    Health(Role, Box<shm_types::Health>),
+}
+
+impl LogRecord {
+    /// The sample, typed by its service (`None` for a service or size agriloc does not know):
+    /// what a replay through the fusion core iterates over.
+    pub fn typed(&self) -> Option<LoggedSample> {
+        Some(match &*self.service {
+            p if p == GNSS.path => LoggedSample::Gnss(self.decode()?),
+            p if p == FLOW.path => LoggedSample::Flow(self.decode()?),
+            p if p == MAG.path => LoggedSample::Mag(self.decode()?),
+            p if p == ODOM.path => LoggedSample::Odom(self.decode()?),
+            p if p == POSE.path => LoggedSample::Pose(self.decode()?),
+            p if p == TRUTH.path => LoggedSample::Truth(self.decode()?),
+            p => {
+                let role = Role::ALL.into_iter().find(|r| health(*r).path == p)?;
+                LoggedSample::Health(role, Box::new(self.decode()?))
+            }
+        })
+    }
+}
+
 /// A channel of the file.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct LogChannel {
@@ -676,6 +708,18 @@ mod tests {
                 assert_eq!(&*r.type_name, services[*svc].type_name);
                 assert_eq!(r.log_time_ns, *log_time);
                 assert_eq!(&r.bytes, bytes, "{} not byte-exact", r.service);
+            }
+            // Every record has its type back.
+            for (r, (svc, _, _)) in log.records.iter().zip(&expected) {
+                let t = r.typed().unwrap();
+                let ok = match (svc, &t) {
+                    (0, LoggedSample::Gnss(_)) | (1, LoggedSample::Flow(_)) => true,
+                    (2, LoggedSample::Mag(_)) | (3, LoggedSample::Odom(_)) => true,
+                    (4, LoggedSample::Pose(_)) | (5, LoggedSample::Truth(_)) => true,
+                    (i, LoggedSample::Health(role, _)) => Role::ALL[*i - 6] == *role,
+                    _ => false,
+                };
+                assert!(ok, "{} decoded as {t:?}", r.service);
             }
             // Typed access, with the header fields mapped to the MCAP message header.
             let poses = log.samples(&POSE).unwrap();
