@@ -302,6 +302,8 @@ impl LogRecord {
 }
 
 /// A logged sample, typed by its service.
+// By value: a replay handles one at a time, and boxing the 448-byte pose would allocate per pose.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, PartialEq)]
 pub enum LoggedSample {
     Gnss(shm_types::GnssFix),
