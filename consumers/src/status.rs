@@ -29,17 +29,13 @@ pub const TICK_NS: u64 = 100_000_000;
 /// Render period.
 pub const RENDER_NS: u64 = 1_000_000_000;
 
-/// Roles a complete pipeline runs; the view lists the ones it has not heard of.
-pub const PIPELINE_ROLES: [Role; 8] = [
-    Role::Gnss,
-    Role::Flow,
-    Role::Mag,
-    Role::Odom,
-    Role::Truth,
-    Role::Fusion,
-    Role::Guidance,
-    Role::Logger,
-];
+/// Roles a complete pipeline runs (all but the status view and the supervisor); the view lists
+/// the ones it has not heard of.
+pub fn pipeline_roles() -> impl Iterator<Item = Role> {
+    Role::ALL
+        .into_iter()
+        .filter(|r| !matches!(r, Role::Status | Role::Supervisor))
+}
 
 /// Index of each stream in [`StatusView::streams`].
 const S_GNSS: usize = 0;
@@ -444,9 +440,8 @@ fn render_processes(board: &BoardState, now: u64, out: &mut String) {
             h.message()
         );
     }
-    let missing: Vec<&str> = PIPELINE_ROLES
-        .iter()
-        .filter(|r| board.get(**r).is_none())
+    let missing: Vec<&str> = pipeline_roles()
+        .filter(|r| board.get(*r).is_none())
         .map(|r| r.name())
         .collect();
     if !missing.is_empty() {
