@@ -4,8 +4,9 @@
 use shm_types::msg::{Backend, Name24, SampleHeader, ServiceStats};
 use shm_types::{SeqEvent, SeqTracker};
 
-/// Shortest window over which a rate is computed (a report every 0.5 s closes one window).
-pub const RATE_WINDOW_NS: u64 = 400_000_000;
+/// Shortest window over which a rate is computed: 1 s, so that a 2 Hz stream does not read as
+/// 0 or 4 Hz from one report to the next.
+pub const RATE_WINDOW_NS: u64 = 1_000_000_000;
 
 #[derive(Debug, Clone, Copy)]
 pub struct StreamStats {
