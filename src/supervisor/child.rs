@@ -19,8 +19,6 @@ pub enum Output {
     Prefixed,
     /// The child writes straight to our stderr (the live status view).
     Inherit,
-    /// Output discarded (the status view with `--quiet`: it still evaluates and reports).
-    Null,
 }
 
 /// A running (or exited) child.
@@ -44,9 +42,6 @@ impl Child {
             Output::Inherit => {
                 cmd.stdout(Stdio::from(dup_stderr()?))
                     .stderr(Stdio::inherit());
-            }
-            Output::Null => {
-                cmd.stdout(Stdio::null()).stderr(Stdio::null());
             }
         }
         // SAFETY: prctl is async-signal-safe; nothing else runs between fork and exec.

@@ -363,12 +363,11 @@ impl Supervisor {
             let mut a = vec!["status".into()];
             a.extend(self.common());
             a.extend(["--scenario".into(), sc.clone()]);
-            let out = if self.quiet {
-                Output::Null
-            } else {
-                Output::Inherit
-            };
-            self.spawn(Role::Status, a, out)?;
+            // --quiet: it still evaluates and reports, but draws nothing.
+            if self.quiet {
+                a.push("--quiet".into());
+            }
+            self.spawn(Role::Status, a, Output::Inherit)?;
         }
         if self.spec.guidance {
             let mut a = vec!["guidance".into()];
