@@ -141,7 +141,14 @@ pub fn run_producer<S: SensorSource>(
     // Health is DEGRADED while errors keep coming, RUNNING again 5 s after the last one.
     let mut last_error_ns: u64 = 0;
     let result = loop {
-        if stop_requested() || source.finished() {
+        if stop_requested() {
+            break Ok(());
+        }
+        if source.finished() {
+            // A subscriber reads a sample from the publisher's shared-memory segment, which goes
+            // away with the publisher: stay a moment so subscribers can connect and drain
+            // what a fast replay just published.
+            sleep_until_ns(monotonic_ns() + REPLAY_LINGER_NS);
             break Ok(());
         }
         if let Some(due) = source.next_due_ns() {
@@ -192,6 +199,9 @@ pub fn run_producer<S: SensorSource>(
     health.publish_final();
     result.map(|()| sum)
 }
+
+/// How long a finished replay keeps its publisher alive before exiting.
+const REPLAY_LINGER_NS: u64 = 500_000_000;
 
 /// Time without a poll error after which a producer reports RUNNING again.
 const RECOVERY_NS: u64 = 5_000_000_000;
