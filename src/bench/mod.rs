@@ -1,12 +1,124 @@
-//! `agriloc bench ...`
+//! `agriloc bench ...`: localization accuracy on simulated scenarios (beside the study's
+//! linear filters), and the cost of a fusion step.
+//!
+//! Both run offline: the sensor crates' sim sources (device model → bytes → the real driver
+//! and decoder) are polled on one virtual timeline ([`record`]), their samples converted with
+//! the fusion process's own conversion, stamped with their arrival time, and fed to the fusion
+//! core exactly as the process feeds it ([`record::replay`]).
+
+mod accuracy;
+mod metrics;
+mod record;
+mod sensors;
+mod speed;
+
+use std::path::PathBuf;
+
+use agriloc_fusion::FusionConfig;
+use agriloc_scenario::Scenario;
+use serde::Deserialize;
 
 /// Benchmarks.
 #[derive(Debug, clap::Subcommand)]
 pub enum Command {
     /// Localization accuracy on simulated scenarios, beside the study's linear filters.
-    Accuracy {},
+    Accuracy(BenchArgs),
+    /// Cost of the fusion step: time per step, heap allocations per step, offline replay speed.
+    Fusion(BenchArgs),
 }
 
-pub fn run(_cmd: Command) -> Result<(), String> {
-    Err("bench: not implemented yet".into())
+#[derive(Debug, clap::Args)]
+pub struct BenchArgs {
+    /// Scenario: a built-in name (thesis-straight, field, stress, demo) or a TOML file;
+    /// repeatable. Default: thesis-straight, field and stress (accuracy), field (fusion).
+    #[arg(long)]
+    pub scenario: Vec<String>,
+    /// One JSON object per line instead of the table.
+    #[arg(long)]
+    pub json: bool,
+    /// Noise seed (default: the scenario's).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Also print what the simulated sensors deliver against ground truth (error mean and σ
+    /// per sensor), to check the filter's noise settings against.
+    #[arg(long)]
+    pub sensors: bool,
+    /// Write the EKF's every step (pose, truth, error, σ, flags) to DIR/<scenario>.csv.
+    #[arg(long, value_name = "DIR")]
+    pub trace: Option<PathBuf>,
+    /// Filter configuration: a TOML file whose `[fusion]` table overrides the defaults (the
+    /// robot's mounting and the site's declination always come from the scenario).
+    #[arg(long)]
+    pub fusion_config: Option<PathBuf>,
+}
+
+#[derive(Deserialize, Default)]
+struct ConfigFile {
+    #[serde(default)]
+    fusion: FusionConfig,
+}
+
+fn load_config(path: Option<&PathBuf>) -> Result<FusionConfig, String> {
+    let Some(path) = path else {
+        return Ok(FusionConfig::default());
+    };
+    let file = path.display().to_string();
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{file}: cannot read: {e}"))?;
+    let doc: ConfigFile = agriloc_scenario::parse_toml(&file, &text).map_err(|e| e.to_string())?;
+    doc.fusion.validate().map_err(|e| format!("{file}: {e}"))?;
+    Ok(doc.fusion)
+}
+
+fn scenarios(names: &[String], default: &[&str]) -> Result<Vec<Scenario>, String> {
+    let names: Vec<String> = if names.is_empty() {
+        default.iter().map(|s| (*s).to_owned()).collect()
+    } else {
+        names.to_vec()
+    };
+    names
+        .iter()
+        .map(|n| Scenario::load(n).map_err(|e| e.to_string()))
+        .collect()
+}
+
+pub fn run(cmd: Command) -> Result<(), String> {
+    match cmd {
+        Command::Accuracy(a) => {
+            let base = load_config(a.fusion_config.as_ref())?;
+            let mut rows = Vec::new();
+            for scn in scenarios(&a.scenario, &accuracy::DEFAULT_SCENARIOS)? {
+                let (r, sensors) = accuracy::evaluate(&scn, a.seed, &base, a.trace.as_deref())
+                    .map_err(|e| format!("{}: {e}", scn.name))?;
+                if a.sensors {
+                    println!(
+                        "{}",
+                        if a.json {
+                            sensors.to_string()
+                        } else {
+                            format!("{sensors:#}")
+                        }
+                    );
+                }
+                if a.json {
+                    for row in &r {
+                        println!("{row}");
+                    }
+                }
+                rows.extend(r);
+            }
+            if !a.json {
+                accuracy::print_table(&rows);
+                accuracy::print_targets(&rows);
+            }
+            Ok(())
+        }
+        Command::Fusion(a) => {
+            let base = load_config(a.fusion_config.as_ref())?;
+            for scn in scenarios(&a.scenario, &["field"])? {
+                speed::run(&scn, a.seed, &base, a.json)
+                    .map_err(|e| format!("{}: {e}", scn.name))?;
+            }
+            Ok(())
+        }
+    }
 }

@@ -114,6 +114,11 @@ pub struct ProcessNoise {
     /// Gyro-bias random walk (rad/s)/√s (fusion.md: 1e-4; PX4 gyro-bias noise 1e-3 rad/s²
     /// is for a flying IMU with temperature swings).
     pub gyro_bias_rps_rthz: f64,
+    /// Extra gyro-bias random walk per radian turned ((rad/s)/√rad): the L3GD20's sensitivity
+    /// (±2 %) and the integral frame's rounding make the error of the reading depend on the
+    /// rate, so the bias learned on one turn need not hold on the next; while turning, the bias
+    /// may move and the flow's lateral ω·r_x and the magnetometer can correct it.
+    pub gyro_bias_turn_rps_rtrad: f64,
     pub flow_scale_rthz: f64,
     pub wheel_scale_rthz: f64,
     /// Magnetometer-bias random walk rad/√s on a straight line (slow: declination error and
@@ -121,7 +126,9 @@ pub struct ProcessNoise {
     pub mag_bias_rad_rthz: f64,
     /// Extra magnetometer-bias random walk per radian turned (rad/√rad): the residual error
     /// of a hard/soft-iron calibration depends on the heading, so after a headland turn the
-    /// bias must be able to take a new value, while on a row it stays put.
+    /// bias may take a new value, while on a row it stays put. 0.002 lets it move 0.2° per
+    /// 180° turn: a good calibration (the simulated one shows 0.15° σ); raise it for a poorer
+    /// one, or the magnetometer pulls the heading by its residual after each turn.
     pub mag_bias_turn_rad_rtrad: f64,
 }
 
@@ -132,10 +139,11 @@ impl Default for ProcessNoise {
             accel_mps2_rthz: 0.5,
             yaw_accel_rps2_rthz: 0.5,
             gyro_bias_rps_rthz: 1e-4,
+            gyro_bias_turn_rps_rtrad: 0.004,
             flow_scale_rthz: 1e-4,
             wheel_scale_rthz: 3e-4,
             mag_bias_rad_rthz: 3e-4,
-            mag_bias_turn_rad_rtrad: 0.02,
+            mag_bias_turn_rad_rtrad: 0.002,
         }
     }
 }
@@ -224,12 +232,12 @@ pub struct FlowConfig {
     /// Samples averaged into one fused measurement: 250 Hz / 5 = 50 Hz, PX4's aiding rate, so
     /// the white-noise assumption holds; averaging (rather than dropping) keeps the information.
     pub decimation: u32,
-    /// Line-of-sight rate noise per sample (rad/s) at full and at minimum quality, interpolated
-    /// by quality as PX4 does (`EKF2_OF_N_MIN`/`N_MAX` shape); metric σ = that × ground distance.
-    /// Calibrated to the PX4Flow read at 250 Hz (≈ 0.07 rad/s per 4 ms frame at good light);
-    /// PX4's 0.15/0.5 rad/s are for 10–50 Hz flight data with vibration.
-    pub los_noise_min_rps: f64,
-    pub los_noise_max_rps: f64,
+    /// Line-of-sight rate noise (rad/s) of one nominal-window sample at full quality (255);
+    /// it grows as 255/quality (fewer valid blocks, each with less texture: PX4's
+    /// `EKF2_OF_N_MIN/MAX` idea with a shape that also covers bad light). Metric σ = that ×
+    /// ground distance. 0.055 gives 0.023 m/s at quality 180 and 0.3 m: what the PX4Flow
+    /// delivers at 250 Hz (`agriloc bench accuracy --sensors`).
+    pub los_noise_rps: f64,
     /// Quality below this is not fused (bad light, no texture).
     pub min_quality: u8,
     /// |velocity / ground distance| above this is beyond what the sensor measures (PX4Flow:
@@ -239,17 +247,25 @@ pub struct FlowConfig {
     /// Sanity bounds on the sonar distance (m); the decoder flags the sensor's own range.
     pub min_ground_distance_m: f64,
     pub max_ground_distance_m: f64,
-    /// Expected integration window (s) and the accepted fraction around it (ECL [0.7, 1.3]).
+    /// Integration window the noise figures refer to (s). A read integrates whole firmware
+    /// frames (250 Hz reads of 400 Hz frames alternate 2.5 / 5 ms windows): the LOS-rate and
+    /// gyro-rate noise scale with √(nominal / window). Windows the producer flags as abnormal
+    /// (`bad_interval`), or longer than 0.2 s (ECL), are not fused.
     pub nominal_interval_s: f64,
-    pub interval_tolerance: f64,
     /// Per-axis innovation gate in SD; both axes rejected when one fails (PX4 `EKF2_OF_GATE`).
     pub gate_sd: f64,
-    /// Gyro samples averaged into one fused yaw rate. 1: every 250 Hz sample is fused, so a
-    /// yaw-rate step at a turn entry is followed within 4 ms (each integral frame's noise is
-    /// independent, so the white-noise assumption holds at the full rate).
+    /// Gyro samples averaged (time-weighted) into one fused yaw rate. 2: a 2.5 ms and a 5 ms
+    /// window together, whose roundings partly cancel, while a yaw-rate step at a turn entry
+    /// is still followed within 8 ms.
     pub gyro_decimation: u32,
-    /// Gyro z noise per sample (rad/s); PX4 `EKF2_GYR_NOISE` 0.015.
+    /// Gyro z white noise of one nominal-window sample (rad/s); PX4 `EKF2_GYR_NOISE` 0.015
+    /// is for a vibrating airframe; the PX4Flow's L3GD20 on a ground robot shows ≈ 0.003.
     pub gyro_noise_rps: f64,
+    /// Resolution of the integral frame's gyro integral (rad): the PX4Flow sends rad × 1e4 as
+    /// an integer. Its rounding adds noise of quantum/(T·√12), and a rate below half a quantum
+    /// per window reads exactly 0: the gyro bias then vanishes from the reading (a straight
+    /// row shows 0, not the bias), so a zero reading is a measurement of the yaw rate alone.
+    pub gyro_quantum_rad: f64,
     /// The gyro drives the yaw rate, as PX4's IMU drives its prediction (never gated): a
     /// turn entry is a yaw-rate step far beyond any statistical gate on the slowly varying
     /// yaw-rate state. So this gate only refuses physically impossible jumps.
@@ -264,17 +280,16 @@ impl Default for FlowConfig {
             enabled: true,
             position_m: [0.25, 0.0],
             decimation: 5,
-            los_noise_min_rps: 0.07,
-            los_noise_max_rps: 0.3,
+            los_noise_rps: 0.055,
             min_quality: 1,
             max_los_rate_rps: 3.0,
             min_ground_distance_m: 0.1,
             max_ground_distance_m: 4.0,
             nominal_interval_s: 0.004,
-            interval_tolerance: 0.3,
             gate_sd: 3.0,
-            gyro_decimation: 1,
-            gyro_noise_rps: 0.015,
+            gyro_decimation: 2,
+            gyro_noise_rps: 0.003,
+            gyro_quantum_rad: 1e-4,
             gyro_gate_sd: 100.0,
             max_yaw_rate_rps: 4.3,
         }
@@ -294,7 +309,8 @@ pub struct MagConfig {
     /// it faster would only overweight them.
     pub decimation: u32,
     /// Heading σ of one fused (averaged) heading, on top of the bias state (fusion.md:
-    /// 0.1–0.3 rad for an unmodelled bias; with the bias estimated, the residual is ≈ 3°).
+    /// 0.1–0.3 rad for an unmodelled bias; with the bias estimated, what is left is the
+    /// calibration's noise and residual, ≈ 1°).
     pub heading_noise_rad: f64,
     /// Gate in SD (PX4 `EKF2_HDG_GATE` 2.6, ArduPilot 3).
     pub gate_sd: f64,
@@ -317,7 +333,7 @@ impl Default for MagConfig {
             enabled: true,
             declination_deg: 0.0,
             decimation: 15,
-            heading_noise_rad: 0.05,
+            heading_noise_rad: 0.02,
             gate_sd: 3.0,
             norm_tolerance: 0.15,
             disturbance_threshold_rad: 0.026,
@@ -334,7 +350,8 @@ pub struct WheelConfig {
     pub enabled: bool,
     /// Wheel position across the body (left positive): it rolls at `v − ω·lateral`.
     pub lateral_m: f64,
-    /// σ² = σ_quantisation² + (base + per_speed·|v|)² (fusion.md §2.3e; ArduPilot 0.1 m/s).
+    /// σ = base + per_speed·|v| (fusion.md §2.3e proposes 0.02 + 0.05·|v|; ArduPilot 0.1 m/s);
+    /// a Hall wheel timed edge by edge shows ≈ 3.5 % at 0.8 m/s.
     pub noise_base_mps: f64,
     pub noise_per_speed: f64,
     /// χ²₁ 99 % gate.
@@ -362,8 +379,8 @@ impl Default for WheelConfig {
         Self {
             enabled: true,
             lateral_m: 0.0,
-            noise_base_mps: 0.02,
-            noise_per_speed: 0.05,
+            noise_base_mps: 0.01,
+            noise_per_speed: 0.03,
             gate_nis: 6.63,
             slip_inflate_ratio: 0.05,
             slip_reject_ratio: 0.10,
@@ -476,6 +493,10 @@ impl FusionConfig {
             ("process.accel_mps2_rthz", p.accel_mps2_rthz),
             ("process.yaw_accel_rps2_rthz", p.yaw_accel_rps2_rthz),
             ("process.gyro_bias_rps_rthz", p.gyro_bias_rps_rthz),
+            (
+                "process.gyro_bias_turn_rps_rtrad",
+                p.gyro_bias_turn_rps_rtrad,
+            ),
             ("process.flow_scale_rthz", p.flow_scale_rthz),
             ("process.wheel_scale_rthz", p.wheel_scale_rthz),
             ("process.mag_bias_rad_rthz", p.mag_bias_rad_rthz),
@@ -539,13 +560,13 @@ impl FusionConfig {
             return bad("flow.gyro_decimation", "must be within 1..=50");
         }
         for (k, v) in [
-            ("flow.los_noise_min_rps", f.los_noise_min_rps),
-            ("flow.los_noise_max_rps", f.los_noise_max_rps),
+            ("flow.los_noise_rps", f.los_noise_rps),
             ("flow.max_los_rate_rps", f.max_los_rate_rps),
             ("flow.max_ground_distance_m", f.max_ground_distance_m),
             ("flow.nominal_interval_s", f.nominal_interval_s),
             ("flow.gate_sd", f.gate_sd),
             ("flow.gyro_noise_rps", f.gyro_noise_rps),
+            ("flow.gyro_quantum_rad", f.gyro_quantum_rad),
             ("flow.gyro_gate_sd", f.gyro_gate_sd),
             ("flow.max_yaw_rate_rps", f.max_yaw_rate_rps),
         ] {
@@ -553,20 +574,11 @@ impl FusionConfig {
                 return bad(k, "must be > 0");
             }
         }
-        if f.los_noise_max_rps < f.los_noise_min_rps {
-            return bad(
-                "flow.los_noise_max_rps",
-                "must be >= flow.los_noise_min_rps",
-            );
-        }
         if !nonneg(f.min_ground_distance_m) || f.min_ground_distance_m >= f.max_ground_distance_m {
             return bad(
                 "flow.min_ground_distance_m",
                 "must be >= 0 and below flow.max_ground_distance_m",
             );
-        }
-        if !(f.interval_tolerance.is_finite() && (0.0..1.0).contains(&f.interval_tolerance)) {
-            return bad("flow.interval_tolerance", "must be within [0, 1)");
         }
         let m = &self.mag;
         if !(m.declination_deg.is_finite() && m.declination_deg.abs() <= 180.0) {
@@ -675,12 +687,9 @@ mod tests {
         };
         assert_eq!(c.validate().unwrap_err().key, "horizon_ms");
         let mut c = FusionConfig::default();
-        c.flow.los_noise_max_rps = 0.01;
+        c.flow.los_noise_rps = -0.01;
         let e = c.validate().unwrap_err();
-        assert_eq!(
-            e.to_string(),
-            "fusion.flow.los_noise_max_rps: must be >= flow.los_noise_min_rps"
-        );
+        assert_eq!(e.to_string(), "fusion.flow.los_noise_rps: must be > 0");
         let mut c = FusionConfig::default();
         c.wheel.max_midpoint_shift_s = 0.5;
         assert_eq!(c.validate().unwrap_err().key, "wheel.max_midpoint_shift_s");

@@ -30,8 +30,9 @@ pub struct DelayedFilter {
     step_ns: i64,
     /// Process noise spectral densities squared, per state.
     q: [f64; N],
-    /// Magnetometer-bias noise per radian turned (rad²/rad).
+    /// Magnetometer- and gyro-bias noise per radian turned (rad²/rad, (rad/s)²/rad).
     q_bpsi_turn: f64,
+    q_bg_turn: f64,
     /// Variances used when a numerical fault forces a covariance reset.
     fallback_var: [f64; N],
     init_cfg: crate::config::InitConfig,
@@ -99,11 +100,13 @@ impl DelayedFilter {
             integration_s: 0.0,
             stale: true,
             sonar_invalid: true,
+            bad_interval: false,
         };
         Self {
             step_ns: i64::from(cfg.step_us) * 1000,
             q,
             q_bpsi_turn: sq(p.mag_bias_turn_rad_rtrad),
+            q_bg_turn: sq(p.gyro_bias_turn_rps_rtrad),
             fallback_var,
             init_cfg: cfg.init.clone(),
             mag_noise_rad: cfg.mag.heading_noise_rad,
@@ -174,7 +177,9 @@ impl DelayedFilter {
             let end = next_grid.min(t_ns);
             let dt = (end - self.ekf.t_ns) as f64 * 1e-9;
             let mut q = self.q;
-            q[BPSI] += self.q_bpsi_turn * self.ekf.x[W].abs();
+            let turn_rate = self.ekf.x[W].abs();
+            q[BPSI] += self.q_bpsi_turn * turn_rate;
+            q[BG] += self.q_bg_turn * turn_rate;
             self.ekf.predict(dt, &q);
             self.ekf.t_ns = end;
             if self.ekf.condition().is_err() {

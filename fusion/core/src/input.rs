@@ -95,6 +95,9 @@ pub struct FlowMeas {
     pub stale: bool,
     /// The sonar reading is outside its valid range.
     pub sonar_invalid: bool,
+    /// The integration window is outside what the device produces in normal operation (the
+    /// producer knows its read and frame periods).
+    pub bad_interval: bool,
 }
 
 /// One calibrated magnetometer reading in the body frame (FRD), normalised so that |w| ≈ 1.

@@ -192,6 +192,7 @@ mod tests {
                 integration_s: 0.004,
                 stale: false,
                 sonar_invalid: false,
+                bad_interval: false,
             }),
         };
         assert_eq!(

@@ -199,6 +199,7 @@ fn any_measurement() -> impl Strategy<Value = Measurement> {
                 integration_s: 0.004,
                 stale,
                 sonar_invalid: false,
+                bad_interval: false,
             })
         });
     let mag = (any_f64(), any_f64(), any_f64(), any::<bool>()).prop_map(|(x, y, z, ov)| {

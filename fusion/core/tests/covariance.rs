@@ -71,7 +71,7 @@ proptest! {
                 prop_assert!(out.cov.iter().all(|v| v.is_finite()));
                 steps += 1;
                 // Every 3rd step (an eigen-decomposition each is slow in a debug build).
-                if steps % 3 != 0 {
+                if !steps.is_multiple_of(3) {
                     continue;
                 }
                 if let Some((_, p, _)) = f.delayed_state() {

@@ -72,6 +72,7 @@ pub fn flow(s: &FlowSample, generation: u32) -> Measurement {
             integration_s: s.integration_us as f64 * 1e-6,
             stale: s.has(FlowSample::FLAG_STALE),
             sonar_invalid: s.has(FlowSample::FLAG_SONAR_INVALID),
+            bad_interval: s.has(FlowSample::FLAG_BAD_INTERVAL),
         }),
     }
 }

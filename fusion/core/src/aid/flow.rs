@@ -28,11 +28,7 @@ pub fn check_flow(cfg: &FlowConfig, m: &FlowMeas) -> Result<f64, Unusable> {
     if m.quality < cfg.min_quality {
         return Err(Unusable::LowQuality);
     }
-    let (lo, hi) = (
-        cfg.nominal_interval_s * (1.0 - cfg.interval_tolerance),
-        cfg.nominal_interval_s * (1.0 + cfg.interval_tolerance),
-    );
-    if !(m.integration_s >= lo && m.integration_s <= hi) {
+    if m.bad_interval || !(m.integration_s > 0.0 && m.integration_s <= MAX_WINDOW_S) {
         return Err(Unusable::Interval);
     }
     let [vx, vy] = m.velocity_body_mps;
@@ -40,10 +36,17 @@ pub fn check_flow(cfg: &FlowConfig, m: &FlowMeas) -> Result<f64, Unusable> {
     if !(vx * vx + vy * vy <= v_max * v_max) {
         return Err(Unusable::TooFast);
     }
-    let qmin = f64::from(cfg.min_quality);
-    let w = ((f64::from(m.quality) - qmin) / (255.0 - qmin).max(1.0)).clamp(0.0, 1.0);
-    let sigma_los = cfg.los_noise_min_rps * w + cfg.los_noise_max_rps * (1.0 - w);
-    Ok(sigma_los * d)
+    let sigma_los = cfg.los_noise_rps * 255.0 / f64::from(m.quality.max(cfg.min_quality).max(1));
+    Ok(sigma_los * d * window_noise_factor(cfg, m.integration_s))
+}
+
+/// ECL's longest accepted integration window.
+const MAX_WINDOW_S: f64 = 0.2;
+
+/// Noise of an integral over `window_s` relative to one over the nominal window: per-frame
+/// errors add up as √frames, the rate divides by the window, so σ ∝ 1/√window.
+fn window_noise_factor(cfg: &FlowConfig, window_s: f64) -> f64 {
+    libm::sqrt(cfg.nominal_interval_s / window_s)
 }
 
 /// Per-sample gyro checks (the gyro integrates even in bad light, but not in a stale frame).
@@ -51,7 +54,7 @@ pub fn check_gyro(cfg: &FlowConfig, m: &FlowMeas) -> Result<(), Unusable> {
     if m.stale {
         return Err(Unusable::Stale);
     }
-    if !(m.integration_s > 0.0 && m.integration_s <= 0.2) {
+    if m.bad_interval || !(m.integration_s > 0.0 && m.integration_s <= MAX_WINDOW_S) {
         return Err(Unusable::Interval);
     }
     if !(m.yaw_rate_rps.abs() <= cfg.max_yaw_rate_rps) {
@@ -60,29 +63,35 @@ pub fn check_gyro(cfg: &FlowConfig, m: &FlowMeas) -> Result<(), Unusable> {
     Ok(())
 }
 
-/// Running mean of usable samples.
+/// Running time-weighted mean of usable samples: each sample is a rate integrated over its
+/// window, so Σ(rate·T)/ΣT is the rate over the whole span (the integral's rounding errors
+/// then partly cancel between the short and long windows, instead of the short ones counting
+/// as much as the long ones).
 #[derive(Debug, Clone, Copy, Default)]
 struct Accumulator {
     n: u32,
     sum: [f64; 2],
+    sum_t: f64,
+    /// Σ T²·σ² of the rates.
     sum_var: f64,
     t_last_ns: i64,
 }
 
 impl Accumulator {
-    fn add(&mut self, z: [f64; 2], var: f64, t_ns: i64) {
+    fn add(&mut self, z: [f64; 2], var: f64, window_s: f64, t_ns: i64) {
         self.n += 1;
-        self.sum[0] += z[0];
-        self.sum[1] += z[1];
-        self.sum_var += var;
+        self.sum[0] += z[0] * window_s;
+        self.sum[1] += z[1] * window_s;
+        self.sum_t += window_s;
+        self.sum_var += var * window_s * window_s;
         self.t_last_ns = t_ns;
     }
     /// Mean and variance of the mean.
     fn take(&mut self) -> ([f64; 2], f64, u32) {
-        let n = f64::from(self.n.max(1));
+        let t = if self.sum_t > 0.0 { self.sum_t } else { 1.0 };
         let out = (
-            [self.sum[0] / n, self.sum[1] / n],
-            self.sum_var / (n * n),
+            [self.sum[0] / t, self.sum[1] / t],
+            self.sum_var / (t * t),
             self.n,
         );
         *self = Self::default();
@@ -143,8 +152,17 @@ impl FlowAid {
         }
         match check_gyro(&self.cfg, m) {
             Ok(()) => {
-                let var = self.cfg.gyro_noise_rps * self.cfg.gyro_noise_rps;
-                self.gyro_acc.add([m.yaw_rate_rps, 0.0], var, t_ns);
+                let t = m.integration_s;
+                let white = self.cfg.gyro_noise_rps * window_noise_factor(&self.cfg, t);
+                let quant = self.cfg.gyro_quantum_rad / (t * libm::sqrt(12.0));
+                // Zero counts: the bias is below the resolution and absent from the reading.
+                let zero = (m.yaw_rate_rps * t).abs() < 0.5 * self.cfg.gyro_quantum_rad;
+                self.gyro_acc.add(
+                    [m.yaw_rate_rps, if zero { 0.0 } else { 1.0 }],
+                    white * white + quant * quant,
+                    t,
+                    t_ns,
+                );
                 if self.gyro_acc.n >= self.cfg.gyro_decimation {
                     self.fuse_gyro(ekf, t_ns);
                 }
@@ -157,7 +175,8 @@ impl FlowAid {
                 if self.flow_acc.n > 0 && t_ns - self.flow_acc.t_last_ns > gap_ns {
                     self.fuse_flow(ekf, t_ns, scale_observable);
                 }
-                self.flow_acc.add(m.velocity_body_mps, sigma * sigma, t_ns);
+                self.flow_acc
+                    .add(m.velocity_body_mps, sigma * sigma, m.integration_s, t_ns);
                 if self.flow_acc.n >= self.cfg.decimation {
                     self.fuse_flow(ekf, t_ns, scale_observable);
                 }
@@ -179,8 +198,10 @@ impl FlowAid {
 
     fn fuse_gyro(&mut self, ekf: &mut Ekf, t_ns: i64) {
         let (z, r, n) = self.gyro_acc.take();
-        let h = row(&[(W, 1.0), (BG, 1.0)]);
-        let nu = z[0] - (ekf.x[W] + ekf.x[BG]);
+        // z[1]: the fraction of the averaged readings in which the bias is visible.
+        let bias_share = z[1];
+        let h = row(&[(W, 1.0), (BG, bias_share)]);
+        let nu = z[0] - (ekf.x[W] + bias_share * ekf.x[BG]);
         let s = ekf.innovation_variance(&h, r);
         let gate = self.cfg.gyro_gate_sd;
         let ratio = nu * nu / (gate * gate * s);
@@ -249,7 +270,14 @@ pub fn sample_motion(
     k_f: f64,
     b_g: f64,
 ) -> (Option<f64>, Option<f64>) {
-    let w = check_gyro(cfg, m).ok().map(|()| m.yaw_rate_rps - b_g);
+    let w = check_gyro(cfg, m).ok().map(|()| {
+        // A zero reading carries no bias (see `FlowConfig::gyro_quantum_rad`).
+        if (m.yaw_rate_rps * m.integration_s).abs() < 0.5 * cfg.gyro_quantum_rad {
+            0.0
+        } else {
+            m.yaw_rate_rps - b_g
+        }
+    });
     let v = check_flow(cfg, m).ok().map(|_| {
         // v_s,x = k_f (v − ω r_y)  ⇒  v = v_s,x / k_f + ω r_y
         let w_for_arm = w.unwrap_or(0.0);
@@ -272,6 +300,7 @@ mod tests {
             integration_s: 0.004,
             stale: false,
             sonar_invalid: false,
+            bad_interval: false,
         }
     }
 
@@ -293,8 +322,8 @@ mod tests {
         let cfg = FlowConfig::default();
         let good = check_flow(&cfg, &sample([0.5, 0.0], 0.0, 255)).unwrap();
         let poor = check_flow(&cfg, &sample([0.5, 0.0], 0.0, 1)).unwrap();
-        assert!((good - cfg.los_noise_min_rps * 0.3).abs() < 1e-12);
-        assert!((poor - cfg.los_noise_max_rps * 0.3).abs() < 1e-12);
+        assert!((good - cfg.los_noise_rps * 0.3).abs() < 1e-12);
+        assert!((poor - cfg.los_noise_rps * 255.0 * 0.3).abs() < 1e-12);
         assert_eq!(
             check_flow(&cfg, &sample([0.5, 0.0], 0.0, 0)),
             Err(Unusable::LowQuality)
@@ -311,8 +340,14 @@ mod tests {
             "the gyro does not need the sonar"
         );
         let mut s = sample([0.5, 0.0], 0.0, 200);
-        s.integration_s = 0.008;
+        s.bad_interval = true;
         assert_eq!(check_flow(&cfg, &s), Err(Unusable::Interval));
+        assert_eq!(check_gyro(&cfg, &s), Err(Unusable::Interval));
+        // A one-frame window (2.5 ms) is normal, just noisier.
+        let mut s = sample([0.5, 0.0], 0.0, 255);
+        s.integration_s = 0.0025;
+        let short = check_flow(&cfg, &s).unwrap();
+        assert!((short / good - (0.004f64 / 0.0025).sqrt()).abs() < 1e-12);
         assert_eq!(
             check_flow(&cfg, &sample([1.2, 0.0], 0.0, 200)),
             Err(Unusable::TooFast)
@@ -369,10 +404,26 @@ mod tests {
         let mut e = ekf(0.0, 0.0);
         e.p[(W, W)] = 1e-8; // yaw rate known to be zero
         e.p[(BG, BG)] = 4e-4;
+        // Turning at 0.3 rad/s (known from elsewhere), the gyro reads 0.304: whole counts.
+        e.x[W] = 0.3;
         for i in 0..500 {
-            a.process(&mut e, &sample([0.0, 0.0], 0.004, 200), i * 4_000_000, true);
+            a.process(
+                &mut e,
+                &sample([0.0, 0.075], 0.3040, 200),
+                i * 4_000_000,
+                true,
+            );
         }
         assert!((e.x[BG] - 0.004).abs() < 5e-4, "{}", e.x[BG]);
+        // Straight, the bias is below one count per window: the gyro reads 0 and the bias
+        // estimate stays, the yaw rate goes to 0.
+        let b = e.x[BG];
+        e.p[(W, W)] = 1e-2;
+        for i in 500..1000 {
+            a.process(&mut e, &sample([0.0, 0.0], 0.0, 200), i * 4_000_000, true);
+        }
+        assert!((e.x[BG] - b).abs() < 2e-4, "{} vs {b}", e.x[BG]);
+        assert!(e.x[W].abs() < 2e-3, "{}", e.x[W]);
     }
 
     #[test]

@@ -50,6 +50,54 @@ pub enum Unusable {
     NoSpeedInformation,
 }
 
+impl Unusable {
+    pub const COUNT: usize = 16;
+
+    pub const ALL: [Unusable; Self::COUNT] = [
+        Self::Disabled,
+        Self::NotInitialised,
+        Self::NoFix,
+        Self::QualityChecks,
+        Self::NotNeeded,
+        Self::LowQuality,
+        Self::Stale,
+        Self::Sonar,
+        Self::Interval,
+        Self::TooFast,
+        Self::Overflow,
+        Self::Uncalibrated,
+        Self::FieldNorm,
+        Self::Disturbance,
+        Self::FirstEdge,
+        Self::NoSpeedInformation,
+    ];
+
+    pub fn index(self) -> usize {
+        self as usize
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Disabled => "disabled",
+            Self::NotInitialised => "not_initialised",
+            Self::NoFix => "no_fix",
+            Self::QualityChecks => "quality_checks",
+            Self::NotNeeded => "not_needed",
+            Self::LowQuality => "low_quality",
+            Self::Stale => "stale",
+            Self::Sonar => "sonar",
+            Self::Interval => "interval",
+            Self::TooFast => "too_fast",
+            Self::Overflow => "overflow",
+            Self::Uncalibrated => "uncalibrated",
+            Self::FieldNorm => "field_norm",
+            Self::Disturbance => "disturbance",
+            Self::FirstEdge => "first_edge",
+            Self::NoSpeedInformation => "no_speed_information",
+        }
+    }
+}
+
 /// The last thing that happened to a source.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Outcome {
@@ -89,6 +137,8 @@ pub struct AidRecord {
     pub fused: u32,
     pub rejected: u32,
     pub unusable: u32,
+    /// `unusable` broken down by [`Unusable::index`].
+    pub unusable_by_reason: [u32; Unusable::COUNT],
     pub faults: u32,
 }
 
@@ -109,6 +159,7 @@ impl Default for AidRecord {
             fused: 0,
             rejected: 0,
             unusable: 0,
+            unusable_by_reason: [0; Unusable::COUNT],
             faults: 0,
         }
     }
@@ -165,6 +216,8 @@ impl AidRecord {
     pub(crate) fn unusable(&mut self, why: Unusable, n: u32) {
         self.last_outcome = Outcome::Unusable(why);
         self.unusable = self.unusable.saturating_add(n);
+        let r = &mut self.unusable_by_reason[why.index()];
+        *r = r.saturating_add(n);
     }
 
     pub(crate) fn fault(&mut self) {
@@ -229,6 +282,18 @@ pub(crate) fn innovation_cov2(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_unusable_reason_has_its_own_slot() {
+        for (i, u) in Unusable::ALL.iter().enumerate() {
+            assert_eq!(u.index(), i);
+        }
+        let mut r = AidRecord::default();
+        r.unusable(Unusable::Interval, 3);
+        r.unusable(Unusable::Stale, 1);
+        assert_eq!(r.unusable, 4);
+        assert_eq!(r.unusable_by_reason[Unusable::Interval.index()], 3);
+    }
 
     #[test]
     fn nis_of_identity_is_the_squared_norm() {

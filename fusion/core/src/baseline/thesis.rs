@@ -67,6 +67,11 @@ impl LineKf {
         }
     }
 
+    /// Starts at `position` with zero velocity and variances [position, velocity].
+    pub fn with_variances(kind: ThesisFilter, position: f64, var: [f64; 2], t_ns: i64) -> Self {
+        Self::new(kind, position, M2::new(var[0], 0.0, 0.0, var[1]), t_ns)
+    }
+
     /// `x ← F x`, `P ← F P Fᵀ + Q` with F = [[1, dt], [0, 1]].
     pub fn predict_to(&mut self, t_ns: i64) {
         if t_ns <= self.t_ns {

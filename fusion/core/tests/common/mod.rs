@@ -144,7 +144,9 @@ fn flow(scn: &Scenario, tr: &Trajectory, dur: f64, out: &mut Vec<Timed>) {
                 vb[1] * f.scale_true + rng.normal(los_noise * noise_mult) * h,
             ]
         };
-        let gyro = s.yaw_rate_rps + f.gyro_bias_rps[2] + rng.normal(f.gyro_noise_rps);
+        // The integral frame carries rad × 1e4 as an integer, like the device.
+        let gyro_rate = s.yaw_rate_rps + f.gyro_bias_rps[2] + rng.normal(f.gyro_noise_rps);
+        let gyro = libm::round(gyro_rate * period * 1e4) / 1e4 / period;
         out.push(Timed {
             t_arrival_ns: ns(t_read) + 300_000,
             m: Measurement {
@@ -159,6 +161,7 @@ fn flow(scn: &Scenario, tr: &Trajectory, dur: f64, out: &mut Vec<Timed>) {
                     integration_s: period,
                     stale,
                     sonar_invalid: false,
+                    bad_interval: false,
                 }),
             },
         });
@@ -180,8 +183,8 @@ pub fn mag_field(scn: &Scenario, s: &TruthState) -> [f64; 3] {
         let r = libm::hypot(s.x_m - d.center_m[0], s.y_m - d.center_m[1]);
         if r < d.radius_m {
             let k = (1.0 - r / d.radius_m) / m.field_gauss;
-            for i in 0..3 {
-                earth[i] += k * d.field_gauss[i];
+            for (e, f) in earth.iter_mut().zip(d.field_gauss) {
+                *e += k * f;
             }
         }
     }

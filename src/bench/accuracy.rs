@@ -1,0 +1,434 @@
+//! `agriloc bench accuracy`: the fusion core (and, on straight runs, the study's linear
+//! filters) on simulated scenarios, against the simulator's ground truth.
+
+use std::io::Write;
+use std::path::Path;
+
+use agriloc_fusion::baseline::{LineKf, ThesisFilter};
+use agriloc_fusion::{Fusion, FusionConfig, MeasurementKind, Sensor};
+use agriloc_scenario::{RowLine, Scenario};
+use serde_json::{Map, Value, json};
+
+use super::metrics::{Evaluator, Sample};
+use super::record::{Recording, record, replay_steps};
+
+/// The default scenarios: the study's straight line, the field, the stress test.
+pub const DEFAULT_SCENARIOS: [&str; 3] = ["thesis-straight", "field", "stress"];
+
+/// The filter configuration for a scenario: `base` with the robot's mounting and the site's
+/// declination taken from the scenario (they are facts about the robot and the field, which a
+/// real deployment configures the same way).
+pub fn config_for(base: &FusionConfig, scn: &Scenario) -> FusionConfig {
+    let mut c = base.clone();
+    c.gnss.lever_arm_m = scn.gnss.lever_arm_m;
+    c.flow.position_m = scn.flow.position_m;
+    c.wheel.lateral_m = scn.odom.wheel_lateral_m;
+    c.mag.declination_deg = scn.mag.declination_deg;
+    c
+}
+
+fn per_sensor(v: [u32; 4]) -> Value {
+    let mut m = Map::new();
+    for s in Sensor::ALL {
+        let name = match s {
+            Sensor::Gnss => "gnss",
+            Sensor::Flow => "flow",
+            Sensor::Mag => "mag",
+            Sensor::Wheel => "wheel",
+        };
+        m.insert(name.into(), json!(v[s.index()]));
+    }
+    Value::Object(m)
+}
+
+/// Runs the fusion core over a recording; with `trace`, every step goes to that CSV file.
+fn run_fusion(rec: &Recording, cfg: &FusionConfig, trace: Option<&Path>) -> Result<Value, String> {
+    let mut fusion = Fusion::new(cfg.clone()).map_err(|e| e.to_string())?;
+    let mut csv = match trace {
+        Some(p) => {
+            let f = std::fs::File::create(p).map_err(|e| format!("{}: {e}", p.display()))?;
+            let mut w = std::io::BufWriter::new(f);
+            writeln!(
+                w,
+                "t_s,x_m,y_m,heading_rad,speed_mps,yaw_rate_rps,true_x_m,true_y_m,true_heading_rad,err_m,heading_err_deg,sigma_xy_m,flags,rtk_state,true_yaw_rate_rps,delayed_yaw_rate_rps,gyro_bias_rps,flow_scale,wheel_scale,mag_bias_rad,nees_xy,sigma_heading_rad,sigma_speed_mps,sigma_gyro_bias_rps,sigma_flow_scale,sigma_wheel_scale"
+            )
+            .map_err(|e| e.to_string())?;
+            Some(w)
+        }
+        None => None,
+    };
+    let mut eval = Evaluator::new(&rec.ctx);
+    let mut last = None;
+    let mut timer_steps = 0u64;
+    replay_steps(&mut fusion, &rec.inputs, |fusion, t_k, trigger| {
+        let o = &fusion.step(t_k, trigger);
+        timer_steps += u64::from(trigger == agriloc_fusion::Trigger::Timer);
+        let (a, b, d) = (o.cov[0], o.cov[1], o.cov[6]);
+        let t = rec.ctx.scenario_time_s(o.t_ns.max(0) as u64);
+        let truth = rec.ctx.trajectory.state_at(t);
+        let (ex, ey) = (o.x_m - truth.x_m, o.y_m - truth.y_m);
+        let det = a * d - b * b;
+        let nees = (det > 0.0).then(|| ((d * ex * ex - 2.0 * b * ex * ey + a * ey * ey) / det, 2));
+        eval.observe(&Sample {
+            t_ns: o.t_ns,
+            x_m: o.x_m,
+            y_m: o.y_m,
+            heading_rad: Some(o.heading_rad),
+            nees,
+            valid: o.is_valid(),
+        });
+        if let Some(w) = &mut csv {
+            let (x, sd) =
+                fusion
+                    .delayed_state()
+                    .map_or(([f64::NAN; 9], [f64::NAN; 9]), |(x, p, _)| {
+                        let mut a = [0.0; 9];
+                        a.copy_from_slice(x.as_slice());
+                        let sd = core::array::from_fn(|i| p[(i, i)].sqrt());
+                        (a, sd)
+                    });
+            let _ = writeln!(
+                w,
+                "{t:.4},{:.5},{:.5},{:.6},{:.4},{:.5},{:.5},{:.5},{:.6},{:.5},{:.4},{:.5},{:#x},{},{:.5},{:.5},{:.6},{:.5},{:.5},{:.5},{:.3},{:.6},{:.5},{:.6},{:.6},{:.6}",
+                o.x_m,
+                o.y_m,
+                o.heading_rad,
+                o.speed_mps,
+                o.yaw_rate_rps,
+                truth.x_m,
+                truth.y_m,
+                truth.heading_rad,
+                ex.hypot(ey),
+                agriloc_scenario::wrap_pi(o.heading_rad - truth.heading_rad).to_degrees(),
+                o.sigma_xy_m(),
+                o.status.flags,
+                o.status.rtk_state,
+                truth.yaw_rate_rps,
+                x[4],
+                x[5],
+                x[6],
+                x[7],
+                x[8],
+                nees.map_or(f64::NAN, |(n, _)| n),
+                sd[2],
+                sd[3],
+                sd[5],
+                sd[6],
+                sd[7]
+            );
+        }
+        last = Some(*o);
+    });
+    let mut v = eval.finish();
+    let st = last.map(|o| o.status).unwrap_or_default();
+    let obj = v.as_object_mut().ok_or("metrics are not an object")?;
+    obj.insert("rejected".into(), per_sensor(st.rejected));
+    obj.insert("unusable".into(), per_sensor(st.unusable));
+    obj.insert("invalid".into(), per_sensor(st.invalid));
+    obj.insert("late".into(), per_sensor(st.late));
+    obj.insert("fused".into(), per_sensor(st.fused));
+    obj.insert(
+        "wheel_slip_rejections".into(),
+        json!(fusion.wheel_slip_rejections()),
+    );
+    obj.insert("cov_resets".into(), json!(st.cov_resets));
+    obj.insert("pos_resets".into(), json!(st.pos_resets));
+    obj.insert("timer_steps".into(), json!(timer_steps));
+    let records = fusion.aid_records();
+    let mut reasons = Map::new();
+    for (name, r) in [
+        ("gnss_pos", records.gnss_pos),
+        ("gnss_vel", records.gnss_vel),
+        ("flow", records.flow),
+        ("gyro", records.gyro),
+        ("mag", records.mag),
+        ("wheel", records.wheel),
+    ] {
+        let mut m = Map::new();
+        for u in agriloc_fusion::aid::Unusable::ALL {
+            let n = r.unusable_by_reason[u.index()];
+            if n > 0 {
+                m.insert(u.name().into(), json!(n));
+            }
+        }
+        m.insert("fused".into(), json!(r.fused));
+        m.insert("rejected".into(), json!(r.rejected));
+        reasons.insert(name.into(), Value::Object(m));
+    }
+    obj.insert("aid_sources".into(), Value::Object(reasons));
+    if let Some((x, _, _)) = fusion.delayed_state() {
+        obj.insert(
+            "final_estimates".into(),
+            json!({
+                "gyro_bias_rps": x[5],
+                "flow_scale": x[6],
+                "wheel_scale": x[7],
+                "mag_bias_rad": x[8],
+            }),
+        );
+    }
+    Ok(v)
+}
+
+/// Runs one of the study's linear filters along the (single) row: GNSS antenna positions
+/// projected on the row, flow forward speed, in arrival order (the study compensated no
+/// latency), evaluated at every flow sample like the EKF.
+fn run_baseline(rec: &Recording, kind: ThesisFilter, row: &RowLine) -> Value {
+    let scn = &rec.ctx.scenario;
+    let (dir_x, dir_y) = (row.heading_rad.cos(), row.heading_rad.sin());
+    let [lx, ly] = scn.gnss.lever_arm_m;
+    let r_pos = kind.noise().1[0];
+    let mut kf: Option<LineKf> = None;
+    let mut eval = Evaluator::new(&rec.ctx);
+    for x in &rec.inputs {
+        match &x.m.kind {
+            MeasurementKind::Gnss(g) if g.gnss_fix_ok && g.fix_type >= 3 => {
+                // Reference point under the antenna, with the row's heading.
+                let e = g.enu_m[0] - (lx * dir_x - ly * dir_y) - row.start[0];
+                let n = g.enu_m[1] - (lx * dir_y + ly * dir_x) - row.start[1];
+                let along = e * dir_x + n * dir_y;
+                match &mut kf {
+                    None => {
+                        // Start from the first fix, speed unknown (1 m/s σ).
+                        kf = Some(LineKf::with_variances(
+                            kind,
+                            along,
+                            [r_pos, 1.0],
+                            x.m.t_meas_ns,
+                        ));
+                    }
+                    Some(k) => {
+                        k.predict_to(x.m.t_meas_ns);
+                        k.update_position(along);
+                    }
+                }
+            }
+            MeasurementKind::Flow(f) => {
+                let Some(k) = &mut kf else { continue };
+                k.predict_to(x.m.t_meas_ns);
+                if !f.stale && f.quality > 0 && !f.sonar_invalid {
+                    k.update_velocity(f.velocity_body_mps[0]);
+                }
+                let s = k.x[0];
+                let t = rec.ctx.scenario_time_s(k.t_ns.max(0) as u64);
+                let truth = rec.ctx.trajectory.state_at(t);
+                let along_truth =
+                    (truth.x_m - row.start[0]) * dir_x + (truth.y_m - row.start[1]) * dir_y;
+                let e = s - along_truth;
+                eval.observe(&Sample {
+                    t_ns: k.t_ns,
+                    x_m: row.start[0] + s * dir_x,
+                    y_m: row.start[1] + s * dir_y,
+                    heading_rad: None,
+                    nees: (k.p[(0, 0)] > 0.0).then(|| (e * e / k.p[(0, 0)], 1)),
+                    valid: true,
+                });
+            }
+            _ => {}
+        }
+    }
+    eval.finish()
+}
+
+/// All result rows of one scenario, and the sensors' error statistics. With `trace_dir`, the
+/// EKF's every step is written to `<trace_dir>/<scenario>.csv`.
+pub fn evaluate(
+    scn: &Scenario,
+    seed: Option<u64>,
+    base: &FusionConfig,
+    trace_dir: Option<&Path>,
+) -> Result<(Vec<Value>, Value), String> {
+    let rec = record(scn, seed)?;
+    let mut rows = Vec::new();
+    let tag = |mut v: Value, filter: &str| {
+        if let Some(o) = v.as_object_mut() {
+            let mut m = Map::new();
+            m.insert("scenario".into(), json!(scn.name));
+            m.insert("filter".into(), json!(filter));
+            m.insert("seed".into(), json!(rec.ctx.seed));
+            m.append(o);
+            v = Value::Object(m);
+        }
+        v
+    };
+    let trace = trace_dir.map(|d| d.join(format!("{}.csv", scn.name)));
+    let mut ekf = run_fusion(&rec, &config_for(base, scn), trace.as_deref())?;
+    if let Some(o) = ekf.as_object_mut() {
+        o.insert(
+            "sensor_samples".into(),
+            json!({
+                "gnss": rec.samples[0],
+                "flow": rec.samples[1],
+                "mag": rec.samples[2],
+                "wheel": rec.samples[3],
+                "gnss_without_position": rec.gnss_without_position,
+                "poll_errors": rec.poll_errors,
+            }),
+        );
+    }
+    rows.push(tag(ekf, "agriloc-ekf"));
+    if scn.trajectory.rows == 1
+        && let Some(row) = rec.ctx.trajectory.rows().first().copied()
+    {
+        for kind in ThesisFilter::ALL {
+            rows.push(tag(run_baseline(&rec, kind, &row), kind.name()));
+        }
+    }
+    Ok((rows, super::sensors::statistics(&rec)))
+}
+
+fn num(v: &Value, k: &str) -> Option<f64> {
+    v.get(k).and_then(Value::as_f64)
+}
+
+fn cell(v: Option<f64>, scale: f64, prec: usize) -> String {
+    v.map_or_else(|| "–".into(), |x| format!("{:.*}", prec, x * scale))
+}
+
+/// The human-readable table.
+pub fn print_table(rows: &[Value]) {
+    println!(
+        "{:<16} {:<13} {:>7} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>6} {:>7} {:>7}  rejected g/f/m/w",
+        "scenario",
+        "filter",
+        "dist m",
+        "ATE cm",
+        "fixed cm",
+        "max cm",
+        "outage",
+        "jump",
+        "hdg °",
+        "NEES",
+        "dist %",
+        "XTE cm"
+    );
+    for r in rows {
+        let rej = r.get("rejected").map_or_else(String::new, |j| {
+            ["gnss", "flow", "mag", "wheel"]
+                .iter()
+                .map(|k| j.get(*k).and_then(Value::as_u64).unwrap_or(0).to_string())
+                .collect::<Vec<_>>()
+                .join("/")
+        });
+        println!(
+            "{:<16} {:<13} {:>7} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>6} {:>7} {:>7}  {}",
+            r.get("scenario").and_then(Value::as_str).unwrap_or(""),
+            r.get("filter").and_then(Value::as_str).unwrap_or(""),
+            cell(num(r, "distance_m"), 1.0, 1),
+            cell(num(r, "ate_rmse_m"), 100.0, 2),
+            cell(num(r, "ate_rmse_fixed_m"), 100.0, 2),
+            cell(num(r, "max_err_m"), 100.0, 2),
+            cell(num(r, "outage_end_err_m"), 100.0, 2),
+            cell(num(r, "jump_on_reacquire_m"), 100.0, 2),
+            cell(num(r, "heading_rmse_deg"), 1.0, 3),
+            cell(num(r, "nees_in_band"), 100.0, 1),
+            cell(num(r, "distance_err_pct"), 1.0, 3),
+            cell(num(r, "xte_rms_m"), 100.0, 2),
+            rej,
+        );
+    }
+    println!(
+        "(ATE = RMSE of all valid steps; fixed = while RTK fixed ≥ 3 s; outage = error at the end of the \
+         first no-fix window; jump = largest step-to-step change of the error within 5 s after a \
+         window without RTK fixed; NEES = % of steps inside the 95 % χ² band; dist % = straight \
+         runs only; all in cm unless marked)"
+    );
+}
+
+/// The issue's targets, achieved vs target, for the EKF rows.
+pub fn print_targets(rows: &[Value]) {
+    println!("\ntargets (agriloc-ekf)");
+    let ekf: Vec<&Value> = rows
+        .iter()
+        .filter(|r| r.get("filter").and_then(Value::as_str) == Some("agriloc-ekf"))
+        .collect();
+    let name = |r: &Value| {
+        r.get("scenario")
+            .and_then(Value::as_str)
+            .unwrap_or("")
+            .to_owned()
+    };
+    let line =
+        |what: &str, r: &Value, v: Option<f64>, target: f64, le: bool, unit: &str, scale: f64| {
+            if let Some(v) = v {
+                let ok = if le { v <= target } else { v >= target };
+                println!(
+                    "  {:<34} {:<16} {:>9.3} {unit:<3} (target {} {:.3}) {}",
+                    what,
+                    name(r),
+                    v * scale,
+                    if le { "≤" } else { "≥" },
+                    target * scale,
+                    if ok { "met" } else { "MISSED" }
+                );
+            }
+        };
+    for r in &ekf {
+        line(
+            "ATE RMSE while RTK fixed",
+            r,
+            num(r, "ate_rmse_fixed_m"),
+            0.02,
+            true,
+            "cm",
+            100.0,
+        );
+        let thirty = r
+            .get("outages")
+            .and_then(Value::as_array)
+            .and_then(|a| {
+                a.iter().find(|w| {
+                    w.get("state").and_then(Value::as_str) == Some("none")
+                        && (num(w, "to_s").unwrap_or(0.0) - num(w, "from_s").unwrap_or(0.0) - 30.0)
+                            .abs()
+                            < 1e-6
+                })
+            })
+            .and_then(|w| num(w, "end_err_m"));
+        line(
+            "error at the end of a 30 s outage",
+            r,
+            thirty,
+            0.10,
+            true,
+            "cm",
+            100.0,
+        );
+        line(
+            "jump on reacquisition",
+            r,
+            num(r, "jump_on_reacquire_m"),
+            0.03,
+            true,
+            "cm",
+            100.0,
+        );
+        line(
+            "heading RMSE",
+            r,
+            num(r, "heading_rmse_deg"),
+            1.0,
+            true,
+            "°",
+            1.0,
+        );
+        line(
+            "distance error (straight run)",
+            r,
+            num(r, "distance_err_pct"),
+            0.1,
+            true,
+            "%",
+            1.0,
+        );
+        line(
+            "NEES inside its 95 % band",
+            r,
+            num(r, "nees_in_band"),
+            0.90,
+            false,
+            "%",
+            100.0,
+        );
+    }
+}

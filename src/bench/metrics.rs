@@ -1,0 +1,224 @@
+//! Error metrics against the simulator's ground truth (fusion.md §7).
+
+use agriloc_producer_runtime::SimContext;
+use agriloc_scenario::{RtkState, SegmentKind, Trajectory, wrap_pi};
+use serde_json::{Value, json};
+
+/// 95 % two-sided χ² bands (2.5 % and 97.5 % quantiles) for 1 and 2 degrees of freedom.
+pub const NEES_BAND_1: (f64, f64) = (0.000_982, 5.024);
+pub const NEES_BAND_2: (f64, f64) = (0.050_6, 7.378);
+
+/// After a window without RTK fixed, jumps are looked for this long after it ends.
+const REACQUIRE_WINDOW_S: f64 = 5.0;
+/// "While RTK fixed" = fixed for at least this long (the filter's fixed hold is 1 s).
+const FIXED_SETTLED_S: f64 = 3.0;
+
+/// One evaluated output.
+#[derive(Debug, Clone, Copy)]
+pub struct Sample {
+    pub t_ns: i64,
+    pub x_m: f64,
+    pub y_m: f64,
+    /// `None` for filters without a heading.
+    pub heading_rad: Option<f64>,
+    /// Normalised estimation error squared and its degrees of freedom.
+    pub nees: Option<(f64, usize)>,
+    pub valid: bool,
+}
+
+/// A window of the scenario without RTK fixed.
+#[derive(Debug, Clone)]
+struct Window {
+    from_s: f64,
+    to_s: f64,
+    state: &'static str,
+    end_err_m: Option<f64>,
+    peak_err_m: f64,
+    jump_m: f64,
+    /// Seconds after the window until the error is below 2 cm again.
+    reconverged_after_s: Option<f64>,
+}
+
+/// Accumulates the metrics of one filter on one scenario.
+pub struct Evaluator {
+    ctx: SimContext,
+    tr: Trajectory,
+    steps: u64,
+    valid: u64,
+    sum_e2: f64,
+    sum_e2_fixed: f64,
+    n_fixed: u64,
+    max_err: f64,
+    sum_h2: f64,
+    n_h: u64,
+    nees_in: u64,
+    n_nees: u64,
+    sum_xte2: f64,
+    n_xte: u64,
+    windows: Vec<Window>,
+    prev_err: Option<(f64, f64)>,
+    /// (time, pose) at motion start, at the stop, and at the end (straight runs).
+    start: Option<(f64, f64)>,
+    stop: Option<(f64, f64)>,
+    end: Option<(f64, f64)>,
+}
+
+impl Evaluator {
+    pub fn new(ctx: &SimContext) -> Self {
+        let windows = ctx
+            .scenario
+            .gnss
+            .windows
+            .iter()
+            .filter(|w| w.state != RtkState::Fixed)
+            .map(|w| Window {
+                from_s: w.from_s,
+                to_s: w.to_s,
+                state: match w.state {
+                    RtkState::Fixed => "fixed",
+                    RtkState::Float => "float",
+                    RtkState::Gnss3d => "3d",
+                    RtkState::NoFix => "none",
+                },
+                end_err_m: None,
+                peak_err_m: 0.0,
+                jump_m: 0.0,
+                reconverged_after_s: None,
+            })
+            .collect();
+        Self {
+            tr: ctx.scenario.trajectory(),
+            ctx: ctx.clone(),
+            steps: 0,
+            valid: 0,
+            sum_e2: 0.0,
+            sum_e2_fixed: 0.0,
+            n_fixed: 0,
+            max_err: 0.0,
+            sum_h2: 0.0,
+            n_h: 0,
+            nees_in: 0,
+            n_nees: 0,
+            sum_xte2: 0.0,
+            n_xte: 0,
+            windows,
+            prev_err: None,
+            start: None,
+            stop: None,
+            end: None,
+        }
+    }
+
+    fn settled_fixed(&self, t_s: f64) -> bool {
+        let g = &self.ctx.scenario.gnss;
+        (0..=(FIXED_SETTLED_S * 10.0) as u32)
+            .all(|k| g.state_at(t_s - 0.1 * f64::from(k)) == RtkState::Fixed)
+    }
+
+    pub fn observe(&mut self, s: &Sample) {
+        self.steps += 1;
+        if !s.valid {
+            self.prev_err = None;
+            return;
+        }
+        self.valid += 1;
+        let t = self.ctx.scenario_time_s(s.t_ns.max(0) as u64);
+        let truth = self.tr.state_at(t);
+        let (ex, ey) = (s.x_m - truth.x_m, s.y_m - truth.y_m);
+        let e = ex.hypot(ey);
+        self.sum_e2 += e * e;
+        self.max_err = self.max_err.max(e);
+        if self.settled_fixed(t) {
+            self.sum_e2_fixed += e * e;
+            self.n_fixed += 1;
+        }
+        if let Some(h) = s.heading_rad {
+            let dh = wrap_pi(h - truth.heading_rad);
+            self.sum_h2 += dh * dh;
+            self.n_h += 1;
+        }
+        if let Some((nees, dof)) = s.nees {
+            let (lo, hi) = if dof == 1 { NEES_BAND_1 } else { NEES_BAND_2 };
+            self.n_nees += 1;
+            self.nees_in += u64::from(nees >= lo && nees <= hi);
+        }
+        if let SegmentKind::Row(n) = truth.kind
+            && let Some(row) = self.tr.rows().get(n as usize)
+        {
+            let xte = row.relate(s.x_m, s.y_m, truth.heading_rad).cross_track_m;
+            self.sum_xte2 += xte * xte;
+            self.n_xte += 1;
+        }
+        let jump = self
+            .prev_err
+            .map_or(0.0, |(px, py)| (ex - px).hypot(ey - py));
+        self.prev_err = Some((ex, ey));
+        for w in &mut self.windows {
+            if t >= w.from_s && t < w.to_s {
+                w.peak_err_m = w.peak_err_m.max(e);
+            }
+            if t >= w.to_s && w.end_err_m.is_none() {
+                w.end_err_m = Some(e);
+            }
+            if t >= w.to_s && t < w.to_s + REACQUIRE_WINDOW_S {
+                w.jump_m = w.jump_m.max(jump);
+            }
+            if t >= w.to_s && w.reconverged_after_s.is_none() && e < 0.02 {
+                w.reconverged_after_s = Some(t - w.to_s);
+            }
+        }
+        let p = (s.x_m, s.y_m);
+        if self.start.is_none() && t >= self.tr.start_wait_s() {
+            self.start = Some(p);
+        }
+        if self.stop.is_none() && t >= self.tr.end_time_s() {
+            self.stop = Some(p);
+        }
+        self.end = Some(p);
+    }
+
+    /// The metrics as JSON fields (units in the names; `null` where a metric does not apply).
+    pub fn finish(&self) -> Value {
+        let rms = |s: f64, n: u64| (n > 0).then(|| (s / n as f64).sqrt());
+        let nofix: Vec<&Window> = self.windows.iter().filter(|w| w.state == "none").collect();
+        let outage_end = nofix.first().and_then(|w| w.end_err_m);
+        let jump = self
+            .windows
+            .iter()
+            .map(|w| w.jump_m)
+            .fold(None, |a: Option<f64>, j| Some(a.map_or(j, |a| a.max(j))));
+        let straight = self.ctx.scenario.trajectory.rows == 1;
+        let distance = self.tr.length_m();
+        let pct = |a: Option<(f64, f64)>, b: Option<(f64, f64)>| match (a, b) {
+            (Some(a), Some(b)) if straight => {
+                let d = (b.0 - a.0).hypot(b.1 - a.1);
+                Some(100.0 * (d - distance).abs() / distance)
+            }
+            _ => None,
+        };
+        json!({
+            "distance_m": distance,
+            "steps": self.steps,
+            "valid_fraction": if self.steps > 0 { self.valid as f64 / self.steps as f64 } else { 0.0 },
+            "ate_rmse_m": rms(self.sum_e2, self.valid),
+            "ate_rmse_fixed_m": rms(self.sum_e2_fixed, self.n_fixed),
+            "max_err_m": (self.valid > 0).then_some(self.max_err),
+            "outage_end_err_m": outage_end,
+            "jump_on_reacquire_m": jump,
+            "heading_rmse_deg": rms(self.sum_h2, self.n_h).map(f64::to_degrees),
+            "nees_in_band": (self.n_nees > 0).then(|| self.nees_in as f64 / self.n_nees as f64),
+            "xte_rms_m": rms(self.sum_xte2, self.n_xte),
+            "distance_err_pct": pct(self.start, self.end),
+            "dr_distance_err_pct": pct(self.start, self.stop),
+            "outages": self.windows.iter().map(|w| json!({
+                "from_s": w.from_s,
+                "to_s": w.to_s,
+                "state": w.state,
+                "end_err_m": w.end_err_m,
+                "peak_err_m": w.peak_err_m,
+                "jump_m": w.jump_m,
+                "reconverged_after_s": w.reconverged_after_s,
+            })).collect::<Vec<_>>(),
+        })
+    }
+}
