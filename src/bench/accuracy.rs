@@ -335,60 +335,191 @@ pub fn print_table(rows: &[Value]) {
     );
 }
 
-/// The targets, achieved vs target, for the EKF rows.
+/// Metrics summarised over seeds, and whether larger is worse.
+const SUMMARISED: [(&str, bool); 11] = [
+    ("ate_rmse_m", true),
+    ("ate_rmse_fixed_m", true),
+    ("max_err_m", true),
+    ("outage_end_err_m", true),
+    ("outage30_end_err_m", true),
+    ("jump_on_reacquire_m", true),
+    ("heading_rmse_deg", true),
+    ("nees_in_band", false),
+    ("xte_rms_m", true),
+    ("distance_err_pct", true),
+    ("dr_distance_err_pct", true),
+];
+
+/// The end error of the scenario's 30 s no-fix window, if it has one.
+fn thirty_second_outage_end(r: &Value) -> Option<f64> {
+    if let Some(v) = num(r, "outage30_end_err_m") {
+        return Some(v);
+    }
+    r.get("outages")?
+        .as_array()?
+        .iter()
+        .find(|w| {
+            w.get("state").and_then(Value::as_str) == Some("none")
+                && (num(w, "to_s").unwrap_or(0.0) - num(w, "from_s").unwrap_or(0.0) - 30.0).abs()
+                    < 1e-6
+        })
+        .and_then(|w| num(w, "end_err_m"))
+}
+
+/// One row per (scenario, filter): the mean over seeds, and the worst in `<key>_worst`.
+pub fn summarise(rows: &[Value]) -> Vec<Value> {
+    let mut groups: Vec<((String, String), Vec<&Value>)> = Vec::new();
+    for r in rows {
+        let key = (
+            r.get("scenario")
+                .and_then(Value::as_str)
+                .unwrap_or("")
+                .to_owned(),
+            r.get("filter")
+                .and_then(Value::as_str)
+                .unwrap_or("")
+                .to_owned(),
+        );
+        match groups.iter_mut().find(|(k, _)| *k == key) {
+            Some((_, v)) => v.push(r),
+            None => groups.push((key, vec![r])),
+        }
+    }
+    groups
+        .into_iter()
+        .map(|((scenario, filter), rs)| {
+            let mut m = Map::new();
+            m.insert("scenario".into(), json!(scenario));
+            m.insert("filter".into(), json!(filter));
+            m.insert(
+                "summary".into(),
+                json!("mean over seeds; worst in <key>_worst"),
+            );
+            m.insert("seeds".into(), json!(rs.len()));
+            m.insert(
+                "distance_m".into(),
+                rs[0].get("distance_m").cloned().unwrap_or(Value::Null),
+            );
+            for (k, larger_is_worse) in SUMMARISED {
+                let v: Vec<f64> = rs
+                    .iter()
+                    .filter_map(|r| {
+                        if k == "outage30_end_err_m" {
+                            thirty_second_outage_end(r)
+                        } else {
+                            num(r, k)
+                        }
+                    })
+                    .collect();
+                let Some(&first) = v.first() else {
+                    m.insert(k.into(), Value::Null);
+                    continue;
+                };
+                let mean = v.iter().sum::<f64>() / v.len() as f64;
+                let worst = v.iter().fold(
+                    first,
+                    |a, &b| {
+                        if larger_is_worse { a.max(b) } else { a.min(b) }
+                    },
+                );
+                m.insert(k.into(), json!(mean));
+                m.insert(format!("{k}_worst"), json!(worst));
+            }
+            Value::Object(m)
+        })
+        .collect()
+}
+
+/// The summary table: mean (worst) per metric.
+pub fn print_summary(rows: &[Value]) {
+    println!(
+        "{:<16} {:<13} {:>15} {:>15} {:>15} {:>15} {:>13} {:>15} {:>15} {:>15}",
+        "scenario",
+        "filter",
+        "ATE cm",
+        "fixed cm",
+        "outage cm",
+        "jump cm",
+        "hdg °",
+        "NEES %",
+        "dist %",
+        "DR dist %"
+    );
+    let pair = |r: &Value, k: &str, scale: f64, prec: usize| match (
+        num(r, k),
+        num(r, &format!("{k}_worst")),
+    ) {
+        (Some(m), Some(w)) => format!("{:.*} ({:.*})", prec, m * scale, prec, w * scale),
+        _ => "–".into(),
+    };
+    for r in rows {
+        println!(
+            "{:<16} {:<13} {:>15} {:>15} {:>15} {:>15} {:>13} {:>15} {:>15} {:>15}",
+            r.get("scenario").and_then(Value::as_str).unwrap_or(""),
+            r.get("filter").and_then(Value::as_str).unwrap_or(""),
+            pair(r, "ate_rmse_m", 100.0, 2),
+            pair(r, "ate_rmse_fixed_m", 100.0, 2),
+            pair(r, "outage_end_err_m", 100.0, 2),
+            pair(r, "jump_on_reacquire_m", 100.0, 2),
+            pair(r, "heading_rmse_deg", 1.0, 2),
+            pair(r, "nees_in_band", 100.0, 1),
+            pair(r, "distance_err_pct", 1.0, 3),
+            pair(r, "dr_distance_err_pct", 1.0, 3),
+        );
+    }
+}
+
+/// The targets, achieved vs target, for the EKF rows (with several seeds: the mean,
+/// and the worst seed).
 pub fn print_targets(rows: &[Value]) {
     println!("\ntargets (agriloc-ekf)");
-    let ekf: Vec<&Value> = rows
-        .iter()
-        .filter(|r| r.get("filter").and_then(Value::as_str) == Some("agriloc-ekf"))
-        .collect();
     let name = |r: &Value| {
         r.get("scenario")
             .and_then(Value::as_str)
             .unwrap_or("")
             .to_owned()
     };
-    let line =
-        |what: &str, r: &Value, v: Option<f64>, target: f64, le: bool, unit: &str, scale: f64| {
-            if let Some(v) = v {
-                let ok = if le { v <= target } else { v >= target };
-                println!(
-                    "  {:<34} {:<16} {:>9.3} {unit:<3} (target {} {:.3}) {}",
-                    what,
-                    name(r),
-                    v * scale,
-                    if le { "≤" } else { "≥" },
-                    target * scale,
-                    if ok { "met" } else { "MISSED" }
-                );
-            }
+    let line = |what: &str, r: &Value, key: &str, target: f64, le: bool, unit: &str, scale: f64| {
+        let v = if key == "outage30_end_err_m" {
+            thirty_second_outage_end(r)
+        } else {
+            num(r, key)
         };
-    for r in &ekf {
+        let Some(v) = v else { return };
+        let worst = num(r, &format!("{key}_worst"));
+        let ok = |x: f64| if le { x <= target } else { x >= target };
+        let verdict = match worst {
+            Some(w) if ok(v) && !ok(w) => "met on average, MISSED by the worst seed",
+            Some(_) | None if ok(v) => "met",
+            _ => "MISSED",
+        };
+        let worst_txt = worst.map_or(String::new(), |w| format!(" (worst {:.3})", w * scale));
+        println!(
+            "  {:<38} {:<16} {:>8.3} {unit:<3}{worst_txt} target {} {:.3}: {verdict}",
+            what,
+            name(r),
+            v * scale,
+            if le { "≤" } else { "≥" },
+            target * scale,
+        );
+    };
+    for r in rows
+        .iter()
+        .filter(|r| r.get("filter").and_then(Value::as_str) == Some("agriloc-ekf"))
+    {
         line(
             "ATE RMSE while RTK fixed",
             r,
-            num(r, "ate_rmse_fixed_m"),
+            "ate_rmse_fixed_m",
             0.02,
             true,
             "cm",
             100.0,
         );
-        let thirty = r
-            .get("outages")
-            .and_then(Value::as_array)
-            .and_then(|a| {
-                a.iter().find(|w| {
-                    w.get("state").and_then(Value::as_str) == Some("none")
-                        && (num(w, "to_s").unwrap_or(0.0) - num(w, "from_s").unwrap_or(0.0) - 30.0)
-                            .abs()
-                            < 1e-6
-                })
-            })
-            .and_then(|w| num(w, "end_err_m"));
         line(
             "error at the end of a 30 s outage",
             r,
-            thirty,
+            "outage30_end_err_m",
             0.10,
             true,
             "cm",
@@ -397,25 +528,26 @@ pub fn print_targets(rows: &[Value]) {
         line(
             "jump on reacquisition",
             r,
-            num(r, "jump_on_reacquire_m"),
+            "jump_on_reacquire_m",
             0.03,
             true,
             "cm",
             100.0,
         );
+        line("heading RMSE", r, "heading_rmse_deg", 1.0, true, "°", 1.0);
         line(
-            "heading RMSE",
+            "distance error, fused (straight run)",
             r,
-            num(r, "heading_rmse_deg"),
-            1.0,
+            "distance_err_pct",
+            0.1,
             true,
-            "°",
+            "%",
             1.0,
         );
         line(
-            "distance error (straight run)",
+            "distance error, dead-reckoned",
             r,
-            num(r, "distance_err_pct"),
+            "dr_distance_err_pct",
             0.1,
             true,
             "%",
@@ -424,7 +556,7 @@ pub fn print_targets(rows: &[Value]) {
         line(
             "NEES inside its 95 % band",
             r,
-            num(r, "nees_in_band"),
+            "nees_in_band",
             0.90,
             false,
             "%",

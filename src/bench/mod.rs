@@ -39,6 +39,9 @@ pub struct BenchArgs {
     /// Noise seed (default: the scenario's).
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Run this many seeds (the seed and the ones after it) and summarise mean and worst.
+    #[arg(long, default_value_t = 1)]
+    pub seeds: u64,
     /// Also print what the simulated sensors deliver against ground truth (error mean and σ
     /// per sensor), to check the filter's noise settings against.
     #[arg(long)]
@@ -85,30 +88,47 @@ pub fn run(cmd: Command) -> Result<(), String> {
     match cmd {
         Command::Accuracy(a) => {
             let base = load_config(a.fusion_config.as_ref())?;
+            if a.seeds == 0 {
+                return Err("--seeds must be at least 1".into());
+            }
             let mut rows = Vec::new();
             for scn in scenarios(&a.scenario, &accuracy::DEFAULT_SCENARIOS)? {
-                let (r, sensors) = accuracy::evaluate(&scn, a.seed, &base, a.trace.as_deref())
-                    .map_err(|e| format!("{}: {e}", scn.name))?;
-                if a.sensors {
-                    println!(
-                        "{}",
+                let first = a.seed.unwrap_or(scn.seed);
+                for k in 0..a.seeds {
+                    let seed = first.wrapping_add(k);
+                    // One trace per scenario: the first seed's.
+                    let trace = if k == 0 { a.trace.as_deref() } else { None };
+                    let (r, sensors) = accuracy::evaluate(&scn, Some(seed), &base, trace)
+                        .map_err(|e| format!("{} (seed {seed}): {e}", scn.name))?;
+                    if a.sensors {
                         if a.json {
-                            sensors.to_string()
+                            println!("{sensors}");
                         } else {
-                            format!("{sensors:#}")
+                            println!("{sensors:#}");
                         }
-                    );
+                    }
+                    if a.json {
+                        for row in &r {
+                            println!("{row}");
+                        }
+                    }
+                    rows.extend(r);
                 }
-                if a.json {
-                    for row in &r {
-                        println!("{row}");
+            }
+            let summary = accuracy::summarise(&rows);
+            if a.json {
+                if a.seeds > 1 {
+                    for s in &summary {
+                        println!("{s}");
                     }
                 }
-                rows.extend(r);
-            }
-            if !a.json {
+            } else {
                 accuracy::print_table(&rows);
-                accuracy::print_targets(&rows);
+                if a.seeds > 1 {
+                    println!("\nover {} seeds: mean (worst)", a.seeds);
+                    accuracy::print_summary(&summary);
+                }
+                accuracy::print_targets(if a.seeds > 1 { &summary } else { &rows });
             }
             Ok(())
         }

@@ -71,11 +71,13 @@ pub struct InitConfig {
     pub yaw_rate_sigma_rps: f64,
     /// PX4Flow L3GD20 zero-rate offset after its start-up calibration.
     pub gyro_bias_sigma_rps: f64,
-    /// Flow scale (lens focal length, sonar height): a few percent before calibration.
+    /// Flow scale (lens focal length ±1 %, sonar height ±1 %, lens distortion) before GNSS
+    /// motion has calibrated it.
     pub flow_scale_sigma: f64,
     /// Wheel scale (effective radius on this soil).
     pub wheel_scale_sigma: f64,
-    /// Magnetometer heading bias (declination error + residual calibration rotation).
+    /// Magnetometer heading bias: declination from a model (WMM ±0.5°) plus the residual
+    /// rotation of a calibration made on the vehicle (≈ 1°): 2°.
     pub mag_bias_sigma_rad: f64,
     /// Heading σ when initialised from an *uncalibrated* magnetometer (coarse alignment only).
     pub uncalibrated_heading_sigma_rad: f64,
@@ -91,9 +93,9 @@ impl Default for InitConfig {
             speed_sigma_mps: 1.0,
             yaw_rate_sigma_rps: 0.5,
             gyro_bias_sigma_rps: 0.02,
-            flow_scale_sigma: 0.05,
+            flow_scale_sigma: 0.03,
             wheel_scale_sigma: 0.03,
-            mag_bias_sigma_rad: 0.1,
+            mag_bias_sigma_rad: 0.035,
             uncalibrated_heading_sigma_rad: 0.5,
             course_heading_sigma_rad: 0.2,
             course_min_speed_mps: 0.3,
