@@ -23,10 +23,17 @@
 //! * **Prediction** ([`ekf`]): unicycle with midpoint heading on a fixed 4 ms grid, plus exact
 //!   sub-steps to every measurement time; analytic Jacobian; `P = F P Fᵀ + Q·Δt`.
 //! * **Update** ([`ekf`]): Joseph form per scalar, forced symmetry, variance limits, and a
-//!   covariance reset (counted) on any numerical fault.
+//!   covariance reset (counted) on any numerical fault. Because the Joseph form is exact for
+//!   any gain, states that are unobservable in a phase are *consider* states there (gain 0,
+//!   uncertainty carried): the flow and wheel scales, and the position in their updates,
+//!   while no GNSS speed information is fused (otherwise a first-order EKF drifts them).
 //! * **Aiding** ([`aid`], one file per source): GNSS position with lever arm and σ floors per
-//!   carrier state, GNSS velocity; PX4Flow velocity at the sensor point (ω × r modelled) and
-//!   gyro; magnetometer heading with bias; wheel speed with slip detection.
+//!   carrier state, degraded solutions only while the filter is worse, plausibility bound and
+//!   reset, GNSS velocity; PX4Flow velocity at the sensor point (ω × r modelled, noise by
+//!   quality and window) and gyro (integral quantisation: a zero reading carries no bias);
+//!   magnetometer heading with bias and a disturbance detector; wheel speed at the interval
+//!   midpoint with slip detection and heartbeats. The gyro and magnetometer biases may move
+//!   while turning (process noise per radian turned), not on a straight row.
 //! * **Delayed horizon** ([`horizon`], [`buffer`]): the filter state lives at `t_now − H`;
 //!   inputs wait in an ordered buffer and are fused there in the total order
 //!   `(t_meas, sensor, generation, seq)`, predicting exactly to each measurement time.

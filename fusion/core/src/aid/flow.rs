@@ -2,13 +2,17 @@
 //!
 //! * Velocity model (fusion.md §2.3b, metric form): `h = k_f·[v − ω·r_y, ω·r_x]` in FLU: the
 //!   `ω × r` term is what makes flow "bad during rotation" when it is ignored.
-//! * Noise: PX4's quality interpolation `σ_LOS = n_min·w + n_max·(1 − w)`, times the ground
-//!   distance for the metric form.
-//! * Checks per sample: stale frame, sonar, quality (bad light), integration window,
-//!   line-of-sight rate. Usable samples are averaged `decimation` at a time (250 → 50 Hz).
+//! * Noise: `σ_LOS = los_noise·255/quality` (PX4 weights by quality too, linearly), times
+//!   the ground distance for the metric form, times √(nominal/window) for the window length.
+//! * Checks per sample: stale frame, sonar, quality (bad light), integration window (the
+//!   producer's flag), line-of-sight rate. Usable samples are averaged time-weighted
+//!   `decimation` at a time (250 → 50 Hz).
 //! * Gate: 3 SD per axis on the prior; if either axis fails, both are rejected (PX4). Axes are
 //!   fused sequentially, Y re-evaluated after X.
-//! * Gyro: `h = ω + b_g`, fused at the full rate by default.
+//! * Gyro: `h = ω + b_g` (or `h = ω` for a reading of zero counts, see
+//!   `FlowConfig::gyro_quantum_rad`), two samples per update, effectively ungated.
+//! * Without GNSS speed information the scale and the position are consider states in the
+//!   velocity update (see `fuse_flow`).
 
 use crate::aid::{AidRecord, Outcome, Unusable, fuse_scalar, row};
 use crate::config::FlowConfig;
