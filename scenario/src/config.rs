@@ -264,18 +264,45 @@ pub fn parse_pairs(pairs: &[String]) -> Result<toml::Table, ConfigError> {
             });
         };
         let k = k.trim();
-        if k.is_empty() || !k.chars().all(|c| c.is_ascii_alphanumeric() || c == '_') {
+        let valid = |part: &str| {
+            !part.is_empty() && part.chars().all(|c| c.is_ascii_alphanumeric() || c == '_')
+        };
+        if !k.split('.').all(valid) {
             return Err(ConfigError {
                 file: COMMAND_LINE.into(),
                 line: None,
                 column: Some(i + 1),
                 field: Some(k.to_owned()),
-                message: "a key is letters, digits and '_'".into(),
+                message:
+                    "a key is letters, digits and '_', with '.' into a table (mag.declination_deg)"
+                        .into(),
             });
         }
-        table.insert(k.to_owned(), parse_value(v.trim()));
+        // `a.b.c=v` → {a = {b = {c = v}}}, merged into what earlier pairs built.
+        let mut one = toml::Table::new();
+        let mut parts: Vec<&str> = k.split('.').collect();
+        let last = parts.pop().unwrap_or(k);
+        one.insert(last.to_owned(), parse_value(v.trim()));
+        for part in parts.into_iter().rev() {
+            let mut outer = toml::Table::new();
+            outer.insert(part.to_owned(), toml::Value::Table(one));
+            one = outer;
+        }
+        merge(&mut table, one);
     }
     Ok(table)
+}
+
+/// Merges `over` into `base`: tables merge key by key (recursively), anything else replaces.
+pub fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
 }
 
 /// A TOML value, or the text as a string if it is not one.
@@ -348,6 +375,28 @@ mod settings_tests {
                 lever_arm_m: Some([0.3, -0.1])
             }
         );
+    }
+
+    #[test]
+    fn dotted_keys_build_tables_that_merge() {
+        let t = parse_pairs(&[
+            "mag.declination_deg=3.5".into(),
+            "mag.decimation=15".into(),
+            "horizon_ms=250".into(),
+        ])
+        .unwrap();
+        assert_eq!(t["mag"]["declination_deg"].as_float(), Some(3.5));
+        assert_eq!(t["mag"]["decimation"].as_integer(), Some(15));
+        let mut base: toml::Table = "horizon_ms = 200\n[mag]\ngate_sd = 3.0\n".parse().unwrap();
+        merge(&mut base, t);
+        assert_eq!(
+            base["mag"]["gate_sd"].as_float(),
+            Some(3.0),
+            "merged, not replaced"
+        );
+        assert_eq!(base["mag"]["declination_deg"].as_float(), Some(3.5));
+        assert_eq!(base["horizon_ms"].as_integer(), Some(250));
+        assert!(parse_pairs(&["mag..x=1".into()]).is_err());
     }
 
     #[test]

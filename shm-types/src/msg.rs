@@ -258,7 +258,8 @@ pub struct FlowSample {
     /// See the `FLAG_*` constants.
     pub flags: u8,
     pub _reserved: u32,
-    /// Optical-flow integrals about body x and y (rad), after the mounting rotation.
+    /// Optical-flow integrals about body x and y (rad), after the mounting rotation (FLU axes,
+    /// rotations positive in the gyro's sense).
     pub flow_integral_rad: [f64; 2],
     /// Gyro integrals about body x, y, z (rad).
     pub gyro_integral_rad: [f64; 3],
@@ -345,11 +346,13 @@ impl MagSample {
 pub struct WheelOdom {
     /// `t_meas_ns` = kernel timestamp of the edge (CLOCK_MONOTONIC), or the heartbeat time.
     pub header: SampleHeader,
-    /// Edges counted since the producer started.
+    /// Edges counted since the producer started, including the missed edges recovered from
+    /// kernel sequence-number gaps.
     pub edges_total: u64,
     /// Edges the kernel reported lost (sequence-number gaps).
     pub missed_edges: u64,
-    /// Time since the previous counted edge (ns); 0 for the first edge.
+    /// The time `speed_mps` was measured over (ns): one magnet sector (the last interval when
+    /// counting rising edges, the last two when counting both); 0 for the very first edge.
     pub interval_ns: u64,
     /// `EVENT_*`: what this sample reports.
     pub event: u8,
@@ -390,7 +393,8 @@ pub struct FusionStatus {
     pub cov_resets: u32,
     /// Per sensor (gnss, flow, mag, odom): `SOURCE_*` state.
     pub source_state: [u8; 4],
-    /// Carrier solution of the last fused GNSS fix (0 none, 1 float, 2 fixed).
+    /// The receiver's current carrier solution (0 none, 1 float, 2 fixed). A float fix is not
+    /// necessarily fused: fusion uses float or plain fixes only while its own σ is worse.
     pub rtk_state: u8,
     pub _reserved: [u8; 3],
     /// Position resets to GNSS (after a long rejection).

@@ -36,6 +36,9 @@ pub const EV_PUBLISHER_UP: usize = 2;
 pub const EV_PUBLISHER_DOWN: usize = 3;
 pub const EV_PUBLISHER_DEAD: usize = 4;
 
+/// Attempts (20 ms apart) to open a service that another process is creating right now.
+const OPEN_RETRIES: u32 = 100;
+
 /// Quality of service of one service.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Qos {
@@ -267,6 +270,49 @@ impl Ipc {
         Ok((full, name))
     }
 
+    /// Runs `open` until it succeeds, retrying for up to 2 s when another process is creating the
+    /// same service right now (`HangsInCreation`, `IsBeingCreatedByAnotherInstance`), and once
+    /// after cleaning up dead nodes (leftovers of a crashed creator).
+    fn retry_open<F, E: fmt::Debug>(
+        &self,
+        service: &str,
+        open: impl Fn() -> Result<F, E>,
+    ) -> Result<F, IpcError> {
+        let mut attempt = 0;
+        loop {
+            match open() {
+                Ok(f) => return Ok(f),
+                Err(e) => {
+                    let detail = format!("{e:?}");
+                    let transient = detail.contains("HangsInCreation")
+                        || detail.contains("BeingCreated")
+                        || detail.contains("InternalFailure")
+                        || detail.contains("ServiceInCorruptedState");
+                    if attempt < OPEN_RETRIES && (transient || attempt == 0) {
+                        attempt += 1;
+                        self.cleanup_dead_nodes();
+                        std::thread::sleep(Duration::from_millis(20));
+                        continue;
+                    }
+                    let detail = format!("{detail} (after {attempt} retries)");
+                    return Err(
+                        if detail.contains("Incompatible") || detail.contains("VersionMismatch") {
+                            IpcError::Incompatible {
+                                service: service.to_owned(),
+                                detail,
+                            }
+                        } else {
+                            IpcError::Service {
+                                service: service.to_owned(),
+                                detail,
+                            }
+                        },
+                    );
+                }
+            }
+        }
+    }
+
     fn open_pair<T: Message>(
         &self,
         spec: &ServiceSpec<T>,
@@ -293,43 +339,21 @@ impl Ipc {
                 .max_nodes(q.max_nodes)
                 .open_or_create()
         };
-        let ps = match open_ps() {
-            Ok(ps) => ps,
-            Err(first) => {
-                // Leftovers of a crashed creator can block the open; clean up once and retry.
-                self.cleanup_dead_nodes();
-                open_ps().map_err(|e| {
-                    let detail = format!("{e:?} (first attempt: {first:?})");
-                    if detail.contains("Incompatible") || detail.contains("VersionMismatch") {
-                        IpcError::Incompatible {
-                            service: full.clone(),
-                            detail,
-                        }
-                    } else {
-                        IpcError::Service {
-                            service: full.clone(),
-                            detail,
-                        }
-                    }
-                })?
-            }
+        let ps = self.retry_open(&full, open_ps)?;
+        let open_ev = || {
+            self.node
+                .service_builder(&name)
+                .event()
+                .max_notifiers(4)
+                .max_listeners(q.max_subscribers + 4)
+                .max_nodes(q.max_nodes)
+                .event_id_max_value(8)
+                .notifier_created_event(EventId::new(EV_PUBLISHER_UP))
+                .notifier_dropped_event(EventId::new(EV_PUBLISHER_DOWN))
+                .notifier_dead_event(EventId::new(EV_PUBLISHER_DEAD))
+                .open_or_create()
         };
-        let ev = self
-            .node
-            .service_builder(&name)
-            .event()
-            .max_notifiers(4)
-            .max_listeners(q.max_subscribers + 4)
-            .max_nodes(q.max_nodes)
-            .event_id_max_value(8)
-            .notifier_created_event(EventId::new(EV_PUBLISHER_UP))
-            .notifier_dropped_event(EventId::new(EV_PUBLISHER_DOWN))
-            .notifier_dead_event(EventId::new(EV_PUBLISHER_DEAD))
-            .open_or_create()
-            .map_err(|e| IpcError::Service {
-                service: full.clone(),
-                detail: format!("event: {e:?}"),
-            })?;
+        let ev = self.retry_open(&full, open_ev)?;
         Ok((full, ps, ev))
     }
 

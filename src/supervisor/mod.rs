@@ -380,6 +380,7 @@ impl Supervisor {
         if let Some(f) = &self.spec.config_file {
             a.extend(["--config".into(), f.display().to_string()]);
         }
+        a.extend(self.fusion_site_settings()?);
         self.spawn(Role::Fusion, a, Output::Prefixed)?;
         let early: Vec<Role> = self.children.iter().map(|m| m.role).collect();
         self.wait_ready(&early)?;
@@ -405,6 +406,58 @@ impl Supervisor {
             self.spec.scenario
         );
         Ok(())
+    }
+
+    /// In a simulated run, fusion is told the simulated site as a real robot's configuration
+    /// would tell it: magnetic declination, antenna lever arm, flow-sensor position and wheel
+    /// offset — unless the pipeline file's `[fusion]` table sets them.
+    fn fusion_site_settings(&self) -> Result<Vec<String>, String> {
+        if !self.spec.simulated() {
+            return Ok(Vec::new());
+        }
+        let sc =
+            agriloc_scenario::Scenario::load(&self.spec.scenario).map_err(|e| e.to_string())?;
+        let file_fusion: toml::Table = self
+            .spec
+            .config_file
+            .as_ref()
+            .and_then(|f| std::fs::read_to_string(f).ok())
+            .and_then(|t| t.parse::<toml::Table>().ok())
+            .and_then(|d| d.get("fusion").and_then(|f| f.as_table()).cloned())
+            .unwrap_or_default();
+        let set_in_file =
+            |section: &str, key: &str| file_fusion.get(section).and_then(|t| t.get(key)).is_some();
+        let mut out = Vec::new();
+        for (section, key, value) in [
+            (
+                "mag",
+                "declination_deg",
+                format!("{:?}", sc.mag.declination_deg),
+            ),
+            (
+                "gnss",
+                "lever_arm_m",
+                format!(
+                    "[{:?}, {:?}]",
+                    sc.gnss.lever_arm_m[0], sc.gnss.lever_arm_m[1]
+                ),
+            ),
+            (
+                "flow",
+                "position_m",
+                format!("[{:?}, {:?}]", sc.flow.position_m[0], sc.flow.position_m[1]),
+            ),
+            (
+                "wheel",
+                "lateral_m",
+                format!("{:?}", sc.odom.wheel_lateral_m),
+            ),
+        ] {
+            if !set_in_file(section, key) {
+                out.push(format!("{section}.{key}={value}"));
+            }
+        }
+        Ok(out)
     }
 
     /// A simulated magnetometer goes through the calibration path like a real one: fit hard and

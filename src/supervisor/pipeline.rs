@@ -233,6 +233,9 @@ fn parse(
         });
     }
     sensors.sort_by_key(|s| s.sensor);
+    if let Some(fusion) = &doc.fusion {
+        validate_fusion(file, text, fusion.clone())?;
+    }
     if sensors.is_empty() {
         return Err(ConfigError {
             file: file.to_owned(),
@@ -257,6 +260,23 @@ fn parse(
         sensors,
         config_file: Some(path.to_path_buf()),
     })
+}
+
+/// Checks a `[fusion]` table with the core's own configuration type and its range checks.
+fn validate_fusion(file: &str, text: &str, table: toml::Table) -> Result<(), ConfigError> {
+    let relocate = |key: &str, message: String| {
+        let path = format!("fusion.{key}");
+        let mut e = invalid(file, Some(text), &path, message);
+        if e.line.is_none() {
+            e.line = find_key_line(text, "fusion");
+        }
+        e
+    };
+    let cfg: agriloc_fusion::FusionConfig =
+        agriloc_scenario::config::from_table(table, agriloc_scenario::config::COMMAND_LINE)
+            .map_err(|e| relocate(e.field.as_deref().unwrap_or(""), e.message))?;
+    cfg.validate()
+        .map_err(|e| relocate(e.key, e.message.to_owned()))
 }
 
 fn located(file: &str, text: &str, field: &str, message: String) -> ConfigError {
@@ -328,6 +348,9 @@ mod tests {
         );
         let e = p("[pipeline]\n").unwrap_err();
         assert!(e.message.contains("no sensor"), "{e}");
+        let e = p("[sensors.gnss]\nbackend = \"sim\"\n[fusion]\nhorizon_ms = 200\n[fusion.mag]\ndeclination = 3\n").unwrap_err();
+        assert_eq!(e.line, Some(6), "{e}");
+        assert!(e.to_string().contains("declination"), "{e}");
     }
 
     #[test]

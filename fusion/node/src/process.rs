@@ -80,7 +80,7 @@ pub fn load_config(args: &FusionArgs) -> Result<FusionConfig, String> {
         origin = agriloc_scenario::config::COMMAND_LINE.to_owned();
         text = None;
     }
-    table.extend(overrides);
+    agriloc_scenario::config::merge(&mut table, overrides);
     agriloc_scenario::config::from_table::<FusionConfig>(table, &origin)
         .map_err(|mut e| {
             if let (Some(text), Some(field)) = (&text, &e.field) {

@@ -78,7 +78,7 @@ impl ProducerArgs {
             origin = settings::COMMAND_LINE.to_owned();
             file_text = None;
         }
-        table.extend(overrides);
+        agriloc_scenario::config::merge(&mut table, overrides);
         Ok((table, origin, file_text))
     }
 
