@@ -36,6 +36,10 @@ const MAX_TRIGGERS: usize = 64;
 /// Per-sensor receive statistics and hop histograms.
 struct Hop {
     received: u64,
+    /// Pid of the publisher of the last sample: a change means a producer (re)connected, and
+    /// iceoryx2 maps its data segment on that first receive (an allocation at connection time).
+    last_pid: u32,
+    connected: bool,
     pub_to_recv: LatencyHistogram,
     meas_to_recv: LatencyHistogram,
     publisher_events: u64,
@@ -48,10 +52,16 @@ impl Hop {
             pub_to_recv: LatencyHistogram::new(&format!("{name}.pub_to_recv")),
             meas_to_recv: LatencyHistogram::new(&format!("{name}.meas_to_recv")),
             publisher_events: 0,
+            last_pid: 0,
+            connected: false,
         }
     }
     fn record<T: Message>(&mut self, s: &T, t_recv: u64) {
         self.received += 1;
+        if s.header().producer_pid != self.last_pid {
+            self.last_pid = s.header().producer_pid;
+            self.connected = true;
+        }
         let h = s.header();
         self.pub_to_recv.record_between(h.t_pub_ns, t_recv);
         self.meas_to_recv.record_between(h.t_meas_ns, t_recv);
@@ -139,6 +149,7 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
     let mut own_allocs: u64 = 0;
     let mut own_alloc_steps: u64 = 0;
     let mut ipc_allocs: u64 = 0;
+    let mut connect_allocs: u64 = 0;
     let mut last_step_ns: u64 = 0;
     let mut last_flow_ns: u64 = 0;
     let mut triggers = [(0u64, 0u64); MAX_TRIGGERS];
@@ -259,9 +270,17 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
             timer_steps += 1;
         }
         let allocs = (allocations() - allocs_before).saturating_sub(ipc_allocs - ipc_allocs_before);
+        let connected = hops
+            .iter_mut()
+            .fold(false, |any, h| any | core::mem::take(&mut h.connected));
         if allocs > 0 {
-            own_allocs += allocs;
-            own_alloc_steps += 1;
+            if connected || link_change {
+                // iceoryx2 set up a connection to a new producer in this wake-up.
+                connect_allocs += allocs;
+            } else {
+                own_allocs += allocs;
+                own_alloc_steps += 1;
+            }
         }
 
         let now = monotonic_ns();
@@ -281,6 +300,7 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
                     own_allocs,
                     own_alloc_steps,
                     ipc_allocs,
+                    connect_allocs,
                 ],
                 &mut last_message,
             );
@@ -301,6 +321,7 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
             own_allocs,
             own_alloc_steps,
             ipc_allocs,
+            connect_allocs,
         ],
         &mut last_message,
     );
@@ -322,7 +343,7 @@ fn fill_health(
     hops: &[Hop; 4],
     compute: &LatencyHistogram,
     pose_meas_to_pub: &LatencyHistogram,
-    c: [u64; 8],
+    c: [u64; 9],
     last_message: &mut String,
 ) {
     let [
@@ -334,6 +355,7 @@ fn fill_health(
         own_allocs,
         own_alloc_steps,
         ipc_allocs,
+        connect_allocs,
     ] = c;
     health.set_counter("steps", steps as i64);
     health.set_counter("timer_steps", timer_steps as i64);
@@ -342,7 +364,8 @@ fn fill_health(
     health.set_counter("publish_errors", publish_errors as i64);
     health.set_counter("loop_allocations", own_allocs as i64);
     health.set_counter("steps_that_allocated", own_alloc_steps as i64);
-    health.set_counter("iceoryx2_loan_allocations", ipc_allocs as i64);
+    health.set_counter("ipc_loan_allocations", ipc_allocs as i64);
+    health.set_counter("connect_allocations", connect_allocs as i64);
     health.set_counter("gnss_without_position", runner.gnss_without_position as i64);
     for (i, name) in ["gnss", "flow", "mag", "odom"].iter().enumerate() {
         health.set_counter(&format!("{name}_received"), hops[i].received as i64);
