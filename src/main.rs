@@ -7,6 +7,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod bench;
+mod replay;
 mod sensors;
 mod supervisor;
 
@@ -66,6 +67,8 @@ enum Command {
         #[command(subcommand)]
         cmd: agriloc_hmc5883l::cli::Command,
     },
+    /// Run the fusion core again on a logged run's inputs and compare every pose bit for bit.
+    Replay(replay::ReplayArgs),
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -107,6 +110,7 @@ fn main() -> ExitCode {
         Command::Status(a) => agriloc_consumers::status::run(&a),
         Command::Gnss { cmd } => agriloc_gnss::cli::run(cmd),
         Command::Mag { cmd } => agriloc_hmc5883l::cli::run(cmd),
+        Command::Replay(a) => replay::run(&a),
         Command::Bench { cmd } => bench::run(cmd),
     };
     match result {

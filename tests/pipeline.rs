@@ -99,6 +99,19 @@ fn demo_runs_every_service_at_its_rate_and_follows_the_truth() {
             .unwrap_or(false),
         "no MCAP log"
     );
+
+    // Determinism, live vs replayed: the core run again on the logged inputs (with the fusion
+    // configuration the log records) reproduces every published pose bit for bit.
+    let r = Running::spawn(&["replay", log.to_str().unwrap(), "--check", "--json"]);
+    let (st, out, err) = r.finish(Duration::from_secs(60));
+    assert!(st.success(), "replay check failed:\n{out}\n{err}");
+    let rep = last_json(&out);
+    assert_eq!(rep["identical"], rep["poses"], "{rep}");
+    assert!(
+        rep["poses"].as_u64().unwrap() as f64 >= 250.0 * DEMO_S * 0.95,
+        "{rep}"
+    );
+    assert_eq!(rep["fusion_config"], "the log's agriloc.run metadata");
 }
 
 /// Subscribes to the pose in `ns` and returns the GNSS source state of the newest pose.

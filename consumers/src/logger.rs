@@ -57,6 +57,10 @@ pub struct LoggerArgs {
     /// Seconds between flushes of the MCAP file (each closes a chunk).
     #[arg(long, default_value_t = 1.0)]
     pub flush_interval: f64,
+    /// Extra `key=value` entries for the file's `agriloc.run` metadata (repeatable); the
+    /// supervisor records the effective fusion configuration here, so a replay needs nothing else.
+    #[arg(long = "meta", value_name = "KEY=VALUE")]
+    pub meta: Vec<String>,
 }
 
 /// Logger parameters (the library form of [`LoggerArgs`]).
@@ -131,6 +135,12 @@ pub fn run(args: &LoggerArgs) -> Result<(), String> {
     }
     cfg.run_metadata
         .insert("scenario".to_owned(), args.common.scenario.clone());
+    for kv in &args.meta {
+        let (k, v) = kv
+            .split_once('=')
+            .ok_or_else(|| format!("--meta {kv:?} is not of the form key=value"))?;
+        cfg.run_metadata.insert(k.to_owned(), v.to_owned());
+    }
     let summary = run_loop(&ipc, &cfg, &ctl)?;
     if summary.write_errors > 0 {
         return Err(format!(

@@ -462,7 +462,9 @@ pub struct FusedPose {
     pub t_trigger_meas_ns: u64,
     /// When fusion received that trigger sample.
     pub t_trigger_recv_ns: u64,
-    /// Newest measurement time consumed per sensor (gnss, flow, mag, odom): the input watermark.
+    /// Input watermark: newest measurement time *received* per sensor (gnss, flow, mag, odom)
+    /// when this step ran. Everything at or before `t_horizon_ns` was fused; the watermark tells
+    /// exactly which inputs the step had, so a replay reproduces it bit for bit.
     pub watermark_ns: [u64; 4],
     /// Time of the last fused absolute (GNSS) position, 0 if none yet.
     pub t_last_abs_fix_ns: u64,

@@ -209,6 +209,10 @@ struct Supervisor {
     children: Vec<Managed>,
     t0_ns: u64,
     events: Vec<String>,
+    /// The effective `[fusion]` table (pipeline file + simulated site), as given to fusion and
+    /// recorded in the log.
+    fusion_config_file: PathBuf,
+    fusion_config_text: String,
 }
 
 impl Supervisor {
@@ -233,6 +237,8 @@ impl Supervisor {
             children: Vec::new(),
             t0_ns: 0,
             events: Vec::new(),
+            fusion_config_file: PathBuf::new(),
+            fusion_config_text: String::new(),
         })
     }
 
@@ -339,6 +345,17 @@ impl Supervisor {
 
     fn start(&mut self) -> Result<(), String> {
         let sc = self.spec.scenario.clone();
+        if let Some(dir) = self
+            .spec
+            .log
+            .as_ref()
+            .and_then(|l| l.parent())
+            .filter(|d| !d.as_os_str().is_empty())
+        {
+            std::fs::create_dir_all(dir)
+                .map_err(|e| format!("cannot create {}: {e}", dir.display()))?;
+        }
+        self.write_fusion_config()?;
         // Consumers first, so the logger records the pipeline from its first sample.
         if let Some(log) = self.spec.log.clone() {
             if let Some(dir) = log.parent().filter(|d| !d.as_os_str().is_empty()) {
@@ -352,6 +369,10 @@ impl Supervisor {
                 sc.clone(),
                 "--out".into(),
                 log.display().to_string(),
+            ]);
+            a.extend([
+                "--meta".into(),
+                format!("fusion_config={}", self.fusion_config_text),
             ]);
             self.spawn(Role::Logger, a, Output::Prefixed)?;
             // Its first health report comes after it subscribed to every service: only then
@@ -377,10 +398,10 @@ impl Supervisor {
         }
         let mut a = vec!["fusion".into()];
         a.extend(self.common());
-        if let Some(f) = &self.spec.config_file {
-            a.extend(["--config".into(), f.display().to_string()]);
-        }
-        a.extend(self.fusion_site_settings()?);
+        a.extend([
+            "--config".into(),
+            self.fusion_config_file.display().to_string(),
+        ]);
         self.spawn(Role::Fusion, a, Output::Prefixed)?;
         let early: Vec<Role> = self.children.iter().map(|m| m.role).collect();
         self.wait_ready(&early)?;
@@ -408,16 +429,13 @@ impl Supervisor {
         Ok(())
     }
 
-    /// In a simulated run, fusion is told the simulated site as a real robot's configuration
-    /// would tell it: magnetic declination, antenna lever arm, flow-sensor position and wheel
-    /// offset — unless the pipeline file's `[fusion]` table sets them.
-    fn fusion_site_settings(&self) -> Result<Vec<String>, String> {
-        if !self.spec.simulated() {
-            return Ok(Vec::new());
-        }
-        let sc =
-            agriloc_scenario::Scenario::load(&self.spec.scenario).map_err(|e| e.to_string())?;
-        let file_fusion: toml::Table = self
+    /// Writes the effective fusion configuration: the pipeline file's `[fusion]` table, plus — in
+    /// a simulated run — the simulated site as a real robot's configuration would state it
+    /// (magnetic declination, antenna lever arm, flow-sensor position, wheel offset) wherever the
+    /// file does not set them. Fusion loads this file; the logger records its text, so a replay
+    /// of the log runs the core with exactly this configuration.
+    fn write_fusion_config(&mut self) -> Result<(), String> {
+        let mut fusion: toml::Table = self
             .spec
             .config_file
             .as_ref()
@@ -425,39 +443,37 @@ impl Supervisor {
             .and_then(|t| t.parse::<toml::Table>().ok())
             .and_then(|d| d.get("fusion").and_then(|f| f.as_table()).cloned())
             .unwrap_or_default();
-        let set_in_file =
-            |section: &str, key: &str| file_fusion.get(section).and_then(|t| t.get(key)).is_some();
-        let mut out = Vec::new();
-        for (section, key, value) in [
-            (
-                "mag",
-                "declination_deg",
-                format!("{:?}", sc.mag.declination_deg),
-            ),
-            (
-                "gnss",
-                "lever_arm_m",
-                format!(
-                    "[{:?}, {:?}]",
-                    sc.gnss.lever_arm_m[0], sc.gnss.lever_arm_m[1]
-                ),
-            ),
-            (
-                "flow",
-                "position_m",
-                format!("[{:?}, {:?}]", sc.flow.position_m[0], sc.flow.position_m[1]),
-            ),
-            (
-                "wheel",
-                "lateral_m",
-                format!("{:?}", sc.odom.wheel_lateral_m),
-            ),
-        ] {
-            if !set_in_file(section, key) {
-                out.push(format!("{section}.{key}={value}"));
-            }
+        if self.spec.simulated() {
+            let sc =
+                agriloc_scenario::Scenario::load(&self.spec.scenario).map_err(|e| e.to_string())?;
+            let site = site_settings(&sc);
+            let site = agriloc_scenario::config::parse_pairs(&site).map_err(|e| e.to_string())?;
+            // The file wins where it states a value.
+            let mut merged = site;
+            agriloc_scenario::config::merge(&mut merged, fusion);
+            fusion = merged;
         }
-        Ok(out)
+        let mut doc = toml::Table::new();
+        doc.insert("fusion".into(), toml::Value::Table(fusion));
+        let text = toml::to_string(&doc).map_err(|e| format!("fusion configuration: {e}"))?;
+        let path = self.run_file("fusion.toml");
+        std::fs::write(&path, &text)
+            .map_err(|e| format!("cannot write {}: {e}", path.display()))?;
+        self.fusion_config_file = path;
+        self.fusion_config_text = text;
+        Ok(())
+    }
+
+    /// A file of this run: next to the log, else in the temporary directory.
+    fn run_file(&self, suffix: &str) -> PathBuf {
+        match &self.spec.log {
+            Some(log) => log.with_extension(suffix),
+            None => std::env::temp_dir().join(format!(
+                "agriloc-{}-{}-{suffix}",
+                self.spec.ns,
+                std::process::id()
+            )),
+        }
     }
 
     /// A simulated magnetometer goes through the calibration path like a real one: fit hard and
@@ -490,14 +506,7 @@ impl Supervisor {
         let scenario =
             agriloc_scenario::Scenario::load(&self.spec.scenario).map_err(|e| e.to_string())?;
         let ctx = agriloc_producer_runtime::SimContext::new(scenario, self.spec.seed, 0);
-        let path = match &self.spec.log {
-            Some(log) => log.with_extension("mag-cal.toml"),
-            None => std::env::temp_dir().join(format!(
-                "agriloc-{}-{}-mag-cal.toml",
-                self.spec.ns,
-                std::process::id()
-            )),
-        };
+        let path = self.run_file("mag-cal.toml");
         let report = agriloc_hmc5883l::calibrate_sim(&ctx, &path)
             .map_err(|e| format!("magnetometer calibration: {e}"))?;
         eprintln!(
@@ -761,4 +770,20 @@ impl Supervisor {
         }
         Ok(())
     }
+}
+
+/// The simulated site, stated as fusion settings (`section.key=value`).
+pub fn site_settings(sc: &agriloc_scenario::Scenario) -> Vec<String> {
+    vec![
+        format!("mag.declination_deg={:?}", sc.mag.declination_deg),
+        format!(
+            "gnss.lever_arm_m=[{:?}, {:?}]",
+            sc.gnss.lever_arm_m[0], sc.gnss.lever_arm_m[1]
+        ),
+        format!(
+            "flow.position_m=[{:?}, {:?}]",
+            sc.flow.position_m[0], sc.flow.position_m[1]
+        ),
+        format!("wheel.lateral_m={:?}", sc.odom.wheel_lateral_m),
+    ]
 }

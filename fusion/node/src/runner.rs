@@ -28,6 +28,10 @@ pub struct FusionRunner {
     pub refused: [u64; 4],
     /// GNSS fixes without a local position (not measurements).
     pub gnss_without_position: u64,
+    /// Input watermark: newest measurement time received per sensor (gnss, flow, mag, odom),
+    /// whether the core accepted the sample or not. Published on every pose, it says exactly
+    /// which inputs the step had, so a replay can reproduce the step bit for bit.
+    received_ns: [u64; 4],
 }
 
 impl FusionRunner {
@@ -39,11 +43,13 @@ impl FusionRunner {
             gens: [GenerationTracker::default(); 4],
             refused: [0; 4],
             gnss_without_position: 0,
+            received_ns: [0; 4],
         })
     }
 
     fn generation(&mut self, s: Source, h: &shm_types::SampleHeader) -> u32 {
         let i = s.sensor_index().unwrap_or(0);
+        self.received_ns[i] = self.received_ns[i].max(h.t_meas_ns);
         self.gens[i].generation_of(h)
     }
 
@@ -91,7 +97,9 @@ impl FusionRunner {
         let out = self
             .core
             .step(i64::try_from(t_k_ns).unwrap_or(i64::MAX), cause);
-        pose_from(&out, trigger)
+        let mut pose = pose_from(&out, trigger);
+        pose.watermark_ns = self.received_ns;
+        pose
     }
 }
 
@@ -119,7 +127,6 @@ pub fn pose_from(out: &Output, trigger: Trigger) -> FusedPose {
         p.t_trigger_recv_ns = t_recv_ns;
     }
     let st = &out.status;
-    p.watermark_ns = st.watermark_ns.map(ns_u64);
     p.t_last_abs_fix_ns = ns_u64(st.t_last_abs_fix_ns);
     p.status = FusionStatus {
         flags: st.flags,

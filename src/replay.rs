@@ -1,0 +1,280 @@
+//! `agriloc replay LOG [--check]`: runs the fusion core again on the inputs of a logged run and
+//! compares every pose with the one the live process published, bit for bit.
+//!
+//! Every pose carries its input watermark: per sensor, the newest measurement time the live
+//! process had received when it computed the pose. The replay pushes, before each logged pose,
+//! exactly the logged samples up to those watermarks, and steps at the pose's time with the same
+//! trigger, so it gives the core the same inputs the live step had. A sample the logger missed
+//! would show as a difference; the pose's `late` counters show inputs that reached the live
+//! process after the horizon had passed them.
+
+use std::path::PathBuf;
+
+use agriloc_consumers::logfile::{LoggedSample, read_log_recover};
+use agriloc_fusion::FusionConfig;
+use agriloc_fusion_node::runner::{FusionRunner, Trigger};
+use shm_types::{FlowSample, FusedPose, FusionStatus, GnssFix, MagSample, WheelOdom};
+
+/// `agriloc replay`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ReplayArgs {
+    /// MCAP log written by `agriloc logger` (or by `agriloc demo --log`).
+    pub log: PathBuf,
+    /// Fusion configuration (a file with a [fusion] table) instead of the one recorded in the log.
+    #[arg(long)]
+    pub fusion_config: Option<PathBuf>,
+    /// Exit with an error unless every replayed pose is bit-identical to the logged one.
+    #[arg(long)]
+    pub check: bool,
+    /// Print the result as one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// One input in replay order.
+enum Input {
+    Gnss(GnssFix),
+    Flow(FlowSample),
+    Mag(MagSample),
+    Odom(WheelOdom),
+}
+
+impl Input {
+    fn t_meas(&self) -> u64 {
+        match self {
+            Input::Gnss(s) => s.header.t_meas_ns,
+            Input::Flow(s) => s.header.t_meas_ns,
+            Input::Mag(s) => s.header.t_meas_ns,
+            Input::Odom(s) => s.header.t_meas_ns,
+        }
+    }
+}
+
+/// What the replay found.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ReplayReport {
+    pub poses: u64,
+    pub identical: u64,
+    pub inputs: u64,
+    /// Index and description of the first differing pose.
+    pub first_difference: Option<(u64, String)>,
+    /// Index of the first logged pose that counted a late input (replay cannot match from there).
+    pub first_late: Option<u64>,
+}
+
+/// The fields a replay must reproduce: everything but the publisher's header stamps and the
+/// trigger's receive time (which are stamps of the live run, not outputs of the filter).
+fn differences(live: &FusedPose, replayed: &FusedPose) -> Option<String> {
+    let f = |a: f64, b: f64| a.to_bits() == b.to_bits();
+    let checks: [(&str, bool); 12] = [
+        (
+            "t_meas_ns",
+            live.header.t_meas_ns == replayed.header.t_meas_ns,
+        ),
+        ("x_m", f(live.x_m, replayed.x_m)),
+        ("y_m", f(live.y_m, replayed.y_m)),
+        ("heading_rad", f(live.heading_rad, replayed.heading_rad)),
+        ("speed_mps", f(live.speed_mps, replayed.speed_mps)),
+        ("yaw_rate_rps", f(live.yaw_rate_rps, replayed.yaw_rate_rps)),
+        (
+            "cov",
+            live.cov.iter().zip(&replayed.cov).all(|(a, b)| f(*a, *b)),
+        ),
+        ("t_horizon_ns", live.t_horizon_ns == replayed.t_horizon_ns),
+        (
+            "t_trigger_meas_ns",
+            live.t_trigger_meas_ns == replayed.t_trigger_meas_ns,
+        ),
+        ("watermark_ns", live.watermark_ns == replayed.watermark_ns),
+        (
+            "t_last_abs_fix_ns",
+            live.t_last_abs_fix_ns == replayed.t_last_abs_fix_ns,
+        ),
+        ("status", live.status == replayed.status),
+    ];
+    let bad: Vec<&str> = checks
+        .iter()
+        .filter(|(_, ok)| !ok)
+        .map(|(n, _)| *n)
+        .collect();
+    (!bad.is_empty()).then(|| {
+        let status = if live.status == replayed.status {
+            String::new()
+        } else {
+            format!(" (status live {:?} replayed {:?})", live.status, replayed.status)
+        };
+        format!(
+            "t={} ns differs in {}{status}: live x={:.9} y={:.9} ψ={:.9}, replayed x={:.9} y={:.9} ψ={:.9}",
+            live.header.t_meas_ns,
+            bad.join(", "),
+            live.x_m,
+            live.y_m,
+            live.heading_rad,
+            replayed.x_m,
+            replayed.y_m,
+            replayed.heading_rad
+        )
+    })
+}
+
+fn late_total(p: &FusedPose) -> u32 {
+    p.status.late.iter().sum()
+}
+
+/// Replays the inputs of a log through the core with `config`.
+pub fn replay(
+    records: &[agriloc_consumers::logfile::LogRecord],
+    config: FusionConfig,
+) -> Result<ReplayReport, String> {
+    let mut inputs: Vec<Input> = Vec::new();
+    let mut poses: Vec<FusedPose> = Vec::new();
+    for r in records {
+        match r.typed() {
+            Some(LoggedSample::Gnss(s)) => inputs.push(Input::Gnss(s)),
+            Some(LoggedSample::Flow(s)) => inputs.push(Input::Flow(s)),
+            Some(LoggedSample::Mag(s)) => inputs.push(Input::Mag(s)),
+            Some(LoggedSample::Odom(s)) => inputs.push(Input::Odom(s)),
+            Some(LoggedSample::Pose(p)) => poses.push(p),
+            _ => {}
+        }
+    }
+    // Per stream, arrival order is measurement order (one publisher at a time).
+    inputs.sort_by_key(|i| i.t_meas());
+    poses.sort_by_key(|p| p.header.seq);
+    let mut runner = FusionRunner::new(config)?;
+    let mut report = ReplayReport {
+        inputs: inputs.len() as u64,
+        ..Default::default()
+    };
+    let mut pushed = vec![false; inputs.len()];
+    let mut first_unpushed = 0;
+    for (k, live) in poses.iter().enumerate() {
+        let t_k = live.header.t_meas_ns;
+        // Push what the live step had received: per sensor, up to the pose's input watermark.
+        for i in first_unpushed..inputs.len() {
+            if pushed[i] {
+                continue;
+            }
+            let (sensor, t) = match &inputs[i] {
+                Input::Gnss(s) => (0, s.header.t_meas_ns),
+                Input::Flow(s) => (1, s.header.t_meas_ns),
+                Input::Mag(s) => (2, s.header.t_meas_ns),
+                Input::Odom(s) => (3, s.header.t_meas_ns),
+            };
+            if t > live.watermark_ns[sensor] {
+                // Inputs are sorted by time: nothing later of any sensor can be due either once
+                // every watermark is passed.
+                if live.watermark_ns.iter().all(|w| t > *w) {
+                    break;
+                }
+                continue;
+            }
+            match &inputs[i] {
+                Input::Gnss(s) => runner.push_gnss(s),
+                Input::Flow(s) => runner.push_flow(s),
+                Input::Mag(s) => runner.push_mag(s),
+                Input::Odom(s) => runner.push_odom(s),
+            };
+            pushed[i] = true;
+        }
+        while first_unpushed < inputs.len() && pushed[first_unpushed] {
+            first_unpushed += 1;
+        }
+        let _ = t_k;
+        let trigger = if live.status.flags & FusionStatus::MODE_TIMER_TICK != 0 {
+            Trigger::Timer
+        } else {
+            Trigger::Flow {
+                t_meas_ns: live.t_trigger_meas_ns,
+                t_recv_ns: live.t_trigger_recv_ns,
+            }
+        };
+        let replayed = runner.step(t_k, trigger);
+        report.poses += 1;
+        if report.first_late.is_none() && late_total(live) > 0 {
+            report.first_late = Some(k as u64);
+        }
+        match differences(live, &replayed) {
+            None => report.identical += 1,
+            Some(d) => {
+                if report.first_difference.is_none() {
+                    report.first_difference = Some((k as u64, d));
+                }
+            }
+        }
+    }
+    Ok(report)
+}
+
+fn load_config(
+    args: &ReplayArgs,
+    metadata: Option<&std::collections::BTreeMap<String, String>>,
+) -> Result<(FusionConfig, String), String> {
+    let (text, origin) = match &args.fusion_config {
+        Some(p) => (
+            std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()))?,
+            p.display().to_string(),
+        ),
+        None => match metadata.and_then(|m| m.get("fusion_config")) {
+            Some(t) => (t.clone(), "the log's agriloc.run metadata".to_owned()),
+            None => (
+                String::new(),
+                "defaults (the log records no fusion configuration)".to_owned(),
+            ),
+        },
+    };
+    let doc: toml::Table =
+        agriloc_scenario::parse_toml(&origin, &text).map_err(|e| e.to_string())?;
+    let table = doc
+        .get("fusion")
+        .and_then(|f| f.as_table())
+        .cloned()
+        .unwrap_or_default();
+    let cfg = agriloc_scenario::config::from_table::<FusionConfig>(table, &origin)
+        .map_err(|e| e.to_string())?;
+    Ok((cfg, origin))
+}
+
+pub fn run(args: &ReplayArgs) -> Result<(), String> {
+    let (log, warning) = read_log_recover(&args.log)?;
+    if let Some(w) = warning {
+        eprintln!("agriloc replay: {w}");
+    }
+    let meta = log.metadata(agriloc_consumers::logfile::METADATA_RUN);
+    let (config, origin) = load_config(args, meta)?;
+    let r = replay(&log.records, config)?;
+    let verdict = match (&r.first_difference, r.first_late) {
+        (None, _) if r.poses > 0 => "bit-identical".to_owned(),
+        (None, _) => "no poses in the log".to_owned(),
+        (Some((k, d)), Some(late)) if late <= *k => {
+            format!(
+                "differs from pose {k} on, after live pose {late} counted a late input (expected): {d}"
+            )
+        }
+        (Some((k, d)), _) => format!("differs from pose {k} on: {d}"),
+    };
+    if args.json {
+        println!(
+            "{}",
+            serde_json::json!({
+                "log": args.log.display().to_string(),
+                "fusion_config": origin,
+                "inputs": r.inputs,
+                "poses": r.poses,
+                "identical": r.identical,
+                "first_difference": r.first_difference.as_ref().map(|(k, d)| serde_json::json!({"pose": k, "detail": d})),
+                "first_late": r.first_late,
+                "verdict": verdict,
+            })
+        );
+    } else {
+        println!(
+            "replayed {} inputs, {} poses with the fusion configuration from {origin}: {} of {} bit-identical ({verdict})",
+            r.inputs, r.poses, r.identical, r.poses
+        );
+    }
+    if args.check && (r.poses == 0 || r.identical != r.poses) {
+        return Err(format!("replay check failed: {verdict}"));
+    }
+    Ok(())
+}
