@@ -15,10 +15,36 @@ std::thread_local! {
     static THREAD_ALLOCATIONS: core::cell::Cell<u64> = const { core::cell::Cell::new(0) };
 }
 
+std::thread_local! {
+    static ARMED: core::cell::Cell<bool> = const { core::cell::Cell::new(false) };
+}
+
+/// Set from `AGRILOC_ALLOC_TRACE` by [`enable_trace_from_env`].
+static TRACE: core::sync::atomic::AtomicBool = core::sync::atomic::AtomicBool::new(false);
+
 fn count_one() {
     ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
     // `try_with` fails only during thread teardown; that allocation is then not counted per thread.
     let _ = THREAD_ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
+    if TRACE.load(Ordering::Relaxed) && ARMED.try_with(|a| a.replace(false)).unwrap_or(false) {
+        // Disarmed while capturing: the backtrace's own allocations are not traced.
+        let bt = std::backtrace::Backtrace::force_capture();
+        eprintln!("agriloc: heap allocation in an allocation-free region:\n{bt}");
+        let _ = ARMED.try_with(|a| a.set(true));
+    }
+}
+
+/// With `AGRILOC_ALLOC_TRACE` set, every allocation inside an [`arm`]ed region prints its
+/// backtrace on stderr: how to find the call that broke a hot loop's zero-allocation promise.
+pub fn enable_trace_from_env() {
+    if std::env::var_os("AGRILOC_ALLOC_TRACE").is_some() {
+        TRACE.store(true, Ordering::Relaxed);
+    }
+}
+
+/// Marks the calling thread as inside (`true`) or outside an allocation-free region.
+pub fn arm(on: bool) {
+    let _ = ARMED.try_with(|a| a.set(on));
 }
 
 /// The system allocator, counting every allocation and reallocation.

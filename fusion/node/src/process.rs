@@ -36,10 +36,9 @@ const MAX_TRIGGERS: usize = 64;
 /// Per-sensor receive statistics and hop histograms.
 struct Hop {
     received: u64,
-    /// Pid of the publisher of the last sample: a change means a producer (re)connected, and
-    /// iceoryx2 maps its data segment on that first receive (an allocation at connection time).
-    last_pid: u32,
-    connected: bool,
+    /// Heap allocations made inside iceoryx2's `receive()` (it sets up a connection to a new
+    /// publisher there); attributed by call site, apart from fusion's own (zero) allocations.
+    receive_allocs: u64,
     pub_to_recv: LatencyHistogram,
     meas_to_recv: LatencyHistogram,
     publisher_events: u64,
@@ -52,16 +51,11 @@ impl Hop {
             pub_to_recv: LatencyHistogram::new(&format!("{name}.pub_to_recv")),
             meas_to_recv: LatencyHistogram::new(&format!("{name}.meas_to_recv")),
             publisher_events: 0,
-            last_pid: 0,
-            connected: false,
+            receive_allocs: 0,
         }
     }
     fn record<T: Message>(&mut self, s: &T, t_recv: u64) {
         self.received += 1;
-        if s.header().producer_pid != self.last_pid {
-            self.last_pid = s.header().producer_pid;
-            self.connected = true;
-        }
         let h = s.header();
         self.pub_to_recv.record_between(h.t_pub_ns, t_recv);
         self.meas_to_recv.record_between(h.t_meas_ns, t_recv);
@@ -105,6 +99,7 @@ pub fn load_config(args: &FusionArgs) -> Result<FusionConfig, String> {
 }
 
 pub fn run(args: &FusionArgs) -> Result<(), String> {
+    shm_types::alloc::enable_trace_from_env();
     let config = load_config(args)?;
     let ns = Namespace::resolve(args.ns.as_deref())?;
     let ipc = Ipc::open(&ns, Role::Fusion).map_err(|e| e.to_string())?;
@@ -204,7 +199,9 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
         }
 
         let allocs_before = allocations();
+        shm_types::alloc::arm(true);
         let ipc_allocs_before = ipc_allocs;
+        let receive_allocs_before: u64 = hops.iter().map(|h| h.receive_allocs).sum();
         let t_wake = monotonic_ns();
         // Drain everything; samples are read in place in shared memory.
         drain(&gnss, &mut hops[0], |s| {
@@ -230,7 +227,9 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
             let pose: FusedPose = runner.step(t_k, trigger);
             compute.record_between(t0, monotonic_ns());
             let a = allocations();
+            shm_types::alloc::arm(false);
             let sent = pose_pub.publish(&pose);
+            shm_types::alloc::arm(true);
             ipc_allocs += allocations() - a;
             match sent {
                 Ok(sent) => {
@@ -269,18 +268,15 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
             last_step_ns = t_k;
             timer_steps += 1;
         }
-        let allocs = (allocations() - allocs_before).saturating_sub(ipc_allocs - ipc_allocs_before);
-        let connected = hops
-            .iter_mut()
-            .fold(false, |any, h| any | core::mem::take(&mut h.connected));
+        shm_types::alloc::arm(false);
+        let receive_allocs: u64 = hops.iter().map(|h| h.receive_allocs).sum();
+        let allocs = (allocations() - allocs_before)
+            .saturating_sub(ipc_allocs - ipc_allocs_before)
+            .saturating_sub(receive_allocs - receive_allocs_before);
+        connect_allocs = receive_allocs;
         if allocs > 0 {
-            if connected || link_change {
-                // iceoryx2 set up a connection to a new producer in this wake-up.
-                connect_allocs += allocs;
-            } else {
-                own_allocs += allocs;
-                own_alloc_steps += 1;
-            }
+            own_allocs += allocs;
+            own_alloc_steps += 1;
         }
 
         let now = monotonic_ns();
@@ -330,7 +326,13 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
 }
 
 fn drain<T: Message>(sub: &Subscriber<T>, hop: &mut Hop, mut f: impl FnMut(&T)) {
-    while let Ok(Some(s)) = sub.receive() {
+    loop {
+        let a = allocations();
+        shm_types::alloc::arm(false);
+        let got = sub.receive();
+        shm_types::alloc::arm(true);
+        hop.receive_allocs += allocations() - a;
+        let Ok(Some(s)) = got else { break };
         let t_recv = monotonic_ns();
         hop.record(&*s, t_recv);
         f(&s);
@@ -365,7 +367,7 @@ fn fill_health(
     health.set_counter("loop_allocations", own_allocs as i64);
     health.set_counter("steps_that_allocated", own_alloc_steps as i64);
     health.set_counter("ipc_loan_allocations", ipc_allocs as i64);
-    health.set_counter("connect_allocations", connect_allocs as i64);
+    health.set_counter("ipc_receive_allocations", connect_allocs as i64);
     health.set_counter("gnss_without_position", runner.gnss_without_position as i64);
     for (i, name) in ["gnss", "flow", "mag", "odom"].iter().enumerate() {
         health.set_counter(&format!("{name}_received"), hops[i].received as i64);
