@@ -685,7 +685,8 @@ impl Supervisor {
                     m.child.last_line()
                 );
                 m.last_exit = Some(describe(st));
-                if restart {
+                // A replay that played its file to the end exits 0: that is not a failure.
+                if restart && !st.success() {
                     m.restart_at_ns = Some(now + RESTART_BACKOFF_NS);
                     eprintln!(
                         "[supervisor] {what}; restarting in {} s",
