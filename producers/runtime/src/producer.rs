@@ -68,6 +68,7 @@ impl ProducerArgs {
             if let Some(toml::Value::Table(sensors)) = doc.get("sensors") {
                 if let Some(toml::Value::Table(t)) = sensors.get(sensor) {
                     table = t.clone();
+                    resolve_paths(&mut table, path);
                     origin = file;
                     file_text = Some(text);
                 }
@@ -110,6 +111,23 @@ impl ProducerArgs {
         self.duration
             .filter(|d| d.is_finite() && *d > 0.0)
             .map(|d| monotonic_ns() + (d * 1e9) as u64)
+    }
+}
+
+/// Keys whose values are files: in a pipeline file they are relative to that file's directory
+/// (as `log` and `scenario` are), not to wherever the process was started.
+pub const PATH_KEYS: [&str; 3] = ["file", "capture", "calibration"];
+
+fn resolve_paths(table: &mut toml::Table, pipeline: &std::path::Path) {
+    let Some(dir) = pipeline.parent().filter(|d| !d.as_os_str().is_empty()) else {
+        return;
+    };
+    for key in PATH_KEYS {
+        if let Some(toml::Value::String(v)) = table.get_mut(key) {
+            if std::path::Path::new(v.as_str()).is_relative() {
+                *v = dir.join(v.as_str()).display().to_string();
+            }
+        }
     }
 }
 
@@ -277,6 +295,26 @@ mod tests {
             )),
             "{e}"
         );
+        // Relative file paths in a pipeline file are relative to it.
+        std::fs::write(
+            &p,
+            "[sensors.gnss]\nbackend = \"replay\"\nfile = \"caps/x.ubx\"\n",
+        )
+        .unwrap();
+        let args = ProducerArgs {
+            config: Some(p.clone()),
+            ..Default::default()
+        };
+        let (t, _, _) = args.settings_table("gnss").unwrap();
+        assert_eq!(
+            t["file"].as_str(),
+            Some(dir.join("caps/x.ubx").to_str().unwrap())
+        );
+        std::fs::write(
+            &p,
+            "[pipeline]\nseed = 1\n\n[sensors.gnss]\nbackend = \"hw\"\nbaudrate = 9600\n",
+        )
+        .unwrap();
         // Command-line overrides win and are reported as such.
         let args = ProducerArgs {
             config: Some(p),
