@@ -206,6 +206,8 @@ struct Supervisor {
     exe: PathBuf,
     ipc: Ipc,
     watch: HealthBoard,
+    health: shm_types::HealthReporter,
+    swaps: u64,
     children: Vec<Managed>,
     t0_ns: u64,
     events: Vec<String>,
@@ -227,6 +229,8 @@ impl Supervisor {
             );
         }
         let watch = HealthBoard::new(&ipc)?;
+        let health = shm_types::HealthReporter::new(&ipc, shm_types::Backend::Derived)
+            .map_err(|e| e.to_string())?;
         Ok(Self {
             spec,
             json,
@@ -234,6 +238,8 @@ impl Supervisor {
             exe,
             ipc,
             watch,
+            health,
+            swaps: 0,
             children: Vec::new(),
             t0_ns: 0,
             events: Vec::new(),
@@ -536,10 +542,42 @@ impl Supervisor {
             }
             self.watch.poll();
             self.check_children(now);
+            if self.health.maybe_publish(now) {
+                self.fill_health();
+            }
             // A swap takes seconds; the client waits for the answer.
             let _ = server.poll(|req| self.handle_request(req));
             std::thread::sleep(Duration::from_millis(20));
         }
+    }
+
+    fn fill_health(&mut self) {
+        let running = self
+            .children
+            .iter_mut()
+            .map(|m| m.child.poll_exit().is_none())
+            .filter(|r| *r)
+            .count();
+        let restarts: u32 = self.children.iter().map(|m| m.restarts).sum();
+        let waiting = self
+            .children
+            .iter()
+            .filter(|m| m.restart_at_ns.is_some())
+            .count();
+        self.health
+            .set_counter("children", self.children.len() as i64);
+        self.health.set_counter("running", running as i64);
+        self.health.set_counter("restarts", restarts as i64);
+        self.health.set_counter("waiting_restart", waiting as i64);
+        self.health.set_counter("swaps", self.swaps as i64);
+        if let Some(e) = self.events.last() {
+            self.health.set_message(e);
+        }
+        self.health.set_state(if waiting > 0 {
+            shm_types::Health::STATE_DEGRADED
+        } else {
+            shm_types::Health::STATE_RUNNING
+        });
     }
 
     fn handle_request(&mut self, req: &ControlRequest) -> ControlResponse {
@@ -627,6 +665,7 @@ impl Supervisor {
                 let msg = format!("{} now runs backend {backend} (pid {pid})", sensor.name());
                 eprintln!("[supervisor] swap: {msg}");
                 self.events.push(msg.clone());
+                self.swaps += 1;
                 Ok((pid, msg))
             }
             Err(e) => {
@@ -718,6 +757,8 @@ impl Supervisor {
             }
             self.watch.poll();
         }
+        self.fill_health();
+        self.health.publish_final();
         // Final reports were published just before each exit; take them all.
         let roles: Vec<Role> = self.children.iter().map(|m| m.role).collect();
         let _ = self

@@ -381,6 +381,30 @@ fn fill_health(
     }
     health.set_latency(compute);
     health.set_latency(pose_meas_to_pub);
+    // Per aiding source (PX4's estimator status): filtered test ratio (normally below 0.5,
+    // > 1 means rejected) in thousandths, and fused / rejected / unusable counts.
+    let r = runner.aid_records();
+    for (name, a) in [
+        ("gnss_pos", &r.gnss_pos),
+        ("gnss_vel", &r.gnss_vel),
+        ("flow", &r.flow),
+        ("gyro", &r.gyro),
+        ("mag", &r.mag),
+        ("wheel", &r.wheel),
+    ] {
+        let ratio = if a.test_ratio_filtered.is_finite() {
+            (a.test_ratio_filtered * 1000.0) as i64
+        } else {
+            -1
+        };
+        health.set_counter(&format!("{name}_ratio_milli"), ratio);
+        health.set_counter(&format!("{name}_fused"), a.fused as i64);
+        health.set_counter(&format!("{name}_rejected"), a.rejected as i64);
+        health.set_counter(&format!("{name}_unusable"), a.unusable as i64);
+    }
+    let (restarts, buffered) = runner.restarts_and_buffered();
+    health.set_counter("filter_restarts", restarts as i64);
+    health.set_counter("inputs_buffered", buffered as i64);
     let missing: Vec<&str> = ["gnss", "flow", "mag", "odom"]
         .iter()
         .enumerate()

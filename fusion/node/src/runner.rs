@@ -88,6 +88,16 @@ impl FusionRunner {
         self.push(3, &convert::wheel(s, g))
     }
 
+    /// The per-source fusion records (innovations, test ratios, counts), for health.
+    pub fn aid_records(&self) -> agriloc_fusion::AidRecords {
+        self.core.aid_records()
+    }
+
+    /// Filter restarts (re-initialisations) and inputs waiting on the horizon, for health.
+    pub fn restarts_and_buffered(&self) -> (u32, usize) {
+        (self.core.restarts(), self.core.buffered())
+    }
+
     /// Steps the core to `t_k_ns` and returns the pose (header seq/t_pub are the publisher's).
     pub fn step(&mut self, t_k_ns: u64, trigger: Trigger) -> FusedPose {
         let cause = match trigger {
