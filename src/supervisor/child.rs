@@ -26,6 +26,8 @@ pub struct Child {
     process: std::process::Child,
     /// Last line the child wrote on stderr (its one-line error, if it failed).
     last_line: Arc<Mutex<String>>,
+    /// The threads forwarding stdout and stderr; they end at EOF, after the child exited.
+    forwarders: Vec<std::thread::JoinHandle<()>>,
     exit: Option<ExitStatus>,
 }
 
@@ -55,17 +57,19 @@ impl Child {
         }
         let mut process = cmd.spawn()?;
         let last_line = Arc::new(Mutex::new(String::new()));
+        let mut forwarders = Vec::new();
         if output == Output::Prefixed {
             if let Some(out) = process.stdout.take() {
-                forward(name, out, last_line.clone());
+                forwarders.push(forward(name, out, last_line.clone()));
             }
             if let Some(err) = process.stderr.take() {
-                forward(name, err, last_line.clone());
+                forwarders.push(forward(name, err, last_line.clone()));
             }
         }
         Ok(Self {
             process,
             last_line,
+            forwarders,
             exit: None,
         })
     }
@@ -74,8 +78,16 @@ impl Child {
         self.process.id()
     }
 
-    /// The last line the child printed (its error message when it failed).
+    /// The last line the child printed (its error message when it failed). After the child
+    /// exited, waits (up to 1 s) until its output has been read to the end, so the line is its
+    /// real last one.
     pub fn last_line(&self) -> String {
+        if self.exit.is_some() {
+            let deadline = monotonic_ns() + 1_000_000_000;
+            while self.forwarders.iter().any(|t| !t.is_finished()) && monotonic_ns() < deadline {
+                std::thread::sleep(Duration::from_millis(2));
+            }
+        }
         self.last_line.lock().map(|s| s.clone()).unwrap_or_default()
     }
 
@@ -147,7 +159,11 @@ fn dup_stderr() -> std::io::Result<std::os::fd::OwnedFd> {
     std::io::stderr().as_fd().try_clone_to_owned()
 }
 
-fn forward(name: &str, stream: impl std::io::Read + Send + 'static, last: Arc<Mutex<String>>) {
+fn forward(
+    name: &str,
+    stream: impl std::io::Read + Send + 'static,
+    last: Arc<Mutex<String>>,
+) -> std::thread::JoinHandle<()> {
     let prefix = format!("[{name}] ");
     std::thread::spawn(move || {
         let reader = BufReader::new(stream);
@@ -159,5 +175,5 @@ fn forward(name: &str, stream: impl std::io::Read + Send + 'static, last: Arc<Mu
                 *l = line;
             }
         }
-    });
+    })
 }

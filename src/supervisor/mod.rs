@@ -204,8 +204,10 @@ struct Supervisor {
     json: bool,
     quiet: bool,
     exe: PathBuf,
-    ipc: Ipc,
+    /// Owns the node every port above lives on.
+    _ipc: Ipc,
     watch: HealthBoard,
+    server: Option<shm_types::ControlServer>,
     health: shm_types::HealthReporter,
     swaps: u64,
     children: Vec<Managed>,
@@ -228,6 +230,15 @@ impl Supervisor {
                 "[supervisor] removed the resources of {cleaned} dead node(s) left by a crash"
             );
         }
+        // The control service admits one server: it is the interlock against a second
+        // supervisor in this namespace, so it is claimed before anything else.
+        let server = ipc.control_server().map_err(|e| match e {
+            shm_types::IpcError::PublisherExists { .. } => format!(
+                "another agriloc supervisor is running in namespace '{}' (use --ns to start a second pipeline)",
+                spec.ns
+            ),
+            e => e.to_string(),
+        })?;
         let watch = HealthBoard::new(&ipc)?;
         let health = shm_types::HealthReporter::new(&ipc, shm_types::Backend::Derived)
             .map_err(|e| e.to_string())?;
@@ -236,8 +247,9 @@ impl Supervisor {
             json,
             quiet,
             exe,
-            ipc,
+            _ipc: ipc,
             watch,
+            server: Some(server),
             health,
             swaps: 0,
             children: Vec::new(),
@@ -332,13 +344,7 @@ impl Supervisor {
     }
 
     fn run(mut self) -> Result<(), String> {
-        let server = self.ipc.control_server().map_err(|e| match e {
-            shm_types::IpcError::PublisherExists { .. } => format!(
-                "another agriloc supervisor is running in namespace '{}' (use --ns to start a second pipeline)",
-                self.spec.ns
-            ),
-            e => e.to_string(),
-        })?;
+        let server = self.server.take().ok_or("the control server is gone")?;
         let started = self.start();
         let outcome = match started {
             Ok(()) => self.supervise(&server),
