@@ -265,20 +265,35 @@ pub fn parse_capture(
 }
 
 /// Lowercase or uppercase hex without separators.
+///
+/// Works on bytes, not on `str` slices: a capture line may hold any UTF-8, and slicing a `str`
+/// inside a multi-byte character would panic.
 pub fn decode_hex(s: &str) -> Result<Vec<u8>, String> {
-    if s.len() % 2 != 0 {
+    let b = s.as_bytes();
+    if b.len() % 2 != 0 {
         return Err(format!(
             "hex field has an odd number of digits ({})",
-            s.len()
+            b.len()
         ));
     }
-    (0..s.len())
-        .step_by(2)
-        .map(|i| {
-            u8::from_str_radix(&s[i..i + 2], 16)
-                .map_err(|_| format!("{:?} is not a hex byte", &s[i..i + 2]))
+    b.chunks_exact(2)
+        .map(|pair| match (hex_digit(pair[0]), hex_digit(pair[1])) {
+            (Some(hi), Some(lo)) => Ok(hi << 4 | lo),
+            _ => Err(format!(
+                "{:?} is not a hex byte",
+                String::from_utf8_lossy(pair)
+            )),
         })
         .collect()
+}
+
+fn hex_digit(c: u8) -> Option<u8> {
+    match c {
+        b'0'..=b'9' => Some(c - b'0'),
+        b'a'..=b'f' => Some(c - b'a' + 10),
+        b'A'..=b'F' => Some(c - b'A' + 10),
+        _ => None,
+    }
 }
 
 #[cfg(test)]
@@ -364,5 +379,23 @@ mod tests {
         let e =
             parse_capture("c.txt", "# agriloc-capture v1 px4flow\n1 zz\n".as_bytes()).unwrap_err();
         assert!(e.message.contains("not a hex byte"), "{e}");
+    }
+
+    #[test]
+    fn non_ascii_in_a_hex_field_is_an_error_not_a_panic() {
+        // "aé0" has an even byte length (4) but a character boundary inside its first pair.
+        let e = parse_capture(
+            "c.txt",
+            "# agriloc-capture v1 px4flow\n1 a\u{e9}0\n".as_bytes(),
+        )
+        .unwrap_err();
+        assert_eq!(e.line, 2);
+        assert!(e.message.contains("not a hex byte"), "{e}");
+        assert!(decode_hex("\u{e9}\u{e9}").is_err());
+        assert_eq!(decode_hex("00fFa5"), Ok(vec![0x00, 0xff, 0xa5]));
+        assert!(
+            decode_hex("+1").is_err(),
+            "from_str_radix would accept a sign"
+        );
     }
 }
