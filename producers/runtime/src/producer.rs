@@ -105,11 +105,11 @@ impl ProducerArgs {
         Ok(SimContext::new(scenario, self.seed, t0))
     }
 
-    /// Absolute stop time from `--duration`.
+    /// Absolute stop time from `--duration` (a duration too long for the clock means never).
     pub fn stop_at_ns(&self) -> Option<u64> {
         self.duration
             .filter(|d| d.is_finite() && *d > 0.0)
-            .map(|d| monotonic_ns() + (d * 1e9) as u64)
+            .map(|d| monotonic_ns().saturating_add((d * 1e9) as u64))
     }
 }
 
@@ -158,7 +158,7 @@ pub fn run_producer<S: SensorSource>(
             if !sleep_until_ns(due) {
                 break Ok(());
             }
-            if monotonic_ns() > due + 2_000_000 {
+            if monotonic_ns() > due.saturating_add(2_000_000) {
                 sum.late_polls += 1;
             }
         } else if stop_at_ns.is_some_and(|s| monotonic_ns() > s) {
@@ -251,6 +251,20 @@ mod tests {
         backend: String,
         #[serde(default)]
         baud: u32,
+    }
+
+    #[test]
+    fn a_huge_duration_never_stops_instead_of_wrapping() {
+        let args = ProducerArgs {
+            duration: Some(1e30),
+            ..Default::default()
+        };
+        assert_eq!(args.stop_at_ns(), Some(u64::MAX));
+        let args = ProducerArgs {
+            duration: Some(f64::NAN),
+            ..Default::default()
+        };
+        assert_eq!(args.stop_at_ns(), None);
     }
 
     #[test]

@@ -40,7 +40,9 @@ impl TruthSource {
     }
 
     fn due(&self) -> u64 {
-        self.ctx.t0_ns + self.k * self.period_ns
+        self.ctx
+            .t0_ns
+            .saturating_add(self.k.saturating_mul(self.period_ns))
     }
 }
 
