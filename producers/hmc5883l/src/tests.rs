@@ -248,6 +248,9 @@ fn settings_errors_name_the_key() {
     let s: MagSettings = from_pairs(&["backend=hw".into(), "bus=1".into()]).unwrap();
     assert_eq!(s.backend, BackendKind::Hw);
     assert_eq!(s.bus.path(), PathBuf::from("/dev/i2c-1"));
+    // The same bus names as the PX4Flow's `bus=` (one shared parser).
+    let s: MagSettings = from_pairs(&["bus=i2c-2".into()]).unwrap();
+    assert_eq!(s.bus.path(), PathBuf::from("/dev/i2c-2"));
     let s: MagSettings = from_pairs(&[
         "bus=/dev/i2c-3".into(),
         "axis_remap=[\"x\", \"-y\", \"-z\"]".into(),

@@ -309,7 +309,7 @@ pub fn sim_source<C: Clock>(
 /// accumulated since power-on); fails with a one-line error if the bus or device is absent.
 pub fn hw_source(settings: &FlowSettings) -> Result<BusFlowSource<I2cdev>, String> {
     let r = settings.resolve(FlowSettings::hw_defaults())?;
-    let path = hw::bus_path(&settings.bus);
+    let path = hw::bus_path(&settings.bus).display().to_string();
     let bus = hw::open_bus(&settings.bus)?;
     let mut driver = Px4Flow::new(
         bus,

@@ -8,11 +8,13 @@
 //! * [`settings`]: `key=value` settings (and pipeline-file sections) into a typed struct, with
 //!   errors that name the key;
 //! * [`capture`]: the `agriloc-capture v1` text format shared by the I2C and GPIO sensors;
+//! * [`i2c`]: the production I2C bus (`/dev/i2c-N`) of the PX4Flow and the HMC5883L;
 //! * [`sim`]: the shared simulation context (scenario, seed, start time `t0`) and a virtual
 //!   clock for offline runs;
 //! * [`truth`]: the ground-truth publisher of simulated runs.
 
 pub mod capture;
+pub mod i2c;
 pub mod producer;
 pub mod settings;
 pub mod sim;
