@@ -32,7 +32,8 @@ use std::time::Duration;
 use serde::Deserialize;
 use shm_types::{Backend, GnssFix, Role};
 
-use agriloc_producer_runtime::{ProducerArgs, SensorSource, SimContext, run_producer};
+use agriloc_producer_runtime::producer::publish;
+use agriloc_producer_runtime::{ProducerArgs, SensorSource, SimContext};
 
 use crate::capture::CaptureFile;
 use crate::decoder::GnssDecoder;
@@ -235,20 +236,12 @@ pub fn sim_source(
 pub fn run(args: &ProducerArgs) -> Result<(), String> {
     let settings: GnssSettings = args.settings("gnss").map_err(|e| e.to_string())?;
     settings.validate()?;
-    let stop = args.stop_at_ns();
+    let spec = &shm_types::service::GNSS;
     match settings.backend {
         BackendSetting::Sim => {
             let ctx = args.sim_context().map_err(|e| e.to_string())?;
             let mut src = sim_source(&ctx, &settings)?;
-            let ipc = agriloc_producer_runtime::producer::open_ipc(args, Role::Gnss)?;
-            run_producer(
-                &ipc,
-                &shm_types::service::GNSS,
-                Backend::Sim,
-                &mut src,
-                stop,
-            )
-            .map(|_| ())
+            publish(args, Role::Gnss, spec, Backend::Sim, &mut src)
         }
         BackendSetting::Hw => {
             let device = settings.device.clone().unwrap_or_default();
@@ -263,8 +256,7 @@ pub fn run(args: &ProducerArgs) -> Result<(), String> {
                 settings.decoder(None)?,
                 settings.capture_file("hw")?,
             );
-            let ipc = agriloc_producer_runtime::producer::open_ipc(args, Role::Gnss)?;
-            run_producer(&ipc, &shm_types::service::GNSS, Backend::Hw, &mut src, stop).map(|_| ())
+            publish(args, Role::Gnss, spec, Backend::Hw, &mut src)
         }
         BackendSetting::Replay => {
             let file = settings.file.clone().unwrap_or_default();
@@ -277,15 +269,7 @@ pub fn run(args: &ProducerArgs) -> Result<(), String> {
                 SpeedSetting::Max => Speed::Max,
             };
             let mut src = ReplaySource::new(kind, records, speed, settings.decoder(None)?);
-            let ipc = agriloc_producer_runtime::producer::open_ipc(args, Role::Gnss)?;
-            run_producer(
-                &ipc,
-                &shm_types::service::GNSS,
-                Backend::Replay,
-                &mut src,
-                stop,
-            )
-            .map(|_| ())
+            publish(args, Role::Gnss, spec, Backend::Replay, &mut src)
         }
     }
 }

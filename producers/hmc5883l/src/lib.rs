@@ -49,10 +49,7 @@ pub mod source;
 use std::path::{Path, PathBuf};
 
 use agriloc_producer_runtime::capture::CaptureWriter;
-use agriloc_producer_runtime::producer::open_ipc;
-use agriloc_producer_runtime::{
-    ProducerArgs, SensorSource, SimContext, VirtualClock, run_producer,
-};
+use agriloc_producer_runtime::{ProducerArgs, SensorSource, SimContext, VirtualClock};
 use agriloc_scenario::MagModel;
 use serde::{Deserialize, Serialize};
 use shm_types::clock::{MonotonicClock, monotonic_ns};
@@ -288,15 +285,13 @@ fn publish<S: SensorSource<Sample = MagSample>>(
     backend: Backend,
     source: &mut S,
 ) -> Result<(), String> {
-    let ipc = open_ipc(args, Role::Mag)?;
-    run_producer(
-        &ipc,
+    agriloc_producer_runtime::producer::publish(
+        args,
+        Role::Mag,
         &shm_types::service::MAG,
         backend,
         source,
-        args.stop_at_ns(),
     )
-    .map(|_| ())
 }
 
 /// The `agriloc producer mag` role.

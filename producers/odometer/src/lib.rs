@@ -20,8 +20,8 @@ use std::path::PathBuf;
 use serde::Deserialize;
 
 use agriloc_producer_runtime::capture::{CaptureHeader, CaptureSensor};
-use agriloc_producer_runtime::producer::open_ipc;
-use agriloc_producer_runtime::{ProducerArgs, SimContext, run_producer};
+use agriloc_producer_runtime::producer::publish;
+use agriloc_producer_runtime::{ProducerArgs, SimContext};
 use shm_types::{Backend, Role};
 
 use crate::counter::{CounterConfig, EdgeCounter};
@@ -345,28 +345,23 @@ pub fn replay_source(settings: &OdomSettings) -> Result<OdomSource<ScriptedEdges
 /// The `agriloc producer odom` role.
 pub fn run(args: &ProducerArgs) -> Result<(), String> {
     let settings: OdomSettings = args.settings("odom").map_err(|e| e.to_string())?;
-    let stop = args.stop_at_ns();
-    let spec = shm_types::service::ODOM;
+    let spec = &shm_types::service::ODOM;
     let err = |e: String| format!("odometer: {e}");
     match settings.backend {
         BackendKind::Hw => {
             let mut src = hw_source(&settings).map_err(err)?;
-            let ipc = open_ipc(args, Role::Odom)?;
-            run_producer(&ipc, &spec, Backend::Hw, &mut src, stop)?;
+            publish(args, Role::Odom, spec, Backend::Hw, &mut src)
         }
         BackendKind::Sim => {
             let ctx = args.sim_context().map_err(|e| e.to_string())?;
             let mut src = sim_source(&ctx, &settings).map_err(err)?;
-            let ipc = open_ipc(args, Role::Odom)?;
-            run_producer(&ipc, &spec, Backend::Sim, &mut src, stop)?;
+            publish(args, Role::Odom, spec, Backend::Sim, &mut src)
         }
         BackendKind::Replay => {
             let mut src = replay_source(&settings).map_err(err)?;
-            let ipc = open_ipc(args, Role::Odom)?;
-            run_producer(&ipc, &spec, Backend::Replay, &mut src, stop)?;
+            publish(args, Role::Odom, spec, Backend::Replay, &mut src)
         }
     }
-    Ok(())
 }
 
 #[cfg(test)]

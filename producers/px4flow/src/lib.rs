@@ -28,8 +28,8 @@ use std::path::PathBuf;
 use serde::Deserialize;
 
 use agriloc_producer_runtime::capture::{CaptureHeader, CaptureSensor, CaptureWriter};
-use agriloc_producer_runtime::producer::open_ipc;
-use agriloc_producer_runtime::{ProducerArgs, SimContext, run_producer};
+use agriloc_producer_runtime::producer::publish;
+use agriloc_producer_runtime::{ProducerArgs, SimContext};
 use shm_types::clock::{Clock, MonotonicClock};
 use shm_types::{Backend, Role};
 
@@ -367,28 +367,23 @@ pub fn replay_source(settings: &FlowSettings) -> Result<FlowSource<ReplayInput>,
 /// The `agriloc producer flow` role.
 pub fn run(args: &ProducerArgs) -> Result<(), String> {
     let settings: FlowSettings = args.settings("flow").map_err(|e| e.to_string())?;
-    let stop = args.stop_at_ns();
-    let spec = shm_types::service::FLOW;
+    let spec = &shm_types::service::FLOW;
     let err = |e: String| format!("px4flow: {e}");
     match settings.backend {
         BackendKind::Hw => {
             let mut src = hw_source(&settings).map_err(err)?;
-            let ipc = open_ipc(args, Role::Flow)?;
-            run_producer(&ipc, &spec, Backend::Hw, &mut src, stop)?;
+            publish(args, Role::Flow, spec, Backend::Hw, &mut src)
         }
         BackendKind::Sim => {
             let ctx = args.sim_context().map_err(|e| e.to_string())?;
             let mut src = sim_source(&ctx, MonotonicClock, &settings).map_err(err)?;
-            let ipc = open_ipc(args, Role::Flow)?;
-            run_producer(&ipc, &spec, Backend::Sim, &mut src, stop)?;
+            publish(args, Role::Flow, spec, Backend::Sim, &mut src)
         }
         BackendKind::Replay => {
             let mut src = replay_source(&settings).map_err(err)?;
-            let ipc = open_ipc(args, Role::Flow)?;
-            run_producer(&ipc, &spec, Backend::Replay, &mut src, stop)?;
+            publish(args, Role::Flow, spec, Backend::Replay, &mut src)
         }
     }
-    Ok(())
 }
 
 #[cfg(test)]

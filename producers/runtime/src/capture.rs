@@ -270,7 +270,7 @@ pub fn parse_capture(
 /// inside a multi-byte character would panic.
 pub fn decode_hex(s: &str) -> Result<Vec<u8>, String> {
     let b = s.as_bytes();
-    if b.len() % 2 != 0 {
+    if !b.len().is_multiple_of(2) {
         return Err(format!(
             "hex field has an odd number of digits ({})",
             b.len()

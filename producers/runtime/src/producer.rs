@@ -65,12 +65,12 @@ impl ProducerArgs {
                 message: format!("cannot read: {e}"),
             })?;
             let doc: toml::Table = agriloc_scenario::parse_toml(&file, &text)?;
-            if let Some(toml::Value::Table(sensors)) = doc.get("sensors") {
-                if let Some(toml::Value::Table(t)) = sensors.get(sensor) {
-                    table = t.clone();
-                    origin = file;
-                    file_text = Some(text);
-                }
+            if let Some(toml::Value::Table(sensors)) = doc.get("sensors")
+                && let Some(toml::Value::Table(t)) = sensors.get(sensor)
+            {
+                table = t.clone();
+                origin = file;
+                file_text = Some(text);
             }
         }
         let overrides = settings::parse_pairs(&self.settings)?;
@@ -230,6 +230,20 @@ fn fill_health<S: SensorSource>(
 pub fn open_ipc(args: &ProducerArgs, role: Role) -> Result<Ipc, String> {
     let ns = args.namespace()?;
     Ipc::open(&ns, role).map_err(|e| e.to_string())
+}
+
+/// What every producer role does once its source is built: opens the role's node and runs
+/// [`run_producer`] on `spec` until `--duration`, a signal, the end of a replay or a fatal
+/// error.
+pub fn publish<S: SensorSource>(
+    args: &ProducerArgs,
+    role: Role,
+    spec: &ServiceSpec<S::Sample>,
+    backend: Backend,
+    source: &mut S,
+) -> Result<(), String> {
+    let ipc = open_ipc(args, role)?;
+    run_producer(&ipc, spec, backend, source, args.stop_at_ns()).map(|_| ())
 }
 
 /// Writes the sample's measurement time `t_meas_ns` into a fresh sample.

@@ -68,6 +68,19 @@ impl SensorSource for TruthSource {
     }
 }
 
+/// The `agriloc producer truth` role: publishes `sim/truth` for a simulated run.
+pub fn run(args: &crate::ProducerArgs) -> Result<(), String> {
+    let ctx = args.sim_context().map_err(|e| e.to_string())?;
+    let mut src = TruthSource::new(ctx);
+    crate::producer::publish(
+        args,
+        shm_types::Role::Truth,
+        &shm_types::service::TRUTH,
+        shm_types::Backend::Sim,
+        &mut src,
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -87,19 +100,4 @@ mod tests {
         assert_eq!(got[0].segment, 2, "standing still at the start");
         assert_eq!(src.next_due_ns(), Some(1_012_000_000));
     }
-}
-
-/// The `agriloc producer truth` role: publishes `sim/truth` for a simulated run.
-pub fn run(args: &crate::ProducerArgs) -> Result<(), String> {
-    let ctx = args.sim_context().map_err(|e| e.to_string())?;
-    let ipc = crate::producer::open_ipc(args, shm_types::Role::Truth)?;
-    let mut src = TruthSource::new(ctx);
-    crate::run_producer(
-        &ipc,
-        &shm_types::service::TRUTH,
-        shm_types::Backend::Sim,
-        &mut src,
-        args.stop_at_ns(),
-    )
-    .map(|_| ())
 }
