@@ -217,8 +217,11 @@ impl GnssDecoder {
             ("rxm_rtcm_crc_failed", s.rxm_rtcm_crc_failed),
             ("epochs", es.epochs),
             ("epochs_closed_eoe", es.closed_by_eoe),
+            ("epochs_closed_new_itow", es.closed_by_new_itow),
             ("epochs_closed_timeout", es.closed_by_timeout),
             ("epochs_without_pvt", es.without_pvt),
+            ("hppos_invalid", es.hppos_invalid),
+            ("carr_soln_reserved", es.carr_soln_reserved),
         ] {
             h.set_counter(name, v as i64);
         }
@@ -281,5 +284,55 @@ impl GnssDecoder {
             let _ = write!(s, ", base surveyed ({:.3} m)", sv.mean_acc_m());
         }
         s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::framer::write_ubx;
+    use crate::geodesy::OriginMode;
+    use crate::nav::{CLASS_NAV, ID_NAV_PVT, NavPvt};
+    use shm_types::{GnssFix, Message};
+
+    fn pvt_frame(itow_ms: u32, flags: u8) -> Vec<u8> {
+        let pvt = NavPvt {
+            itow_ms,
+            fix_type: 3,
+            flags,
+            lat_e7: 484_000_000,
+            lon_e7: 117_000_000,
+            ..Default::default()
+        };
+        let mut f = [0u8; 100];
+        let n = write_ubx(&mut f, CLASS_NAV, ID_NAV_PVT, &pvt.to_payload()).unwrap();
+        f[..n].to_vec()
+    }
+
+    /// Every epoch counter reaches the health report, not only some of them.
+    #[test]
+    fn every_epoch_counter_is_reported() {
+        let mut d = GnssDecoder::new(
+            EpochConfig::default(),
+            EnuResolver::new(OriginMode::FirstFix),
+        );
+        let mut fixes = Vec::new();
+        // carrSoln = 3 (reserved) with a valid checksum; the next iTOW closes the epoch.
+        for (itow, flags) in [(1000, 0xC1), (1200, 0x01), (1400, 0x01)] {
+            d.feed(
+                0,
+                &pvt_frame(itow, flags),
+                &mut |e| fixes.push(e.fix),
+                &mut |_| {},
+            );
+        }
+        assert_eq!(fixes.len(), 2);
+        assert_eq!(fixes[0].carr_soln, GnssFix::CARR_NONE);
+        let mut h = Health::zeroed();
+        d.report(&mut h);
+        assert_eq!(h.counter("carr_soln_reserved"), Some(1));
+        assert_eq!(h.counter("epochs_closed_new_itow"), Some(2));
+        assert_eq!(h.counter("hppos_invalid"), Some(0));
+        assert_eq!(h.counter("epochs"), Some(2));
     }
 }
