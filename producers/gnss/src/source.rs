@@ -110,7 +110,13 @@ impl<L: ByteLink> SensorSource for HwSource<L> {
         h.set_counter("read_errors", s.read_errors as i64);
         report_capture(&self.capture, self.capture_errors, h);
         match &self.lost {
-            Some(m) => h.set_message(m),
+            Some(m) => {
+                // Only the read that lost the device fails; the polls while it is reopened are
+                // idle. Without this the producer loop reports RUNNING again 5 s after the
+                // unplug while no receiver is there.
+                h.state = Health::STATE_DEGRADED;
+                h.set_message(m);
+            }
             None => h.set_message(&self.decoder.status_line()),
         }
     }
@@ -247,7 +253,7 @@ impl SensorSource for ReplaySource {
         match (self.speed, self.records.get(self.next)) {
             (Speed::Max, _) | (_, None) => Some(self.last_poll_ns),
             (Speed::Real, Some(r)) => {
-                let due = start + r.t_rel_ns;
+                let due = start.saturating_add(r.t_rel_ns);
                 Some(self.decoder.deadline_ns().map_or(due, |d| d.min(due)))
             }
         }
@@ -258,7 +264,8 @@ impl SensorSource for ReplaySource {
         self.last_poll_ns = now_ns;
         let mut fed = 0;
         while let Some(r) = self.records.get(self.next) {
-            let t = start + r.t_rel_ns;
+            // A capture's times are input: a far-future stamp must not wrap.
+            let t = start.saturating_add(r.t_rel_ns);
             let batch_full = self.speed == Speed::Max && fed == MAX_SPEED_BATCH;
             if (self.speed == Speed::Real && t > now_ns) || batch_full {
                 break;
@@ -291,5 +298,77 @@ impl SensorSource for ReplaySource {
 
     fn finished(&self) -> bool {
         self.done
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::epoch::EpochConfig;
+    use crate::geodesy::{EnuResolver, OriginMode};
+    use shm_types::Message;
+
+    fn decoder() -> GnssDecoder {
+        GnssDecoder::new(
+            EpochConfig::default(),
+            EnuResolver::new(OriginMode::FirstFix),
+        )
+    }
+
+    /// A receiver unplugged once: the read that notices fails, every later one is idle.
+    struct Unplugged {
+        reads: u32,
+    }
+
+    impl ByteLink for Unplugged {
+        fn read_chunk(&mut self, _buf: &mut [u8]) -> ReadOutcome {
+            self.reads += 1;
+            if self.reads == 1 {
+                ReadOutcome::Lost("/dev/ttyFAKE: end of file; reopening in 100 ms".into())
+            } else {
+                ReadOutcome::Idle
+            }
+        }
+        fn write_all(&mut self, _data: &[u8]) -> Result<(), String> {
+            Err("unplugged".into())
+        }
+    }
+
+    #[test]
+    fn a_lost_receiver_stays_degraded_while_it_is_away() {
+        let mut src = HwSource::new(
+            Unplugged { reads: 0 },
+            |_| LinkStats::default(),
+            decoder(),
+            None,
+        );
+        assert!(src.poll(0, &mut |_| {}).is_err());
+        for _ in 0..200 {
+            src.poll(0, &mut |_| {}).unwrap();
+        }
+        let mut h = Health::zeroed();
+        h.state = Health::STATE_RUNNING; // what the producer loop sets 5 s after the error
+        src.report(&mut h);
+        assert_eq!(h.state, Health::STATE_DEGRADED);
+        assert!(h.message().contains("end of file"), "{}", h.message());
+    }
+
+    #[test]
+    fn a_far_future_capture_time_does_not_wrap() {
+        let records = vec![
+            ReplayRecord {
+                t_rel_ns: 0,
+                bytes: vec![0x00],
+            },
+            ReplayRecord {
+                t_rel_ns: u64::MAX - 10,
+                bytes: vec![0x00],
+            },
+        ];
+        let mut src = ReplaySource::new(ReplayKind::Capture, records, Speed::Real, decoder());
+        src.poll(1_000_000, &mut |_| {}).unwrap();
+        assert_eq!(src.next_due_ns(), Some(u64::MAX));
+        src.poll(2_000_000, &mut |_| {}).unwrap();
+        assert!(!src.finished(), "the far-future piece is not played early");
     }
 }

@@ -30,7 +30,9 @@ pub trait SensorSource {
     fn poll(&mut self, now_ns: u64, emit: &mut dyn FnMut(Self::Sample)) -> Result<(), SourceError>;
 
     /// Writes the source's counters (frames, decode errors, bus retries, gaps, …) into the
-    /// health report (`Health::set_counter`), and optionally a status line.
+    /// health report (`Health::set_counter`), and optionally a status line. The loop has set
+    /// the state from the poll results just before; a source whose device is absent although
+    /// its polls succeed (waiting to reopen it) sets `STATE_DEGRADED` here.
     fn report(&self, health: &mut Health);
 
     /// True when a replay has nothing more to play (the producer then exits cleanly).
