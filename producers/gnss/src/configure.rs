@@ -386,7 +386,8 @@ pub fn run_steps(
         if let Some(b) = step.switch_baud {
             link.set_baud(b).map_err(|e| format!("{label}: {e}"))?;
         }
-        let deadline = monotonic_ns() + timeout.as_nanos() as u64;
+        let timeout_ns = u64::try_from(timeout.as_nanos()).unwrap_or(u64::MAX);
+        let deadline = monotonic_ns().saturating_add(timeout_ns);
         let mut answer: Option<Result<Answer, String>> = None;
         while answer.is_none() {
             if monotonic_ns() > deadline {

@@ -683,7 +683,9 @@ fn put_i32(p: &mut [u8], o: usize, v: i32) {
 }
 
 impl NavPvt {
-    /// The 92-byte payload (flags3, reserved, headVeh, magDec/magAcc written as 0, as on an M8P).
+    /// The 92-byte payload. flags3, reserved and magDec/magAcc are written as 0, as on an M8P;
+    /// headVeh carries headMot, which is what the receiver outputs there while headVehValid
+    /// (flags bit 5) is clear.
     pub fn to_payload(&self) -> [u8; 92] {
         let mut p = [0u8; 92];
         put_u32(&mut p, 0, self.itow_ms);
