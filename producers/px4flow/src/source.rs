@@ -169,6 +169,10 @@ pub struct ReplayInput {
     restamp: bool,
     /// Lines that were not a 28-byte integral frame (skipped).
     pub bad_records: u64,
+    /// Lines whose time went backwards (an edited or concatenated capture): skipped, so that
+    /// `t_meas` never goes backwards downstream.
+    pub out_of_order: u64,
+    last_t_rec: Option<u64>,
 }
 
 impl ReplayInput {
@@ -204,6 +208,8 @@ impl ReplayInput {
             shift_ns: None,
             restamp,
             bad_records,
+            out_of_order: 0,
+            last_t_rec: None,
         }
     }
 
@@ -238,9 +244,14 @@ impl FrameInput for ReplayInput {
         }
         while self.next < self.records.len() && self.due_of(self.next) <= now_ns {
             let t = self.due_of(self.next);
-            let raw = self.records[self.next].1;
-            frame(t, &raw);
+            let (t_rec, raw) = self.records[self.next];
             self.next += 1;
+            if self.last_t_rec.is_some_and(|last| t_rec < last) {
+                self.out_of_order += 1;
+                continue;
+            }
+            self.last_t_rec = Some(t_rec);
+            frame(t, &raw);
         }
         Ok(())
     }
@@ -251,6 +262,7 @@ impl FrameInput for ReplayInput {
             (self.records.len() - self.next) as i64,
         );
         health.set_counter("replay_bad_records", self.bad_records as i64);
+        health.set_counter("replay_out_of_order", self.out_of_order as i64);
     }
 
     fn finished(&self) -> bool {
@@ -373,8 +385,14 @@ impl<In: FrameInput> SensorSource for FlowSource<In> {
                 match c.bytes(t_read_ns, raw, None) {
                     Ok(()) => {
                         counters.capture_lines += 1;
-                        if counters.capture_lines % CAPTURE_FLUSH_EVERY == 0 {
-                            let _ = c.flush();
+                        if counters.capture_lines.is_multiple_of(CAPTURE_FLUSH_EVERY)
+                            && let Err(e) = c.flush()
+                        {
+                            // The buffered lines are where a full disk shows up first.
+                            counters.capture_errors += 1;
+                            if capture_error.is_none() {
+                                *capture_error = Some(format!("capture flush failed: {e}"));
+                            }
                         }
                     }
                     Err(e) => {
@@ -447,5 +465,90 @@ impl<In: FrameInput> SensorSource for FlowSource<In> {
 
     fn finished(&self) -> bool {
         self.input.finished()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::velocity::{DecoderConfig, Mounting};
+    use shm_types::Message;
+
+    fn raw(frames: u16) -> RawFrame {
+        IntegralFrame {
+            frame_count_since_last_readout: frames,
+            integration_timespan_us: u32::from(frames) * 2500,
+            quality: if frames > 0 { 150 } else { 0 },
+            ground_distance_mm: 300,
+            gyro_temperature_centi_c: 3000,
+            ..IntegralFrame::default()
+        }
+        .to_bytes()
+    }
+
+    fn source(records: Vec<(u64, RawFrame)>) -> FlowSource<ReplayInput> {
+        let decoder = FlowDecoder::new(DecoderConfig {
+            mounting: Mounting::new(270.0),
+            read_period_us: 4000.0,
+            frame_period_us: 2500.0,
+            sonar_min_m: 0.12,
+            sonar_max_m: 3.5,
+            sonar_max_age_us: 500_000,
+        });
+        FlowSource::new(
+            ReplayInput::from_records(records, false, 0),
+            decoder,
+            FrameCheck::new(666.7),
+            Backend::Replay,
+            "test",
+        )
+    }
+
+    #[test]
+    fn replayed_time_going_backwards_is_skipped_and_counted() {
+        let recs = [4, 8, 6, 12]
+            .map(|ms| (1_000_000_000 + ms * 1_000_000, raw(2)))
+            .to_vec();
+        let mut src = source(recs);
+        let mut out = Vec::new();
+        src.poll(u64::MAX, &mut |s| out.push(s.header.t_meas_ns))
+            .unwrap();
+        assert_eq!(out.len(), 3);
+        assert!(out.windows(2).all(|w| w[1] > w[0]), "{out:?}");
+        assert_eq!(src.input().out_of_order, 1);
+        let mut h = Health::zeroed();
+        src.report(&mut h);
+        assert_eq!(h.counter("replay_out_of_order"), Some(1));
+    }
+
+    /// Takes every byte, but cannot flush them to the device.
+    struct FlushFails;
+    impl std::io::Write for FlushFails {
+        fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+            Ok(b.len())
+        }
+        fn flush(&mut self) -> std::io::Result<()> {
+            Err(std::io::Error::other("disk full"))
+        }
+    }
+
+    #[test]
+    fn a_failed_capture_flush_is_counted() {
+        let recs = (0..CAPTURE_FLUSH_EVERY)
+            .map(|k| (1_000 + 4_000 * k, raw(2)))
+            .collect();
+        let header = CaptureHeader::new(CaptureSensor::Px4flow);
+        let w = CaptureWriter::new(Box::new(FlushFails), &header).unwrap();
+        let mut src = source(recs).with_capture(w);
+        src.poll(u64::MAX, &mut |_| {}).unwrap();
+        assert_eq!(src.counters().capture_lines, CAPTURE_FLUSH_EVERY);
+        assert_eq!(src.counters().capture_errors, 1);
+        let mut h = Health::zeroed();
+        src.report(&mut h);
+        assert!(
+            h.message().contains("capture flush failed"),
+            "{}",
+            h.message()
+        );
     }
 }
