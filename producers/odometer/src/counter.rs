@@ -42,8 +42,9 @@ pub struct CounterConfig {
 impl CounterConfig {
     /// Distance per counted edge.
     pub fn metres_per_edge(&self) -> f64 {
+        // In f64: magnets × edges per magnet can exceed u32 for a nonsense setting.
         self.wheel_circumference_m
-            / (self.magnets_per_turn.max(1) * self.edges.edges_per_magnet()) as f64
+            / (f64::from(self.magnets_per_turn.max(1)) * f64::from(self.edges.edges_per_magnet()))
     }
     /// Distance between two magnets: the most the wheel can roll between two edges.
     pub fn metres_per_sector(&self) -> f64 {
@@ -131,7 +132,7 @@ impl EdgeCounter {
     pub fn start(&mut self, t_ns: u64) {
         if self.start_ns.is_none() {
             self.start_ns = Some(t_ns);
-            self.next_heartbeat_ns = Some(t_ns + self.cfg.heartbeat_ns);
+            self.next_heartbeat_ns = Some(t_ns.saturating_add(self.cfg.heartbeat_ns));
         }
     }
 
@@ -244,7 +245,7 @@ impl EdgeCounter {
             }
         }
         self.history = [Some((t, self.edges_total)), self.history[0]];
-        self.next_heartbeat_ns = Some(t + self.cfg.heartbeat_ns);
+        self.next_heartbeat_ns = Some(t.saturating_add(self.cfg.heartbeat_ns));
         EdgeOutcome {
             sample: Some(s),
             missed,
@@ -267,7 +268,9 @@ impl EdgeCounter {
             s.speed_mps = self.cfg.metres_per_sector() / (since_ns as f64 * 1e-9);
         }
         self.stats.heartbeats += 1;
-        self.next_heartbeat_ns = Some(t + self.cfg.heartbeat_ns);
+        // At the end of the clock's range the next heartbeat never comes (instead of wrapping
+        // into the past and repeating forever).
+        self.next_heartbeat_ns = t.checked_add(self.cfg.heartbeat_ns);
         Some(s)
     }
 }
@@ -299,6 +302,32 @@ mod tests {
     }
 
     use EdgeKind::{Falling as F, Rising as R};
+
+    #[test]
+    fn input_at_the_ends_of_the_ranges_neither_wraps_nor_spins() {
+        // A nonsense magnet count from a capture header: magnets × 2 edges exceeds u32.
+        let huge = CounterConfig {
+            magnets_per_turn: u32::MAX,
+            ..cfg(EdgeMode::Both)
+        };
+        let expect = 1.2 / (2.0 * f64::from(u32::MAX));
+        assert!((huge.metres_per_edge() / expect - 1.0).abs() < 1e-12);
+        // A capture stamp at the end of the clock: the heartbeat after it saturates, and once
+        // it is published there is no next one (instead of one wrapped into the past).
+        let mut c = EdgeCounter::new(cfg(EdgeMode::Rising));
+        c.start(0);
+        let last = EdgeEvent {
+            kind: R,
+            timestamp_ns: u64::MAX - 10,
+            line_seqno: 1,
+            seqno: 1,
+        };
+        assert!(c.on_edge(&last).sample.is_some());
+        assert_eq!(c.heartbeat_due_ns(), Some(u64::MAX));
+        assert!(c.heartbeat(u64::MAX).is_some());
+        assert_eq!(c.heartbeat_due_ns(), None);
+        assert!(c.heartbeat(u64::MAX).is_none());
+    }
 
     #[test]
     fn both_edges_count_direction_less_with_sector_speed() {

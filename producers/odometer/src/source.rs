@@ -276,7 +276,7 @@ impl<E: EdgeEventSource> SensorSource for OdomSource<E> {
         // be reported.
         let guard = self.counter.config().timestamp_offset_ns;
         Some(match self.counter.heartbeat_due_ns() {
-            Some(h) => (h + guard).min(edge),
+            Some(h) => h.saturating_add(guard).min(edge),
             None => edge,
         })
     }
@@ -302,7 +302,9 @@ impl<E: EdgeEventSource> SensorSource for OdomSource<E> {
                 // Wake for the next heartbeat, at the latest after MAX_WAIT_NS.
                 self.counter
                     .heartbeat_due_ns()
-                    .map_or(MAX_WAIT_NS, |h| (h + guard).saturating_sub(now_ns))
+                    .map_or(MAX_WAIT_NS, |h| {
+                        h.saturating_add(guard).saturating_sub(now_ns)
+                    })
                     .min(MAX_WAIT_NS)
             } else {
                 0
