@@ -590,15 +590,17 @@ impl Calibration {
 }
 
 impl CalibrationFile {
-    pub fn to_toml(&self) -> String {
-        let body = toml::to_string(self).unwrap_or_default();
-        format!(
+    /// The file's text. A serialisation error is returned, not replaced by an empty body (a
+    /// calibration file with only its comment line would fail later, far from the cause).
+    pub fn to_toml(&self) -> Result<String, String> {
+        let body = toml::to_string(self).map_err(|e| format!("calibration to TOML: {e}"))?;
+        Ok(format!(
             "# agriloc magnetometer calibration: w = matrix · (m − centre_gauss), m = raw field in gauss, sensor axes\n{body}"
-        )
+        ))
     }
 
     pub fn write(&self, path: &Path) -> Result<(), String> {
-        std::fs::write(path, self.to_toml())
+        std::fs::write(path, self.to_toml()?)
             .map_err(|e| format!("cannot write calibration {}: {e}", path.display()))
     }
 
@@ -1148,7 +1150,7 @@ mod tests {
         )
         .unwrap();
         let file = cal.to_file("unit test", 1090);
-        let text = file.to_toml();
+        let text = file.to_toml().unwrap();
         assert!(text.starts_with("# agriloc magnetometer calibration"));
         let back = CalibrationFile::parse("t.toml", &text).unwrap();
         assert_eq!(back, file);
@@ -1164,7 +1166,7 @@ mod tests {
         assert!(e.contains("unknown field"), "{e}");
         let mut neg = file.clone();
         neg.matrix[0][0] = -neg.matrix[0][0];
-        let e = CalibrationFile::parse("t.toml", &neg.to_toml()).unwrap_err();
+        let e = CalibrationFile::parse("t.toml", &neg.to_toml().unwrap()).unwrap_err();
         assert!(e.contains("determinant"), "{e}");
     }
 
