@@ -133,6 +133,12 @@ impl DelayedFilter {
         }
     }
 
+    /// Process noise spectral densities squared, per state (the output predictor propagates
+    /// its covariance with the same values).
+    pub fn process_noise(&self) -> &[f64; N] {
+        &self.q
+    }
+
     /// The corrections made since the last call, and whether a position reset happened.
     pub fn take_correction(&mut self) -> ([f64; 3], bool) {
         let c = self.correction;

@@ -74,7 +74,7 @@ use buffer::{Entry, InputBuffer};
 use config::s_to_ns;
 use horizon::DelayedFilter;
 use predictor::OutputPredictor;
-use state::{Mat9, N, Vec9};
+use state::{Mat9, Vec9};
 use validate::StreamTracker;
 
 /// What triggered a step.
@@ -95,7 +95,6 @@ pub struct Fusion {
     contrib_ns: i64,
     lost_ns: i64,
     dead_reckoning_ns: i64,
-    q: [f64; N],
     buffer: InputBuffer,
     filter: DelayedFilter,
     predictor: OutputPredictor,
@@ -116,26 +115,12 @@ impl Fusion {
         config.validate()?;
         let horizon_ns = i64::from(config.horizon_ms) * 1_000_000;
         let max_future_ns = i64::from(config.max_future_ms) * 1_000_000;
-        let p = &config.process;
-        let sq = |v: f64| v * v;
-        let q = [
-            sq(p.position_mps_rthz),
-            sq(p.position_mps_rthz),
-            0.0,
-            sq(p.accel_mps2_rthz),
-            sq(p.yaw_accel_rps2_rthz),
-            sq(p.gyro_bias_rps_rthz),
-            sq(p.flow_scale_rthz),
-            sq(p.wheel_scale_rthz),
-            sq(p.mag_bias_rad_rthz),
-        ];
         Ok(Self {
             horizon_ns,
             max_future_ns,
             contrib_ns: s_to_ns(config.status.contrib_timeout_s),
             lost_ns: s_to_ns(config.status.lost_timeout_s),
             dead_reckoning_ns: s_to_ns(config.status.dead_reckoning_after_s),
-            q,
             buffer: InputBuffer::with_capacity(InputBuffer::capacity_for(
                 horizon_ns + max_future_ns,
             )),
@@ -238,7 +223,7 @@ impl Fusion {
             let pose = self.predictor.predict(
                 &self.filter,
                 self.filter.flow.config(),
-                &self.q,
+                self.filter.process_noise(),
                 recent.chain(buffered),
                 t_out,
                 correction,
