@@ -113,6 +113,8 @@ impl BoardState {
 pub struct HealthBoard {
     subs: Vec<(Role, Subscriber<Health>)>,
     pub state: BoardState,
+    /// Failed receives of health reports (the drain stops; the next poll retries).
+    pub receive_errors: u64,
 }
 
 impl HealthBoard {
@@ -129,12 +131,13 @@ impl HealthBoard {
         Ok(Self {
             subs,
             state: BoardState::default(),
+            receive_errors: 0,
         })
     }
 
     /// Takes every queued report; returns how many arrived.
     pub fn poll(&mut self) -> usize {
-        poll_subs(&self.subs, &mut self.state)
+        poll_subs(&self.subs, &mut self.state, &mut self.receive_errors)
     }
 
     /// Polls until `done(&state)` holds or `timeout` passes, waking on every report (a WaitSet
@@ -174,7 +177,7 @@ impl HealthBoard {
                 waitset.wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, left);
             crate::waitset_continues(r, "health board")?;
             // Whatever woke us, every queued report is taken (which also drains the listeners).
-            poll_subs(&self.subs, &mut self.state);
+            poll_subs(&self.subs, &mut self.state, &mut self.receive_errors);
             if done(&self.state) {
                 return Ok(true);
             }
@@ -182,15 +185,17 @@ impl HealthBoard {
     }
 }
 
-fn poll_subs(subs: &[(Role, Subscriber<Health>)], state: &mut BoardState) -> usize {
+fn poll_subs(
+    subs: &[(Role, Subscriber<Health>)],
+    state: &mut BoardState,
+    errors: &mut u64,
+) -> usize {
     let mut n = 0;
     for (role, sub) in subs {
         sub.drain_events(|_| {});
-        while let Ok(Some(s)) = sub.receive() {
-            let h: &Health = &s;
-            state.ingest(*role, h, monotonic_ns());
-            n += 1;
-        }
+        n += crate::receive_all(sub, errors, |h: &Health, t_recv| {
+            state.ingest(*role, h, t_recv)
+        }) as usize;
     }
     n
 }

@@ -83,6 +83,8 @@ pub struct Guidance {
     pub end_to_end: LatencyHistogram,
     pub invalid_poses: u64,
     pub nonfinite_poses: u64,
+    /// Failed receives on the pose subscriber (the drain stops; the next wake-up retries).
+    pub receive_errors: u64,
     pub row_changes: u64,
     pub headland_entries: u64,
     pub xte_abs_max_m: f64,
@@ -107,6 +109,7 @@ impl Guidance {
             end_to_end: LatencyHistogram::new("end_to_end"),
             invalid_poses: 0,
             nonfinite_poses: 0,
+            receive_errors: 0,
             row_changes: 0,
             headland_entries: 0,
             xte_abs_max_m: 0.0,
@@ -200,6 +203,7 @@ impl Guidance {
         health.set_counter("publishers_seen", self.stats.seq.publishers_seen as i64);
         health.set_counter("invalid_poses", self.invalid_poses as i64);
         health.set_counter("nonfinite_poses", self.nonfinite_poses as i64);
+        health.set_counter("receive_errors", self.receive_errors as i64);
         health.set_counter("row_changes", self.row_changes as i64);
         health.set_counter("headland_entries", self.headland_entries as i64);
         health.set_counter("xte_abs_max_mm", to_milli(self.xte_abs_max_m));
@@ -364,15 +368,15 @@ fn drain_poses(
     guidance: &mut Guidance,
     observe: &mut impl FnMut(&FusedPose, &GuidanceOutput),
 ) {
-    // A receive error (a corrupted connection) is not fatal: the next wake-up tries again.
-    while let Ok(Some(sample)) = sub.receive() {
-        let t_recv = monotonic_ns();
-        // `pose` points into the shared-memory segment the sample borrows; no copy is made.
-        let pose: &FusedPose = &sample;
+    // `pose` points into the shared-memory segment the sample borrows; no copy is made, and
+    // the loan is released as soon as guidance is done with it. A receive error (a corrupted
+    // connection) is counted, not fatal: the next wake-up tries again.
+    let mut errors = 0;
+    crate::receive_all(sub, &mut errors, |pose, t_recv| {
         let out = guidance.on_pose(pose, t_recv);
         observe(pose, &out);
-        drop(sample); // releases the loan at once
-    }
+    });
+    guidance.receive_errors += errors;
 }
 
 fn fill_health(health: &mut HealthReporter, g: &mut Guidance, stale: bool, now: u64) {

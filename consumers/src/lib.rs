@@ -88,6 +88,33 @@ impl RunControl {
     }
 }
 
+/// Receives every queued sample of `sub`, handing `f` each one where it lies (the loaned
+/// sample in shared memory) with its receive time, and releasing the loan right after. A
+/// receive error ends the drain (the next wake-up tries again) and is counted in `errors`, so
+/// a failing connection shows in the health report instead of looking like silence. Returns
+/// the number of samples received.
+pub(crate) fn receive_all<T: shm_types::Message>(
+    sub: &shm_types::Subscriber<T>,
+    errors: &mut u64,
+    mut f: impl FnMut(&T, u64),
+) -> u64 {
+    let mut n = 0;
+    loop {
+        match sub.receive() {
+            Ok(Some(sample)) => {
+                let t_recv = monotonic_ns();
+                f(&sample, t_recv);
+                n += 1;
+            }
+            Ok(None) => return n,
+            Err(_) => {
+                *errors += 1;
+                return n;
+            }
+        }
+    }
+}
+
 /// Maps an iceoryx2 WaitSet result to "keep going?": a termination signal seen by the WaitSet is
 /// latched so every other part of the process sees it too.
 pub(crate) fn waitset_continues(

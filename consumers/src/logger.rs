@@ -166,6 +166,8 @@ struct TypedTap<T: Message> {
 struct TapCounters {
     stats: StreamStats,
     dropped: u64,
+    /// Failed receives (the drain stops; the next wake-up retries).
+    receive_errors: u64,
 }
 
 impl<T: Message> Tap for TypedTap<T> {
@@ -181,12 +183,14 @@ impl<T: Message> Tap for TypedTap<T> {
         link
     }
     fn drain(&self, index: u16, queue: &RecordQueue, c: &mut TapCounters) -> u64 {
-        let mut n = 0;
-        while let Ok(Some(sample)) = self.sub.receive() {
-            let t_recv = monotonic_ns();
-            let msg: &T = &sample;
+        let TapCounters {
+            stats,
+            dropped,
+            receive_errors,
+        } = c;
+        crate::receive_all(&self.sub, receive_errors, |msg: &T, t_recv| {
             let h = msg.header();
-            c.stats.observe(h, t_recv);
+            stats.observe(h, t_recv);
             let meta = RecordMeta {
                 service: index,
                 log_time_ns: t_recv,
@@ -194,11 +198,9 @@ impl<T: Message> Tap for TypedTap<T> {
                 seq: h.seq,
             };
             if queue.push(meta, msg.as_bytes()).is_err() {
-                c.dropped += 1;
+                *dropped += 1;
             }
-            n += 1;
-        }
-        n
+        })
     }
 }
 
@@ -256,6 +258,7 @@ pub fn run_loop(ipc: &Ipc, cfg: &LoggerConfig, ctl: &RunControl) -> Result<Logge
         .map(|s| TapCounters {
             stats: StreamStats::new(s.path, now),
             dropped: 0,
+            receive_errors: 0,
         })
         .collect();
 
@@ -393,10 +396,12 @@ fn fill_health(
 ) {
     let mut received = 0u64;
     let mut dropped = 0u64;
+    let mut receive_errors = 0u64;
     for c in counters.iter_mut() {
         c.stats.update_rate(now);
         received += c.stats.seq.samples;
         dropped += c.dropped;
+        receive_errors += c.receive_errors;
         health.set_service(c.stats.service_stats(now));
     }
     let written = shared.records_written.load(Ordering::Relaxed);
@@ -405,6 +410,7 @@ fn fill_health(
     health.set_counter("records_received", received as i64);
     health.set_counter("records_written", written as i64);
     health.set_counter("queue_overflow", dropped as i64);
+    health.set_counter("receive_errors", receive_errors as i64);
     health.set_counter("write_errors", write_errors as i64);
     health.set_counter("file_bytes", bytes as i64);
     health.set_counter("queue_depth", shared.queue.len() as i64);

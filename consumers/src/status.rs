@@ -60,6 +60,8 @@ pub struct StatusView {
     pub last_pose: Option<FusedPose>,
     pub evaluator: PoseEvaluator,
     pub start_ns: u64,
+    /// Failed receives on the stream subscribers (the drain stops; the next poll retries).
+    pub receive_errors: u64,
 }
 
 fn sub<T: Message>(ipc: &Ipc, spec: &ServiceSpec<T>) -> Result<Subscriber<T>, String> {
@@ -67,15 +69,19 @@ fn sub<T: Message>(ipc: &Ipc, spec: &ServiceSpec<T>) -> Result<Subscriber<T>, St
         .map_err(|e| e.to_string())
 }
 
-/// Receives every queued sample of `s`, accounting it in `stats` and handing it to `f`.
-fn drain<T: Message>(s: &Subscriber<T>, stats: &mut StreamStats, mut f: impl FnMut(&T)) {
+/// Receives every queued sample of `s`, accounting it in `stats` and handing it to `f`; a
+/// failed receive is counted in `errors`.
+fn drain<T: Message>(
+    s: &Subscriber<T>,
+    stats: &mut StreamStats,
+    errors: &mut u64,
+    mut f: impl FnMut(&T),
+) {
     s.drain_events(|_| {});
-    while let Ok(Some(sample)) = s.receive() {
-        let t_recv = monotonic_ns();
-        let m: &T = &sample;
+    crate::receive_all(s, errors, |m: &T, t_recv| {
         stats.observe(m.header(), t_recv);
         f(m);
-    }
+    });
 }
 
 impl StatusView {
@@ -100,20 +106,24 @@ impl StatusView {
             last_pose: None,
             evaluator: PoseEvaluator::default(),
             start_ns: now,
+            receive_errors: 0,
         })
     }
 
     /// Drains every subscriber (truth before poses, so a pose finds its truth).
     pub fn poll(&mut self) {
         self.board.poll();
-        drain(&self.gnss, &mut self.streams[S_GNSS], |_| {});
-        drain(&self.flow, &mut self.streams[S_FLOW], |_| {});
-        drain(&self.mag, &mut self.streams[S_MAG], |_| {});
-        drain(&self.odom, &mut self.streams[S_ODOM], |_| {});
+        let errors = &mut self.receive_errors;
+        drain(&self.gnss, &mut self.streams[S_GNSS], errors, |_| {});
+        drain(&self.flow, &mut self.streams[S_FLOW], errors, |_| {});
+        drain(&self.mag, &mut self.streams[S_MAG], errors, |_| {});
+        drain(&self.odom, &mut self.streams[S_ODOM], errors, |_| {});
         let ev = &mut self.evaluator;
-        drain(&self.truth, &mut self.streams[S_TRUTH], |t| ev.on_truth(t));
+        drain(&self.truth, &mut self.streams[S_TRUTH], errors, |t| {
+            ev.on_truth(t)
+        });
         let last = &mut self.last_pose;
-        drain(&self.pose, &mut self.streams[S_POSE], |p| {
+        drain(&self.pose, &mut self.streams[S_POSE], errors, |p| {
             ev.on_pose(p);
             *last = Some(*p);
         });
@@ -128,6 +138,10 @@ impl StatusView {
         self.evaluator.report(health);
         health.set_counter("poses", self.streams[S_POSE].seq.samples as i64);
         health.set_counter("processes_seen", self.board.state.iter().count() as i64);
+        health.set_counter(
+            "receive_errors",
+            (self.receive_errors + self.board.receive_errors) as i64,
+        );
     }
 }
 
