@@ -137,9 +137,7 @@ pub fn run_producer<S: SensorSource>(
     let mut health = HealthReporter::new(ipc, backend).map_err(|e| e.to_string())?;
     let mut meas_to_pub = LatencyHistogram::new("meas_to_pub");
     let mut sum = RunSummary::default();
-    let mut last_error = String::new();
-    // Health is DEGRADED while errors keep coming, RUNNING again 5 s after the last one.
-    let mut last_error_ns: u64 = 0;
+    let mut errors = PollErrors::default();
     let result = loop {
         if stop_requested() {
             break Ok(());
@@ -180,19 +178,27 @@ pub fn run_producer<S: SensorSource>(
             if e.fatal {
                 break Err(e.message);
             }
-            last_error_ns = now;
-            if e.message != last_error {
-                last_error = e.message;
-                health.set_message(&last_error);
-            }
+            errors.record(now, e.message);
         }
         if health.maybe_publish(now) {
-            let failing = last_error_ns > 0 && now.saturating_sub(last_error_ns) < RECOVERY_NS;
-            fill_health(&mut health, source, &sum, &meas_to_pub, failing);
+            fill_health(
+                health.report(),
+                source,
+                &sum,
+                &meas_to_pub,
+                &mut errors,
+                now,
+            );
         }
     };
-    let failing = last_error_ns > 0 && monotonic_ns().saturating_sub(last_error_ns) < RECOVERY_NS;
-    fill_health(&mut health, source, &sum, &meas_to_pub, failing);
+    fill_health(
+        health.report(),
+        source,
+        &sum,
+        &meas_to_pub,
+        &mut errors,
+        monotonic_ns(),
+    );
     if let Err(e) = &result {
         health.set_message(e);
     }
@@ -206,24 +212,60 @@ const REPLAY_LINGER_NS: u64 = 500_000_000;
 /// Time without a poll error after which a producer reports RUNNING again.
 const RECOVERY_NS: u64 = 5_000_000_000;
 
+/// The poll errors' part of health: DEGRADED with the last error as the message while errors
+/// keep coming; RUNNING again [`RECOVERY_NS`] after the last one, and the message given back to
+/// the source's status line (else a long-past error would stand beside RUNNING for the rest of
+/// the run).
+#[derive(Debug, Default)]
+struct PollErrors {
+    last_message: String,
+    last_ns: Option<u64>,
+    /// The last error is the health message.
+    shown: bool,
+}
+
+impl PollErrors {
+    fn record(&mut self, now_ns: u64, message: String) {
+        self.last_ns = Some(now_ns);
+        if !self.shown || message != self.last_message {
+            self.last_message = message;
+            self.shown = false;
+        }
+    }
+
+    fn failing(&self, now_ns: u64) -> bool {
+        self.last_ns
+            .is_some_and(|t| now_ns.saturating_sub(t) < RECOVERY_NS)
+    }
+}
+
 fn fill_health<S: SensorSource>(
-    health: &mut HealthReporter,
+    health: &mut Health,
     source: &S,
     sum: &RunSummary,
     meas_to_pub: &LatencyHistogram,
-    failing: bool,
+    errors: &mut PollErrors,
+    now_ns: u64,
 ) {
     health.set_counter("published", sum.published as i64);
     health.set_counter("poll_errors", sum.poll_errors as i64);
     health.set_counter("publish_errors", sum.publish_errors as i64);
     health.set_counter("late_polls", sum.late_polls as i64);
-    health.set_latency(meas_to_pub);
-    health.set_state(if failing {
-        Health::STATE_DEGRADED
+    health.set_latency(meas_to_pub.stats());
+    if errors.failing(now_ns) {
+        health.state = Health::STATE_DEGRADED;
+        if !errors.shown {
+            health.set_message(&errors.last_message);
+            errors.shown = true;
+        }
     } else {
-        Health::STATE_RUNNING
-    });
-    source.report(health.report());
+        health.state = Health::STATE_RUNNING;
+        if errors.shown {
+            health.set_message("");
+            errors.shown = false;
+        }
+    }
+    source.report(health);
 }
 
 /// Opens the node of a producer role.
@@ -257,6 +299,7 @@ pub fn stamped<T: Message>(t_meas_ns: u64) -> T {
 mod tests {
     use super::*;
     use serde::Deserialize;
+    use shm_types::Message;
 
     #[derive(Debug, Deserialize)]
     #[serde(deny_unknown_fields)]
@@ -265,6 +308,53 @@ mod tests {
         backend: String,
         #[serde(default)]
         baud: u32,
+    }
+
+    /// Writes its status line unless the loop's error message stands (as the sources do).
+    struct StatusSource;
+    impl SensorSource for StatusSource {
+        type Sample = shm_types::GroundTruth;
+        fn next_due_ns(&self) -> Option<u64> {
+            None
+        }
+        fn poll(
+            &mut self,
+            _now_ns: u64,
+            _emit: &mut dyn FnMut(Self::Sample),
+        ) -> Result<(), crate::SourceError> {
+            Ok(())
+        }
+        fn report(&self, health: &mut Health) {
+            if health.message().is_empty() {
+                health.set_message("status: fine");
+            }
+        }
+    }
+
+    #[test]
+    fn a_recovered_producer_gets_its_status_line_back() {
+        const S: u64 = 1_000_000_000;
+        let mut h = Health::zeroed();
+        let (sum, lat) = (RunSummary::default(), LatencyHistogram::new("meas_to_pub"));
+        let mut errors = PollErrors::default();
+        fill_health(&mut h, &StatusSource, &sum, &lat, &mut errors, S);
+        assert_eq!(
+            (h.state, h.message()),
+            (Health::STATE_RUNNING, "status: fine")
+        );
+        errors.record(2 * S, "bus down".into());
+        fill_health(&mut h, &StatusSource, &sum, &lat, &mut errors, 2 * S);
+        assert_eq!((h.state, h.message()), (Health::STATE_DEGRADED, "bus down"));
+        // 5 s without an error: RUNNING, and the status line instead of the old error.
+        fill_health(&mut h, &StatusSource, &sum, &lat, &mut errors, 8 * S);
+        assert_eq!(
+            (h.state, h.message()),
+            (Health::STATE_RUNNING, "status: fine")
+        );
+        // The same error again is shown again.
+        errors.record(9 * S, "bus down".into());
+        fill_health(&mut h, &StatusSource, &sum, &lat, &mut errors, 9 * S);
+        assert_eq!((h.state, h.message()), (Health::STATE_DEGRADED, "bus down"));
     }
 
     #[test]
