@@ -78,6 +78,30 @@ impl Clock for VirtualClock {
     }
 }
 
+/// Polls a time-driven source at its due times up to `until_ns`, as the producer loop does but
+/// on a virtual timeline (offline tools, tests): `clock`, if given, is set to each poll time
+/// first (for a simulated device that reads it); poll times never go backwards. Returns how
+/// many samples the source emitted; stops at the first failed poll and returns it.
+pub fn drive_until<S: crate::SensorSource>(
+    src: &mut S,
+    clock: Option<&VirtualClock>,
+    until_ns: u64,
+) -> Result<u64, crate::SourceError> {
+    let mut samples = 0u64;
+    let mut now = 0u64;
+    while let Some(due) = src.next_due_ns() {
+        now = now.max(due);
+        if now > until_ns || src.finished() {
+            break;
+        }
+        if let Some(c) = clock {
+            c.set(now);
+        }
+        src.poll(now, &mut |_| samples += 1)?;
+    }
+    Ok(samples)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
