@@ -9,7 +9,7 @@ use crate::aid::flow::FlowAid;
 use crate::aid::gnss::GnssAid;
 use crate::aid::mag::MagAid;
 use crate::aid::wheel::WheelAid;
-use crate::aid::{AidRecord, Outcome, Unusable};
+use crate::aid::{AidRecord, Unusable};
 use crate::buffer::Entry;
 use crate::config::{FusionConfig, s_to_ns};
 use crate::ekf::Ekf;
@@ -435,18 +435,6 @@ impl DelayedFilter {
             Sensor::Mag => &self.mag.record,
             Sensor::Wheel => &self.wheel.record,
         }
-    }
-
-    /// Whether the last outcome of a source was a rejection.
-    pub fn rejecting(r: &AidRecord) -> bool {
-        matches!(
-            r.last_outcome,
-            Outcome::Gate | Outcome::Plausibility | Outcome::Slip | Outcome::Unusable(_)
-        )
-    }
-
-    pub fn contrib_timeout_ns(cfg: &FusionConfig) -> i64 {
-        s_to_ns(cfg.status.contrib_timeout_s)
     }
 }
 
