@@ -353,6 +353,64 @@ mod tests {
         assert!(h.message().contains("end of file"), "{}", h.message());
     }
 
+    /// The fullest report there is (hw link, capture, satellites, survey-in, a fix) beside the
+    /// producer loop's own counters still fits the health message's 48 counter slots
+    /// (`Health::set_counter` drops what does not fit).
+    #[test]
+    fn every_counter_fits_the_health_report() {
+        use crate::framer::write_ubx;
+        use crate::nav::{CLASS_NAV, ID_NAV_PVT, ID_NAV_SAT, ID_NAV_SVIN, NavPvt};
+        let mut bytes = Vec::new();
+        let mut f = [0u8; 256];
+        let pvt = NavPvt {
+            itow_ms: 1000,
+            fix_type: 3,
+            flags: 0x01,
+            ..Default::default()
+        };
+        let mut sat = [0u8; 8 + 12 * 2];
+        sat[0..4].copy_from_slice(&1000u32.to_le_bytes());
+        sat[5] = 2;
+        for (class, id, payload) in [
+            (CLASS_NAV, ID_NAV_PVT, &pvt.to_payload()[..]),
+            (CLASS_NAV, ID_NAV_SAT, &sat[..]),
+            (CLASS_NAV, ID_NAV_SVIN, &[0u8; 40][..]),
+        ] {
+            let n = write_ubx(&mut f, class, id, payload).unwrap();
+            bytes.extend_from_slice(&f[..n]);
+        }
+        let path =
+            std::env::temp_dir().join(format!("agriloc-gnss-cap-{}.txt", std::process::id()));
+        let capture = CaptureFile::create(&path, &[]).unwrap();
+        let mut src = HwSource::new(
+            Unplugged { reads: 1 },
+            |_| LinkStats::default(),
+            decoder(),
+            Some(capture),
+        );
+        src.decoder.feed(0, &bytes, &mut |_| {}, &mut |_| {});
+        src.decoder.flush(&mut |_| {});
+        let mut h = Health::zeroed();
+        for name in ["published", "poll_errors", "publish_errors", "late_polls"] {
+            assert!(h.set_counter(name, 0));
+        }
+        src.report(&mut h);
+        for name in [
+            "sats_used_ge40dbhz",
+            "svin_active",
+            "capture_errors",
+            "read_errors",
+        ] {
+            assert!(h.counter(name).is_some(), "{name} was dropped");
+        }
+        assert!(
+            usize::from(h.n_counters) < h.counters.len(),
+            "{} slots used",
+            h.n_counters
+        );
+        std::fs::remove_file(&path).ok();
+    }
+
     #[test]
     fn a_far_future_capture_time_does_not_wrap() {
         let records = vec![
