@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 
 use shm_types::clock::{monotonic_ns, sleep_until_ns, stop_requested};
+use shm_types::health::HEALTH_PERIOD_NS;
 use shm_types::latency::LatencyHistogram;
 use shm_types::service::ServiceSpec;
 use shm_types::{Backend, Health, HealthReporter, Ipc, Message, Namespace, Role};
@@ -138,6 +139,7 @@ pub fn run_producer<S: SensorSource>(
     let mut meas_to_pub = LatencyHistogram::new("meas_to_pub");
     let mut sum = RunSummary::default();
     let mut errors = PollErrors::default();
+    let mut last_health_ns = 0u64;
     let result = loop {
         if stop_requested() {
             break Ok(());
@@ -180,7 +182,8 @@ pub fn run_producer<S: SensorSource>(
             }
             errors.record(now, e.message);
         }
-        if health.maybe_publish(now) {
+        // Filled first, then sent: each report carries the counters of its own time.
+        if now.saturating_sub(last_health_ns) >= HEALTH_PERIOD_NS {
             fill_health(
                 health.report(),
                 source,
@@ -189,6 +192,8 @@ pub fn run_producer<S: SensorSource>(
                 &mut errors,
                 now,
             );
+            health.publish_now(now);
+            last_health_ns = now;
         }
     };
     fill_health(
@@ -355,6 +360,51 @@ mod tests {
         errors.record(9 * S, "bus down".into());
         fill_health(&mut h, &StatusSource, &sum, &lat, &mut errors, 9 * S);
         assert_eq!((h.state, h.message()), (Health::STATE_DEGRADED, "bus down"));
+    }
+
+    /// Health reports are filled before they are sent (the loop sent the previous fill, so the
+    /// first report went out with no counters and every later one half a second stale).
+    #[test]
+    fn every_health_report_carries_its_own_counters() {
+        use crate::sim::SimContext;
+        use crate::truth::TruthSource;
+        use agriloc_scenario::Scenario;
+        let ns = shm_types::Namespace::new(&format!("t-rt-health-{}", std::process::id())).unwrap();
+        let ipc = Ipc::open(&ns, Role::Status).unwrap();
+        let sub = ipc
+            .subscriber(&shm_types::service::health(Role::Truth), 16)
+            .unwrap();
+        let producer = std::thread::spawn(move || {
+            let ipc = Ipc::open(&ns, Role::Truth).unwrap();
+            let t0 = monotonic_ns();
+            let mut src = TruthSource::new(SimContext::new(Scenario::default(), None, t0));
+            run_producer(
+                &ipc,
+                &shm_types::service::TRUTH,
+                Backend::Sim,
+                &mut src,
+                Some(t0 + 1_200_000_000),
+            )
+        });
+        // Received while the producer runs: its samples live in its shared memory.
+        let mut reports = Vec::new();
+        let deadline = monotonic_ns() + 30_000_000_000;
+        while !producer.is_finished() && monotonic_ns() < deadline {
+            while let Some(h) = sub.receive().unwrap() {
+                reports.push((h.state, h.counter("published")));
+            }
+            sleep_until_ns(monotonic_ns() + 5_000_000);
+        }
+        let sum = producer.join().unwrap().unwrap();
+        assert!(sum.published > 250, "{sum:?}");
+        assert!(reports.len() >= 2, "{reports:?}");
+        for (state, published) in &reports {
+            assert!(
+                published.is_some(),
+                "a report without counters: {reports:?}"
+            );
+            assert_ne!(*state, Health::STATE_STARTING, "{reports:?}");
+        }
     }
 
     #[test]
