@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 
 use shm_types::clock::{monotonic_ns, sleep_until_ns, stop_requested};
+use shm_types::health::HEALTH_PERIOD_NS;
 use shm_types::latency::LatencyHistogram;
 use shm_types::service::ServiceSpec;
 use shm_types::{Backend, Health, HealthReporter, Ipc, Message, Namespace, Role};
@@ -65,13 +66,13 @@ impl ProducerArgs {
                 message: format!("cannot read: {e}"),
             })?;
             let doc: toml::Table = agriloc_scenario::parse_toml(&file, &text)?;
-            if let Some(toml::Value::Table(sensors)) = doc.get("sensors") {
-                if let Some(toml::Value::Table(t)) = sensors.get(sensor) {
-                    table = t.clone();
-                    resolve_paths(&mut table, path);
-                    origin = file;
-                    file_text = Some(text);
-                }
+            if let Some(toml::Value::Table(sensors)) = doc.get("sensors")
+                && let Some(toml::Value::Table(t)) = sensors.get(sensor)
+            {
+                table = t.clone();
+                resolve_paths(&mut table, path);
+                origin = file;
+                file_text = Some(text);
             }
         }
         let overrides = settings::parse_pairs(&self.settings)?;
@@ -106,11 +107,11 @@ impl ProducerArgs {
         Ok(SimContext::new(scenario, self.seed, t0))
     }
 
-    /// Absolute stop time from `--duration`.
+    /// Absolute stop time from `--duration` (a duration too long for the clock means never).
     pub fn stop_at_ns(&self) -> Option<u64> {
         self.duration
             .filter(|d| d.is_finite() && *d > 0.0)
-            .map(|d| monotonic_ns() + (d * 1e9) as u64)
+            .map(|d| monotonic_ns().saturating_add((d * 1e9) as u64))
     }
 }
 
@@ -155,9 +156,8 @@ pub fn run_producer<S: SensorSource>(
     let mut health = HealthReporter::new(ipc, backend).map_err(|e| e.to_string())?;
     let mut meas_to_pub = LatencyHistogram::new("meas_to_pub");
     let mut sum = RunSummary::default();
-    let mut last_error = String::new();
-    // Health is DEGRADED while errors keep coming, RUNNING again 5 s after the last one.
-    let mut last_error_ns: u64 = 0;
+    let mut errors = PollErrors::default();
+    let mut last_health_ns = 0u64;
     let result = loop {
         if stop_requested() {
             break Ok(());
@@ -176,7 +176,7 @@ pub fn run_producer<S: SensorSource>(
             if !sleep_until_ns(due) {
                 break Ok(());
             }
-            if monotonic_ns() > due + 2_000_000 {
+            if monotonic_ns() > due.saturating_add(2_000_000) {
                 sum.late_polls += 1;
             }
         } else if stop_at_ns.is_some_and(|s| monotonic_ns() > s) {
@@ -198,19 +198,30 @@ pub fn run_producer<S: SensorSource>(
             if e.fatal {
                 break Err(e.message);
             }
-            last_error_ns = now;
-            if e.message != last_error {
-                last_error = e.message;
-                health.set_message(&last_error);
-            }
+            errors.record(now, e.message);
         }
-        if health.maybe_publish(now) {
-            let failing = last_error_ns > 0 && now.saturating_sub(last_error_ns) < RECOVERY_NS;
-            fill_health(&mut health, source, &sum, &meas_to_pub, failing);
+        // Filled first, then sent: each report carries the counters of its own time.
+        if now.saturating_sub(last_health_ns) >= HEALTH_PERIOD_NS {
+            fill_health(
+                health.report(),
+                source,
+                &sum,
+                &meas_to_pub,
+                &mut errors,
+                now,
+            );
+            health.publish_now(now);
+            last_health_ns = now;
         }
     };
-    let failing = last_error_ns > 0 && monotonic_ns().saturating_sub(last_error_ns) < RECOVERY_NS;
-    fill_health(&mut health, source, &sum, &meas_to_pub, failing);
+    fill_health(
+        health.report(),
+        source,
+        &sum,
+        &meas_to_pub,
+        &mut errors,
+        monotonic_ns(),
+    );
     if let Err(e) = &result {
         health.set_message(e);
     }
@@ -224,30 +235,80 @@ const REPLAY_LINGER_NS: u64 = 500_000_000;
 /// Time without a poll error after which a producer reports RUNNING again.
 const RECOVERY_NS: u64 = 5_000_000_000;
 
+/// The poll errors' part of health: DEGRADED with the last error as the message while errors
+/// keep coming; RUNNING again [`RECOVERY_NS`] after the last one, and the message given back to
+/// the source's status line (else a long-past error would stand beside RUNNING for the rest of
+/// the run).
+#[derive(Debug, Default)]
+struct PollErrors {
+    last_message: String,
+    last_ns: Option<u64>,
+    /// The last error is the health message.
+    shown: bool,
+}
+
+impl PollErrors {
+    fn record(&mut self, now_ns: u64, message: String) {
+        self.last_ns = Some(now_ns);
+        if !self.shown || message != self.last_message {
+            self.last_message = message;
+            self.shown = false;
+        }
+    }
+
+    fn failing(&self, now_ns: u64) -> bool {
+        self.last_ns
+            .is_some_and(|t| now_ns.saturating_sub(t) < RECOVERY_NS)
+    }
+}
+
 fn fill_health<S: SensorSource>(
-    health: &mut HealthReporter,
+    health: &mut Health,
     source: &S,
     sum: &RunSummary,
     meas_to_pub: &LatencyHistogram,
-    failing: bool,
+    errors: &mut PollErrors,
+    now_ns: u64,
 ) {
     health.set_counter("published", sum.published as i64);
     health.set_counter("poll_errors", sum.poll_errors as i64);
     health.set_counter("publish_errors", sum.publish_errors as i64);
     health.set_counter("late_polls", sum.late_polls as i64);
-    health.set_latency(meas_to_pub);
-    health.set_state(if failing {
-        Health::STATE_DEGRADED
+    health.set_latency(meas_to_pub.stats());
+    if errors.failing(now_ns) {
+        health.state = Health::STATE_DEGRADED;
+        if !errors.shown {
+            health.set_message(&errors.last_message);
+            errors.shown = true;
+        }
     } else {
-        Health::STATE_RUNNING
-    });
-    source.report(health.report());
+        health.state = Health::STATE_RUNNING;
+        if errors.shown {
+            health.set_message("");
+            errors.shown = false;
+        }
+    }
+    source.report(health);
 }
 
 /// Opens the node of a producer role.
 pub fn open_ipc(args: &ProducerArgs, role: Role) -> Result<Ipc, String> {
     let ns = args.namespace()?;
     Ipc::open(&ns, role).map_err(|e| e.to_string())
+}
+
+/// What every producer role does once its source is built: opens the role's node and runs
+/// [`run_producer`] on `spec` until `--duration`, a signal, the end of a replay or a fatal
+/// error.
+pub fn publish<S: SensorSource>(
+    args: &ProducerArgs,
+    role: Role,
+    spec: &ServiceSpec<S::Sample>,
+    backend: Backend,
+    source: &mut S,
+) -> Result<(), String> {
+    let ipc = open_ipc(args, role)?;
+    run_producer(&ipc, spec, backend, source, args.stop_at_ns()).map(|_| ())
 }
 
 /// Writes the sample's measurement time `t_meas_ns` into a fresh sample.
@@ -261,6 +322,7 @@ pub fn stamped<T: Message>(t_meas_ns: u64) -> T {
 mod tests {
     use super::*;
     use serde::Deserialize;
+    use shm_types::Message;
 
     #[derive(Debug, Deserialize)]
     #[serde(deny_unknown_fields)]
@@ -269,6 +331,112 @@ mod tests {
         backend: String,
         #[serde(default)]
         baud: u32,
+    }
+
+    /// Writes its status line unless the loop's error message stands (as the sources do).
+    struct StatusSource;
+    impl SensorSource for StatusSource {
+        type Sample = shm_types::GroundTruth;
+        fn next_due_ns(&self) -> Option<u64> {
+            None
+        }
+        fn poll(
+            &mut self,
+            _now_ns: u64,
+            _emit: &mut dyn FnMut(Self::Sample),
+        ) -> Result<(), crate::SourceError> {
+            Ok(())
+        }
+        fn report(&self, health: &mut Health) {
+            if health.message().is_empty() {
+                health.set_message("status: fine");
+            }
+        }
+    }
+
+    #[test]
+    fn a_recovered_producer_gets_its_status_line_back() {
+        const S: u64 = 1_000_000_000;
+        let mut h = Health::zeroed();
+        let (sum, lat) = (RunSummary::default(), LatencyHistogram::new("meas_to_pub"));
+        let mut errors = PollErrors::default();
+        fill_health(&mut h, &StatusSource, &sum, &lat, &mut errors, S);
+        assert_eq!(
+            (h.state, h.message()),
+            (Health::STATE_RUNNING, "status: fine")
+        );
+        errors.record(2 * S, "bus down".into());
+        fill_health(&mut h, &StatusSource, &sum, &lat, &mut errors, 2 * S);
+        assert_eq!((h.state, h.message()), (Health::STATE_DEGRADED, "bus down"));
+        // 5 s without an error: RUNNING, and the status line instead of the old error.
+        fill_health(&mut h, &StatusSource, &sum, &lat, &mut errors, 8 * S);
+        assert_eq!(
+            (h.state, h.message()),
+            (Health::STATE_RUNNING, "status: fine")
+        );
+        // The same error again is shown again.
+        errors.record(9 * S, "bus down".into());
+        fill_health(&mut h, &StatusSource, &sum, &lat, &mut errors, 9 * S);
+        assert_eq!((h.state, h.message()), (Health::STATE_DEGRADED, "bus down"));
+    }
+
+    /// Health reports are filled before they are sent (the loop sent the previous fill, so the
+    /// first report went out with no counters and every later one half a second stale).
+    #[test]
+    fn every_health_report_carries_its_own_counters() {
+        use crate::sim::SimContext;
+        use crate::truth::TruthSource;
+        use agriloc_scenario::Scenario;
+        let ns = shm_types::Namespace::new(&format!("t-rt-health-{}", std::process::id())).unwrap();
+        let ipc = Ipc::open(&ns, Role::Status).unwrap();
+        let sub = ipc
+            .subscriber(&shm_types::service::health(Role::Truth), 16)
+            .unwrap();
+        let producer = std::thread::spawn(move || {
+            let ipc = Ipc::open(&ns, Role::Truth).unwrap();
+            let t0 = monotonic_ns();
+            let mut src = TruthSource::new(SimContext::new(Scenario::default(), None, t0));
+            run_producer(
+                &ipc,
+                &shm_types::service::TRUTH,
+                Backend::Sim,
+                &mut src,
+                Some(t0 + 1_200_000_000),
+            )
+        });
+        // Received while the producer runs: its samples live in its shared memory.
+        let mut reports = Vec::new();
+        let deadline = monotonic_ns() + 30_000_000_000;
+        while !producer.is_finished() && monotonic_ns() < deadline {
+            while let Some(h) = sub.receive().unwrap() {
+                reports.push((h.state, h.counter("published")));
+            }
+            sleep_until_ns(monotonic_ns() + 5_000_000);
+        }
+        let sum = producer.join().unwrap().unwrap();
+        assert!(sum.published > 250, "{sum:?}");
+        assert!(reports.len() >= 2, "{reports:?}");
+        for (state, published) in &reports {
+            assert!(
+                published.is_some(),
+                "a report without counters: {reports:?}"
+            );
+            assert_ne!(*state, Health::STATE_STARTING, "{reports:?}");
+        }
+    }
+
+    #[test]
+    fn a_huge_duration_never_stops_instead_of_wrapping() {
+        let args = ProducerArgs {
+            duration: Some(1e30),
+            ..Default::default()
+        };
+        assert_eq!(args.stop_at_ns(), Some(u64::MAX));
+        let args = ProducerArgs {
+            duration: Some(f64::NAN),
+            ..Default::default()
+        };
+        assert_eq!(args.stop_at_ns(), None);
     }
 
     #[test]
