@@ -178,7 +178,7 @@ pub fn message_layout(type_name: &str) -> Option<Layout> {
             row_index: i32, segment: u32),
         Health::TYPE_NAME => layout!(Health; header: SampleHeader, role: u8, state: u8,
             backend: u8, n_counters: u8, n_latencies: u8, n_services: u8, _reserved: u8[2],
-            pid: u32, _reserved2: u32, uptime_ns: u64, message: u8[128], counters: Counter[48],
+            pid: u32, _reserved2: u32, uptime_ns: u64, message: u8[128], counters: Counter[64],
             latencies: LatencyStats[12], services: ServiceStats[16]),
         _ => return None,
     })

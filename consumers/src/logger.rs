@@ -70,7 +70,7 @@ pub struct LoggerConfig {
     pub compression: LogCompression,
     /// Stream-sample buffers (448 B each).
     pub small_slots: usize,
-    /// Health-report buffers (3704 B each).
+    /// Health-report buffers (4216 B each).
     pub large_slots: usize,
     pub flush_period_ns: u64,
     /// Entries added to the file's `agriloc.run` metadata.

@@ -5,7 +5,7 @@
 //! copies the sample's bytes into it (the one copy the logger makes) and pushes it onto the
 //! `filled` queue; the writer thread pops it, writes it to the file and returns it to its free
 //! pool. Two size classes keep memory proportional to what is logged: stream samples (≤ 448 bytes,
-//! [`SMALL_BYTES`]) and health reports (3704 bytes, [`LARGE_BYTES`]). One `filled` queue keeps the
+//! [`SMALL_BYTES`]) and health reports (4216 bytes, [`LARGE_BYTES`]). One `filled` queue keeps the
 //! records in receive order. When a pool is empty the sample is refused and the caller counts it
 //! ([`Overflow`]): nothing is dropped silently.
 
@@ -175,14 +175,14 @@ mod tests {
     #[test]
     fn sizes_cover_every_type() {
         assert_eq!(SMALL_BYTES, 448);
-        assert_eq!(LARGE_BYTES, 3704);
+        assert_eq!(LARGE_BYTES, 4216);
     }
 
     #[test]
     fn overflow_is_refused_per_size_class_and_recovers_after_the_writer_drains() {
         let q = RecordQueue::new(3, 1);
         let small = [7u8; 128];
-        let large = [9u8; 3704];
+        let large = [9u8; LARGE_BYTES];
         let mut overflows = 0u64;
         for seq in 1..=5 {
             if q.push(meta(0, seq), &small).is_err() {
@@ -193,7 +193,10 @@ mod tests {
         // The large pool is independent.
         assert_eq!(q.push(meta(1, 1), &large), Ok(()));
         assert_eq!(q.push(meta(1, 2), &large), Err(Overflow::QueueFull));
-        assert_eq!(q.push(meta(1, 3), &[0u8; 4000]), Err(Overflow::TooLarge));
+        assert_eq!(
+            q.push(meta(1, 3), &[0u8; LARGE_BYTES + 1]),
+            Err(Overflow::TooLarge)
+        );
         assert_eq!(q.len(), 4);
 
         // In receive order, bytes intact.
@@ -208,7 +211,7 @@ mod tests {
                 (0, 1, 128, 7),
                 (0, 2, 128, 7),
                 (0, 3, 128, 7),
-                (1, 1, 3704, 9)
+                (1, 1, LARGE_BYTES, 9)
             ]
         );
         // Buffers are back: pushing works again, a shorter sample after a longer one reads

@@ -135,12 +135,12 @@ pub fn find_key_line(text: &str, path: &str) -> Option<usize> {
             continue;
         }
         let in_table = current == table && (index.is_none() || seen_index == index);
-        if in_table {
-            if let Some(k) = l.split('=').next() {
-                if l.contains('=') && k.trim() == key {
-                    return Some(i + 1);
-                }
-            }
+        if in_table
+            && let Some(k) = l.split('=').next()
+            && l.contains('=')
+            && k.trim() == key
+        {
+            return Some(i + 1);
         }
     }
     // Fall back to the table header, then to nothing.

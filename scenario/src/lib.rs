@@ -198,10 +198,10 @@ impl Scenario {
         if let Err(e) = Trajectory::new(&self.trajectory) {
             return bad(e.field, &e.message);
         }
-        if let Some(d) = self.duration_s {
-            if !positive(d) {
-                return bad("duration_s", "must be > 0");
-            }
+        if let Some(d) = self.duration_s
+            && !positive(d)
+        {
+            return bad("duration_s", "must be > 0");
         }
         if !(self.datum.lat_deg.abs() <= 90.0
             && self.datum.lon_deg.abs() <= 180.0

@@ -440,7 +440,8 @@ impl Trajectory {
             distance_m: d,
             kind: SegmentKind::Stopped,
         };
-        if !(t_s >= self.start_wait_s) {
+        // Also true for a NaN time: the robot stands at the start.
+        if t_s.is_nan() || t_s < self.start_wait_s {
             return stopped(self.start_pose, 0.0);
         }
         if t_s >= self.end_time_s {

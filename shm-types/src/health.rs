@@ -10,13 +10,14 @@ use crate::service::{Ipc, IpcError, Publisher, health};
 pub const HEALTH_PERIOD_NS: u64 = 500_000_000;
 
 /// Builds and publishes a process's [`Health`] report. Setting values is cheap and
-/// allocation-free; [`HealthReporter::maybe_publish`] sends at most once per period.
+/// allocation-free; [`HealthReporter::is_due`] says when the next report is due.
 pub struct HealthReporter {
     publisher: Publisher<Health>,
     report: Health,
     start_ns: u64,
     last_pub_ns: u64,
     period_ns: u64,
+    failed_publishes: u64,
 }
 
 impl HealthReporter {
@@ -35,6 +36,7 @@ impl HealthReporter {
             start_ns: now,
             last_pub_ns: 0,
             period_ns: HEALTH_PERIOD_NS,
+            failed_publishes: 0,
         })
     }
 
@@ -65,13 +67,11 @@ impl HealthReporter {
         self.report.set_service(s);
     }
 
-    /// Publishes if a period has passed since the last report. Returns true if it sent.
-    pub fn maybe_publish(&mut self, now_ns: u64) -> bool {
-        if now_ns.saturating_sub(self.last_pub_ns) < self.period_ns {
-            return false;
-        }
-        self.publish_now(now_ns);
-        true
+    /// True when a report is due (a period has passed since the last one). Fill the report,
+    /// then [`HealthReporter::publish_now`]: filling after publishing would send the previous
+    /// period's values.
+    pub fn is_due(&self, now_ns: u64) -> bool {
+        now_ns.saturating_sub(self.last_pub_ns) >= self.period_ns
     }
 
     /// Publishes now (a failed send is not an error worth stopping a process for: health is
@@ -82,7 +82,12 @@ impl HealthReporter {
         }
         self.report.uptime_ns = now_ns.saturating_sub(self.start_ns);
         self.report.header.t_meas_ns = now_ns;
-        let _ = self.publisher.publish(&self.report);
+        if self.publisher.publish(&self.report).is_err() {
+            // Reported in the next report that gets through.
+            self.failed_publishes += 1;
+            self.report
+                .set_counter("health_publish_failures", self.failed_publishes as i64);
+        }
         self.last_pub_ns = now_ns;
     }
 

@@ -598,10 +598,10 @@ pub struct ServiceStats {
     pub rate_mhz: u64,
 }
 
-/// A process's periodic health and statistics report (~2 Hz), 3704 bytes.
+/// A process's periodic health and statistics report (~2 Hz), 4216 bytes.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Zeroable, PlainOldDataWithoutPadding)]
-#[type_name("agriloc::Health/v1")]
+#[type_name("agriloc::Health/v2")]
 pub struct Health {
     pub header: SampleHeader,
     /// [`crate::Role`] as u8.
@@ -619,11 +619,11 @@ pub struct Health {
     pub uptime_ns: u64,
     /// Latest status line or last error, NUL-padded UTF-8.
     pub message: [u8; 128],
-    pub counters: [Counter; 48],
+    pub counters: [Counter; 64],
     pub latencies: [LatencyStats; 12],
     pub services: [ServiceStats; 16],
 }
-message!(Health, "agriloc::Health/v1", Source::Health, size = 3704);
+message!(Health, "agriloc::Health/v2", Source::Health, size = 4216);
 
 impl Health {
     pub const STATE_STARTING: u8 = 0;
@@ -658,7 +658,7 @@ impl Health {
         self.latencies().iter().find(|l| l.name.as_str() == name)
     }
 
-    /// Sets (or adds) a counter; returns false when all slots are used.
+    /// Sets (or adds) a counter; returns false when the report is full.
     pub fn set_counter(&mut self, name: &str, value: i64) -> bool {
         let n = self.n_counters as usize;
         if let Some(c) = self.counters[..n]
@@ -668,7 +668,25 @@ impl Health {
             c.value = value;
             return true;
         }
-        if n == self.counters.len() {
+        if n + 1 >= self.counters.len() {
+            // Full: the last slot counts the names that did not fit, so a short report is
+            // visible rather than silent.
+            const DROPPED: &str = "counters_dropped";
+            if n + 1 == self.counters.len() {
+                self.counters[n] = Counter {
+                    name: Name24::new(DROPPED),
+                    value: 0,
+                };
+                self.n_counters += 1;
+            }
+            if let Some(c) = self
+                .counters
+                .iter_mut()
+                .rev()
+                .find(|c| c.name.as_str() == DROPPED)
+            {
+                c.value += 1;
+            }
             return false;
         }
         self.counters[n] = Counter {
@@ -775,10 +793,18 @@ mod tests {
         assert!(h.set_counter("decode_errors", 5));
         assert_eq!(h.n_counters, 1);
         assert_eq!(h.counter("decode_errors"), Some(5));
-        for i in 0..47 {
+        // 64 slots: the last is kept for `counters_dropped` once the report is full.
+        for i in 0..62 {
             assert!(h.set_counter(&format!("c{i}"), i));
         }
         assert!(!h.set_counter("one_too_many", 0));
+        assert!(!h.set_counter("two_too_many", 0));
+        assert_eq!(
+            h.counter("counters_dropped"),
+            Some(2),
+            "a full report says so"
+        );
+        assert!(h.set_counter("c3", 33), "existing counters still update");
         h.set_message("survey-in 42 s, 1.3 m");
         assert_eq!(h.message(), "survey-in 42 s, 1.3 m");
     }

@@ -30,6 +30,11 @@ use crate::msg::{
 };
 use crate::names::{Namespace, Role};
 
+type PubSubFactory<T> = publish_subscribe::PortFactory<ipc::Service, T, ()>;
+type EventFactory = event::PortFactory<ipc::Service>;
+type ControlFactory =
+    request_response::PortFactory<ipc::Service, ControlRequest, (), ControlResponse, ()>;
+
 /// Event ids on every companion event service.
 pub const EV_SAMPLE: usize = 1;
 pub const EV_PUBLISHER_UP: usize = 2;
@@ -316,14 +321,7 @@ impl Ipc {
     fn open_pair<T: Message>(
         &self,
         spec: &ServiceSpec<T>,
-    ) -> Result<
-        (
-            String,
-            publish_subscribe::PortFactory<ipc::Service, T, ()>,
-            event::PortFactory<ipc::Service>,
-        ),
-        IpcError,
-    > {
+    ) -> Result<(String, PubSubFactory<T>, EventFactory), IpcError> {
         let (full, name) = self.service_name(spec.path)?;
         let q = spec.qos;
         let open_ps = || {
@@ -441,20 +439,13 @@ impl Ipc {
             path: spec.path,
             subscriber,
             listener,
+            link_errors: core::cell::Cell::new(0),
             _ps: ps,
             _ev: ev,
         })
     }
 
-    fn control_factory(
-        &self,
-    ) -> Result<
-        (
-            String,
-            request_response::PortFactory<ipc::Service, ControlRequest, (), ControlResponse, ()>,
-        ),
-        IpcError,
-    > {
+    fn control_factory(&self) -> Result<(String, ControlFactory), IpcError> {
         let (full, name) = self.service_name(CONTROL_PATH)?;
         let f = self
             .node
@@ -594,6 +585,8 @@ pub struct Subscriber<T: Message> {
     path: &'static str,
     subscriber: IoxSubscriber<ipc::Service, T, ()>,
     listener: Listener<ipc::Service>,
+    /// Failed listener drains and connection updates (see [`Subscriber::link_errors`]).
+    link_errors: core::cell::Cell<u64>,
     _ps: publish_subscribe::PortFactory<ipc::Service, T, ()>,
     _ev: event::PortFactory<ipc::Service>,
 }
@@ -626,7 +619,7 @@ impl<T: Message> Subscriber<T> {
     /// Drains pending events without blocking (must be called after every wake-up, otherwise the
     /// WaitSet fires again at once).
     pub fn drain_events(&self, mut f: impl FnMut(LinkEvent)) {
-        let _ = self.listener.try_wait(|ev| {
+        let r = self.listener.try_wait(|ev| {
             let id = ev.id.as_value();
             f(match id {
                 EV_SAMPLE => LinkEvent::Sample,
@@ -636,11 +629,22 @@ impl<T: Message> Subscriber<T> {
                 other => LinkEvent::Other(other),
             })
         });
+        if r.is_err() {
+            self.link_errors.set(self.link_errors.get() + 1);
+        }
+    }
+
+    /// Listener drains and connection updates that failed so far (for the health report: the
+    /// stream itself may still flow, but its publisher events could be missed).
+    pub fn link_errors(&self) -> u64 {
+        self.link_errors.get()
     }
 
     /// Re-reads the service's port list (picks up a restarted publisher at once).
     pub fn update_connections(&self) {
-        let _ = self.subscriber.update_connections();
+        if self.subscriber.update_connections().is_err() {
+            self.link_errors.set(self.link_errors.get() + 1);
+        }
     }
 }
 

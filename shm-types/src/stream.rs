@@ -79,7 +79,7 @@ mod tests {
         assert_eq!(t.observe(&h(10, 4)), SeqEvent::Duplicate);
         assert_eq!(t.observe(&h(11, 0)), SeqEvent::NewPublisher); // swapped producer
         assert_eq!(t.observe(&h(11, 0)), SeqEvent::Duplicate);
-        assert_eq!(t.observe(&h(11, 0 + 1)), SeqEvent::InOrder);
+        assert_eq!(t.observe(&h(11, 1)), SeqEvent::InOrder);
         assert_eq!(t.observe(&h(11, 0)), SeqEvent::NewPublisher); // same pid restarted
         assert_eq!(
             (t.samples, t.gaps, t.publishers_seen, t.duplicates),

@@ -93,10 +93,10 @@ impl Child {
 
     /// Reaps the child if it exited; returns its status.
     pub fn poll_exit(&mut self) -> Option<ExitStatus> {
-        if self.exit.is_none() {
-            if let Ok(Some(st)) = self.process.try_wait() {
-                self.exit = Some(st);
-            }
+        if self.exit.is_none()
+            && let Ok(Some(st)) = self.process.try_wait()
+        {
+            self.exit = Some(st);
         }
         self.exit
     }

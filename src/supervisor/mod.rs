@@ -318,10 +318,10 @@ impl Supervisor {
                         describe(st)
                     ));
                 }
-                if !self
+                if self
                     .watch
                     .get(m.role)
-                    .is_some_and(|e| e.report.pid == m.child.pid())
+                    .is_none_or(|e| e.report.pid != m.child.pid())
                 {
                     pending.push(m.role.name());
                 }
@@ -548,8 +548,9 @@ impl Supervisor {
             }
             self.watch.poll();
             self.check_children(now);
-            if self.health.maybe_publish(now) {
+            if self.health.is_due(now) {
                 self.fill_health();
+                self.health.publish_now(now);
             }
             // A swap takes seconds; the client waits for the answer.
             let _ = server.poll(|req| self.handle_request(req));
@@ -650,12 +651,11 @@ impl Supervisor {
         let start = |sup: &mut Self, spec: &SensorSpec| -> Result<u32, String> {
             let args = sup.producer_args(spec);
             sup.spawn(role, args, Output::Prefixed)?;
-            sup.wait_ready(&[role]).map_err(|e| {
+            sup.wait_ready(&[role]).inspect_err(|_e| {
                 if let Some(i) = sup.children.iter().position(|m| m.role == role) {
                     let mut m = sup.children.remove(i);
                     m.child.stop(STOP_GRACE);
                 }
-                e
             })?;
             Ok(sup
                 .children

@@ -165,15 +165,15 @@ fn parse(
     let p = doc.pipeline;
     let ns = Namespace::resolve(ns_override.or(p.namespace.as_deref()))
         .map_err(|m| invalid(file, Some(text), "pipeline.namespace", m))?;
-    if let Some(d) = p.duration_s {
-        if !(d.is_finite() && d > 0.0) {
-            return Err(invalid(
-                file,
-                Some(text),
-                "pipeline.duration_s",
-                "must be > 0 (omit it to run until Ctrl-C)",
-            ));
-        }
+    if let Some(d) = p.duration_s
+        && !(d.is_finite() && d > 0.0)
+    {
+        return Err(invalid(
+            file,
+            Some(text),
+            "pipeline.duration_s",
+            "must be > 0 (omit it to run until Ctrl-C)",
+        ));
     }
     // The scenario must load (sim backends and guidance need it); relative paths are relative
     // to the pipeline file.

@@ -125,7 +125,7 @@ mod tests {
             "a duplicate keeps its generation"
         );
         assert_eq!(g.generation_of(&h(6, 0)), 1, "swapped producer");
-        assert_eq!(g.generation_of(&h(6, 0 + 7)), 1);
+        assert_eq!(g.generation_of(&h(6, 7)), 1);
         assert_eq!(g.generation_of(&h(6, 0)), 2, "restart under the same pid");
     }
 

@@ -280,7 +280,7 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
         }
 
         let now = monotonic_ns();
-        if health.maybe_publish(now) {
+        if health.is_due(now) {
             fill_health(
                 &mut health,
                 &runner,
@@ -299,7 +299,9 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
                     connect_allocs,
                 ],
                 &mut last_message,
+                gnss.link_errors() + flow.link_errors() + mag.link_errors() + odom.link_errors(),
             );
+            health.publish_now(now);
         }
     }
     fill_health(
@@ -320,6 +322,7 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
             connect_allocs,
         ],
         &mut last_message,
+        gnss.link_errors() + flow.link_errors() + mag.link_errors() + odom.link_errors(),
     );
     health.publish_final();
     Ok(())
@@ -347,6 +350,7 @@ fn fill_health(
     pose_meas_to_pub: &LatencyHistogram,
     c: [u64; 9],
     last_message: &mut String,
+    link_errors: u64,
 ) {
     let [
         steps,
@@ -369,6 +373,7 @@ fn fill_health(
     health.set_counter("ipc_loan_allocations", ipc_allocs as i64);
     health.set_counter("ipc_receive_allocations", connect_allocs as i64);
     health.set_counter("gnss_without_position", runner.gnss_without_position as i64);
+    health.set_counter("link_errors", link_errors as i64);
     for (i, name) in ["gnss", "flow", "mag", "odom"].iter().enumerate() {
         health.set_counter(&format!("{name}_received"), hops[i].received as i64);
         health.set_counter(&format!("{name}_refused"), runner.refused[i] as i64);

@@ -354,7 +354,7 @@ mod tests {
     }
 
     /// The fullest report there is (hw link, capture, satellites, survey-in, a fix) beside the
-    /// producer loop's own counters still fits the health message's 48 counter slots
+    /// producer loop's own counters still fits the health message's 64 counter slots
     /// (`Health::set_counter` drops what does not fit).
     #[test]
     fn every_counter_fits_the_health_report() {

@@ -124,10 +124,10 @@ fn resolve_paths(table: &mut toml::Table, pipeline: &std::path::Path) {
         return;
     };
     for key in PATH_KEYS {
-        if let Some(toml::Value::String(v)) = table.get_mut(key) {
-            if std::path::Path::new(v.as_str()).is_relative() {
-                *v = dir.join(v.as_str()).display().to_string();
-            }
+        if let Some(toml::Value::String(v)) = table.get_mut(key)
+            && std::path::Path::new(v.as_str()).is_relative()
+        {
+            *v = dir.join(v.as_str()).display().to_string();
         }
     }
 }
