@@ -270,8 +270,28 @@ pub fn evaluate(
     if scn.trajectory.rows == 1
         && let Some(row) = rec.ctx.trajectory.rows().first().copied()
     {
+        let samples = rows[0].get("sensor_samples").cloned();
         for kind in ThesisFilter::ALL {
-            rows.push(tag(run_baseline(&rec, kind, &row), kind.name()));
+            let mut b = run_baseline(&rec, kind, &row);
+            // The baselines see the same recording.
+            if let (Some(o), Some(s)) = (b.as_object_mut(), samples.clone()) {
+                o.insert("sensor_samples".into(), s);
+            }
+            rows.push(tag(b, kind.name()));
+        }
+    }
+    // Every row carries the same keys (`null` where a metric does not apply to a filter), so a
+    // consumer of `--json` can read any row the same way.
+    let keys: Vec<String> = rows
+        .iter()
+        .filter_map(Value::as_object)
+        .flat_map(|o| o.keys().cloned())
+        .collect();
+    for r in &mut rows {
+        if let Some(o) = r.as_object_mut() {
+            for k in &keys {
+                o.entry(k.clone()).or_insert(Value::Null);
+            }
         }
     }
     Ok((rows, super::sensors::statistics(&rec)))
@@ -288,7 +308,7 @@ fn cell(v: Option<f64>, scale: f64, prec: usize) -> String {
 /// The human-readable table.
 pub fn print_table(rows: &[Value]) {
     println!(
-        "{:<16} {:<13} {:>7} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>6} {:>7} {:>7}  rejected g/f/m/w",
+        "{:<16} {:<13} {:>7} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>7} {:>6} {:>7} {:>7}  rejected g/f/m/w",
         "scenario",
         "filter",
         "dist m",
@@ -297,21 +317,25 @@ pub fn print_table(rows: &[Value]) {
         "max cm",
         "outage",
         "jump",
+        "step",
         "hdg °",
         "NEES",
         "dist %",
         "XTE cm"
     );
     for r in rows {
-        let rej = r.get("rejected").map_or_else(String::new, |j| {
-            ["gnss", "flow", "mag", "wheel"]
-                .iter()
-                .map(|k| j.get(*k).and_then(Value::as_u64).unwrap_or(0).to_string())
-                .collect::<Vec<_>>()
-                .join("/")
-        });
+        let rej = r.get("rejected").filter(|j| !j.is_null()).map_or_else(
+            || "–".into(),
+            |j| {
+                ["gnss", "flow", "mag", "wheel"]
+                    .iter()
+                    .map(|k| j.get(*k).and_then(Value::as_u64).unwrap_or(0).to_string())
+                    .collect::<Vec<_>>()
+                    .join("/")
+            },
+        );
         println!(
-            "{:<16} {:<13} {:>7} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>6} {:>7} {:>7}  {}",
+            "{:<16} {:<13} {:>7} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>7} {:>6} {:>7} {:>7}  {}",
             r.get("scenario").and_then(Value::as_str).unwrap_or(""),
             r.get("filter").and_then(Value::as_str).unwrap_or(""),
             cell(num(r, "distance_m"), 1.0, 1),
@@ -320,6 +344,7 @@ pub fn print_table(rows: &[Value]) {
             cell(num(r, "max_err_m"), 100.0, 2),
             cell(num(r, "outage_end_err_m"), 100.0, 2),
             cell(num(r, "jump_on_reacquire_m"), 100.0, 2),
+            cell(num(r, "max_step_jump_m"), 100.0, 2),
             cell(num(r, "heading_rmse_deg"), 1.0, 3),
             cell(num(r, "nees_in_band"), 100.0, 1),
             cell(num(r, "distance_err_pct"), 1.0, 3),
@@ -329,20 +354,24 @@ pub fn print_table(rows: &[Value]) {
     }
     println!(
         "(ATE = RMSE of all valid steps; fixed = while RTK fixed ≥ 3 s; outage = error at the end of the \
-         first no-fix window; jump = largest step-to-step change of the error within 5 s after a \
-         window without RTK fixed; NEES = % of steps inside the 95 % χ² band; dist % = straight \
+         first no-fix window; jump = max |e(t) − e(t_end)| of the error \
+         vector over the 2 s after a window without RTK fixed ends (the correction on \
+         reacquisition), worst window; step = largest step-to-step change of the error within 5 s \
+         after such a window; NEES = % of steps inside the 95 % χ² band; dist % = straight \
          runs only; all in cm unless marked)"
     );
 }
 
 /// Metrics summarised over seeds, and whether larger is worse.
-const SUMMARISED: [(&str, bool); 11] = [
+const SUMMARISED: [(&str, bool); 13] = [
     ("ate_rmse_m", true),
     ("ate_rmse_fixed_m", true),
     ("max_err_m", true),
     ("outage_end_err_m", true),
     ("outage30_end_err_m", true),
     ("jump_on_reacquire_m", true),
+    ("outage30_jump_m", true),
+    ("max_step_jump_m", true),
     ("heading_rmse_deg", true),
     ("nees_in_band", false),
     ("xte_rms_m", true),
@@ -350,9 +379,10 @@ const SUMMARISED: [(&str, bool); 11] = [
     ("dr_distance_err_pct", true),
 ];
 
-/// The end error of the scenario's 30 s no-fix window, if it has one.
-fn thirty_second_outage_end(r: &Value) -> Option<f64> {
-    if let Some(v) = num(r, "outage30_end_err_m") {
+/// A metric of the scenario's 30 s no-fix window (`end_err_m`, `jump_m`), if it has one; a
+/// summary row carries it under `summary_key`.
+fn thirty_second_outage(r: &Value, window_key: &str, summary_key: &str) -> Option<f64> {
+    if let Some(v) = num(r, summary_key) {
         return Some(v);
     }
     r.get("outages")?
@@ -363,7 +393,16 @@ fn thirty_second_outage_end(r: &Value) -> Option<f64> {
                 && (num(w, "to_s").unwrap_or(0.0) - num(w, "from_s").unwrap_or(0.0) - 30.0).abs()
                     < 1e-6
         })
-        .and_then(|w| num(w, "end_err_m"))
+        .and_then(|w| num(w, window_key))
+}
+
+/// The metric `key` of a row; the `outage30_*` keys are read from the 30 s no-fix window.
+fn metric(r: &Value, key: &str) -> Option<f64> {
+    match key {
+        "outage30_end_err_m" => thirty_second_outage(r, "end_err_m", key),
+        "outage30_jump_m" => thirty_second_outage(r, "jump_m", key),
+        _ => num(r, key),
+    }
 }
 
 /// One row per (scenario, filter): the mean over seeds, and the worst in `<key>_worst`.
@@ -401,16 +440,7 @@ pub fn summarise(rows: &[Value]) -> Vec<Value> {
                 rs[0].get("distance_m").cloned().unwrap_or(Value::Null),
             );
             for (k, larger_is_worse) in SUMMARISED {
-                let v: Vec<f64> = rs
-                    .iter()
-                    .filter_map(|r| {
-                        if k == "outage30_end_err_m" {
-                            thirty_second_outage_end(r)
-                        } else {
-                            num(r, k)
-                        }
-                    })
-                    .collect();
+                let v: Vec<f64> = rs.iter().filter_map(|r| metric(r, k)).collect();
                 let Some(&first) = v.first() else {
                     m.insert(k.into(), Value::Null);
                     continue;
@@ -480,12 +510,7 @@ pub fn print_targets(rows: &[Value]) {
             .to_owned()
     };
     let line = |what: &str, r: &Value, key: &str, target: f64, le: bool, unit: &str, scale: f64| {
-        let v = if key == "outage30_end_err_m" {
-            thirty_second_outage_end(r)
-        } else {
-            num(r, key)
-        };
-        let Some(v) = v else { return };
+        let Some(v) = metric(r, key) else { return };
         let worst = num(r, &format!("{key}_worst"));
         let ok = |x: f64| if le { x <= target } else { x >= target };
         let verdict = match worst {
@@ -526,7 +551,16 @@ pub fn print_targets(rows: &[Value]) {
             100.0,
         );
         line(
-            "jump on reacquisition",
+            "jump on reacquisition, 30 s outage",
+            r,
+            "outage30_jump_m",
+            0.03,
+            true,
+            "cm",
+            100.0,
+        );
+        line(
+            "jump on reacquisition, any window",
             r,
             "jump_on_reacquire_m",
             0.03,

@@ -8,8 +8,12 @@ use serde_json::{Value, json};
 pub const NEES_BAND_1: (f64, f64) = (0.000_982, 5.024);
 pub const NEES_BAND_2: (f64, f64) = (0.050_6, 7.378);
 
-/// After a window without RTK fixed, jumps are looked for this long after it ends.
-const REACQUIRE_WINDOW_S: f64 = 5.0;
+/// After a window without RTK fixed, the correction the pose undergoes is measured over this
+/// long: the filter holds a new fix 1 s before trusting it, GNSS arrives ~0.1 s late and the
+/// output predictor spreads the correction over τ = 0.25 s, so 2 s covers the whole pull-in.
+const REACQUIRE_CORRECTION_S: f64 = 2.0;
+/// Step-to-step discontinuities are looked for this long after a window ends.
+const REACQUIRE_STEP_WINDOW_S: f64 = 5.0;
 /// "While RTK fixed" = fixed for at least this long (the filter's fixed hold is 1 s).
 const FIXED_SETTLED_S: f64 = 3.0;
 
@@ -34,7 +38,12 @@ struct Window {
     state: &'static str,
     end_err_m: Option<f64>,
     peak_err_m: f64,
+    /// Position error vector at the first valid step at or after the window's end.
+    err_at_end: Option<(f64, f64)>,
+    /// max |e(t) − e(t_end)| for t in [t_end, t_end + 2 s]: the correction on reacquisition.
     jump_m: f64,
+    /// Largest change of the error between consecutive valid steps within 5 s after the end.
+    step_jump_m: f64,
     /// Seconds after the window until the error is below 2 cm again.
     reconverged_after_s: Option<f64>,
 }
@@ -82,7 +91,9 @@ impl Evaluator {
                 },
                 end_err_m: None,
                 peak_err_m: 0.0,
+                err_at_end: None,
                 jump_m: 0.0,
+                step_jump_m: 0.0,
                 reconverged_after_s: None,
             })
             .collect();
@@ -159,9 +170,15 @@ impl Evaluator {
             }
             if t >= w.to_s && w.end_err_m.is_none() {
                 w.end_err_m = Some(e);
+                w.err_at_end = Some((ex, ey));
             }
-            if t >= w.to_s && t < w.to_s + REACQUIRE_WINDOW_S {
-                w.jump_m = w.jump_m.max(jump);
+            if let Some((x0, y0)) = w.err_at_end
+                && t <= w.to_s + REACQUIRE_CORRECTION_S
+            {
+                w.jump_m = w.jump_m.max((ex - x0).hypot(ey - y0));
+            }
+            if t >= w.to_s && t < w.to_s + REACQUIRE_STEP_WINDOW_S {
+                w.step_jump_m = w.step_jump_m.max(jump);
             }
             if t >= w.to_s && w.reconverged_after_s.is_none() && e < 0.02 {
                 w.reconverged_after_s = Some(t - w.to_s);
@@ -182,11 +199,14 @@ impl Evaluator {
         let rms = |s: f64, n: u64| (n > 0).then(|| (s / n as f64).sqrt());
         let nofix: Vec<&Window> = self.windows.iter().filter(|w| w.state == "none").collect();
         let outage_end = nofix.first().and_then(|w| w.end_err_m);
-        let jump = self
-            .windows
-            .iter()
-            .map(|w| w.jump_m)
-            .fold(None, |a: Option<f64>, j| Some(a.map_or(j, |a| a.max(j))));
+        let max_of = |f: fn(&Window) -> f64| {
+            self.windows
+                .iter()
+                .map(f)
+                .fold(None, |a: Option<f64>, j| Some(a.map_or(j, |a| a.max(j))))
+        };
+        let jump = max_of(|w| w.jump_m);
+        let step_jump = max_of(|w| w.step_jump_m);
         let straight = self.ctx.scenario.trajectory.rows == 1;
         let distance = self.tr.length_m();
         let pct = |a: Option<(f64, f64)>, b: Option<(f64, f64)>| match (a, b) {
@@ -199,12 +219,15 @@ impl Evaluator {
         json!({
             "distance_m": distance,
             "steps": self.steps,
+            "excluded_steps": self.steps - self.valid,
+            "nees_excluded_steps": self.steps - self.n_nees,
             "valid_fraction": if self.steps > 0 { self.valid as f64 / self.steps as f64 } else { 0.0 },
             "ate_rmse_m": rms(self.sum_e2, self.valid),
             "ate_rmse_fixed_m": rms(self.sum_e2_fixed, self.n_fixed),
             "max_err_m": (self.valid > 0).then_some(self.max_err),
             "outage_end_err_m": outage_end,
             "jump_on_reacquire_m": jump,
+            "max_step_jump_m": step_jump,
             "heading_rmse_deg": rms(self.sum_h2, self.n_h).map(f64::to_degrees),
             "nees_in_band": (self.n_nees > 0).then(|| self.nees_in as f64 / self.n_nees as f64),
             "xte_rms_m": rms(self.sum_xte2, self.n_xte),
@@ -217,6 +240,7 @@ impl Evaluator {
                 "end_err_m": w.end_err_m,
                 "peak_err_m": w.peak_err_m,
                 "jump_m": w.jump_m,
+                "step_jump_m": w.step_jump_m,
                 "reconverged_after_s": w.reconverged_after_s,
             })).collect::<Vec<_>>(),
         })
