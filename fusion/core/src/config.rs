@@ -240,7 +240,12 @@ pub struct FlowConfig {
     /// ground distance. 0.055 gives 0.023 m/s at quality 180 and 0.3 m: what the PX4Flow
     /// delivers at 250 Hz (`agriloc bench accuracy --sensors`).
     pub los_noise_rps: f64,
-    /// Quality below this is not fused (bad light, no texture).
+    /// Quality below this is not fused (bad light, no texture). 75 is PX4 LPE's
+    /// `LPE_FLW_QMIN` for the PX4Flow (EKF2's `OF_QMIN` 1 suits sensors that report 0 for
+    /// every doubtful frame; the PX4Flow reports a mean block-match quality instead). A
+    /// PX4Flow over textured soil in daylight reads ~180, ~150 in a 0.5 rad/s headland turn
+    /// (motion blur); in poor light ~40, where the 255/quality noise map no longer covers the
+    /// mismatched blocks (fusing it worsens the RTK-fixed error on `stress` from 1.6 to 1.1 cm).
     pub min_quality: u8,
     /// |velocity / ground distance| above this is beyond what the sensor measures (PX4Flow:
     /// 8.5 px search at 400 fps with a 16 mm lens ≈ 3.2 rad/s; PX4's 2.5 would cap a 0.3 m
@@ -283,7 +288,7 @@ impl Default for FlowConfig {
             position_m: [0.25, 0.0],
             decimation: 5,
             los_noise_rps: 0.055,
-            min_quality: 1,
+            min_quality: 75,
             max_los_rate_rps: 3.0,
             min_ground_distance_m: 0.1,
             max_ground_distance_m: 4.0,

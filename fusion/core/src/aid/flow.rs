@@ -325,13 +325,17 @@ mod tests {
     fn noise_follows_quality_and_bad_samples_are_refused() {
         let cfg = FlowConfig::default();
         let good = check_flow(&cfg, &sample([0.5, 0.0], 0.0, 255)).unwrap();
-        let poor = check_flow(&cfg, &sample([0.5, 0.0], 0.0, 1)).unwrap();
+        let q_min = cfg.min_quality;
+        let poor = check_flow(&cfg, &sample([0.5, 0.0], 0.0, q_min)).unwrap();
         assert!((good - cfg.los_noise_rps * 0.3).abs() < 1e-12);
-        assert!((poor - cfg.los_noise_rps * 255.0 * 0.3).abs() < 1e-12);
-        assert_eq!(
-            check_flow(&cfg, &sample([0.5, 0.0], 0.0, 0)),
-            Err(Unusable::LowQuality)
-        );
+        let expected = cfg.los_noise_rps * 255.0 / f64::from(q_min) * 0.3;
+        assert!((poor - expected).abs() < 1e-12);
+        for q in [0, q_min - 1] {
+            assert_eq!(
+                check_flow(&cfg, &sample([0.5, 0.0], 0.0, q)),
+                Err(Unusable::LowQuality)
+            );
+        }
         let mut s = sample([0.5, 0.0], 0.0, 200);
         s.stale = true;
         assert_eq!(check_flow(&cfg, &s), Err(Unusable::Stale));

@@ -128,7 +128,10 @@ fn flow(scn: &Scenario, tr: &Trajectory, dur: f64, out: &mut Vec<Timed>) {
         let los_noise = f.flow_noise_px / f.focal_length_px * libm::sqrt(frames) / period;
         let (quality, noise_mult, stale) = match window {
             Some(FlowWindowKind::Dropout) => (0u8, 1.0, true),
-            Some(FlowWindowKind::BadLight) => (25u8, 4.0, false),
+            Some(FlowWindowKind::BadLight) => {
+                let q = f64::from(f.bad_light_quality) + rng.normal(f.quality_jitter);
+                (q.clamp(1.0, 255.0) as u8, f.bad_light_noise_factor, false)
+            }
             None => {
                 let q =
                     f64::from(f.quality_nominal) - f.quality_loss_per_rps * s.yaw_rate_rps.abs();
