@@ -9,6 +9,8 @@ use core::fmt;
 
 use serde::Deserialize;
 
+use crate::input::Sensor;
+
 /// The whole filter configuration.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -155,6 +157,12 @@ impl Default for ProcessNoise {
 #[serde(deny_unknown_fields, default)]
 pub struct GnssConfig {
     pub enabled: bool,
+    /// "Contributes" while it fused within this time of the horizon (`None`:
+    /// `status.contrib_timeout_s` if set, else [`SourceTimeouts::GNSS`]).
+    pub contrib_timeout_s: Option<f64>,
+    /// "Lost" when nothing arrived for this long (`None`: `status.lost_timeout_s` if set,
+    /// else [`SourceTimeouts::GNSS`]).
+    pub lost_timeout_s: Option<f64>,
     /// Antenna position in the body frame (forward, left) relative to the reference point.
     /// Default: the scenario's default antenna mounting.
     pub lever_arm_m: [f64; 2],
@@ -202,6 +210,8 @@ impl Default for GnssConfig {
     fn default() -> Self {
         Self {
             enabled: true,
+            contrib_timeout_s: None,
+            lost_timeout_s: None,
             lever_arm_m: [0.30, 0.0],
             fixed_floor_m: 0.02,
             float_floor_m: 0.15,
@@ -229,6 +239,12 @@ impl Default for GnssConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct FlowConfig {
     pub enabled: bool,
+    /// "Contributes" while it fused within this time of the horizon (`None`:
+    /// `status.contrib_timeout_s` if set, else [`SourceTimeouts::FLOW`]).
+    pub contrib_timeout_s: Option<f64>,
+    /// "Lost" when nothing arrived for this long (`None`: `status.lost_timeout_s` if set,
+    /// else [`SourceTimeouts::FLOW`]).
+    pub lost_timeout_s: Option<f64>,
     /// Sensor position in the body frame (forward, left); default the scenario's mounting.
     pub position_m: [f64; 2],
     /// Samples averaged into one fused measurement: 250 Hz / 5 = 50 Hz, PX4's aiding rate, so
@@ -285,6 +301,8 @@ impl Default for FlowConfig {
     fn default() -> Self {
         Self {
             enabled: true,
+            contrib_timeout_s: None,
+            lost_timeout_s: None,
             position_m: [0.25, 0.0],
             decimation: 5,
             los_noise_rps: 0.055,
@@ -308,6 +326,12 @@ impl Default for FlowConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct MagConfig {
     pub enabled: bool,
+    /// "Contributes" while it fused within this time of the horizon (`None`:
+    /// `status.contrib_timeout_s` if set, else [`SourceTimeouts::MAG`]).
+    pub contrib_timeout_s: Option<f64>,
+    /// "Lost" when nothing arrived for this long (`None`: `status.lost_timeout_s` if set,
+    /// else [`SourceTimeouts::MAG`]).
+    pub lost_timeout_s: Option<f64>,
     /// Magnetic declination, east positive (deg): set it for the site (WMM); the bias state
     /// absorbs what is left.
     pub declination_deg: f64,
@@ -338,6 +362,8 @@ impl Default for MagConfig {
     fn default() -> Self {
         Self {
             enabled: true,
+            contrib_timeout_s: None,
+            lost_timeout_s: None,
             declination_deg: 0.0,
             decimation: 15,
             heading_noise_rad: 0.02,
@@ -355,6 +381,12 @@ impl Default for MagConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct WheelConfig {
     pub enabled: bool,
+    /// "Contributes" while it fused within this time of the horizon (`None`:
+    /// `status.contrib_timeout_s` if set, else [`SourceTimeouts::WHEEL`]).
+    pub contrib_timeout_s: Option<f64>,
+    /// "Lost" when nothing arrived for this long (`None`: `status.lost_timeout_s` if set,
+    /// else [`SourceTimeouts::WHEEL`]).
+    pub lost_timeout_s: Option<f64>,
     /// Wheel position across the body (left positive): it rolls at `v − ω·lateral`.
     pub lateral_m: f64,
     /// σ = base + per_speed·|v| (fusion.md §2.3e proposes 0.02 + 0.05·|v|; ArduPilot 0.1 m/s);
@@ -385,6 +417,8 @@ impl Default for WheelConfig {
     fn default() -> Self {
         Self {
             enabled: true,
+            contrib_timeout_s: None,
+            lost_timeout_s: None,
             lateral_m: 0.0,
             noise_base_mps: 0.01,
             noise_per_speed: 0.03,
@@ -404,11 +438,12 @@ impl Default for WheelConfig {
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct StatusConfig {
-    /// A source "contributes" if it fused within this time of the horizon (PX4
-    /// `no_aid_timeout_max` 1 s).
-    pub contrib_timeout_s: f64,
-    /// A source is "lost" when nothing arrived for this long.
-    pub lost_timeout_s: f64,
+    /// If set, the contribution timeout (s) of every source that does not set its own
+    /// (`gnss.contrib_timeout_s`, …); unset, each source has its own default
+    /// ([`SourceTimeouts`]).
+    pub contrib_timeout_s: Option<f64>,
+    /// If set, the lost timeout (s) of every source that does not set its own.
+    pub lost_timeout_s: Option<f64>,
     /// Without a fused absolute position for this long the pose is dead-reckoned.
     pub dead_reckoning_after_s: f64,
     /// The output is valid while the horizontal 1-σ stays below this.
@@ -421,14 +456,51 @@ pub struct StatusConfig {
 impl Default for StatusConfig {
     fn default() -> Self {
         Self {
-            contrib_timeout_s: 1.0,
-            lost_timeout_s: 1.0,
+            contrib_timeout_s: None,
+            lost_timeout_s: None,
             dead_reckoning_after_s: 1.0,
             valid_max_sigma_xy_m: 0.5,
             at_rest_speed_mps: 0.02,
             at_rest_yaw_rate_rps: 0.01,
         }
     }
+}
+
+/// When a source counts as contributing (it fused within `contrib_s` of the horizon) and as
+/// lost (nothing arrived for `lost_s`). Each sensor's rate sets its own: a timeout is a number
+/// of missed samples, not one figure for a 5 Hz receiver and a 250 Hz flow sensor.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SourceTimeouts {
+    pub contrib_s: f64,
+    pub lost_s: f64,
+}
+
+impl SourceTimeouts {
+    /// GNSS at 5 Hz: contributing within 1 s (5 epochs; PX4 `no_aid_timeout_max` 1 s), lost
+    /// after 2 s (10 epochs; still 2 at a 1 Hz navigation rate).
+    pub const GNSS: Self = Self {
+        contrib_s: 1.0,
+        lost_s: 2.0,
+    };
+    /// PX4Flow read at 250 Hz, fused at 50 Hz: contributing within 0.5 s (25 fused averages),
+    /// lost after 0.25 s (~60 reads: beyond any I2C retry burst, soon enough that a dead
+    /// sensor shows within a few poses of the timer taking over).
+    pub const FLOW: Self = Self {
+        contrib_s: 0.5,
+        lost_s: 0.25,
+    };
+    /// HMC5883L at 75 Hz, fused at 5 Hz: contributing within 1 s (5 headings), lost after
+    /// 0.5 s (~37 reads).
+    pub const MAG: Self = Self {
+        contrib_s: 1.0,
+        lost_s: 0.5,
+    };
+    /// Odometer: an edge or a 100 ms heartbeat at least; contributing within 1 s, lost after
+    /// 0.5 s (5 heartbeats).
+    pub const WHEEL: Self = Self {
+        contrib_s: 1.0,
+        lost_s: 0.5,
+    };
 }
 
 /// A configuration value out of range; `key` is the dotted key in the `[fusion]` table.
@@ -447,6 +519,38 @@ impl fmt::Display for ConfigInvalid {
 impl std::error::Error for ConfigInvalid {}
 
 impl FusionConfig {
+    /// The effective timeouts of `sensor`: its own keys, else `status.*`, else its default.
+    pub fn source_timeouts(&self, sensor: Sensor) -> SourceTimeouts {
+        let (own_c, own_l, d) = match sensor {
+            Sensor::Gnss => (
+                self.gnss.contrib_timeout_s,
+                self.gnss.lost_timeout_s,
+                SourceTimeouts::GNSS,
+            ),
+            Sensor::Flow => (
+                self.flow.contrib_timeout_s,
+                self.flow.lost_timeout_s,
+                SourceTimeouts::FLOW,
+            ),
+            Sensor::Mag => (
+                self.mag.contrib_timeout_s,
+                self.mag.lost_timeout_s,
+                SourceTimeouts::MAG,
+            ),
+            Sensor::Wheel => (
+                self.wheel.contrib_timeout_s,
+                self.wheel.lost_timeout_s,
+                SourceTimeouts::WHEEL,
+            ),
+        };
+        SourceTimeouts {
+            contrib_s: own_c
+                .or(self.status.contrib_timeout_s)
+                .unwrap_or(d.contrib_s),
+            lost_s: own_l.or(self.status.lost_timeout_s).unwrap_or(d.lost_s),
+        }
+    }
+
     /// Checks every range; the error names the key.
     pub fn validate(&self) -> Result<(), ConfigInvalid> {
         fn bad(key: &'static str, message: &'static str) -> Result<(), ConfigInvalid> {
@@ -652,6 +756,22 @@ impl FusionConfig {
         for (k, v) in [
             ("status.contrib_timeout_s", s.contrib_timeout_s),
             ("status.lost_timeout_s", s.lost_timeout_s),
+            ("gnss.contrib_timeout_s", self.gnss.contrib_timeout_s),
+            ("gnss.lost_timeout_s", self.gnss.lost_timeout_s),
+            ("flow.contrib_timeout_s", self.flow.contrib_timeout_s),
+            ("flow.lost_timeout_s", self.flow.lost_timeout_s),
+            ("mag.contrib_timeout_s", self.mag.contrib_timeout_s),
+            ("mag.lost_timeout_s", self.mag.lost_timeout_s),
+            ("wheel.contrib_timeout_s", self.wheel.contrib_timeout_s),
+            ("wheel.lost_timeout_s", self.wheel.lost_timeout_s),
+        ] {
+            if let Some(v) = v
+                && !pos(v)
+            {
+                return bad(k, "must be > 0");
+            }
+        }
+        for (k, v) in [
             ("status.dead_reckoning_after_s", s.dead_reckoning_after_s),
             ("status.valid_max_sigma_xy_m", s.valid_max_sigma_xy_m),
             ("status.at_rest_speed_mps", s.at_rest_speed_mps),

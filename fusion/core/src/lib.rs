@@ -64,7 +64,7 @@ pub mod predictor;
 pub mod state;
 pub mod validate;
 
-pub use config::{ConfigInvalid, FusionConfig};
+pub use config::{ConfigInvalid, FusionConfig, SourceTimeouts};
 pub use horizon::AidRecords;
 pub use input::{FlowMeas, GnssMeas, MagMeas, Measurement, MeasurementKind, Sensor, WheelMeas};
 pub use output::{Output, Status, flags};
@@ -92,8 +92,9 @@ pub struct Fusion {
     config: FusionConfig,
     horizon_ns: i64,
     max_future_ns: i64,
-    contrib_ns: i64,
-    lost_ns: i64,
+    /// Per sensor: contribution and lost timeouts.
+    contrib_ns: [i64; 4],
+    lost_ns: [i64; 4],
     dead_reckoning_ns: i64,
     buffer: InputBuffer,
     filter: DelayedFilter,
@@ -118,8 +119,8 @@ impl Fusion {
         Ok(Self {
             horizon_ns,
             max_future_ns,
-            contrib_ns: s_to_ns(config.status.contrib_timeout_s),
-            lost_ns: s_to_ns(config.status.lost_timeout_s),
+            contrib_ns: Sensor::ALL.map(|s| s_to_ns(config.source_timeouts(s).contrib_s)),
+            lost_ns: Sensor::ALL.map(|s| s_to_ns(config.source_timeouts(s).lost_s)),
             dead_reckoning_ns: s_to_ns(config.status.dead_reckoning_after_s),
             buffer: InputBuffer::with_capacity(InputBuffer::capacity_for(
                 horizon_ns + max_future_ns,
@@ -273,9 +274,9 @@ impl Fusion {
             s.unusable[i] = r.unusable;
             s.source_state[i] = if self.last_seen_ns[i] == i64::MIN {
                 flags::SOURCE_ABSENT
-            } else if t_now_ns.saturating_sub(self.last_seen_ns[i]) > self.lost_ns {
+            } else if t_now_ns.saturating_sub(self.last_seen_ns[i]) > self.lost_ns[i] {
                 flags::SOURCE_LOST
-            } else if f.initialised && r.contributing(t_state, self.contrib_ns) {
+            } else if f.initialised && r.contributing(t_state, self.contrib_ns[i]) {
                 flags::SOURCE_OK
             } else {
                 flags::SOURCE_REJECTING
@@ -287,16 +288,15 @@ impl Fusion {
             }
             return s;
         }
-        let c = self.contrib_ns;
-        for (record, bit) in [
-            (&f.gnss.pos, flags::CONTRIB_GNSS_POS),
-            (&f.gnss.vel, flags::CONTRIB_GNSS_VEL),
-            (&f.flow.flow, flags::CONTRIB_FLOW),
-            (&f.flow.gyro, flags::CONTRIB_GYRO),
-            (&f.mag.record, flags::CONTRIB_MAG),
-            (&f.wheel.record, flags::CONTRIB_WHEEL),
+        for (record, sensor, bit) in [
+            (&f.gnss.pos, Sensor::Gnss, flags::CONTRIB_GNSS_POS),
+            (&f.gnss.vel, Sensor::Gnss, flags::CONTRIB_GNSS_VEL),
+            (&f.flow.flow, Sensor::Flow, flags::CONTRIB_FLOW),
+            (&f.flow.gyro, Sensor::Flow, flags::CONTRIB_GYRO),
+            (&f.mag.record, Sensor::Mag, flags::CONTRIB_MAG),
+            (&f.wheel.record, Sensor::Wheel, flags::CONTRIB_WHEEL),
         ] {
-            if record.contributing(t_state, c) {
+            if record.contributing(t_state, self.contrib_ns[sensor.index()]) {
                 s.flags |= bit;
             }
         }

@@ -74,3 +74,66 @@ fn sources_absent_before_their_first_sample_and_counted_per_sensor() {
         "flow is consumed up to now"
     );
 }
+
+/// GNSS goes silent at 10 s; the GNSS source state at `t_now` = 11.5 s and 12.5 s.
+fn gnss_state_after_silence(cfg: FusionConfig) -> [u8; 2] {
+    let scn = Scenario::builtin("demo").unwrap();
+    let inputs = common::generate(&scn, Some(13.0));
+    let cut = common::ns(10.0);
+    let probes = [common::ns(11.5), common::ns(12.5)];
+    let mut f = Fusion::new(cfg).unwrap();
+    let mut states = [flags::SOURCE_ABSENT; 2];
+    for x in &inputs {
+        if matches!(x.m.kind, MeasurementKind::Gnss(_)) && x.m.t_meas_ns > cut {
+            continue;
+        }
+        let _ = f.push(&x.m);
+        if matches!(x.m.kind, MeasurementKind::Flow(_)) {
+            let o = f.step(x.m.t_meas_ns, Trigger::Flow);
+            for (s, &t) in states.iter_mut().zip(&probes) {
+                if o.t_ns <= t {
+                    *s = o.status.source_state[0];
+                }
+            }
+            // Flow, mag and wheel keep arriving: none of them is lost meanwhile.
+            assert!(
+                o.status.source_state[1..]
+                    .iter()
+                    .all(|&s| s == flags::SOURCE_OK
+                        || s == flags::SOURCE_REJECTING
+                        || o.t_ns < common::ns(2.0))
+            );
+        }
+    }
+    states
+}
+
+#[test]
+fn each_source_has_its_own_timeouts() {
+    use agriloc_fusion::{Sensor, SourceTimeouts};
+    let d = FusionConfig::default();
+    assert_eq!(d.source_timeouts(Sensor::Gnss), SourceTimeouts::GNSS);
+    assert_eq!(d.source_timeouts(Sensor::Flow), SourceTimeouts::FLOW);
+    // A 5 Hz receiver silent for 1.5 s is not lost yet (10 epochs), after 2.5 s it is.
+    assert_eq!(
+        gnss_state_after_silence(d.clone()),
+        [flags::SOURCE_REJECTING, flags::SOURCE_LOST]
+    );
+    // Its own key shortens it; `status.*` is the default for sources without their own key.
+    let mut own = d.clone();
+    own.gnss.lost_timeout_s = Some(1.0);
+    own.status.lost_timeout_s = Some(3.0);
+    assert_eq!(own.source_timeouts(Sensor::Gnss).lost_s, 1.0);
+    assert_eq!(own.source_timeouts(Sensor::Mag).lost_s, 3.0);
+    assert_eq!(gnss_state_after_silence(own)[0], flags::SOURCE_LOST);
+    let mut global = d.clone();
+    global.status.lost_timeout_s = Some(3.0);
+    assert_eq!(
+        gnss_state_after_silence(global),
+        [flags::SOURCE_REJECTING; 2]
+    );
+    // Out of range names the key.
+    let mut bad = d;
+    bad.wheel.contrib_timeout_s = Some(0.0);
+    assert_eq!(bad.validate().unwrap_err().key, "wheel.contrib_timeout_s");
+}
