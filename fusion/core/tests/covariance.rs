@@ -7,9 +7,17 @@ use agriloc_fusion::{Fusion, FusionConfig, MeasurementKind, Trigger};
 use agriloc_scenario::{Rng, Scenario};
 use proptest::prelude::*;
 
-fn check_psd(p: &nalgebra::SMatrix<f64, 9, 9>) -> Result<(), String> {
-    for i in 0..9 {
-        for j in 0..9 {
+/// `a`: an n×n matrix (n ≤ 9), either storage order; checked embedded in a zero 9×9 (the
+/// padding adds zero eigenvalues only).
+fn check_psd(n: usize, a: &[f64]) -> Result<(), String> {
+    let mut p = nalgebra::SMatrix::<f64, 9, 9>::zeros();
+    for i in 0..n {
+        for j in 0..n {
+            p[(i, j)] = a[i * n + j];
+        }
+    }
+    for i in 0..n {
+        for j in 0..n {
             if p[(i, j)].to_bits() != p[(j, i)].to_bits() {
                 return Err(format!("asymmetric at ({i}, {j})"));
             }
@@ -24,8 +32,12 @@ fn check_psd(p: &nalgebra::SMatrix<f64, 9, 9>) -> Result<(), String> {
     Ok(())
 }
 
+/// Every step in an optimised build; every 3rd in a debug build (an eigen-decomposition per
+/// step is slow there).
+const CHECK_EVERY: u32 = if cfg!(debug_assertions) { 3 } else { 1 };
+
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(12))]
+    #![proptest_config(ProptestConfig::with_cases(48))]
 
     #[test]
     fn covariance_stays_symmetric_psd(
@@ -62,7 +74,8 @@ proptest! {
                 }
             }
             let is_flow = matches!(m.kind, MeasurementKind::Flow(_));
-            if !rng.chance(drop) {
+            // Dropouts start once the filter is initialised, so every case checks a run.
+            if f.delayed_state().is_none() || !rng.chance(drop) {
                 let _ = f.push(&m);
             }
             if is_flow {
@@ -70,16 +83,21 @@ proptest! {
                 let out = f.step(m.t_meas_ns, trigger);
                 prop_assert!(out.cov.iter().all(|v| v.is_finite()));
                 steps += 1;
-                // Every 3rd step (an eigen-decomposition each is slow in a debug build).
-                if !steps.is_multiple_of(3) {
+                if !steps.is_multiple_of(CHECK_EVERY) {
                     continue;
                 }
                 if let Some((_, p, _)) = f.delayed_state() {
-                    check_psd(&p).map_err(TestCaseError::fail)?;
+                    check_psd(9, p.as_slice()).map_err(|e| TestCaseError::fail(format!("delayed P: {e}")))?;
+                    // The published pose covariance (predicted forward, plus the output
+                    // predictor's pending correction) too.
+                    check_psd(5, &out.cov)
+                        .map_err(|e| TestCaseError::fail(format!("published cov: {e}")))?;
                     checked += 1;
                 }
             }
         }
-        prop_assert!(checked > 0 || drop_gnss > 0.0);
+        // 12 s of demo at 250 Hz, initialised within a few seconds: thousands of checks.
+        let min_checked = 1500 / CHECK_EVERY;
+        prop_assert!(checked >= min_checked, "{} covariances checked", checked);
     }
 }
