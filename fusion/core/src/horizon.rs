@@ -39,6 +39,11 @@ pub struct DelayedFilter {
     mag_noise_rad: f64,
     pub ekf: Ekf,
     pub initialised: bool,
+    /// The heading has been observed since initialisation: a magnetometer heading fused, or
+    /// a GNSS velocity fused at ≥ `init.course_min_speed_mps` (its course is a heading). The
+    /// heading a filter starts with (one magnetometer sample, possibly uncalibrated, or one
+    /// course) is a guess until then.
+    pub yaw_observed: bool,
     /// Time up to which measurements have been consumed (≥ `ekf.t_ns`).
     pub t_consumed_ns: i64,
     pub gnss: GnssAid,
@@ -112,6 +117,7 @@ impl DelayedFilter {
             mag_noise_rad: cfg.mag.heading_noise_rad,
             ekf: Ekf::new(Vec9::zeros(), Mat9::identity(), i64::MIN),
             initialised: false,
+            yaw_observed: false,
             t_consumed_ns: i64::MIN,
             gnss: GnssAid::new(&cfg.gnss),
             flow: FlowAid::new(&cfg.flow),
@@ -218,6 +224,7 @@ impl DelayedFilter {
     fn restart(&mut self) {
         self.restarts = self.restarts.saturating_add(1);
         self.initialised = false;
+        self.yaw_observed = false;
         self.t_last_abs_fix_ns = i64::MIN;
         self.recent_len = 0;
     }
@@ -254,8 +261,10 @@ impl DelayedFilter {
             }
             MeasurementKind::Mag(m) => {
                 if self.initialised {
+                    let fused_before = self.mag.record.fused;
                     let d = self.mag.process(&mut self.ekf, m, t);
                     self.add_correction(d);
+                    self.yaw_observed |= self.mag.record.fused != fused_before;
                 } else {
                     self.mag.observe_for_init(m, t);
                 }
@@ -334,6 +343,8 @@ impl DelayedFilter {
                 self.t_last_gnss_speed_ns = t;
             }
             if let Some(ve) = g.vel_en_mps {
+                self.yaw_observed |=
+                    libm::hypot(ve[0], ve[1]) >= self.init_cfg.course_min_speed_mps;
                 // Forward speed of the reference point: R(ψ)ᵀ v_antenna, plus ω·l_y.
                 let (s, c) = sin_cos(self.ekf.x[PSI]);
                 let ly = self.gnss.lever_arm_m()[1];
@@ -409,6 +420,7 @@ impl DelayedFilter {
             return false;
         }
         self.initialised = true;
+        self.yaw_observed = false;
         self.t_last_abs_fix_ns = t;
         self.gnss.pos.fused(t, 1);
         self.recent_len = 0;

@@ -282,6 +282,13 @@ impl Fusion {
                 flags::SOURCE_REJECTING
             };
         }
+        // A silent or absent receiver has no carrier solution to report.
+        if matches!(
+            s.source_state[Sensor::Gnss.index()],
+            flags::SOURCE_ABSENT | flags::SOURCE_LOST
+        ) {
+            s.rtk_state = 0;
+        }
         if !f.initialised {
             if trigger == Trigger::Timer {
                 s.flags |= flags::MODE_TIMER_TICK;
@@ -305,7 +312,9 @@ impl Fusion {
         if !abs_recent {
             s.flags |= flags::MODE_DEAD_RECKONING;
         }
-        s.flags |= flags::MODE_YAW_ALIGNED;
+        if f.yaw_observed {
+            s.flags |= flags::MODE_YAW_ALIGNED;
+        }
         let motion_aided =
             s.flags & (flags::CONTRIB_FLOW | flags::CONTRIB_WHEEL | flags::CONTRIB_GNSS_POS) != 0;
         if motion_aided && out.sigma_xy_m() <= self.config.status.valid_max_sigma_xy_m {

@@ -10,6 +10,8 @@ pub mod flags {
     pub const CONTRIB_MAG: u32 = 1 << 4;
     pub const CONTRIB_WHEEL: u32 = 1 << 5;
     pub const MODE_DEAD_RECKONING: u32 = 1 << 8;
+    /// The heading has been observed since initialisation (a magnetometer heading fused, or
+    /// a GNSS velocity at speed), not merely guessed from the initial sample.
     pub const MODE_YAW_ALIGNED: u32 = 1 << 9;
     pub const MODE_OUTPUT_VALID: u32 = 1 << 10;
     pub const MODE_TIMER_TICK: u32 = 1 << 11;
@@ -28,7 +30,11 @@ pub struct Status {
     pub flags: u32,
     /// `flags::SOURCE_*`, indexed by `Sensor::index()`.
     pub source_state: [u8; 4],
-    /// Carrier solution of the last fused GNSS fix.
+    /// The receiver's carrier solution in the newest GNSS epoch the delayed filter has
+    /// processed (so ~`horizon_ms` behind the pose), fused or not: 0 no fix (or GNSS absent /
+    /// lost), 1 float, 2 fixed. It reports the receiver, not what was fused: float and plain
+    /// fixes are fused only while the filter's own σ is worse, a fixed one only after
+    /// `gnss.fixed_hold_s`; `CONTRIB_GNSS_POS` says whether GNSS position is being fused.
     pub rtk_state: u8,
     /// Innovation-gate, plausibility and slip rejections per sensor (samples).
     pub rejected: [u32; 4],

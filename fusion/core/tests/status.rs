@@ -137,3 +137,68 @@ fn each_source_has_its_own_timeouts() {
     bad.wheel.contrib_timeout_s = Some(0.0);
     assert_eq!(bad.validate().unwrap_err().key, "wheel.contrib_timeout_s");
 }
+
+#[test]
+fn yaw_aligned_only_once_the_heading_is_observed() {
+    // An uncalibrated magnetometer gives the initial heading but is never fused; without GNSS
+    // velocity until 6 s nothing observes the heading before then.
+    let scn = Scenario::builtin("demo").unwrap();
+    let inputs = common::generate(&scn, Some(10.0));
+    let vel_from = common::ns(6.0);
+    let mut f = Fusion::new(FusionConfig::default()).unwrap();
+    let (mut initialised_unaligned, mut aligned_at) = (0u32, None);
+    for x in &inputs {
+        let mut m = x.m;
+        match &mut m.kind {
+            MeasurementKind::Mag(mg) => mg.calibrated = false,
+            MeasurementKind::Gnss(g) if m.t_meas_ns < vel_from => g.vel_en_mps = None,
+            _ => {}
+        }
+        let _ = f.push(&m);
+        if matches!(m.kind, MeasurementKind::Flow(_)) {
+            let o = f.step(m.t_meas_ns, Trigger::Flow);
+            let aligned = o.status.flags & flags::MODE_YAW_ALIGNED != 0;
+            if f.delayed_state().is_some() && !aligned {
+                initialised_unaligned += 1;
+            }
+            if aligned && aligned_at.is_none() {
+                aligned_at = Some(o.t_horizon_ns);
+            }
+        }
+    }
+    assert_eq!(f.aid_records().mag.fused, 0);
+    assert!(initialised_unaligned > 250, "{initialised_unaligned} steps");
+    // The first GNSS velocity at speed after 6 s aligns it.
+    let t = aligned_at.expect("aligned once GNSS velocity is fused");
+    assert!(
+        t >= vel_from && t < vel_from + 1_000_000_000,
+        "{}",
+        common::secs(t)
+    );
+}
+
+#[test]
+fn rtk_state_is_zero_once_the_receiver_is_lost() {
+    let scn = Scenario::builtin("demo").unwrap();
+    let inputs = common::generate(&scn, Some(12.0));
+    let cut = common::ns(8.0);
+    let mut f = Fusion::new(FusionConfig::default()).unwrap();
+    let (mut at_cut, mut last) = (None, None);
+    for x in &inputs {
+        if matches!(x.m.kind, MeasurementKind::Gnss(_)) && x.m.t_meas_ns > cut {
+            continue;
+        }
+        let _ = f.push(&x.m);
+        if matches!(x.m.kind, MeasurementKind::Flow(_)) {
+            let o = f.step(x.m.t_meas_ns, Trigger::Flow);
+            if o.t_ns <= cut {
+                at_cut = Some(o.status);
+            }
+            last = Some(o.status);
+        }
+    }
+    assert_eq!(at_cut.unwrap().rtk_state, 2, "demo is RTK fixed");
+    let last = last.unwrap();
+    assert_eq!(last.source_state[0], flags::SOURCE_LOST);
+    assert_eq!(last.rtk_state, 0);
+}
