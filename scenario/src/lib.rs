@@ -157,6 +157,11 @@ impl Scenario {
                     state: RtkState::NoFix,
                 }];
                 s.flow.windows.clear();
+                // The study's PX4Flow was not calibrated against GNSS motion (its speed error
+                // was the point of its 20 % experiment): a 1 % scale error, the lens
+                // focal-length tolerance the filter's 3 % prior is made of. With GNSS only at
+                // the ends, nothing calibrates it on this run.
+                s.flow.scale_true = 1.01;
                 s.odom.enabled = false;
                 s.odom.slips.clear();
                 s.duration_s = Some(t_stop + 5.0);
