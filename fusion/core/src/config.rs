@@ -477,10 +477,11 @@ pub struct SourceTimeouts {
 
 impl SourceTimeouts {
     /// GNSS at 5 Hz: contributing within 1 s (5 epochs; PX4 `no_aid_timeout_max` 1 s), lost
-    /// after 2 s (10 epochs; still 2 at a 1 Hz navigation rate).
+    /// after 1 s (5 epochs in a row missing is a dead link or receiver, not a skipped epoch;
+    /// raise it for a receiver at 1 Hz).
     pub const GNSS: Self = Self {
         contrib_s: 1.0,
-        lost_s: 2.0,
+        lost_s: 1.0,
     };
     /// PX4Flow read at 250 Hz, fused at 50 Hz: contributing within 0.5 s (25 fused averages),
     /// lost after 0.25 s (~60 reads: beyond any I2C retry burst, soon enough that a dead

@@ -75,12 +75,12 @@ fn sources_absent_before_their_first_sample_and_counted_per_sensor() {
     );
 }
 
-/// GNSS goes silent at 10 s; the GNSS source state at `t_now` = 11.5 s and 12.5 s.
+/// GNSS goes silent at 10 s; the GNSS source state at `t_now` = 10.6 s and 11.5 s.
 fn gnss_state_after_silence(cfg: FusionConfig) -> [u8; 2] {
     let scn = Scenario::builtin("demo").unwrap();
     let inputs = common::generate(&scn, Some(13.0));
     let cut = common::ns(10.0);
-    let probes = [common::ns(11.5), common::ns(12.5)];
+    let probes = [common::ns(10.6), common::ns(11.5)];
     let mut f = Fusion::new(cfg).unwrap();
     let mut states = [flags::SOURCE_ABSENT; 2];
     for x in &inputs {
@@ -114,23 +114,25 @@ fn each_source_has_its_own_timeouts() {
     let d = FusionConfig::default();
     assert_eq!(d.source_timeouts(Sensor::Gnss), SourceTimeouts::GNSS);
     assert_eq!(d.source_timeouts(Sensor::Flow), SourceTimeouts::FLOW);
-    // A 5 Hz receiver silent for 1.5 s is not lost yet (10 epochs), after 2.5 s it is.
+    // A 5 Hz receiver silent for 0.6 s (3 epochs) is not lost yet — a flow sensor silent
+    // that long would be (0.25 s) — after 1.5 s it is.
+    assert!(SourceTimeouts::FLOW.lost_s < 0.6);
     assert_eq!(
         gnss_state_after_silence(d.clone()),
-        [flags::SOURCE_REJECTING, flags::SOURCE_LOST]
+        [flags::SOURCE_OK, flags::SOURCE_LOST]
     );
     // Its own key shortens it; `status.*` is the default for sources without their own key.
     let mut own = d.clone();
-    own.gnss.lost_timeout_s = Some(1.0);
+    own.gnss.lost_timeout_s = Some(0.3);
     own.status.lost_timeout_s = Some(3.0);
-    assert_eq!(own.source_timeouts(Sensor::Gnss).lost_s, 1.0);
+    assert_eq!(own.source_timeouts(Sensor::Gnss).lost_s, 0.3);
     assert_eq!(own.source_timeouts(Sensor::Mag).lost_s, 3.0);
     assert_eq!(gnss_state_after_silence(own)[0], flags::SOURCE_LOST);
     let mut global = d.clone();
     global.status.lost_timeout_s = Some(3.0);
     assert_eq!(
         gnss_state_after_silence(global),
-        [flags::SOURCE_REJECTING; 2]
+        [flags::SOURCE_OK, flags::SOURCE_REJECTING]
     );
     // Out of range names the key.
     let mut bad = d;
