@@ -116,7 +116,7 @@ fn each_source_has_its_own_timeouts() {
     assert_eq!(d.source_timeouts(Sensor::Flow), SourceTimeouts::FLOW);
     // A 5 Hz receiver silent for 0.6 s (3 epochs) is not lost yet — a flow sensor silent
     // that long would be (0.25 s) — after 1.5 s it is.
-    assert!(SourceTimeouts::FLOW.lost_s < 0.6);
+    const { assert!(SourceTimeouts::FLOW.lost_s < 0.6) };
     assert_eq!(
         gnss_state_after_silence(d.clone()),
         [flags::SOURCE_OK, flags::SOURCE_LOST]
