@@ -74,3 +74,133 @@ fn sources_absent_before_their_first_sample_and_counted_per_sensor() {
         "flow is consumed up to now"
     );
 }
+
+/// GNSS goes silent at 10 s; the GNSS source state at `t_now` = 10.6 s and 11.5 s.
+fn gnss_state_after_silence(cfg: FusionConfig) -> [u8; 2] {
+    let scn = Scenario::builtin("demo").unwrap();
+    let inputs = common::generate(&scn, Some(13.0));
+    let cut = common::ns(10.0);
+    let probes = [common::ns(10.6), common::ns(11.5)];
+    let mut f = Fusion::new(cfg).unwrap();
+    let mut states = [flags::SOURCE_ABSENT; 2];
+    for x in &inputs {
+        if matches!(x.m.kind, MeasurementKind::Gnss(_)) && x.m.t_meas_ns > cut {
+            continue;
+        }
+        let _ = f.push(&x.m);
+        if matches!(x.m.kind, MeasurementKind::Flow(_)) {
+            let o = f.step(x.m.t_meas_ns, Trigger::Flow);
+            for (s, &t) in states.iter_mut().zip(&probes) {
+                if o.t_ns <= t {
+                    *s = o.status.source_state[0];
+                }
+            }
+            // Flow, mag and wheel keep arriving: none of them is lost meanwhile.
+            assert!(
+                o.status.source_state[1..]
+                    .iter()
+                    .all(|&s| s == flags::SOURCE_OK
+                        || s == flags::SOURCE_REJECTING
+                        || o.t_ns < common::ns(2.0))
+            );
+        }
+    }
+    states
+}
+
+#[test]
+fn each_source_has_its_own_timeouts() {
+    use agriloc_fusion::{Sensor, SourceTimeouts};
+    let d = FusionConfig::default();
+    assert_eq!(d.source_timeouts(Sensor::Gnss), SourceTimeouts::GNSS);
+    assert_eq!(d.source_timeouts(Sensor::Flow), SourceTimeouts::FLOW);
+    // A 5 Hz receiver silent for 0.6 s (3 epochs) is not lost yet — a flow sensor silent
+    // that long would be (0.25 s) — after 1.5 s it is.
+    const { assert!(SourceTimeouts::FLOW.lost_s < 0.6) };
+    assert_eq!(
+        gnss_state_after_silence(d.clone()),
+        [flags::SOURCE_OK, flags::SOURCE_LOST]
+    );
+    // Its own key shortens it; `status.*` is the default for sources without their own key.
+    let mut own = d.clone();
+    own.gnss.lost_timeout_s = Some(0.3);
+    own.status.lost_timeout_s = Some(3.0);
+    assert_eq!(own.source_timeouts(Sensor::Gnss).lost_s, 0.3);
+    assert_eq!(own.source_timeouts(Sensor::Mag).lost_s, 3.0);
+    assert_eq!(gnss_state_after_silence(own)[0], flags::SOURCE_LOST);
+    let mut global = d.clone();
+    global.status.lost_timeout_s = Some(3.0);
+    assert_eq!(
+        gnss_state_after_silence(global),
+        [flags::SOURCE_OK, flags::SOURCE_REJECTING]
+    );
+    // Out of range names the key.
+    let mut bad = d;
+    bad.wheel.contrib_timeout_s = Some(0.0);
+    assert_eq!(bad.validate().unwrap_err().key, "wheel.contrib_timeout_s");
+}
+
+#[test]
+fn yaw_aligned_only_once_the_heading_is_observed() {
+    // An uncalibrated magnetometer gives the initial heading but is never fused; without GNSS
+    // velocity until 6 s nothing observes the heading before then.
+    let scn = Scenario::builtin("demo").unwrap();
+    let inputs = common::generate(&scn, Some(10.0));
+    let vel_from = common::ns(6.0);
+    let mut f = Fusion::new(FusionConfig::default()).unwrap();
+    let (mut initialised_unaligned, mut aligned_at) = (0u32, None);
+    for x in &inputs {
+        let mut m = x.m;
+        match &mut m.kind {
+            MeasurementKind::Mag(mg) => mg.calibrated = false,
+            MeasurementKind::Gnss(g) if m.t_meas_ns < vel_from => g.vel_en_mps = None,
+            _ => {}
+        }
+        let _ = f.push(&m);
+        if matches!(m.kind, MeasurementKind::Flow(_)) {
+            let o = f.step(m.t_meas_ns, Trigger::Flow);
+            let aligned = o.status.flags & flags::MODE_YAW_ALIGNED != 0;
+            if f.delayed_state().is_some() && !aligned {
+                initialised_unaligned += 1;
+            }
+            if aligned && aligned_at.is_none() {
+                aligned_at = Some(o.t_horizon_ns);
+            }
+        }
+    }
+    assert_eq!(f.aid_records().mag.fused, 0);
+    assert!(initialised_unaligned > 250, "{initialised_unaligned} steps");
+    // The first GNSS velocity at speed after 6 s aligns it.
+    let t = aligned_at.expect("aligned once GNSS velocity is fused");
+    assert!(
+        t >= vel_from && t < vel_from + 1_000_000_000,
+        "{}",
+        common::secs(t)
+    );
+}
+
+#[test]
+fn rtk_state_is_zero_once_the_receiver_is_lost() {
+    let scn = Scenario::builtin("demo").unwrap();
+    let inputs = common::generate(&scn, Some(12.0));
+    let cut = common::ns(8.0);
+    let mut f = Fusion::new(FusionConfig::default()).unwrap();
+    let (mut at_cut, mut last) = (None, None);
+    for x in &inputs {
+        if matches!(x.m.kind, MeasurementKind::Gnss(_)) && x.m.t_meas_ns > cut {
+            continue;
+        }
+        let _ = f.push(&x.m);
+        if matches!(x.m.kind, MeasurementKind::Flow(_)) {
+            let o = f.step(x.m.t_meas_ns, Trigger::Flow);
+            if o.t_ns <= cut {
+                at_cut = Some(o.status);
+            }
+            last = Some(o.status);
+        }
+    }
+    assert_eq!(at_cut.unwrap().rtk_state, 2, "demo is RTK fixed");
+    let last = last.unwrap();
+    assert_eq!(last.source_state[0], flags::SOURCE_LOST);
+    assert_eq!(last.rtk_state, 0);
+}
