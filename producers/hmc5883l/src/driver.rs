@@ -2,8 +2,10 @@
 //!
 //! Every bus access is one I2C transaction; a data read is a single `write_read` (pointer 0x03,
 //! then six bytes with a repeated start), so the device never sees a partial read and never
-//! locks its data registers. A NACK (or lost arbitration) is retried up to `max_retries` times
-//! and counted in [`BusStats`].
+//! locks its data registers. A failed transaction of any kind is retried up to `max_retries`
+//! times and counted by kind in [`BusStats`]: linux-embedded-hal 0.5 maps the Raspberry Pi
+//! controller's NACK (EREMOTEIO) and timeout (ETIMEDOUT) to `ErrorKind::Other`, so retrying
+//! only `NoAcknowledge` would retry nothing on a real Pi bus.
 
 use core::fmt;
 
@@ -22,10 +24,24 @@ use crate::registers::{
 pub struct BusStats {
     /// Transactions attempted, retries included.
     pub transactions: u64,
-    /// Attempts repeated after a NACK or lost arbitration.
+    /// Attempts repeated after a failed one.
     pub retries: u64,
     /// Operations that still failed after the retries.
     pub failures: u64,
+    /// Failed attempts reported as `NoAcknowledge` (address or data).
+    pub errors_nack: u64,
+    /// Failed attempts of every other kind (on Linux this includes a Pi's NACK, EREMOTEIO, and
+    /// timeouts, ETIMEDOUT, which linux-embedded-hal reports as `Other`).
+    pub errors_other: u64,
+}
+
+impl BusStats {
+    fn count(&mut self, kind: ErrorKind) {
+        match kind {
+            ErrorKind::NoAcknowledge(_) => self.errors_nack += 1,
+            _ => self.errors_other += 1,
+        }
+    }
 }
 
 /// Driver errors, wrapping the bus's own error type.
@@ -33,7 +49,8 @@ pub struct BusStats {
 pub enum Error<E> {
     /// The bus failed (after the bounded retries).
     I2c(E),
-    /// Nothing acknowledged the address.
+    /// The identification read failed on every attempt (NACK, timeout or another bus error)
+    /// and no QMC5883L answers either.
     NotResponding { address: u8, error: E },
     /// A device answered, but its identification registers are not "H43".
     WrongDevice { address: u8, id: [u8; 3] },
@@ -49,7 +66,7 @@ impl<E: fmt::Debug> fmt::Display for Error<E> {
             Self::I2c(e) => write!(f, "I2C error talking to the HMC5883L: {e:?}"),
             Self::NotResponding { address, error } => write!(
                 f,
-                "no device acknowledges I2C address {address:#04x} ({error:?}): check wiring, power and the bus number"
+                "no HMC5883L answers at I2C address {address:#04x}: no answer (NACK or timeout; last error {error:?}): check wiring, power and the bus number"
             ),
             Self::WrongDevice { address, id } => write!(
                 f,
@@ -92,7 +109,7 @@ impl SelfTestReport {
     }
 }
 
-/// Default bound on retries after a NACK.
+/// Default bound on retries after a failed transaction.
 pub const DEFAULT_MAX_RETRIES: u8 = 3;
 
 pub struct Hmc5883l<I2C> {
@@ -101,13 +118,6 @@ pub struct Hmc5883l<I2C> {
     config: Config,
     max_retries: u8,
     stats: BusStats,
-}
-
-fn retryable(kind: ErrorKind) -> bool {
-    matches!(
-        kind,
-        ErrorKind::NoAcknowledge(_) | ErrorKind::ArbitrationLoss
-    )
 }
 
 impl<I2C: I2c> Hmc5883l<I2C> {
@@ -147,7 +157,8 @@ impl<I2C: I2c> Hmc5883l<I2C> {
         self.i2c
     }
 
-    /// Runs `op` once, then again after a retryable error, at most `max_retries` more times.
+    /// Runs `op` once, then again after any error, at most `max_retries` more times. Every kind
+    /// is retried: the kind a Linux bus reports does not tell a glitch from an absent device.
     fn retry<T>(
         &mut self,
         mut op: impl FnMut(&mut I2C, u8) -> Result<T, I2C::Error>,
@@ -157,11 +168,13 @@ impl<I2C: I2c> Hmc5883l<I2C> {
             self.stats.transactions += 1;
             match op(&mut self.i2c, self.address) {
                 Ok(v) => return Ok(v),
-                Err(e) if attempt < self.max_retries && retryable(e.kind()) => {
+                Err(e) if attempt < self.max_retries => {
+                    self.stats.count(e.kind());
                     attempt += 1;
                     self.stats.retries += 1;
                 }
                 Err(e) => {
+                    self.stats.count(e.kind());
                     self.stats.failures += 1;
                     return Err(e);
                 }
@@ -174,8 +187,9 @@ impl<I2C: I2c> Hmc5883l<I2C> {
             .map_err(Error::I2c)
     }
 
-    /// Checks the identification registers for "H43". If nothing answers, looks for a QMC5883L
-    /// at 0x0D so that the error can say what the board really carries.
+    /// Checks the identification registers for "H43". If the read fails (whatever the error
+    /// kind: a Pi reports a NACK as `Other`), looks for a QMC5883L at 0x0D so that the error can
+    /// say what the board really carries.
     pub fn identify(&mut self) -> Result<(), Error<I2C::Error>> {
         let mut id = [0u8; 3];
         match self.retry(|i2c, a| i2c.write_read(a, &[Register::IdA.addr()], &mut id)) {
@@ -184,7 +198,7 @@ impl<I2C: I2c> Hmc5883l<I2C> {
                 address: self.address,
                 id,
             }),
-            Err(e) if matches!(e.kind(), ErrorKind::NoAcknowledge(_)) => {
+            Err(e) => {
                 let mut chip = [0u8; 1];
                 self.stats.transactions += 1;
                 let qmc = self.address != QMC5883L_ADDRESS
@@ -202,7 +216,6 @@ impl<I2C: I2c> Hmc5883l<I2C> {
                     })
                 }
             }
-            Err(e) => Err(Error::I2c(e)),
         }
     }
 
@@ -391,8 +404,7 @@ mod tests {
             d.stats(),
             BusStats {
                 transactions: 4,
-                retries: 0,
-                failures: 0
+                ..BusStats::default()
             }
         );
         i2c.done();
@@ -483,7 +495,9 @@ mod tests {
             BusStats {
                 transactions: 3,
                 retries: 2,
-                failures: 0
+                failures: 0,
+                errors_nack: 2,
+                errors_other: 0,
             }
         );
         i2c.done();
@@ -502,19 +516,110 @@ mod tests {
             BusStats {
                 transactions: 4,
                 retries: 3,
-                failures: 1
+                failures: 1,
+                errors_nack: 4,
+                errors_other: 0,
             }
         );
         i2c.done();
 
-        // A bus error (not a NACK) is not retried.
+        // With max_retries = 0 a bus error is returned at once.
         let mut i2c = Mock::new(&[T::write(A, vec![0x02, 0x00]).with_error(ErrorKind::Bus)]);
         let mut d = Hmc5883l::new(&mut i2c);
+        d.set_max_retries(0);
         assert_eq!(
             d.set_mode(OperatingMode::Continuous),
             Err(Error::I2c(ErrorKind::Bus))
         );
-        assert_eq!(d.stats().retries, 0);
+        assert_eq!((d.stats().retries, d.stats().errors_other), (0, 1));
+        i2c.done();
+    }
+
+    #[test]
+    fn linux_other_errors_are_retried_and_counted_as_other() {
+        // On a Pi, linux-embedded-hal 0.5 reports a NACK (EREMOTEIO) and a timeout (ETIMEDOUT)
+        // as `Other`; a bus error (EIO) as `Bus`. All are retried.
+        let data = vec![0x00, 0x10, 0x00, 0x20, 0x00, 0x30];
+        let mut i2c = Mock::new(&[
+            T::write_read(A, vec![0x03], data.clone()).with_error(ErrorKind::Other),
+            T::write_read(A, vec![0x03], data.clone()).with_error(ErrorKind::Bus),
+            T::write_read(A, vec![0x03], data.clone()).with_error(NACK),
+            T::write_read(A, vec![0x03], data.clone()),
+        ]);
+        let mut d = Hmc5883l::new(&mut i2c);
+        let c = d.read_counts().unwrap();
+        assert_eq!((c.x, c.z, c.y), (16, 32, 48));
+        assert_eq!(
+            d.stats(),
+            BusStats {
+                transactions: 4,
+                retries: 3,
+                failures: 0,
+                errors_nack: 1,
+                errors_other: 2,
+            }
+        );
+        i2c.done();
+
+        // A write failing with Other four times: the error after the bound.
+        let mut i2c = Mock::new(&[
+            T::write(A, vec![0x02, 0x00]).with_error(ErrorKind::Other),
+            T::write(A, vec![0x02, 0x00]).with_error(ErrorKind::Other),
+            T::write(A, vec![0x02, 0x00]).with_error(ErrorKind::Other),
+            T::write(A, vec![0x02, 0x00]).with_error(ErrorKind::Other),
+        ]);
+        let mut d = Hmc5883l::new(&mut i2c);
+        assert_eq!(
+            d.set_mode(OperatingMode::Continuous),
+            Err(Error::I2c(ErrorKind::Other))
+        );
+        assert_eq!(
+            (
+                d.stats().retries,
+                d.stats().failures,
+                d.stats().errors_other
+            ),
+            (3, 1, 4)
+        );
+        i2c.done();
+    }
+
+    #[test]
+    fn a_qmc5883l_is_named_plainly_when_the_bus_reports_other() {
+        // The Pi case: 0x1E's NACK arrives as `Other`; the probe at 0x0D still runs.
+        let mut ex: Vec<T> = (0..4)
+            .map(|_| T::write_read(A, vec![0x0A], vec![0, 0, 0]).with_error(ErrorKind::Other))
+            .collect();
+        ex.push(T::write_read(0x0D, vec![0x0D], vec![0xFF]));
+        let mut i2c = Mock::new(&ex);
+        let mut d = Hmc5883l::new(&mut i2c);
+        let e = d.init(Config::default()).unwrap_err();
+        assert_eq!(e, Error::Qmc5883l);
+        assert!(e.to_string().contains("carries a QMC5883L"), "{e}");
+        assert_eq!((d.stats().errors_other, d.stats().transactions), (4, 5));
+        i2c.done();
+
+        // Nothing at either address, both failing with `Other` (timeouts): "no answer".
+        let mut ex: Vec<T> = (0..4)
+            .map(|_| T::write_read(A, vec![0x0A], vec![0, 0, 0]).with_error(ErrorKind::Other))
+            .collect();
+        ex.push(T::write_read(0x0D, vec![0x0D], vec![0x00]).with_error(ErrorKind::Other));
+        let mut i2c = Mock::new(&ex);
+        let mut d = Hmc5883l::new(&mut i2c);
+        let e = d.identify().unwrap_err();
+        assert_eq!(
+            e,
+            Error::NotResponding {
+                address: A,
+                error: ErrorKind::Other
+            }
+        );
+        let msg = e.to_string();
+        assert!(
+            msg.contains("no HMC5883L answers at I2C address 0x1e")
+                && msg.contains("NACK or timeout"),
+            "{msg}"
+        );
         i2c.done();
     }
 
@@ -557,7 +662,7 @@ mod tests {
         let mut d = Hmc5883l::new(&mut i2c);
         let e = d.identify().unwrap_err();
         assert!(matches!(e, Error::NotResponding { address: A, .. }));
-        assert!(e.to_string().contains("no device acknowledges"), "{e}");
+        assert!(e.to_string().contains("no HMC5883L answers"), "{e}");
         i2c.done();
     }
 

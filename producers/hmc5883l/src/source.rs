@@ -226,6 +226,8 @@ impl<I2C: I2c> SensorSource for I2cMagSource<I2C> {
         health.set_counter("i2c_transactions", s.transactions as i64);
         health.set_counter("i2c_retries", s.retries as i64);
         health.set_counter("i2c_failures", s.failures as i64);
+        health.set_counter("i2c_errors_nack", s.errors_nack as i64);
+        health.set_counter("i2c_errors_other", s.errors_other as i64);
         if health.message().is_empty() {
             health.set_message(&self.status);
         }

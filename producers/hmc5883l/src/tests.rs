@@ -239,6 +239,10 @@ fn a_flaky_bus_is_retried_and_counted_never_fatal() {
     // 1500 reads: ≈ 0.2/0.8 retries per read; all four attempts fail with p = 0.2⁴.
     assert!(retries > 250, "{retries}");
     assert_eq!(failures, errors);
+    // Every failed attempt is counted once, by kind (the sim's faults are NACKs).
+    let nack = h.counter("i2c_errors_nack").unwrap();
+    assert_eq!(nack, retries + failures);
+    assert_eq!(h.counter("i2c_errors_other"), Some(0));
     assert!(errors < 10, "{errors}");
     assert_eq!(n + errors as u64, 1501);
 }

@@ -84,10 +84,29 @@ impl<E: embedded_hal::i2c::Error> core::fmt::Display for Error<E> {
 }
 
 impl<E: embedded_hal::i2c::Error> Error<E> {
-    /// The device did not acknowledge its address: absent, unpowered or at another address.
-    pub fn is_address_nack(&self) -> bool {
+    /// Nothing answered: a NACK, or `Other`, which is how linux-embedded-hal 0.5 reports a
+    /// Raspberry Pi's NACK (EREMOTEIO) and a timeout (ETIMEDOUT). The device is absent,
+    /// unpowered or at another address (or holds SCL low).
+    pub fn is_no_answer(&self) -> bool {
         matches!(self, Self::I2c { error, .. }
-            if error.kind() == ErrorKind::NoAcknowledge(NoAcknowledgeSource::Address))
+            if matches!(error.kind(), ErrorKind::NoAcknowledge(_) | ErrorKind::Other))
+    }
+}
+
+/// The one-line message for a failed first read of the device at `address` on `bus`.
+pub fn probe_error_message<E: embedded_hal::i2c::Error>(
+    e: &Error<E>,
+    address: u8,
+    bus: &str,
+) -> String {
+    match e {
+        Error::I2c { error, attempts } if e.is_no_answer() => format!(
+            "no PX4Flow answers at {address:#04x} on {bus}: no answer (NACK or timeout) on all \
+             {attempts} attempt(s), last error {} ({error:?}); check power, wiring and the \
+             address-select pins",
+            error.kind()
+        ),
+        _ => format!("PX4Flow at {address:#04x} on {bus}: {e}"),
     }
 }
 
@@ -312,11 +331,49 @@ mod tests {
                 attempts: 3
             }
         );
-        assert!(e.is_address_nack());
+        assert!(e.is_no_answer());
         assert!(e.to_string().contains("all 3 attempt(s)"), "{e}");
         let s = *dev.stats();
         assert_eq!((s.reads, s.errors, s.retries, s.failed_reads), (0, 3, 2, 1));
         assert_eq!((s.nack_address, s.arbitration_loss), (2, 1));
+        i2c.done();
+    }
+
+    #[test]
+    fn a_silent_device_is_named_for_a_nack_and_for_linux_other() {
+        // linux-embedded-hal 0.5 maps a Pi's EREMOTEIO (NACK) and ETIMEDOUT to `Other`.
+        for kind in [
+            ErrorKind::Other,
+            ErrorKind::NoAcknowledge(NoAcknowledgeSource::Address),
+            ErrorKind::NoAcknowledge(NoAcknowledgeSource::Unknown),
+        ] {
+            let mut i2c = Mock::new(&[
+                T::write(0x43, vec![0x16]).with_error(kind),
+                T::write(0x43, vec![0x16]).with_error(kind),
+                T::write(0x43, vec![0x16]).with_error(kind),
+            ]);
+            let mut dev =
+                Px4Flow::new(i2c.clone(), Config::default().with_address_offset(1)).unwrap();
+            let e = dev.read_integral_raw().unwrap_err();
+            assert!(e.is_no_answer(), "{kind:?}");
+            let msg = probe_error_message(&e, 0x43, "/dev/i2c-1");
+            assert!(
+                msg.starts_with("no PX4Flow answers at 0x43 on /dev/i2c-1: no answer (NACK or timeout) on all 3 attempt(s)"),
+                "{msg}"
+            );
+            assert_eq!(dev.stats().retries, 2);
+            i2c.done();
+        }
+        // A bus error (EIO: a Pi's clock-stretch fault) is not "no answer".
+        let mut i2c = Mock::new(&[T::write(0x42, vec![0x16]).with_error(ErrorKind::Bus)]);
+        let mut dev = Px4Flow::new(i2c.clone(), Config::default().with_max_retries(0)).unwrap();
+        let e = dev.read_integral_raw().unwrap_err();
+        assert!(!e.is_no_answer());
+        let msg = probe_error_message(&e, 0x42, "/dev/i2c-1");
+        assert!(
+            msg.starts_with("PX4Flow at 0x42 on /dev/i2c-1: I2C error on all 1 attempt(s)"),
+            "{msg}"
+        );
         i2c.done();
     }
 

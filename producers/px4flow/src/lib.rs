@@ -320,14 +320,7 @@ pub fn hw_source(settings: &FlowSettings) -> Result<BusFlowSource<I2cdev>, Strin
     )
     .map_err(|e| e.to_string())?;
     if let Err(e) = driver.read_integral_raw() {
-        return Err(if e.is_address_nack() {
-            format!(
-                "no PX4Flow answers at {:#04x} on {path} (check power, wiring and the address-select pins)",
-                settings.address
-            )
-        } else {
-            format!("PX4Flow at {:#04x} on {path}: {e}", settings.address)
-        });
+        return Err(driver::probe_error_message(&e, settings.address, &path));
     }
     let period_ns = (1e9 / r.rate_hz).round() as u64;
     let describe = format!("px4flow hw {:#04x} {path}", settings.address);
