@@ -8,7 +8,8 @@
 //! ```
 //!
 //! Header keys: `gain_lsb_per_gauss` (required to interpret the bytes), `rate_hz`,
-//! `averaging`, `address`, `backend`, `declination_deg`; simulated captures add `kind`
+//! `averaging`, `address`, `backend`, `declination_deg`, `axis_remap` (the mounting during the
+//! capture, e.g. `x,-y,-z`; `mag check` uses it); simulated captures add `kind`
 //! (`rotations` | `level-turn`), `scenario`, `seed`.
 
 use std::path::Path;
@@ -45,6 +46,33 @@ impl MagCapture {
     pub fn declination_deg(&self) -> Option<f64> {
         self.header.get::<f64>("declination_deg").ok().flatten()
     }
+
+    /// The mounting the header records (`axis_remap=x,-y,-z`), if any.
+    pub fn axis_remap(&self) -> Result<Option<AxisRemap>, String> {
+        match self.header.get::<String>("axis_remap") {
+            Ok(Some(s)) => parse_remap_list(&s)
+                .map(Some)
+                .map_err(|e| format!("header axis_remap={s}: {e}")),
+            Ok(None) => Ok(None),
+            Err(e) => Err(e.to_string()),
+        }
+    }
+}
+
+/// `x,-y,-z` → the remap (the form used in capture headers and on the command line).
+pub fn parse_remap_list(s: &str) -> Result<AxisRemap, String> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    match parts.as_slice() {
+        [a, b, c] => AxisRemap::parse([a, b, c]).map_err(|e| e.to_string()),
+        _ => Err(format!(
+            "{s:?}: three comma-separated signed axes expected, e.g. x,-y,-z"
+        )),
+    }
+}
+
+/// The header value for a remap: `x,-y,-z`.
+pub fn remap_list(remap: &AxisRemap) -> String {
+    remap.names().join(",")
 }
 
 /// The header for a capture with this configuration.
@@ -205,6 +233,7 @@ pub fn simulate_capture(
     }
     let sc = &ctx.scenario;
     let header = header(&config, driver.address(), "sim")
+        .with("axis_remap", remap_list(&remap))
         .with("kind", kind.name())
         .with(
             "scenario",

@@ -11,7 +11,8 @@ use crate::calibration::{
     CalibrationFile, CheckReport, FitOptions, MatrixRoot, check_level_turn, fit,
 };
 use crate::capture::{
-    SimCaptureKind, read_mag_capture, scenario_config, simulate_capture, write_mag_capture,
+    SimCaptureKind, parse_remap_list, read_mag_capture, scenario_config, simulate_capture,
+    write_mag_capture,
 };
 use crate::decode::AxisRemap;
 use crate::driver::{Hmc5883l, SelfTestReport};
@@ -77,9 +78,9 @@ pub enum Command {
         #[arg(long, allow_hyphen_values = true)]
         declination_deg: Option<f64>,
         /// Mounting of the sensor during the turn: body forward,right,down as signed sensor
-        /// axes.
-        #[arg(long, default_value = "x,y,z", allow_hyphen_values = true)]
-        axis_remap: String,
+        /// axes, e.g. x,-y,-z (default: the capture header's `axis_remap`, else x,y,z).
+        #[arg(long, allow_hyphen_values = true)]
+        axis_remap: Option<String>,
         /// Exit with an error when the mean heading error after calibration exceeds this.
         #[arg(long)]
         max_err_deg: Option<f64>,
@@ -153,7 +154,7 @@ pub fn run(cmd: Command) -> Result<(), String> {
             axis_remap,
             max_err_deg,
         } => {
-            let report = check(&capture, &cal, declination_deg, &axis_remap)?;
+            let report = check(&capture, &cal, declination_deg, axis_remap.as_deref())?;
             if json {
                 println!("{}", to_json(&report)?);
             } else {
@@ -361,14 +362,16 @@ pub fn check(
     capture: &Path,
     cal: &Path,
     declination_deg: Option<f64>,
-    axis_remap: &str,
+    axis_remap: Option<&str>,
 ) -> Result<CheckReport, String> {
     let cap = read_mag_capture(capture)?;
     let file = CalibrationFile::load(cal)?;
-    let parts: Vec<&str> = axis_remap.split(',').map(str::trim).collect();
-    let remap = match parts.as_slice() {
-        [a, b, c] => AxisRemap::parse([a, b, c]).map_err(|e| format!("--axis-remap: {e}"))?,
-        _ => return Err("--axis-remap takes three comma-separated axes, e.g. x,-y,-z".into()),
+    let remap = match axis_remap {
+        Some(s) => parse_remap_list(s).map_err(|e| format!("--axis-remap {e}"))?,
+        None => cap
+            .axis_remap()
+            .map_err(|e| format!("{}: {e}", capture.display()))?
+            .unwrap_or(AxisRemap::IDENTITY),
     };
     let points = decode_capture(&cap).check_points();
     let decl = declination_deg.or(cap.declination_deg()).unwrap_or(0.0);

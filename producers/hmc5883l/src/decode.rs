@@ -87,8 +87,11 @@ pub struct SignedAxis {
 /// Mounting: `body[i] = ±sensor[axis_i]`, a proper rotation by multiples of 90°.
 ///
 /// Written as three strings, one per body axis (forward, right, down), each `x`, `y`, `z` with
-/// an optional sign: `["x", "y", "z"]` is a sensor mounted with X forward, Y right, Z down;
-/// `["x", "-y", "-z"]` is the same board upside down (rolled 180°).
+/// an optional sign. The chip's own axes are X, Y in the package plane and Z out of its top
+/// face, right-handed, so with the package top up and X forward, Y points left and Z up
+/// (Adafruit's HMC5883 example: "hold the module so that Z is pointing up", heading =
+/// atan2(y, x)). Hence `["x", "-y", "-z"]` is a board mounted component side up with the
+/// chip's X forward, and the identity `["x", "y", "z"]` the same board component side down.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct AxisRemap {
     pub body: [SignedAxis; 3],

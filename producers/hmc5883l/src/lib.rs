@@ -19,7 +19,8 @@
 //!
 //! ## Conventions
 //! Sensor axes are the chip's X, Y, Z (wire order X, Z, Y). The body frame is FRD: x forward,
-//! y right, z down; `axis_remap` maps the chip onto it. Heading is clockwise from magnetic
+//! y right, z down; `axis_remap` maps the chip onto it (`["x","-y","-z"]` for a board mounted
+//! component side up with the chip's X forward: the chip's Y points left and Z up then). Heading is clockwise from magnetic
 //! north, `atan2(−w_y, w_x)` for a level sensor, in [0, 2π); true heading = magnetic heading +
 //! declination (east positive). The fusion's ENU yaw is π/2 − true heading.
 //!
@@ -274,8 +275,11 @@ fn open_capture(
     address: u8,
     backend: &str,
     declination_deg: f64,
+    remap: &AxisRemap,
 ) -> Result<CaptureWriter, String> {
-    let h = capture::header(config, address, backend).with("declination_deg", declination_deg);
+    let h = capture::header(config, address, backend)
+        .with("declination_deg", declination_deg)
+        .with("axis_remap", capture::remap_list(remap));
     CaptureWriter::create(path, &h)
         .map_err(|e| format!("capture = {}: cannot create: {e}", path.display()))
 }
@@ -320,6 +324,7 @@ fn run_hw(args: &ProducerArgs, settings: &MagSettings) -> Result<(), String> {
             settings.address,
             "hw",
             r.declination_deg,
+            &r.remap,
         )?);
     }
     publish(args, Backend::Hw, &mut src)
@@ -354,6 +359,7 @@ fn run_sim(args: &ProducerArgs, settings: &MagSettings) -> Result<(), String> {
                 settings.address,
                 "sim",
                 r.declination_deg,
+                &r.remap,
             )?)
             .with_reference(world);
     }

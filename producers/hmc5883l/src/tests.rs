@@ -364,7 +364,7 @@ fn the_command_line_workflow_reaches_the_target() {
     let json = calibrate(&rot, None, RootArg::Symmetric, true).unwrap();
     let v: serde_json::Value = serde_json::from_str(&json).unwrap();
     assert_eq!(v["readings"], 4500);
-    let r = check(&turn, &cal, None, "x,y,z").unwrap();
+    let r = check(&turn, &cal, None, None).unwrap();
     assert!(r.heading_err_before_deg > 5.0, "{r:?}");
     assert!(r.heading_err_after_deg < 1.0, "{r:?}");
     assert_eq!(r.declination_deg, 3.5, "taken from the capture header");
@@ -372,10 +372,33 @@ fn the_command_line_workflow_reaches_the_target() {
     let e = calibrate(&turn, None, RootArg::Symmetric, false).unwrap_err();
     assert!(e.contains("planar"), "{e}");
     // A rotation capture has no reference headings to check against.
-    let e = check(&rot, &cal, None, "x,y,z").unwrap_err();
+    let e = check(&rot, &cal, None, None).unwrap_err();
     assert!(e.contains("reference"), "{e}");
     // The sim chip passes its self-test.
     assert!(self_test_sim("demo", Some(1)).unwrap().passed());
+
+    // A turn with the board component side up (chip Y left, Z up: remap x,-y,-z, as on the
+    // robot). The hard and soft iron live in sensor axes, so the same calibration applies; the
+    // header records the mounting and `check` takes it from there.
+    let ctx = demo_ctx(2);
+    let up = AxisRemap::parse(["x", "-y", "-z"]).unwrap();
+    let kind = SimCaptureKind::LevelTurn {
+        turns: 1.0,
+        rate_dps: 10.0,
+        pitch_deg: 0.0,
+        roll_deg: 0.0,
+    };
+    let cap = simulate_capture(&ctx, kind, scenario_config(&ctx).unwrap(), up).unwrap();
+    assert_eq!(cap.axis_remap().unwrap(), Some(up));
+    let up_turn = dir.path("turn-up.cap");
+    capture::write_mag_capture(&up_turn, &cap).unwrap();
+    let r = check(&up_turn, &cal, None, None).unwrap();
+    assert!(r.heading_err_after_deg < 1.0, "{r:?}");
+    // Read with the wrong mounting, the turn runs backwards: tens of degrees.
+    let wrong = check(&up_turn, &cal, None, Some("x,y,z")).unwrap();
+    assert!(wrong.heading_err_after_deg > 20.0, "{wrong:?}");
+    let e = check(&up_turn, &cal, None, Some("x,y")).unwrap_err();
+    assert!(e.contains("--axis-remap") && e.contains("x,-y,-z"), "{e}");
 }
 
 #[test]
