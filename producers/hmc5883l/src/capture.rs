@@ -135,11 +135,25 @@ pub fn read_mag_capture(path: &Path) -> Result<MagCapture, String> {
 /// Writes a capture file.
 pub fn write_mag_capture(path: &Path, capture: &MagCapture) -> Result<(), String> {
     let err = |e: std::io::Error| format!("cannot write capture {}: {e}", path.display());
-    let mut w = CaptureWriter::create(path, &capture.header).map_err(err)?;
+    let w = CaptureWriter::create(path, &capture.header).map_err(err)?;
+    write_records(w, capture).map_err(err)
+}
+
+/// Writes a capture to a stream (standard output).
+pub fn write_mag_capture_to(
+    out: Box<dyn std::io::Write + Send>,
+    capture: &MagCapture,
+) -> Result<(), String> {
+    let err = |e: std::io::Error| format!("cannot write the capture: {e}");
+    let w = CaptureWriter::new(out, &capture.header).map_err(err)?;
+    write_records(w, capture).map_err(err)
+}
+
+fn write_records(mut w: CaptureWriter, capture: &MagCapture) -> std::io::Result<()> {
     for r in &capture.records {
-        w.bytes(r.t_ns, &r.bytes, r.reference_deg).map_err(err)?;
+        w.bytes(r.t_ns, &r.bytes, r.reference_deg)?;
     }
-    w.flush().map_err(err)
+    w.flush()
 }
 
 /// What a simulated capture records.

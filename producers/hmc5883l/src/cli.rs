@@ -7,12 +7,13 @@ use agriloc_producer_runtime::{SimContext, VirtualClock};
 use agriloc_scenario::Scenario;
 use serde::Serialize;
 
+use crate::annotate::{annotate, parse_marks};
 use crate::calibration::{
     CalibrationFile, CheckReport, FitOptions, MatrixRoot, check_level_turn, fit,
 };
 use crate::capture::{
     SimCaptureKind, parse_remap_list, read_mag_capture, scenario_config, simulate_capture,
-    write_mag_capture,
+    write_mag_capture, write_mag_capture_to,
 };
 use crate::decode::AxisRemap;
 use crate::driver::{Hmc5883l, SelfTestReport};
@@ -84,6 +85,18 @@ pub enum Command {
         /// Exit with an error when the mean heading error after calibration exceeds this.
         #[arg(long)]
         max_err_deg: Option<f64>,
+    },
+    /// Put reference headings on a capture from turntable marks: MARKS holds lines
+    /// `<t_ns> <heading_deg>` (CLOCK_MONOTONIC, degrees clockwise from true north) noted at the
+    /// marks; each capture line between the first and last mark gets the heading interpolated
+    /// between its neighbouring marks (unwrapped), lines outside get none.
+    Annotate {
+        capture: PathBuf,
+        #[arg(long)]
+        marks: PathBuf,
+        /// Write the annotated capture here (default: standard output).
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
     /// Run the chip's bias-field self-test (on the bus, or on the simulated chip).
     SelfTest {
@@ -197,6 +210,16 @@ pub fn run(cmd: Command) -> Result<(), String> {
             } else {
                 Err("self-test FAILED: at least one axis is outside the limits".into())
             }
+        }
+        Command::Annotate {
+            capture,
+            marks,
+            out,
+        } => {
+            let summary = annotate_file(&capture, &marks, out.as_deref())?;
+            // The summary goes to stderr so that the capture can go to stdout.
+            eprintln!("{summary}");
+            Ok(())
         }
         Command::SimulateCapture {
             kind,
@@ -355,6 +378,47 @@ pub fn calibrate(
         let _ = writeln!(t, "wrote {}", p.display());
     }
     Ok(t)
+}
+
+/// `agriloc mag annotate`: returns a one-line summary.
+pub fn annotate_file(capture: &Path, marks: &Path, out: Option<&Path>) -> Result<String, String> {
+    let cap = read_mag_capture(capture)?;
+    let text = std::fs::read_to_string(marks)
+        .map_err(|e| format!("--marks {}: cannot read: {e}", marks.display()))?;
+    let marks_list = parse_marks(&text).map_err(|e| format!("--marks {}: {e}", marks.display()))?;
+    let (annotated, s) =
+        annotate(&cap, &marks_list).map_err(|e| format!("--marks {}: {e}", marks.display()))?;
+    if s.annotated == 0 {
+        return Err(format!(
+            "--marks {}: no line of {} falls between the first and last mark (t_ns {} to {}): are both on CLOCK_MONOTONIC?",
+            marks.display(),
+            capture.display(),
+            marks_list[0].t_ns,
+            marks_list[marks_list.len() - 1].t_ns
+        ));
+    }
+    let dest = match out {
+        Some(p) => {
+            write_mag_capture(p, &annotated)?;
+            p.display().to_string()
+        }
+        None => {
+            write_mag_capture_to(Box::new(std::io::stdout()), &annotated)?;
+            "standard output".into()
+        }
+    };
+    let mut summary = format!(
+        "{}: {} of {} lines annotated from {} marks, {} outside the marked span left without a reference; written to {dest}",
+        capture.display(),
+        s.annotated,
+        annotated.records.len(),
+        marks_list.len(),
+        s.outside
+    );
+    if cap.bad_records > 0 {
+        let _ = write!(summary, " ({} unreadable line(s) dropped)", cap.bad_records);
+    }
+    Ok(summary)
 }
 
 /// `agriloc mag check`.

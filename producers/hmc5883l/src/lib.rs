@@ -37,6 +37,7 @@
 //! the same simulated chip the sim producer runs, fits, and writes the calibration file that
 //! the producer then loads with `calibration=FILE`.
 
+pub mod annotate;
 pub mod calibration;
 pub mod capture;
 pub mod cli;

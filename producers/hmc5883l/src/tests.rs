@@ -507,3 +507,83 @@ fn replay_skips_corrupt_and_out_of_order_lines_and_counts_them() {
     let t: Vec<u64> = got.iter().map(|s| s.header.t_meas_ns).collect();
     assert_eq!(t, [10_000, 12_000, 14_000]);
 }
+
+#[test]
+fn annotating_a_turn_from_its_20_degree_marks_checks_like_the_true_reference() {
+    let dir = TempDir::new("annotate");
+    let ctx = demo_ctx(4);
+    let cal = dir.path("cal.toml");
+    calibrate_sim(&ctx, &cal).unwrap();
+    // One turn at 10°/s, 75 Hz: the simulator's own reference is on every line.
+    let truth = simulate_capture(
+        &ctx,
+        SimCaptureKind::LevelTurn {
+            turns: 1.0,
+            rate_dps: 10.0,
+            pitch_deg: 0.0,
+            roll_deg: 0.0,
+        },
+        scenario_config(&ctx).unwrap(),
+        AxisRemap::IDENTITY,
+    )
+    .unwrap();
+    // What a real capture looks like: no references. The bench notes the time at each 20°
+    // mark (every 150th line); the first mark comes 1 s in, so the lines before it stay bare.
+    let mut bare = truth.clone();
+    for r in &mut bare.records {
+        r.reference_deg = None;
+    }
+    let cap = dir.path("hw.cap");
+    capture::write_mag_capture(&cap, &bare).unwrap();
+    let mut marks = String::from("# t_ns heading_deg, noted at the 20° marks\n");
+    for r in truth.records.iter().skip(75).step_by(150) {
+        let h = r.reference_deg.unwrap();
+        // Noted to the nearest degree, as a person reading the dial would.
+        marks.push_str(&format!("{} {}\n", r.t_ns, h.round()));
+    }
+    let marks_file = dir.path("marks.txt");
+    std::fs::write(&marks_file, &marks).unwrap();
+    let out = dir.path("annotated.cap");
+    let summary = crate::cli::annotate_file(&cap, &marks_file, Some(&out)).unwrap();
+    assert!(
+        summary.contains("lines annotated from 18 marks"),
+        "{summary}"
+    );
+
+    let annotated = read_mag_capture(&out).unwrap();
+    let mut n_ref = 0;
+    for (a, t) in annotated.records.iter().zip(&truth.records) {
+        assert_eq!((a.t_ns, a.bytes), (t.t_ns, t.bytes));
+        if let Some(r) = a.reference_deg {
+            n_ref += 1;
+            let d = (r - t.reference_deg.unwrap() + 540.0).rem_euclid(360.0) - 180.0;
+            assert!(d.abs() < 0.6, "{r} vs {:?}", t.reference_deg);
+        }
+    }
+    // 18 marks span 17 × 150 lines, both ends included.
+    assert_eq!(n_ref, 17 * 150 + 1);
+    assert!(
+        annotated.records[..75]
+            .iter()
+            .all(|r| r.reference_deg.is_none())
+    );
+
+    let from_marks = check(&out, &cal, None, None).unwrap();
+    let from_truth = {
+        let p = dir.path("truth.cap");
+        capture::write_mag_capture(&p, &truth).unwrap();
+        check(&p, &cal, None, None).unwrap()
+    };
+    assert!(from_marks.heading_err_after_deg < 1.0, "{from_marks:?}");
+    assert!(
+        (from_marks.heading_err_after_deg - from_truth.heading_err_after_deg).abs() < 0.3,
+        "{from_marks:?} vs {from_truth:?}"
+    );
+    // Marks that miss the capture entirely are an error, not an empty reference set.
+    std::fs::write(&marks_file, "1 0\n2 20\n").unwrap();
+    let e = crate::cli::annotate_file(&cap, &marks_file, Some(&out)).unwrap_err();
+    assert!(
+        e.contains("no line") && e.contains("CLOCK_MONOTONIC"),
+        "{e}"
+    );
+}
