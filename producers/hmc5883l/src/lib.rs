@@ -133,6 +133,9 @@ pub struct MagSettings {
     pub capture: Option<PathBuf>,
     /// replay: the capture file to play.
     pub file: Option<PathBuf>,
+    /// replay: shift the recorded times onto the live clock, keeping their spacing (default);
+    /// `false` keeps the recorded times (offline analysis, comparing against a recorded run).
+    pub restamp: bool,
     /// Retries after a NACK, per transaction.
     pub retries: u8,
     /// Uncalibrated output is divided by this (default: the scenario's field for sim, 0.48).
@@ -155,6 +158,7 @@ impl Default for MagSettings {
             calibration: None,
             capture: None,
             file: None,
+            restamp: true,
             retries: driver::DEFAULT_MAX_RETRIES,
             nominal_field_gauss: None,
             config_check_s: 1.0,
@@ -373,7 +377,9 @@ fn run_replay(args: &ProducerArgs, settings: &MagSettings) -> Result<(), String>
     publish(args, Backend::Replay, &mut src)
 }
 
-/// The replay backend's source, starting at `start_ns` (the gain comes from the capture).
+/// The replay backend's source (the gain comes from the capture). With `restamp` (default) the
+/// first read plays at `start_ns`, the rest keep the recorded spacing; without, every read
+/// plays at its recorded time.
 pub fn replay_source(settings: &MagSettings, start_ns: u64) -> Result<ReplayMagSource, String> {
     let file = settings
         .file
@@ -385,6 +391,11 @@ pub fn replay_source(settings: &MagSettings, start_ns: u64) -> Result<ReplayMagS
         return Err(format!("{}: the capture holds no reads", file.display()));
     }
     let decoder = r.decoder(cap.gain_lsb_per_gauss);
+    let start_ns = if settings.restamp {
+        start_ns
+    } else {
+        cap.records[0].t_ns
+    };
     Ok(ReplayMagSource::new(
         cap,
         decoder,

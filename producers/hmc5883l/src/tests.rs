@@ -185,6 +185,32 @@ fn capture_then_replay_gives_identical_samples() {
     let c = crate::capture::read_mag_capture(&cap).unwrap();
     assert!(c.records.iter().all(|r| r.reference_deg.is_some()));
     assert_eq!(c.gain_lsb_per_gauss, 1090);
+
+    // Re-stamped (the default) onto a later live clock: same spacing, every time shifted.
+    let later = ctx.t0_ns + 3_600_000_000_000;
+    let mut replay = replay_source(&settings, later).unwrap();
+    let shifted = drive(&mut replay, u64::MAX);
+    assert_eq!(shifted.len(), live_samples.len());
+    for (a, b) in live_samples.iter().zip(&shifted) {
+        assert_eq!(b.header.t_meas_ns - a.header.t_meas_ns, later - ctx.t0_ns);
+        assert_eq!(a.field_calibrated, b.field_calibrated);
+    }
+    // restamp = false keeps the recorded times whatever the live clock says.
+    let kept = MagSettings {
+        restamp: false,
+        ..settings.clone()
+    };
+    let mut replay = replay_source(&kept, later).unwrap();
+    let recorded = drive(&mut replay, u64::MAX);
+    assert_eq!(recorded.len(), live_samples.len());
+    for ((a, b), r) in live_samples.iter().zip(&recorded).zip(&c.records) {
+        assert_eq!(a.as_bytes(), b.as_bytes());
+        assert_eq!(b.header.t_meas_ns, r.t_ns);
+    }
+    // As a producer setting.
+    let s: MagSettings = from_pairs(&["backend=replay".into(), "restamp=false".into()]).unwrap();
+    assert!(!s.restamp);
+    assert!(MagSettings::default().restamp);
 }
 
 #[test]
