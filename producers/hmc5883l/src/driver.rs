@@ -653,7 +653,7 @@ mod tests {
         assert!(e.to_string().contains("QMC5883L"), "{e}");
         i2c.done();
 
-        // Nothing at either address: "no device acknowledges".
+        // Nothing at either address: "no HMC5883L answers".
         let mut ex: Vec<T> = (0..4)
             .map(|_| T::write_read(A, vec![0x0A], vec![0, 0, 0]).with_error(NACK))
             .collect();

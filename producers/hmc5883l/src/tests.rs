@@ -327,6 +327,28 @@ fn settings_errors_name_the_key() {
 }
 
 #[test]
+fn the_robot_pipeline_declares_the_component_side_up_mounting() {
+    // config/pipelines/robot.toml: the board lies component side up with the chip's X forward,
+    // so the chip's Y points left and Z up: body forward/right/down = X, -Y, -Z.
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../config/pipelines/robot.toml"
+    );
+    let doc: toml::Table = std::fs::read_to_string(path).unwrap().parse().unwrap();
+    let mag = doc["sensors"]["mag"].as_table().unwrap().clone();
+    let s: MagSettings = agriloc_producer_runtime::settings::from_table(mag, "robot.toml").unwrap();
+    assert_eq!(s.axis_remap, ["x", "-y", "-z"]);
+    let remap = AxisRemap::parse(["x", "-y", "-z"]).unwrap();
+    // Package top up, X north: the field's downward part reads negative on the chip's Z (up)
+    // and lands positive on body z (down).
+    assert_eq!(remap.to_body([0.2, 0.0, -0.4]), [0.2, 0.0, 0.4]);
+    // North along the chip's +Y (to the left): the robot faces east, heading 90°.
+    let w = remap.to_body([0.0, 0.2, -0.4]);
+    assert_eq!(w, [0.0, -0.2, 0.4]);
+    assert!((crate::decode::heading_level_rad(w).to_degrees() - 90.0).abs() < 1e-9);
+}
+
+#[test]
 fn hw_backend_without_a_bus_fails_with_one_clear_line() {
     let args = ProducerArgs {
         ns: Some(format!("t-mag-hw-{}", std::process::id())),
