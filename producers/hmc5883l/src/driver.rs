@@ -66,7 +66,7 @@ impl<E: fmt::Debug> fmt::Display for Error<E> {
             Self::I2c(e) => write!(f, "I2C error talking to the HMC5883L: {e:?}"),
             Self::NotResponding { address, error } => write!(
                 f,
-                "no HMC5883L answers at I2C address {address:#04x}: no answer (NACK or timeout; last error {error:?}): check wiring, power and the bus number"
+                "no HMC5883L answers at I2C address {address:#04x} (NACK or timeout; last error {error:?}): check wiring, power and the bus number"
             ),
             Self::WrongDevice { address, id } => write!(
                 f,
