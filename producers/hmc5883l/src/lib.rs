@@ -19,7 +19,8 @@
 //!
 //! ## Conventions
 //! Sensor axes are the chip's X, Y, Z (wire order X, Z, Y). The body frame is FRD: x forward,
-//! y right, z down; `axis_remap` maps the chip onto it. Heading is clockwise from magnetic
+//! y right, z down; `axis_remap` maps the chip onto it (`["x","-y","-z"]` for a board mounted
+//! component side up with the chip's X forward: the chip's Y points left and Z up then). Heading is clockwise from magnetic
 //! north, `atan2(−w_y, w_x)` for a level sensor, in [0, 2π); true heading = magnetic heading +
 //! declination (east positive). The fusion's ENU yaw is π/2 − true heading.
 //!
@@ -36,6 +37,7 @@
 //! the same simulated chip the sim producer runs, fits, and writes the calibration file that
 //! the producer then loads with `calibration=FILE`.
 
+pub mod annotate;
 pub mod calibration;
 pub mod capture;
 pub mod cli;
@@ -131,6 +133,9 @@ pub struct MagSettings {
     pub capture: Option<PathBuf>,
     /// replay: the capture file to play.
     pub file: Option<PathBuf>,
+    /// replay: shift the recorded times onto the live clock, keeping their spacing (default);
+    /// `false` keeps the recorded times (offline analysis, comparing against a recorded run).
+    pub restamp: bool,
     /// Retries after a NACK, per transaction.
     pub retries: u8,
     /// Uncalibrated output is divided by this (default: the scenario's field for sim, 0.48).
@@ -153,6 +158,7 @@ impl Default for MagSettings {
             calibration: None,
             capture: None,
             file: None,
+            restamp: true,
             retries: driver::DEFAULT_MAX_RETRIES,
             nominal_field_gauss: None,
             config_check_s: 1.0,
@@ -274,8 +280,11 @@ fn open_capture(
     address: u8,
     backend: &str,
     declination_deg: f64,
+    remap: &AxisRemap,
 ) -> Result<CaptureWriter, String> {
-    let h = capture::header(config, address, backend).with("declination_deg", declination_deg);
+    let h = capture::header(config, address, backend)
+        .with("declination_deg", declination_deg)
+        .with("axis_remap", capture::remap_list(remap));
     CaptureWriter::create(path, &h)
         .map_err(|e| format!("capture = {}: cannot create: {e}", path.display()))
 }
@@ -320,6 +329,7 @@ fn run_hw(args: &ProducerArgs, settings: &MagSettings) -> Result<(), String> {
             settings.address,
             "hw",
             r.declination_deg,
+            &r.remap,
         )?);
     }
     publish(args, Backend::Hw, &mut src)
@@ -354,6 +364,7 @@ fn run_sim(args: &ProducerArgs, settings: &MagSettings) -> Result<(), String> {
                 settings.address,
                 "sim",
                 r.declination_deg,
+                &r.remap,
             )?)
             .with_reference(world);
     }
@@ -366,7 +377,9 @@ fn run_replay(args: &ProducerArgs, settings: &MagSettings) -> Result<(), String>
     publish(args, Backend::Replay, &mut src)
 }
 
-/// The replay backend's source, starting at `start_ns` (the gain comes from the capture).
+/// The replay backend's source (the gain comes from the capture). With `restamp` (default) the
+/// first read plays at `start_ns`, the rest keep the recorded spacing; without, every read
+/// plays at its recorded time.
 pub fn replay_source(settings: &MagSettings, start_ns: u64) -> Result<ReplayMagSource, String> {
     let file = settings
         .file
@@ -378,6 +391,11 @@ pub fn replay_source(settings: &MagSettings, start_ns: u64) -> Result<ReplayMagS
         return Err(format!("{}: the capture holds no reads", file.display()));
     }
     let decoder = r.decoder(cap.gain_lsb_per_gauss);
+    let start_ns = if settings.restamp {
+        start_ns
+    } else {
+        cap.records[0].t_ns
+    };
     Ok(ReplayMagSource::new(
         cap,
         decoder,

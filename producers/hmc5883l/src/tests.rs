@@ -185,6 +185,32 @@ fn capture_then_replay_gives_identical_samples() {
     let c = crate::capture::read_mag_capture(&cap).unwrap();
     assert!(c.records.iter().all(|r| r.reference_deg.is_some()));
     assert_eq!(c.gain_lsb_per_gauss, 1090);
+
+    // Re-stamped (the default) onto a later live clock: same spacing, every time shifted.
+    let later = ctx.t0_ns + 3_600_000_000_000;
+    let mut replay = replay_source(&settings, later).unwrap();
+    let shifted = drive(&mut replay, u64::MAX);
+    assert_eq!(shifted.len(), live_samples.len());
+    for (a, b) in live_samples.iter().zip(&shifted) {
+        assert_eq!(b.header.t_meas_ns - a.header.t_meas_ns, later - ctx.t0_ns);
+        assert_eq!(a.field_calibrated, b.field_calibrated);
+    }
+    // restamp = false keeps the recorded times whatever the live clock says.
+    let kept = MagSettings {
+        restamp: false,
+        ..settings.clone()
+    };
+    let mut replay = replay_source(&kept, later).unwrap();
+    let recorded = drive(&mut replay, u64::MAX);
+    assert_eq!(recorded.len(), live_samples.len());
+    for ((a, b), r) in live_samples.iter().zip(&recorded).zip(&c.records) {
+        assert_eq!(a.as_bytes(), b.as_bytes());
+        assert_eq!(b.header.t_meas_ns, r.t_ns);
+    }
+    // As a producer setting.
+    let s: MagSettings = from_pairs(&["backend=replay".into(), "restamp=false".into()]).unwrap();
+    assert!(!s.restamp);
+    assert!(MagSettings::default().restamp);
 }
 
 #[test]
@@ -239,6 +265,10 @@ fn a_flaky_bus_is_retried_and_counted_never_fatal() {
     // 1500 reads: ≈ 0.2/0.8 retries per read; all four attempts fail with p = 0.2⁴.
     assert!(retries > 250, "{retries}");
     assert_eq!(failures, errors);
+    // Every failed attempt is counted once, by kind (the sim's faults are NACKs).
+    let nack = h.counter("i2c_errors_nack").unwrap();
+    assert_eq!(nack, retries + failures);
+    assert_eq!(h.counter("i2c_errors_other"), Some(0));
     assert!(errors < 10, "{errors}");
     assert_eq!(n + errors as u64, 1501);
 }
@@ -294,6 +324,28 @@ fn settings_errors_name_the_key() {
         .unwrap();
     assert_eq!(r.config.rate, DataRate::Hz75);
     assert_eq!(r.declination_deg, 3.5);
+}
+
+#[test]
+fn the_robot_pipeline_declares_the_component_side_up_mounting() {
+    // config/pipelines/robot.toml: the board lies component side up with the chip's X forward,
+    // so the chip's Y points left and Z up: body forward/right/down = X, -Y, -Z.
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../config/pipelines/robot.toml"
+    );
+    let doc: toml::Table = std::fs::read_to_string(path).unwrap().parse().unwrap();
+    let mag = doc["sensors"]["mag"].as_table().unwrap().clone();
+    let s: MagSettings = agriloc_producer_runtime::settings::from_table(mag, "robot.toml").unwrap();
+    assert_eq!(s.axis_remap, ["x", "-y", "-z"]);
+    let remap = AxisRemap::parse(["x", "-y", "-z"]).unwrap();
+    // Package top up, X north: the field's downward part reads negative on the chip's Z (up)
+    // and lands positive on body z (down).
+    assert_eq!(remap.to_body([0.2, 0.0, -0.4]), [0.2, 0.0, 0.4]);
+    // North along the chip's +Y (to the left): the robot faces east, heading 90°.
+    let w = remap.to_body([0.0, 0.2, -0.4]);
+    assert_eq!(w, [0.0, -0.2, 0.4]);
+    assert!((crate::decode::heading_level_rad(w).to_degrees() - 90.0).abs() < 1e-9);
 }
 
 #[test]
@@ -360,7 +412,7 @@ fn the_command_line_workflow_reaches_the_target() {
     let json = calibrate(&rot, None, RootArg::Symmetric, true).unwrap();
     let v: serde_json::Value = serde_json::from_str(&json).unwrap();
     assert_eq!(v["readings"], 4500);
-    let r = check(&turn, &cal, None, "x,y,z").unwrap();
+    let r = check(&turn, &cal, None, None).unwrap();
     assert!(r.heading_err_before_deg > 5.0, "{r:?}");
     assert!(r.heading_err_after_deg < 1.0, "{r:?}");
     assert_eq!(r.declination_deg, 3.5, "taken from the capture header");
@@ -368,10 +420,33 @@ fn the_command_line_workflow_reaches_the_target() {
     let e = calibrate(&turn, None, RootArg::Symmetric, false).unwrap_err();
     assert!(e.contains("planar"), "{e}");
     // A rotation capture has no reference headings to check against.
-    let e = check(&rot, &cal, None, "x,y,z").unwrap_err();
+    let e = check(&rot, &cal, None, None).unwrap_err();
     assert!(e.contains("reference"), "{e}");
     // The sim chip passes its self-test.
     assert!(self_test_sim("demo", Some(1)).unwrap().passed());
+
+    // A turn with the board component side up (chip Y left, Z up: remap x,-y,-z, as on the
+    // robot). The hard and soft iron live in sensor axes, so the same calibration applies; the
+    // header records the mounting and `check` takes it from there.
+    let ctx = demo_ctx(2);
+    let up = AxisRemap::parse(["x", "-y", "-z"]).unwrap();
+    let kind = SimCaptureKind::LevelTurn {
+        turns: 1.0,
+        rate_dps: 10.0,
+        pitch_deg: 0.0,
+        roll_deg: 0.0,
+    };
+    let cap = simulate_capture(&ctx, kind, scenario_config(&ctx).unwrap(), up).unwrap();
+    assert_eq!(cap.axis_remap().unwrap(), Some(up));
+    let up_turn = dir.path("turn-up.cap");
+    capture::write_mag_capture(&up_turn, &cap).unwrap();
+    let r = check(&up_turn, &cal, None, None).unwrap();
+    assert!(r.heading_err_after_deg < 1.0, "{r:?}");
+    // Read with the wrong mounting, the turn runs backwards: tens of degrees.
+    let wrong = check(&up_turn, &cal, None, Some("x,y,z")).unwrap();
+    assert!(wrong.heading_err_after_deg > 20.0, "{wrong:?}");
+    let e = check(&up_turn, &cal, None, Some("x,y")).unwrap_err();
+    assert!(e.contains("--axis-remap") && e.contains("x,-y,-z"), "{e}");
 }
 
 #[test]
@@ -479,4 +554,84 @@ fn replay_skips_corrupt_and_out_of_order_lines_and_counts_them() {
     assert_eq!(got[1].heading_mag_rad, 0.0);
     let t: Vec<u64> = got.iter().map(|s| s.header.t_meas_ns).collect();
     assert_eq!(t, [10_000, 12_000, 14_000]);
+}
+
+#[test]
+fn annotating_a_turn_from_its_20_degree_marks_checks_like_the_true_reference() {
+    let dir = TempDir::new("annotate");
+    let ctx = demo_ctx(4);
+    let cal = dir.path("cal.toml");
+    calibrate_sim(&ctx, &cal).unwrap();
+    // One turn at 10°/s, 75 Hz: the simulator's own reference is on every line.
+    let truth = simulate_capture(
+        &ctx,
+        SimCaptureKind::LevelTurn {
+            turns: 1.0,
+            rate_dps: 10.0,
+            pitch_deg: 0.0,
+            roll_deg: 0.0,
+        },
+        scenario_config(&ctx).unwrap(),
+        AxisRemap::IDENTITY,
+    )
+    .unwrap();
+    // What a real capture looks like: no references. The bench notes the time at each 20°
+    // mark (every 150th line); the first mark comes 1 s in, so the lines before it stay bare.
+    let mut bare = truth.clone();
+    for r in &mut bare.records {
+        r.reference_deg = None;
+    }
+    let cap = dir.path("hw.cap");
+    capture::write_mag_capture(&cap, &bare).unwrap();
+    let mut marks = String::from("# t_ns heading_deg, noted at the 20° marks\n");
+    for r in truth.records.iter().skip(75).step_by(150) {
+        let h = r.reference_deg.unwrap();
+        // Noted to the nearest degree, as a person reading the dial would.
+        marks.push_str(&format!("{} {}\n", r.t_ns, h.round()));
+    }
+    let marks_file = dir.path("marks.txt");
+    std::fs::write(&marks_file, &marks).unwrap();
+    let out = dir.path("annotated.cap");
+    let summary = crate::cli::annotate_file(&cap, &marks_file, Some(&out)).unwrap();
+    assert!(
+        summary.contains("lines annotated from 18 marks"),
+        "{summary}"
+    );
+
+    let annotated = read_mag_capture(&out).unwrap();
+    let mut n_ref = 0;
+    for (a, t) in annotated.records.iter().zip(&truth.records) {
+        assert_eq!((a.t_ns, a.bytes), (t.t_ns, t.bytes));
+        if let Some(r) = a.reference_deg {
+            n_ref += 1;
+            let d = (r - t.reference_deg.unwrap() + 540.0).rem_euclid(360.0) - 180.0;
+            assert!(d.abs() < 0.6, "{r} vs {:?}", t.reference_deg);
+        }
+    }
+    // 18 marks span 17 × 150 lines, both ends included.
+    assert_eq!(n_ref, 17 * 150 + 1);
+    assert!(
+        annotated.records[..75]
+            .iter()
+            .all(|r| r.reference_deg.is_none())
+    );
+
+    let from_marks = check(&out, &cal, None, None).unwrap();
+    let from_truth = {
+        let p = dir.path("truth.cap");
+        capture::write_mag_capture(&p, &truth).unwrap();
+        check(&p, &cal, None, None).unwrap()
+    };
+    assert!(from_marks.heading_err_after_deg < 1.0, "{from_marks:?}");
+    assert!(
+        (from_marks.heading_err_after_deg - from_truth.heading_err_after_deg).abs() < 0.3,
+        "{from_marks:?} vs {from_truth:?}"
+    );
+    // Marks that miss the capture entirely are an error, not an empty reference set.
+    std::fs::write(&marks_file, "1 0\n2 20\n").unwrap();
+    let e = crate::cli::annotate_file(&cap, &marks_file, Some(&out)).unwrap_err();
+    assert!(
+        e.contains("no line") && e.contains("CLOCK_MONOTONIC"),
+        "{e}"
+    );
 }
