@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use agriloc_gnss::sim::SimReceiver;
 use agriloc_producer_runtime::SimContext;
 use agriloc_scenario::Scenario;
-use shm_types::{Backend, GnssFix, Ipc, Namespace, Role};
+use shm_types::{Backend, GnssFix, Ipc, Namespace, Role, Subscriber};
 
 struct Pty {
     master: libc::c_int,
@@ -206,4 +206,172 @@ fn hw_producer_reads_a_pty_and_publishes_fixes() {
         producer.0.try_wait().unwrap().is_none(),
         "the producer survives the unplug"
     );
+}
+
+/// The fake receiver's side of the test: writes one simulated epoch per call (split over two
+/// writes, as a UART delivers it) and collects what the producer published.
+struct Bench {
+    rx: SimReceiver,
+    bytes: Vec<u8>,
+    fixes: Vec<GnssFix>,
+}
+
+impl Bench {
+    fn new(ctx: &SimContext) -> Self {
+        Self {
+            rx: SimReceiver::new(ctx),
+            bytes: Vec::new(),
+            fixes: Vec::new(),
+        }
+    }
+
+    /// One epoch into `pty` every 50 ms (the receiver's pacing, not a synchronisation) until
+    /// `done` holds for the fixes received so far.
+    fn feed_until(
+        &mut self,
+        pty: &Pty,
+        producer: &mut Producer,
+        sub: &Subscriber<GnssFix>,
+        what: &str,
+        done: impl Fn(&[GnssFix]) -> bool,
+    ) {
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while !done(&self.fixes) {
+            assert!(
+                Instant::now() < deadline,
+                "{what}: only {} fixes received",
+                self.fixes.len()
+            );
+            if let Ok(Some(status)) = producer.0.try_wait() {
+                panic!("producer exited early: {status}");
+            }
+            self.bytes.clear();
+            self.rx.produce(&mut self.bytes);
+            let half = self.bytes.len() / 2;
+            pty.write(&self.bytes[..half]);
+            pty.write(&self.bytes[half..]);
+            pty.drain();
+            std::thread::sleep(Duration::from_millis(50));
+            sub.update_connections();
+            while let Ok(Some(s)) = sub.receive() {
+                self.fixes.push(*s);
+            }
+        }
+    }
+}
+
+/// Waits (generously) for a health report of the producer that satisfies `ok`.
+fn wait_health(
+    health: &Subscriber<shm_types::Health>,
+    what: &str,
+    ok: impl Fn(&shm_types::Health) -> bool,
+) -> shm_types::Health {
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        assert!(Instant::now() < deadline, "health/gnss never showed {what}");
+        health.update_connections();
+        while let Ok(Some(h)) = health.receive() {
+            if ok(&h) {
+                return *h;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// The receiver is unplugged and comes back as another device node (as a USB receiver does,
+/// /dev/ttyACM0 → /dev/ttyACM1), behind the stable name the producer was given (a udev-style
+/// symlink): the producer reopens the name with backoff and publishes again.
+#[test]
+fn hw_producer_reopens_a_replugged_receiver_behind_a_symlink() {
+    let ns_name = format!("t-gnssreopen-{}", std::process::id());
+    let dir = std::env::temp_dir().join(format!("agriloc-gnss-reopen-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let link = dir.join("ttyGNSS");
+    let mut first = Pty::open();
+    // Opened now, so that it cannot reuse the first one's node number: the symlink really moves.
+    let second = Pty::open();
+    assert_ne!(first.slave_path, second.slave_path);
+    std::os::unix::fs::symlink(&first.slave_path, &link).unwrap();
+
+    let child = Command::new(env!("CARGO_BIN_EXE_agriloc"))
+        .args([
+            "producer",
+            "gnss",
+            "--ns",
+            &ns_name,
+            "--duration",
+            "90",
+            "backend=hw",
+        ])
+        .arg(format!("device={}", link.display()))
+        .arg("read_timeout_ms=20")
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("spawn agriloc");
+    let mut producer = Producer(child);
+    let ns = Namespace::new(&ns_name).unwrap();
+    let ipc = Ipc::open(&ns, Role::Status).unwrap();
+    let sub = ipc.subscriber(&shm_types::service::GNSS, 64).unwrap();
+    let health = ipc
+        .subscriber(&shm_types::service::health(Role::Gnss), 16)
+        .unwrap();
+
+    let ctx = SimContext::new(Scenario::default(), Some(5), 1_000_000_000);
+    let mut bench = Bench::new(&ctx);
+    bench.feed_until(&first, &mut producer, &sub, "before the unplug", |f| {
+        f.len() >= 5
+    });
+
+    // Unplug: the node goes away; the producer's reopen attempts fail until the symlink
+    // names the new node.
+    first.close();
+    let h = wait_health(&health, "the disconnect", |h| {
+        h.counter("disconnects").unwrap_or(0) >= 1
+    });
+    assert_eq!(h.counter("reopens"), Some(0));
+    assert_eq!(
+        h.state,
+        shm_types::Health::STATE_DEGRADED,
+        "{}",
+        h.message()
+    );
+    let tmp = dir.join("ttyGNSS.new");
+    std::os::unix::fs::symlink(&second.slave_path, &tmp).unwrap();
+    std::fs::rename(&tmp, &link).unwrap();
+
+    let before = bench.fixes.len();
+    let last_itow = bench.fixes[before - 1].itow_ms;
+    bench.feed_until(&second, &mut producer, &sub, "after the replug", |f| {
+        f.len() >= before + 5
+    });
+    let h = wait_health(&health, "the reopen", |h| {
+        h.counter("reopens").unwrap_or(0) >= 1
+            && h.counter("epochs").unwrap_or(0) as usize >= before + 5
+    });
+    assert_eq!(h.counter("disconnects"), Some(1), "one unplug, one loss");
+    // (The producer loop keeps the state DEGRADED for a while after an error; the message is
+    // already the fix line again.)
+    assert!(h.message().starts_with("RTK fixed"), "{}", h.message());
+    let after = &bench.fixes[before..];
+    assert!(
+        after[0].itow_ms > last_itow,
+        "fixes resume with later epochs"
+    );
+    for w in after.windows(2) {
+        assert_eq!(w[1].itow_ms, w[0].itow_ms + 200, "5 Hz, no epoch lost");
+        assert_eq!(w[1].header.seq, w[0].header.seq + 1);
+    }
+    for f in after {
+        assert_eq!(f.header.backend(), Backend::Hw);
+        assert_eq!((f.fix_type, f.carr_soln), (3, GnssFix::CARR_FIXED));
+    }
+    assert!(
+        producer.0.try_wait().unwrap().is_none(),
+        "the producer survives the unplug"
+    );
+    drop(producer);
+    let _ = std::fs::remove_dir_all(&dir);
 }

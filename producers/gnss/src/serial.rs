@@ -47,13 +47,43 @@ pub struct LinkStats {
 const BACKOFF_MIN_NS: u64 = 100_000_000;
 const BACKOFF_MAX_NS: u64 = 5_000_000_000;
 
+/// The reopen policy: the wait doubles after each failed open (100 ms → 5 s, so an absent
+/// receiver costs a few opens a minute) and is back to 100 ms once an open succeeds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Backoff {
+    delay_ns: u64,
+}
+
+impl Default for Backoff {
+    fn default() -> Self {
+        Self {
+            delay_ns: BACKOFF_MIN_NS,
+        }
+    }
+}
+
+impl Backoff {
+    /// The wait before the next open attempt.
+    pub fn delay_ns(&self) -> u64 {
+        self.delay_ns
+    }
+    /// An open failed: wait longer next time.
+    pub fn failed(&mut self) {
+        self.delay_ns = self.delay_ns.saturating_mul(2).min(BACKOFF_MAX_NS);
+    }
+    /// An open succeeded: the next loss is retried quickly.
+    pub fn succeeded(&mut self) {
+        self.delay_ns = BACKOFF_MIN_NS;
+    }
+}
+
 /// A serial port that reopens itself.
 pub struct SerialLink {
     path: String,
     baud: u32,
     timeout: Duration,
     port: Option<Box<dyn serialport::SerialPort>>,
-    backoff_ns: u64,
+    backoff: Backoff,
     next_open_ns: u64,
     stats: LinkStats,
 }
@@ -78,7 +108,7 @@ impl SerialLink {
             baud,
             timeout,
             port: Some(port),
-            backoff_ns: BACKOFF_MIN_NS,
+            backoff: Backoff::default(),
             next_open_ns: 0,
             stats: LinkStats::default(),
         })
@@ -97,11 +127,11 @@ impl SerialLink {
     fn lose(&mut self, why: String) -> ReadOutcome {
         self.port = None;
         self.stats.disconnects += 1;
-        self.next_open_ns = monotonic_ns() + self.backoff_ns;
+        self.next_open_ns = monotonic_ns() + self.backoff.delay_ns();
         ReadOutcome::Lost(format!(
             "{}: {why}; reopening in {} ms",
             self.path,
-            self.backoff_ns / 1_000_000
+            self.backoff.delay_ns() / 1_000_000
         ))
     }
 }
@@ -120,13 +150,13 @@ impl ByteLink for SerialLink {
                 Ok(p) => {
                     self.port = Some(p);
                     self.stats.reopens += 1;
-                    self.backoff_ns = BACKOFF_MIN_NS;
+                    self.backoff.succeeded();
                     ReadOutcome::Reopened
                 }
                 Err(_) => {
                     self.stats.open_failures += 1;
-                    self.backoff_ns = (self.backoff_ns * 2).min(BACKOFF_MAX_NS);
-                    self.next_open_ns = now + self.backoff_ns;
+                    self.backoff.failed();
+                    self.next_open_ns = now + self.backoff.delay_ns();
                     ReadOutcome::Idle
                 }
             };
@@ -168,5 +198,68 @@ impl ByteLink for SerialLink {
         port.write_all(data)
             .and_then(|()| port.flush())
             .map_err(|e| format!("{}: write failed: {e}", self.path))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn backoff_doubles_to_five_seconds_and_resets_on_success() {
+        let mut b = Backoff::default();
+        let mut waits_ms = vec![b.delay_ns() / 1_000_000];
+        for _ in 0..8 {
+            b.failed();
+            waits_ms.push(b.delay_ns() / 1_000_000);
+        }
+        assert_eq!(waits_ms, [100, 200, 400, 800, 1600, 3200, 5000, 5000, 5000]);
+        b.succeeded();
+        assert_eq!(b.delay_ns(), 100_000_000);
+    }
+
+    /// A real pty: the link reports the hang-up once, counts a failed reopen while the device
+    /// is gone, and the wait before the next attempt has grown.
+    #[test]
+    fn a_hung_up_pty_is_lost_then_reopen_attempts_back_off() {
+        // SAFETY: plain libc calls on descriptors this test owns; results are checked.
+        let (master, path) = unsafe {
+            let m = libc::posix_openpt(libc::O_RDWR | libc::O_NOCTTY);
+            assert!(m >= 0);
+            assert_eq!(libc::grantpt(m), 0);
+            assert_eq!(libc::unlockpt(m), 0);
+            let mut name = [0 as libc::c_char; 128];
+            assert_eq!(libc::ptsname_r(m, name.as_mut_ptr(), name.len()), 0);
+            let p = std::ffi::CStr::from_ptr(name.as_ptr())
+                .to_string_lossy()
+                .into_owned();
+            (m, p)
+        };
+        let mut link = SerialLink::open(&path, 115_200, Duration::from_millis(20)).unwrap();
+        // SAFETY: closing our own fd once: the line hangs up.
+        unsafe { libc::close(master) };
+        let mut buf = [0u8; 64];
+        let mut lost = None;
+        for _ in 0..100 {
+            if let ReadOutcome::Lost(m) = link.read_chunk(&mut buf) {
+                lost = Some(m);
+                break;
+            }
+        }
+        let lost = lost.expect("the hang-up is reported");
+        assert!(
+            lost.contains(&path) && lost.contains("reopening in 100 ms"),
+            "{lost}"
+        );
+        assert!(!link.is_open());
+        assert_eq!(link.stats().disconnects, 1);
+        // The pty is gone: reads are idle while the reopen fails and the wait grows.
+        let deadline = std::time::Instant::now() + Duration::from_secs(10);
+        while link.stats().open_failures == 0 {
+            assert!(std::time::Instant::now() < deadline, "no reopen attempt");
+            assert_eq!(link.read_chunk(&mut buf), ReadOutcome::Idle);
+        }
+        assert_eq!(link.backoff.delay_ns(), 200_000_000);
+        assert_eq!(link.stats().reopens, 0);
     }
 }

@@ -411,6 +411,92 @@ mod tests {
         std::fs::remove_file(&path).ok();
     }
 
+    /// A link that plays a script of read outcomes, then stays idle.
+    struct Scripted {
+        script: std::collections::VecDeque<(ReadOutcome, Vec<u8>)>,
+    }
+
+    impl ByteLink for Scripted {
+        fn read_chunk(&mut self, buf: &mut [u8]) -> ReadOutcome {
+            match self.script.pop_front() {
+                Some((ReadOutcome::Data(_), bytes)) => {
+                    buf[..bytes.len()].copy_from_slice(&bytes);
+                    ReadOutcome::Data(bytes.len())
+                }
+                Some((other, _)) => other,
+                None => ReadOutcome::Idle,
+            }
+        }
+        fn write_all(&mut self, _data: &[u8]) -> Result<(), String> {
+            Ok(())
+        }
+    }
+
+    fn epoch_bytes(itow_ms: u32) -> Vec<u8> {
+        use crate::framer::write_ubx;
+        use crate::nav::{CLASS_NAV, ID_NAV_EOE, ID_NAV_PVT, NavPvt};
+        let pvt = NavPvt {
+            itow_ms,
+            fix_type: 3,
+            flags: 0x01,
+            num_sv: 9,
+            ..Default::default()
+        };
+        let mut f = [0u8; 128];
+        let n = write_ubx(&mut f, CLASS_NAV, ID_NAV_PVT, &pvt.to_payload()).unwrap();
+        let mut out = f[..n].to_vec();
+        let n = write_ubx(&mut f, CLASS_NAV, ID_NAV_EOE, &itow_ms.to_le_bytes()).unwrap();
+        out.extend_from_slice(&f[..n]);
+        out
+    }
+
+    /// Unplugged mid-epoch, then plugged in again: the half epoch before the loss is dropped
+    /// (it must not join the bytes after the reopen), the error is transient, health is
+    /// degraded only until the reopen, and the first whole epoch after it is published.
+    #[test]
+    fn a_lost_then_reopened_link_resumes_with_whole_epochs_only() {
+        let before = epoch_bytes(1000);
+        let after = epoch_bytes(1200);
+        let script = [
+            (ReadOutcome::Data(0), before[..40].to_vec()),
+            (
+                ReadOutcome::Lost("/dev/ttyFAKE: end of file".into()),
+                vec![],
+            ),
+            (ReadOutcome::Idle, vec![]),
+            (ReadOutcome::Reopened, vec![]),
+            (ReadOutcome::Data(0), before[40..].to_vec()),
+            (ReadOutcome::Data(0), after.clone()),
+        ];
+        let mut src = HwSource::new(
+            Scripted {
+                script: script.into_iter().collect(),
+            },
+            |_| LinkStats::default(),
+            decoder(),
+            None,
+        );
+        let mut fixes = Vec::new();
+        let mut results = Vec::new();
+        let mut h = Health::zeroed();
+        for i in 0..6 {
+            results.push(src.poll(0, &mut |f| fixes.push(f)).is_ok());
+            if i == 2 {
+                src.report(&mut h);
+                assert_eq!(h.state, Health::STATE_DEGRADED, "away until the reopen");
+            }
+        }
+        assert_eq!(results, [true, false, true, true, true, true]);
+        let mut h = Health::zeroed();
+        h.state = Health::STATE_RUNNING;
+        src.report(&mut h);
+        assert_eq!(h.state, Health::STATE_RUNNING, "{}", h.message());
+        // The tail of epoch 1000 is junk after the reopen; epoch 1200 closes by its EOE.
+        let itows: Vec<u32> = fixes.iter().map(|f| f.itow_ms).collect();
+        assert_eq!(itows, [1200]);
+        assert!(src.decoder.framer_stats().junk_bytes > 0);
+    }
+
     #[test]
     fn a_far_future_capture_time_does_not_wrap() {
         let records = vec![
