@@ -10,6 +10,7 @@ const M8P: &str = concat!(
     env!("CARGO_MANIFEST_DIR"),
     "/../shared/data/ubx/gpsd/ublox-neo-m8p.log"
 );
+const UBX_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/data/ubx");
 const BADCK2: &str = concat!(
     env!("CARGO_MANIFEST_DIR"),
     "/../shared/data/ubx/pyubx2/pygpsdata-BADCK2.log"
@@ -137,4 +138,198 @@ fn replay_backend_publishes_every_epoch_of_a_real_log() {
             .iter()
             .all(|f| f.header.backend() == Backend::Replay && f.fix_type == 3)
     );
+}
+
+/// `agriloc gnss decode --json FILE`: one parsed object per epoch (the process must succeed).
+fn decode_json(path: &str) -> Vec<serde_json::Value> {
+    let out = Command::new(env!("CARGO_BIN_EXE_agriloc"))
+        .args(["gnss", "decode", "--json", path])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{path}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{path}: {e}: {l}")))
+        .collect()
+}
+
+/// Every receiver log in the shared folder (gpsd's and pyubx2's), sorted.
+fn every_log() -> Vec<String> {
+    let mut logs = Vec::new();
+    for sub in ["gpsd", "pyubx2"] {
+        for e in std::fs::read_dir(format!("{UBX_DIR}/{sub}")).unwrap() {
+            let p = e.unwrap().path();
+            if p.extension().is_some_and(|x| x == "log") {
+                logs.push(p.display().to_string());
+            }
+        }
+    }
+    logs.sort();
+    assert_eq!(logs.len(), 17, "{logs:?}");
+    logs
+}
+
+/// The CLI against gpsd's own decoding (the `.chk` TPV reports) on every gpsd log, matched by
+/// UTC time, with the library oracle test's tolerances (`producers/gnss/tests/shared_logs.rs`).
+#[test]
+fn decode_cli_matches_gpsd_tpv_reports_on_every_gpsd_log() {
+    let mut checked = 0;
+    for log in every_log() {
+        let Ok(chk) = std::fs::read_to_string(format!("{log}.chk")) else {
+            continue;
+        };
+        let epochs = decode_json(&log);
+        let tpvs: Vec<serde_json::Value> = chk
+            .lines()
+            .filter(|l| l.starts_with('{'))
+            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+            .filter(|v| v["class"] == "TPV")
+            .collect();
+        assert!(!tpvs.is_empty(), "{log}: no TPV in the .chk");
+        // gpsd reports no TPV for the first epoch of a log (nor for m8n's last).
+        assert!(epochs.len() > tpvs.len(), "{log}");
+        for t in &tpvs {
+            let time = t["time"].as_str().unwrap();
+            let e = epochs
+                .iter()
+                .find(|e| e["utc"] == time)
+                .unwrap_or_else(|| panic!("{log}: no decoded epoch at {time}"));
+            let num = |v: &serde_json::Value, k: &str| {
+                v[k].as_f64()
+                    .unwrap_or_else(|| panic!("{log} {time}: {k} missing"))
+            };
+            for (ours, theirs, tol) in [
+                ("lat_deg", "lat", 1e-9),
+                ("lon_deg", "lon", 1e-9),
+                ("height_m", "altHAE", 1e-3),
+                ("h_acc_m", "eph", 1e-3),
+            ] {
+                let (a, b) = (num(e, ours), num(t, theirs));
+                assert!(
+                    (a - b).abs() <= tol,
+                    "{log} {time}: {ours} {a} vs gpsd {theirs} {b}"
+                );
+            }
+            let mode = match e["fix_type"].as_u64().unwrap() {
+                2 => 2,
+                3 | 4 => 3,
+                _ => 1,
+            };
+            assert_eq!(t["mode"].as_u64(), Some(mode), "{log} {time}: mode");
+            let status = match (e["carr_soln"].as_u64().unwrap(), e["diff_soln"] == true) {
+                (2, _) => 3,
+                (1, _) => 4,
+                (_, true) => 2,
+                _ => 1,
+            };
+            // gpsd leaves `status` out for a plain GNSS fix.
+            assert_eq!(
+                t["status"].as_u64().unwrap_or(1),
+                status,
+                "{log} {time}: status"
+            );
+            checked += 1;
+        }
+    }
+    // m8p 58, m8n 22, zed-f9p-rtk 9, zed-f9p-hp 28, f9p-rtcm 1 (the shared README's counts).
+    assert_eq!(checked, 58 + 22 + 9 + 28 + 1);
+}
+
+/// Plays `log` through `agriloc producer gnss backend=replay speed=max` and returns every
+/// published fix once the producer has exited at the end of the file.
+fn replay_max(log: &str, tag: usize) -> Vec<GnssFix> {
+    let ns_name = format!("t-gnssrp{tag}-{}", std::process::id());
+    let ns = Namespace::new(&ns_name).unwrap();
+    let ipc = Ipc::open(&ns, Role::Status).unwrap();
+    let sub = ipc.subscriber(&shm_types::service::GNSS, 256).unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_agriloc"))
+        .args([
+            "producer",
+            "gnss",
+            "--ns",
+            &ns_name,
+            "--duration",
+            "60",
+            "backend=replay",
+            "speed=max",
+        ])
+        .arg(format!("file={log}"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap();
+    let mut fixes = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let status = loop {
+        sub.update_connections();
+        while let Ok(Some(s)) = sub.receive() {
+            fixes.push(*s);
+        }
+        if let Some(st) = child.try_wait().unwrap() {
+            break st;
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("{log}: replay did not finish");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert!(status.success(), "{log}: replay exited with {status}");
+    while let Ok(Some(s)) = sub.receive() {
+        fixes.push(*s);
+    }
+    fixes
+}
+
+/// The replay backend and the decode CLI run the same decoder: on every shared log the
+/// published fixes are the decoded epochs, one for one and in order.
+#[test]
+fn replay_backend_publishes_exactly_the_decoded_epochs_of_every_log() {
+    let mut total = 0;
+    for (i, log) in every_log().iter().enumerate() {
+        let decoded = decode_json(log);
+        let fixes = replay_max(log, i);
+        assert_eq!(fixes.len(), decoded.len(), "{log}: epoch count");
+        for (f, e) in fixes.iter().zip(&decoded) {
+            let at = format!("{log} iTOW {}", f.itow_ms);
+            assert_eq!(Some(u64::from(f.itow_ms)), e["itow_ms"].as_u64(), "{at}");
+            assert_eq!(Some(u64::from(f.fix_type)), e["fix_type"].as_u64(), "{at}");
+            assert_eq!(
+                Some(u64::from(f.carr_soln)),
+                e["carr_soln"].as_u64(),
+                "{at}"
+            );
+            assert_eq!(Some(u64::from(f.num_sv)), e["num_sv"].as_u64(), "{at}");
+            assert_eq!(
+                f.has(GnssFix::FLAG_GNSS_FIX_OK),
+                e["gnss_fix_ok"] == true,
+                "{at}"
+            );
+            assert_eq!(f.header.backend(), Backend::Replay, "{at}");
+            // JSON prints the shortest round-trip form; allow one ulp for its parser.
+            for (v, k) in [
+                (f.lat_deg, "lat_deg"),
+                (f.lon_deg, "lon_deg"),
+                (f.height_m, "height_m"),
+                (f.hmsl_m, "hmsl_m"),
+                (f.h_acc_m, "h_acc_m"),
+                (f.v_acc_m, "v_acc_m"),
+            ] {
+                let j = e[k].as_f64().unwrap();
+                assert!(
+                    (v - j).abs() <= 1e-12 * j.abs().max(1.0),
+                    "{at}: {k} {v} vs {j}"
+                );
+            }
+        }
+        total += fixes.len();
+    }
+    // Non-vacuous: 173 epochs over the 17 logs (the gpsd logs alone hold 124).
+    assert_eq!(total, 173);
 }
