@@ -333,3 +333,66 @@ fn replay_backend_publishes_exactly_the_decoded_epochs_of_every_log() {
     // Non-vacuous: 173 epochs over the 17 logs (the gpsd logs alone hold 124).
     assert_eq!(total, 173);
 }
+
+/// `speed=real` plays a log at its recorded pace: m8n's 24 epochs at 5 Hz span 4.6 s of
+/// receiver time, and the fixes are published over about that much host time.
+#[test]
+fn replay_at_real_speed_takes_the_logs_span() {
+    let log = format!("{UBX_DIR}/gpsd/ublox-neo-m8n.log");
+    let ns_name = format!("t-gnssreal-{}", std::process::id());
+    let ns = Namespace::new(&ns_name).unwrap();
+    let ipc = Ipc::open(&ns, Role::Status).unwrap();
+    let sub = ipc.subscriber(&shm_types::service::GNSS, 64).unwrap();
+    let started = Instant::now();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_agriloc"))
+        .args([
+            "producer",
+            "gnss",
+            "--ns",
+            &ns_name,
+            "--duration",
+            "60",
+            "backend=replay",
+            "speed=real",
+        ])
+        .arg(format!("file={log}"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap();
+    let mut fixes: Vec<GnssFix> = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let status = loop {
+        sub.update_connections();
+        while let Ok(Some(s)) = sub.receive() {
+            fixes.push(*s);
+        }
+        if let Some(st) = child.try_wait().unwrap() {
+            break st;
+        }
+        assert!(Instant::now() < deadline, "replay did not finish");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let wall = started.elapsed();
+    assert!(status.success());
+    while let Ok(Some(s)) = sub.receive() {
+        fixes.push(*s);
+    }
+    assert_eq!(fixes.len(), 24);
+    let (first, last) = (&fixes[0], &fixes[23]);
+    let span_ns = last.header.t_meas_ns - first.header.t_meas_ns;
+    assert_eq!(span_ns, 4_600_000_000, "recorded spacing: 23 × 200 ms");
+    // Host time between the first and the last publication: an epoch closes when the next
+    // one's first bytes are played (the last at the end of the file), so the published span is
+    // one epoch less than the receiver's; generous bounds for a loaded 2-core machine.
+    let pub_span_s = (last.header.t_pub_ns - first.header.t_pub_ns) as f64 * 1e-9;
+    eprintln!("m8n at speed=real: published over {pub_span_s:.3} s, whole run {wall:?}");
+    assert!(
+        (3.9..6.0).contains(&pub_span_s),
+        "published over {pub_span_s:.3} s"
+    );
+    assert!(
+        wall >= Duration::from_millis(4_400) && wall < Duration::from_secs(20),
+        "the whole replay took {wall:?}"
+    );
+}

@@ -79,6 +79,22 @@ impl Drop for Pty {
 
 struct Producer(Child);
 
+impl Producer {
+    /// SIGTERM, then the exit status (a clean stop flushes the capture file).
+    fn stop(mut self) -> std::process::ExitStatus {
+        // SAFETY: signalling our own child by pid.
+        unsafe { libc::kill(self.0.id() as libc::pid_t, libc::SIGTERM) };
+        let deadline = Instant::now() + Duration::from_secs(20);
+        loop {
+            if let Some(st) = self.0.try_wait().unwrap() {
+                return st;
+            }
+            assert!(Instant::now() < deadline, "the producer ignores SIGTERM");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
 impl Drop for Producer {
     fn drop(&mut self) {
         // SAFETY: signalling our own child by pid.
@@ -374,4 +390,124 @@ fn hw_producer_reopens_a_replugged_receiver_behind_a_symlink() {
     );
     drop(producer);
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `capture=FILE` on the hardware backend, then that file through the replay backend: the same
+/// epochs come back (iTOW, position, flags) with the same measurement-time spacing, since a
+/// capture keeps each read's host time.
+#[test]
+fn a_hw_capture_replays_to_the_same_fixes_and_spacing() {
+    let pid = std::process::id();
+    let capture = std::env::temp_dir().join(format!("agriloc-gnss-capture-{pid}.txt"));
+    let ns_name = format!("t-gnsscap-{pid}");
+    let pty = Pty::open();
+    let child = Command::new(env!("CARGO_BIN_EXE_agriloc"))
+        .args([
+            "producer",
+            "gnss",
+            "--ns",
+            &ns_name,
+            "--duration",
+            "60",
+            "backend=hw",
+        ])
+        .arg(format!("device={}", pty.slave_path))
+        .arg(format!("capture={}", capture.display()))
+        .arg("read_timeout_ms=20")
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("spawn agriloc");
+    let mut producer = Producer(child);
+    let ns = Namespace::new(&ns_name).unwrap();
+    let ipc = Ipc::open(&ns, Role::Status).unwrap();
+    let sub = ipc.subscriber(&shm_types::service::GNSS, 64).unwrap();
+    let ctx = SimContext::new(Scenario::default(), Some(5), 1_000_000_000);
+    let mut bench = Bench::new(&ctx);
+    bench.feed_until(&pty, &mut producer, &sub, "live", |f| f.len() >= 12);
+    let status = producer.stop();
+    assert!(status.success(), "hw producer stopped with {status}");
+    sub.update_connections();
+    while let Ok(Some(s)) = sub.receive() {
+        bench.fixes.push(*s);
+    }
+    let live = bench.fixes;
+    let text = std::fs::read_to_string(&capture).unwrap();
+    assert!(
+        text.starts_with("# agriloc-capture v1 gnss backend=hw"),
+        "{}",
+        text.lines().next().unwrap_or("")
+    );
+
+    let ns_name = format!("t-gnsscaprp-{pid}");
+    let ns = Namespace::new(&ns_name).unwrap();
+    let ipc = Ipc::open(&ns, Role::Status).unwrap();
+    let sub = ipc.subscriber(&shm_types::service::GNSS, 256).unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_agriloc"))
+        .args([
+            "producer",
+            "gnss",
+            "--ns",
+            &ns_name,
+            "--duration",
+            "60",
+            "backend=replay",
+            "speed=max",
+        ])
+        .arg(format!("file={}", capture.display()))
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap();
+    let mut replayed: Vec<GnssFix> = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let status = loop {
+        sub.update_connections();
+        while let Ok(Some(s)) = sub.receive() {
+            replayed.push(*s);
+        }
+        if let Some(st) = child.try_wait().unwrap() {
+            break st;
+        }
+        assert!(Instant::now() < deadline, "replay did not finish");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert!(status.success(), "replay exited with {status}");
+    while let Ok(Some(s)) = sub.receive() {
+        replayed.push(*s);
+    }
+    // The live producer may have been stopped between an epoch's NAV-PVT and its EOE; the
+    // replay then closes that epoch at the end of the file.
+    let extra = replayed.len().checked_sub(live.len());
+    assert!(
+        extra == Some(0)
+            || (extra == Some(1) && !replayed.last().unwrap().has(GnssFix::FLAG_CLOSED_BY_EOE)),
+        "{} live, {} replayed",
+        live.len(),
+        replayed.len()
+    );
+    for (l, r) in live.iter().zip(&replayed) {
+        assert_eq!(r.header.backend(), Backend::Replay);
+        assert_eq!(
+            (l.itow_ms, l.fix_type, l.carr_soln, l.num_sv, l.flags),
+            (r.itow_ms, r.fix_type, r.carr_soln, r.num_sv, r.flags)
+        );
+        assert_eq!(
+            (l.lat_deg, l.lon_deg, l.height_m, l.enu_m, l.relpos_ned_m),
+            (r.lat_deg, r.lon_deg, r.height_m, r.enu_m, r.relpos_ned_m),
+            "iTOW {}: bit-identical positions",
+            l.itow_ms
+        );
+    }
+    let spacing = |f: &[GnssFix]| -> Vec<u64> {
+        f.windows(2)
+            .map(|w| w[1].header.t_meas_ns - w[0].header.t_meas_ns)
+            .collect()
+    };
+    assert_eq!(
+        spacing(&live),
+        spacing(&replayed[..live.len()]),
+        "t_meas spacing kept to the nanosecond"
+    );
+    let _ = std::fs::remove_file(&capture);
 }
