@@ -185,9 +185,13 @@ impl GnssDecoder {
         });
     }
 
-    /// Closes the open epoch at the end of the input.
+    /// Closes the open epoch at the end of the input (the status line then shows it too).
     pub fn flush(&mut self, on_epoch: &mut dyn FnMut(&Epoch)) {
-        self.epochs.flush(on_epoch);
+        let last = &mut self.last;
+        self.epochs.flush(&mut |e: &Epoch| {
+            *last = Some((e.fix.fix_type, e.fix.carr_soln, e.fix.num_sv, e.fix.h_acc_m));
+            on_epoch(e);
+        });
     }
 
     /// After a device reopen: a partial frame or epoch from before cannot continue.
@@ -246,22 +250,12 @@ impl GnssDecoder {
         }
     }
 
-    /// A one-line status: survey-in progress while a survey runs, else the fix state.
+    /// A one-line status: survey-in progress while a survey runs (`active`), else the fix
+    /// state. A base in fixed mode, or a rover, sends valid = 0 and active = 0: no survey then.
     pub fn status_line(&self) -> String {
         let mut s = String::new();
-        if let Some(sv) = self.svin.filter(|sv| sv.active || !sv.valid) {
-            let _ = write!(
-                s,
-                "survey-in {} s, mean accuracy {:.3} m, {} obs, {}",
-                sv.dur_s,
-                sv.mean_acc_m(),
-                sv.obs,
-                if sv.active {
-                    "active"
-                } else {
-                    "stopped, not valid"
-                }
-            );
+        if let Some(sv) = self.svin.filter(|sv| sv.active) {
+            s.push_str(&sv.progress_line());
             return s;
         }
         match self.last {
@@ -280,8 +274,13 @@ impl GnssDecoder {
         if let Some(sat) = &self.sat {
             let _ = write!(s, ", {} of {} SV >= 40 dB-Hz", sat.cno_ge40, sat.num_svs);
         }
-        if let Some(sv) = self.svin.filter(|sv| sv.valid && !sv.active) {
-            let _ = write!(s, ", base surveyed ({:.3} m)", sv.mean_acc_m());
+        if let Some(sv) = self.svin.filter(|sv| sv.valid) {
+            let _ = write!(
+                s,
+                ", survey-in done (valid, {:.3} m after {} s)",
+                sv.mean_acc_m(),
+                sv.dur_s
+            );
         }
         s
     }
@@ -307,6 +306,59 @@ mod tests {
         let mut f = [0u8; 100];
         let n = write_ubx(&mut f, CLASS_NAV, ID_NAV_PVT, &pvt.to_payload()).unwrap();
         f[..n].to_vec()
+    }
+
+    fn svin_frame(dur_s: u32, acc_01mm: u32, valid: bool, active: bool) -> Vec<u8> {
+        use crate::nav::{ID_NAV_SVIN, NavSvin};
+        let sv = NavSvin {
+            version: 0,
+            itow_ms: 1000,
+            dur_s,
+            mean_ecef_cm: [0; 3],
+            mean_ecef_hp_01mm: [0; 3],
+            mean_acc_01mm: acc_01mm,
+            obs: dur_s,
+            valid,
+            active,
+        };
+        let mut f = [0u8; 48];
+        let n = write_ubx(&mut f, CLASS_NAV, ID_NAV_SVIN, &sv.to_payload()).unwrap();
+        f[..n].to_vec()
+    }
+
+    fn status_after(frames: &[Vec<u8>]) -> String {
+        let mut d = GnssDecoder::new(
+            EpochConfig::default(),
+            EnuResolver::new(OriginMode::FirstFix),
+        );
+        for f in frames {
+            d.feed(0, f, &mut |_| {}, &mut |_| {});
+        }
+        d.flush(&mut |_| {});
+        d.status_line()
+    }
+
+    /// Survey progress only while the survey runs; "done" once valid; nothing about a survey
+    /// from a base in fixed mode (valid = 0, active = 0).
+    #[test]
+    fn status_line_shows_the_survey_only_while_it_runs() {
+        assert_eq!(
+            status_after(&[pvt_frame(1000, 0x01), svin_frame(125, 13_250, false, true)]),
+            "survey-in 125 s, mean accuracy 1.325 m, 125 obs, valid 0, active 1"
+        );
+        assert_eq!(
+            status_after(&[pvt_frame(1000, 0x01), svin_frame(312, 9_870, true, false)]),
+            "3-D fix, 0 SV, hAcc 0.000 m, survey-in done (valid, 0.987 m after 312 s)"
+        );
+        assert_eq!(
+            status_after(&[pvt_frame(1000, 0x01), svin_frame(0, 0, false, false)]),
+            "3-D fix, 0 SV, hAcc 0.000 m",
+            "fixed-mode base: no survey"
+        );
+        assert_eq!(
+            status_after(&[svin_frame(0, 0, false, false)]),
+            "waiting for the first epoch"
+        );
     }
 
     /// Every epoch counter reaches the health report, not only some of them.

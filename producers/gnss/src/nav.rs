@@ -280,6 +280,33 @@ impl NavSvin {
     pub fn mean_acc_m(&self) -> f64 {
         self.mean_acc_01mm as f64 * 1e-4
     }
+    /// One progress line: what u-center's survey-in view shows.
+    pub fn progress_line(&self) -> String {
+        format!(
+            "survey-in {} s, mean accuracy {:.3} m, {} obs, valid {}, active {}",
+            self.dur_s,
+            self.mean_acc_m(),
+            self.obs,
+            u8::from(self.valid),
+            u8::from(self.active)
+        )
+    }
+    /// The 40-byte version-0 payload (the simulator's and the tests' receivers send it).
+    pub fn to_payload(&self) -> [u8; 40] {
+        let mut p = [0u8; 40];
+        p[0] = self.version;
+        p[4..8].copy_from_slice(&self.itow_ms.to_le_bytes());
+        p[8..12].copy_from_slice(&self.dur_s.to_le_bytes());
+        for i in 0..3 {
+            p[12 + 4 * i..16 + 4 * i].copy_from_slice(&self.mean_ecef_cm[i].to_le_bytes());
+            p[24 + i] = self.mean_ecef_hp_01mm[i] as u8;
+        }
+        p[28..32].copy_from_slice(&self.mean_acc_01mm.to_le_bytes());
+        p[32..36].copy_from_slice(&self.obs.to_le_bytes());
+        p[36] = u8::from(self.valid);
+        p[37] = u8::from(self.active);
+        p
+    }
     pub fn mean_ecef_m(&self) -> [f64; 3] {
         [0, 1, 2].map(|i| {
             (self.mean_ecef_cm[i] as i64 * 100 + self.mean_ecef_hp_01mm[i] as i64) as f64 * 1e-4
@@ -970,6 +997,7 @@ mod tests {
             panic!()
         };
         assert_eq!((s.dur_s, s.obs, s.valid, s.active), (125, 125, false, true));
+        assert_eq!(s.to_payload(), p, "to_payload is decode's inverse");
         assert!((s.mean_acc_m() - 1.325).abs() < 1e-12);
         let pvt = NavPvt {
             year: 2021,
