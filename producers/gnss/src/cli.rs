@@ -77,6 +77,12 @@ pub enum ConfigureTarget {
         /// 3-D accuracy of --fixed (m).
         #[arg(long, default_value_t = 0.02)]
         fixed_acc_m: f64,
+        /// After configuring, show the survey-in progress (NAV-SVIN) until it is valid.
+        #[arg(long)]
+        wait_survey: bool,
+        /// Give up --wait-survey after this many seconds.
+        #[arg(long, default_value_t = 1800)]
+        timeout: u64,
     },
 }
 
@@ -216,6 +222,7 @@ pub fn decode(file: &std::path::Path, as_json: bool) -> Result<(), String> {
 }
 
 fn configure(target: ConfigureTarget) -> Result<(), String> {
+    let mut survey_timeout = None;
     let (port, steps) = match target {
         ConfigureTarget::Rover { port, rate_hz } => {
             let steps = configure::rover_steps(&RoverOptions {
@@ -232,7 +239,15 @@ fn configure(target: ConfigureTarget) -> Result<(), String> {
             survey_acc_m,
             fixed,
             fixed_acc_m,
+            wait_survey,
+            timeout,
         } => {
+            if wait_survey {
+                if fixed.is_some() {
+                    return Err("--wait-survey needs a survey-in base, not --fixed".into());
+                }
+                survey_timeout = Some(Duration::from_secs(timeout));
+            }
             let mode = match fixed.as_deref() {
                 Some([lat, lon, h]) => BaseMode::Fixed {
                     position: Geodetic::new(*lat, *lon, *h),
@@ -265,5 +280,16 @@ fn configure(target: ConfigureTarget) -> Result<(), String> {
         },
     )?;
     println!("{}: configured ({n} steps acknowledged)", port.device);
+    if let Some(timeout) = survey_timeout {
+        let sv = configure::wait_survey(&mut link, timeout, &mut |sv| {
+            println!("{}", sv.progress_line());
+        })?;
+        println!(
+            "{}: survey-in done: valid after {} s, mean accuracy {:.3} m",
+            port.device,
+            sv.dur_s,
+            sv.mean_acc_m()
+        );
+    }
     Ok(())
 }

@@ -438,6 +438,78 @@ pub fn run_steps(
     Ok(())
 }
 
+/// Wait this long without a NAV-SVIN before polling for one.
+const SVIN_POLL_AFTER_NS: u64 = 1_500_000_000;
+
+/// After a survey-in base is configured: reads NAV-SVIN (the base steps enable it at 1 Hz; it
+/// is also polled at the start and whenever none came for 1.5 s) and reports each one to
+/// `progress`, until the survey is valid (returned) or `timeout` passes (an error quoting the
+/// last report). Convergence to the study's 1 m takes minutes, hence a live view.
+pub fn wait_survey(
+    link: &mut dyn ByteLink,
+    timeout: Duration,
+    progress: &mut dyn FnMut(&nav::NavSvin),
+) -> Result<nav::NavSvin, String> {
+    let poll = hand_framed(nav::CLASS_NAV, nav::ID_NAV_SVIN, &[]);
+    let mut framer = Framer::new();
+    let mut buf = [0u8; 1024];
+    let start = monotonic_ns();
+    let deadline = start.saturating_add(u64::try_from(timeout.as_nanos()).unwrap_or(u64::MAX));
+    let mut last: Option<nav::NavSvin> = None;
+    let mut last_heard_ns = 0u64;
+    let mut polled_ns: Option<u64> = None;
+    loop {
+        let now = monotonic_ns();
+        if now > deadline {
+            return Err(match last {
+                Some(sv) => format!(
+                    "survey-in not valid after {} s (last NAV-SVIN: {})",
+                    timeout.as_secs(),
+                    sv.progress_line()
+                ),
+                None => format!(
+                    "no NAV-SVIN within {} s (is this receiver a base configured for survey-in?)",
+                    timeout.as_secs()
+                ),
+            });
+        }
+        let quiet_since = polled_ns.map_or(0, |p| p.max(last_heard_ns));
+        if polled_ns.is_none() || now.saturating_sub(quiet_since) > SVIN_POLL_AFTER_NS {
+            link.write_all(&poll)
+                .map_err(|e| format!("NAV-SVIN poll: {e}"))?;
+            polled_ns = Some(now);
+        }
+        match link.read_chunk(&mut buf) {
+            ReadOutcome::Data(n) => {
+                let mut done = None;
+                framer.push(0, &buf[..n.min(buf.len())], &mut |ev, _| {
+                    let FramerEvent::Frame(Frame::Ubx(u)) = ev else {
+                        return;
+                    };
+                    if let Ok(UbxMessage::NavSvin(sv)) = nav::decode(u.class, u.id, u.payload) {
+                        // A poll's answer and the periodic output can carry the same epoch.
+                        if last.is_none_or(|l| l.itow_ms != sv.itow_ms) {
+                            progress(&sv);
+                        }
+                        last = Some(sv);
+                        if sv.valid && done.is_none() {
+                            done = Some(sv);
+                        }
+                    }
+                });
+                if last.is_some() {
+                    last_heard_ns = monotonic_ns();
+                }
+                if let Some(sv) = done {
+                    return Ok(sv);
+                }
+            }
+            ReadOutcome::Idle | ReadOutcome::Reopened => {}
+            ReadOutcome::Lost(m) => return Err(format!("waiting for the survey-in: {m}")),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

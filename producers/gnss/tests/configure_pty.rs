@@ -194,3 +194,126 @@ fn a_silent_receiver_times_out_plainly() {
         "the poll was sent"
     );
 }
+
+fn svin(itow_ms: u32, dur_s: u32, acc_01mm: u32, valid: bool, active: bool) -> Vec<u8> {
+    let sv = agriloc_gnss::nav::NavSvin {
+        version: 0,
+        itow_ms,
+        dur_s,
+        mean_ecef_cm: [402_346_512, 92_345_678, 474_123_456],
+        mean_ecef_hp_01mm: [3, -4, 5],
+        mean_acc_01mm: acc_01mm,
+        obs: dur_s,
+        valid,
+        active,
+    };
+    frame(0x01, 0x3B, &sv.to_payload())
+}
+
+/// A base surveying in: sends `script` one frame every 30 ms (its 1 Hz output, faster) once the
+/// host has polled, and answers each NAV-SVIN poll with `on_poll`. Returns how many polls it saw.
+fn fake_base(
+    mut master: TTYPort,
+    script: Vec<Vec<u8>>,
+    on_poll: Option<Vec<u8>>,
+    run_for: Duration,
+) -> mpsc::Receiver<usize> {
+    let (tx, rx) = mpsc::channel();
+    std::thread::spawn(move || {
+        let _ = master.set_timeout(Duration::from_millis(30));
+        let mut framer = Framer::new();
+        let mut buf = [0u8; 256];
+        let mut polls = 0;
+        let mut script = script.into_iter();
+        let end = Instant::now() + run_for;
+        while Instant::now() < end {
+            let n: usize = master.read(&mut buf).unwrap_or_default();
+            let mut answers = 0;
+            framer.push(0, &buf[..n], &mut |ev, _| {
+                if let FramerEvent::Frame(Frame::Ubx(u)) = ev
+                    && (u.class, u.id, u.payload.len()) == (0x01, 0x3B, 0)
+                {
+                    answers += 1;
+                }
+            });
+            polls += answers;
+            for _ in 0..answers {
+                if let Some(f) = &on_poll {
+                    let _ = master.write_all(f);
+                }
+            }
+            // The periodic output starts after the host's first poll, so the poll's answer
+            // comes first (as the host is waiting already).
+            if polls > 0
+                && let Some(f) = script.next()
+            {
+                let _ = master.write_all(&f);
+            }
+        }
+        let _ = tx.send(polls);
+    });
+    rx
+}
+
+#[test]
+fn wait_survey_reports_progress_until_the_survey_is_valid() {
+    let (master, mut link) = link();
+    let script = vec![
+        frame(0x01, 0x61, &[1, 2, 3, 4]), // other output is ignored
+        svin(1000, 1, 52_000, false, true),
+        svin(2000, 2, 31_000, false, true),
+        svin(3000, 3, 12_500, false, true),
+        svin(4000, 4, 9_800, true, false),
+    ];
+    // The poll's answer repeats the first report: it is shown once.
+    let polls = fake_base(
+        master,
+        script,
+        Some(svin(1000, 1, 52_000, false, true)),
+        Duration::from_secs(3),
+    );
+    let mut lines = Vec::new();
+    let sv = configure::wait_survey(&mut link, Duration::from_secs(20), &mut |sv| {
+        lines.push(sv.progress_line())
+    })
+    .unwrap();
+    assert_eq!((sv.dur_s, sv.valid, sv.mean_acc_01mm), (4, true, 9_800));
+    assert_eq!(
+        lines,
+        [
+            "survey-in 1 s, mean accuracy 5.200 m, 1 obs, valid 0, active 1",
+            "survey-in 2 s, mean accuracy 3.100 m, 2 obs, valid 0, active 1",
+            "survey-in 3 s, mean accuracy 1.250 m, 3 obs, valid 0, active 1",
+            "survey-in 4 s, mean accuracy 0.980 m, 4 obs, valid 1, active 0",
+        ]
+    );
+    assert!(
+        polls.recv_timeout(Duration::from_secs(20)).unwrap() >= 1,
+        "polled at once"
+    );
+}
+
+#[test]
+fn wait_survey_times_out_with_the_last_report_and_polls_a_quiet_receiver() {
+    let (master, mut link) = link();
+    // A base in fixed mode: answers polls with valid = 0, active = 0 and sends nothing else.
+    let polls = fake_base(
+        master,
+        vec![],
+        Some(svin(1000, 0, 0, false, false)),
+        Duration::from_secs(3),
+    );
+    let t = Instant::now();
+    let mut n = 0;
+    let e = configure::wait_survey(&mut link, Duration::from_secs(2), &mut |_| n += 1).unwrap_err();
+    assert!(t.elapsed() >= Duration::from_secs(2));
+    assert_eq!(n, 1, "the same epoch is reported once");
+    assert_eq!(
+        e,
+        "survey-in not valid after 2 s (last NAV-SVIN: survey-in 0 s, mean accuracy 0.000 m, 0 obs, valid 0, active 0)"
+    );
+    assert!(
+        polls.recv_timeout(Duration::from_secs(20)).unwrap() >= 2,
+        "polled again after 1.5 s of silence"
+    );
+}
