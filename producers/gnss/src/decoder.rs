@@ -11,6 +11,9 @@ use crate::framer::{Corruption, Frame, Framer, FramerEvent, FramerStats};
 use crate::geodesy::EnuResolver;
 use crate::nav::{self, DecodeError, NavSatSummary, NavSvin, UbxMessage};
 
+/// The study's RTK condition: at least this many satellites used above 40 dB-Hz.
+pub const RTK_MIN_SATS_GE40: u8 = 5;
+
 /// The binary stream of a gpsd test log: every leading line that starts with `#` is skipped
 /// (name, chipset, submitter, ...). Data without such a block is returned unchanged.
 pub fn skip_comment_header(data: &[u8]) -> &[u8] {
@@ -240,6 +243,11 @@ impl GnssDecoder {
             h.set_counter("sats_used", sat.used as i64);
             h.set_counter("sats_ge40dbhz", sat.cno_ge40 as i64);
             h.set_counter("sats_used_ge40dbhz", sat.used_cno_ge40 as i64);
+            // The study's RTK condition (on the rover's side: the base must see them too).
+            h.set_counter(
+                "rtk_ready",
+                i64::from(sat.used_cno_ge40 >= RTK_MIN_SATS_GE40),
+            );
         }
         if let Some(sv) = &self.svin {
             h.set_counter("svin_dur_s", sv.dur_s as i64);

@@ -397,6 +397,7 @@ mod tests {
         src.report(&mut h);
         for name in [
             "sats_used_ge40dbhz",
+            "rtk_ready",
             "svin_active",
             "capture_errors",
             "read_errors",

@@ -163,10 +163,44 @@ fn neo_m8p_log_frames_and_epochs() {
             "no HPPOSLLH in this log"
         );
     }
-    // The NAV-SAT summary reaches the health counters.
     let sat = d.sat().unwrap();
-    assert!(sat.num_svs > 0 && sat.used > 0 && sat.used <= sat.num_svs);
-    assert!(sat.cno_ge40 <= sat.num_svs);
+    assert_eq!(
+        (sat.num_svs, sat.used, sat.cno_ge40, sat.used_cno_ge40),
+        (21, 9, 0, 0)
+    );
+}
+
+/// The last NAV-SAT of each gpsd log, summarised: (listed, svUsed, C/N0 >= 40 dB-Hz, both).
+/// The expected values were computed independently of this crate, by a 30-line Python scan of
+/// the raw files (Fletcher check, then per satellite: cno = byte 2 of each 12-byte block,
+/// svUsed = bit 3 of its flags word at byte 8) over the last valid NAV-SAT frame, and agree
+/// with the audit's counts for m8p, m8n and zed-f9p-rtk.
+#[test]
+fn nav_sat_summaries_match_an_independent_count() {
+    for (name, want, rtk_ready) in [
+        ("gpsd/ublox-neo-m8p.log", (21, 9, 0, 0), 0),
+        ("gpsd/ublox-neo-m8n.log", (28, 14, 4, 4), 0),
+        ("gpsd/ublox-zed-f9p-rtk.log", (54, 19, 1, 0), 0),
+        ("gpsd/ublox-zed-f9p-hp.log", (45, 16, 0, 0), 0),
+        ("gpsd/ublox-f9p-rtcm.log", (45, 30, 27, 25), 1),
+    ] {
+        let (_, d, _) = decode(&read(name), 37);
+        let s = d.sat().unwrap();
+        assert_eq!(
+            (s.num_svs, s.used, s.cno_ge40, s.used_cno_ge40),
+            want,
+            "{name}"
+        );
+        // The study's RTK condition: at least five used satellites above 40 dB-Hz.
+        let mut h = <shm_types::Health as shm_types::Message>::zeroed();
+        d.report(&mut h);
+        assert_eq!(h.counter("rtk_ready"), Some(rtk_ready), "{name}");
+        assert_eq!(
+            h.counter("sats_used_ge40dbhz"),
+            Some(want.3 as i64),
+            "{name}"
+        );
+    }
 }
 
 #[test]
