@@ -76,6 +76,111 @@ fn link() -> (TTYPort, SerialLink) {
     (master, link)
 }
 
+/// Every configuration frame, written out from the u-blox M8 receiver description (UBX-13003221:
+/// CFG-PRT 0x06 0x00 UART layout, mode 0x08C0 = 8N1, inProto UBX 0x01 | RTCM3 0x20; CFG-RATE
+/// measRate/navRate/timeRef = GPS; CFG-MSG class, id, six port rates [DDC, UART1, UART2, USB,
+/// SPI, -]; CFG-TMODE3 40 bytes, mode 1 = survey-in, svinMinDur at 24, svinAccLimit at 28 in
+/// 0.1 mm; the RTCM3 output messages F5-05/4D/57/E6; CFG-DGNSS 3 = fixed; CFG-CFG saveMask
+/// 0xFFFF, deviceMask 0x17) with checksums computed by a separate Python script, not by
+/// this crate.
+const ROVER_FRAMES: [(&str, &str); 11] = [
+    ("MON-VER poll", "B5 62 0A 04 00 00 0E 34"),
+    (
+        "CFG-PRT UART1 115200 8N1 in UBX+RTCM3 out UBX",
+        "B5 62 06 00 14 00 01 00 00 00 C0 08 00 00 00 C2 01 00 21 00 01 00 00 00 00 00 C8 42",
+    ),
+    (
+        "CFG-RATE 200 ms, navRate 1, GPS time",
+        "B5 62 06 08 06 00 C8 00 01 00 01 00 DE 6A",
+    ),
+    (
+        "CFG-MSG NAV-PVT",
+        "B5 62 06 01 08 00 01 07 00 01 00 01 00 00 19 E4",
+    ),
+    (
+        "CFG-MSG NAV-HPPOSLLH",
+        "B5 62 06 01 08 00 01 14 00 01 00 01 00 00 26 3F",
+    ),
+    (
+        "CFG-MSG NAV-RELPOSNED",
+        "B5 62 06 01 08 00 01 3C 00 01 00 01 00 00 4E 57",
+    ),
+    (
+        "CFG-MSG NAV-SAT",
+        "B5 62 06 01 08 00 01 35 00 01 00 01 00 00 47 26",
+    ),
+    (
+        "CFG-MSG NAV-EOE",
+        "B5 62 06 01 08 00 01 61 00 01 00 01 00 00 73 5A",
+    ),
+    (
+        "CFG-MSG RXM-RTCM",
+        "B5 62 06 01 08 00 02 32 00 01 00 01 00 00 45 19",
+    ),
+    ("CFG-DGNSS mode 3", "B5 62 06 70 04 00 03 00 00 00 7D 64"),
+    (
+        "CFG-CFG save",
+        "B5 62 06 09 0D 00 00 00 00 00 FF FF 00 00 00 00 00 00 17 31 BF",
+    ),
+];
+const BASE_FRAMES: [(&str, &str); 11] = [
+    ("MON-VER poll", "B5 62 0A 04 00 00 0E 34"),
+    (
+        "CFG-PRT UART1 115200 8N1 in UBX out UBX+RTCM3",
+        "B5 62 06 00 14 00 01 00 00 00 C0 08 00 00 00 C2 01 00 01 00 21 00 00 00 00 00 C8 02",
+    ),
+    (
+        "CFG-RATE 1000 ms",
+        "B5 62 06 08 06 00 E8 03 01 00 01 00 01 39",
+    ),
+    (
+        "CFG-TMODE3 survey-in min 120 s, limit 1 m (10000 x 0.1 mm)",
+        "B5 62 06 71 28 00 00 00 01 00 00 00 00 00 00 00 00 00 00 00 00 00 00 00 00 00 00 00 00 00 78 00 00 00 10 27 00 00 00 00 00 00 00 00 00 00 4F A6",
+    ),
+    (
+        "CFG-MSG RTCM3 1005 (F5-05)",
+        "B5 62 06 01 08 00 F5 05 00 01 00 01 00 00 0B 76",
+    ),
+    (
+        "CFG-MSG RTCM3 1077 (F5-4D)",
+        "B5 62 06 01 08 00 F5 4D 00 01 00 01 00 00 53 6E",
+    ),
+    (
+        "CFG-MSG RTCM3 1087 (F5-57)",
+        "B5 62 06 01 08 00 F5 57 00 01 00 01 00 00 5D B4",
+    ),
+    (
+        "CFG-MSG RTCM3 1230 (F5-E6)",
+        "B5 62 06 01 08 00 F5 E6 00 01 00 01 00 00 EC 9D",
+    ),
+    (
+        "CFG-MSG NAV-SVIN",
+        "B5 62 06 01 08 00 01 3B 00 01 00 01 00 00 4D 50",
+    ),
+    (
+        "CFG-MSG NAV-PVT",
+        "B5 62 06 01 08 00 01 07 00 01 00 01 00 00 19 E4",
+    ),
+    (
+        "CFG-CFG save",
+        "B5 62 06 09 0D 00 00 00 00 00 FF FF 00 00 00 00 00 00 17 31 BF",
+    ),
+];
+
+fn hex(s: &str) -> Vec<u8> {
+    s.split_whitespace()
+        .map(|b| u8::from_str_radix(b, 16).unwrap())
+        .collect()
+}
+
+/// The receiver saw exactly the spec's frames, in order.
+fn assert_frames(got: &[Vec<u8>], want: &[(&str, &str)]) {
+    assert_eq!(got.len(), want.len(), "frame count");
+    for (i, (g, (name, bytes))) in got.iter().zip(want).enumerate() {
+        assert_eq!(*g, hex(bytes), "frame {} ({name})", i + 1);
+    }
+}
+
 fn frames(steps: &[Step]) -> Vec<Vec<u8>> {
     steps.iter().map(|s| s.frame.clone()).collect()
 }
@@ -97,43 +202,39 @@ fn rover_configuration_sends_the_exact_frames_and_waits_for_each_ack() {
     })
     .unwrap();
     let got = got.recv_timeout(Duration::from_secs(20)).unwrap();
-    assert_eq!(
-        got,
-        frames(&steps),
-        "the receiver saw exactly these frames, in order"
-    );
+    assert_frames(&got, &ROVER_FRAMES);
     assert_eq!(answers.len(), steps.len());
     assert_eq!(
         answers[0].1,
         Answer::Version("ROM CORE 3.0 / 00080000 / FWVER=HPG 1.40REF".into())
     );
     assert!(answers[1..].iter().all(|(_, a)| *a == Answer::Ack));
-    // Spot checks of the bytes on the wire (verified frames from sensors.md).
-    assert_eq!(
-        got[2],
-        [
-            0xB5, 0x62, 0x06, 0x08, 0x06, 0x00, 0xC8, 0x00, 0x01, 0x00, 0x01, 0x00, 0xDE, 0x6A
-        ]
+}
+
+#[test]
+fn base_configuration_sends_the_spec_frames_and_waits_for_each_ack() {
+    let steps = configure::base_steps(&BaseOptions {
+        current_baud: 115_200,
+        baud: 115_200,
+        mode: BaseMode::SurveyIn {
+            min_duration_s: 120,
+            accuracy_limit_m: 1.0,
+        },
+        save: true,
+    })
+    .unwrap();
+    let (master, mut link) = link();
+    let got = fake_receiver(master, frames(&steps), |_| Some(true));
+    let mut acks = 0;
+    run_steps(&mut link, &steps, Duration::from_secs(3), &mut |_, _, a| {
+        acks += usize::from(*a == Answer::Ack)
+    })
+    .unwrap();
+    assert_frames(
+        &got.recv_timeout(Duration::from_secs(20)).unwrap(),
+        &BASE_FRAMES,
     );
-    assert_eq!(
-        got[3],
-        [
-            0xB5, 0x62, 0x06, 0x01, 0x08, 0x00, 0x01, 0x07, 0x00, 0x01, 0x00, 0x01, 0x00, 0x00,
-            0x19, 0xE4
-        ]
-    );
-    // CFG-PRT: UART1, 8N1, 115200, in UBX+RTCM3 (0x21), out UBX.
-    assert_eq!(
-        &got[1][6..26],
-        &[
-            1, 0, 0, 0, 0xC0, 0x08, 0, 0, 0x00, 0xC2, 0x01, 0x00, 0x21, 0, 0x01, 0, 0, 0, 0, 0
-        ]
-    );
-    assert_eq!(
-        got.last().unwrap()[..4],
-        [0xB5, 0x62, 0x06, 0x09],
-        "saved to flash last"
-    );
+    assert_eq!(acks, steps.len() - 1, "all but MON-VER are acknowledged");
 }
 
 #[test]
@@ -190,7 +291,7 @@ fn a_silent_receiver_times_out_plainly() {
     );
     assert_eq!(
         got.recv_timeout(Duration::from_secs(20)).unwrap(),
-        frames(&steps)[..1].to_vec(),
+        [hex(ROVER_FRAMES[0].1)],
         "the poll was sent"
     );
 }
