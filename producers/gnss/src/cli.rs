@@ -276,7 +276,9 @@ fn configure(target: ConfigureTarget) -> Result<(), String> {
         Duration::from_millis(port.timeout_ms),
         &mut |i, step, answer| match answer {
             Answer::Ack => println!("[{}/{n}] {}: ACK", i + 1, step.name),
-            Answer::Version(v) => println!("[{}/{n}] {}: {v}", i + 1, step.name),
+            Answer::Version(v) | Answer::Verified(v) => {
+                println!("[{}/{n}] {}: {v}", i + 1, step.name)
+            }
         },
     )?;
     println!("{}: configured ({n} steps acknowledged)", port.device);

@@ -367,10 +367,62 @@ pub enum Answer {
     Ack,
     /// MON-VER: software, hardware, extensions.
     Version(String),
+    /// A baud-rate change whose ACK was lost in the switch, confirmed by polling CFG-PRT at the
+    /// new rate (what the receiver now reports).
+    Verified(String),
+}
+
+/// CFG-PRT poll for UART1 (the receiver answers with that port's configuration).
+pub fn cfg_prt_poll_uart1() -> Vec<u8> {
+    hand_framed(0x06, 0x00, &[1])
+}
+
+/// Recognises a frame (class, id, payload) as a step's answer or its refusal.
+type Matcher<'a> = dyn FnMut(u8, u8, &[u8]) -> Option<Result<Answer, String>> + 'a;
+
+/// Reads until `matcher` recognises a frame (its answer or refusal) or `timeout` passes
+/// (`Ok(None)`); a lost link is an error.
+fn wait_answer(
+    link: &mut dyn ByteLink,
+    framer: &mut Framer,
+    timeout: Duration,
+    label: &str,
+    matcher: &mut Matcher<'_>,
+) -> Result<Option<Answer>, String> {
+    let mut buf = [0u8; 1024];
+    let timeout_ns = u64::try_from(timeout.as_nanos()).unwrap_or(u64::MAX);
+    let deadline = monotonic_ns().saturating_add(timeout_ns);
+    loop {
+        if monotonic_ns() > deadline {
+            return Ok(None);
+        }
+        match link.read_chunk(&mut buf) {
+            ReadOutcome::Data(n) => {
+                let mut answer = None;
+                framer.push(0, &buf[..n.min(buf.len())], &mut |ev, _| {
+                    let FramerEvent::Frame(Frame::Ubx(u)) = ev else {
+                        return;
+                    };
+                    if answer.is_none() {
+                        answer = matcher(u.class, u.id, u.payload);
+                    }
+                });
+                if let Some(a) = answer {
+                    return a.map(Some);
+                }
+            }
+            ReadOutcome::Idle | ReadOutcome::Reopened => {}
+            ReadOutcome::Lost(m) => return Err(format!("{label}: {m}")),
+        }
+    }
 }
 
 /// Sends each step and waits up to `timeout` for its answer; `progress` is told each result.
 /// Stops at the first NAK, timeout or I/O error with a message naming the step.
+///
+/// A step that changes the baud rate switches the host side right after its frame is written;
+/// its ACK may then be lost or garbled (the receiver changes rate around it), so a missing ACK
+/// on that one step is checked instead by polling CFG-PRT at the new rate.
 pub fn run_steps(
     link: &mut dyn ByteLink,
     steps: &[Step],
@@ -378,7 +430,6 @@ pub fn run_steps(
     progress: &mut dyn FnMut(usize, &Step, &Answer),
 ) -> Result<(), String> {
     let mut framer = Framer::new();
-    let mut buf = [0u8; 1024];
     for (i, step) in steps.iter().enumerate() {
         let label = format!("step {}/{} {}", i + 1, steps.len(), step.name);
         link.write_all(&step.frame)
@@ -386,56 +437,89 @@ pub fn run_steps(
         if let Some(b) = step.switch_baud {
             link.set_baud(b).map_err(|e| format!("{label}: {e}"))?;
         }
-        let timeout_ns = u64::try_from(timeout.as_nanos()).unwrap_or(u64::MAX);
-        let deadline = monotonic_ns().saturating_add(timeout_ns);
-        let mut answer: Option<Result<Answer, String>> = None;
-        while answer.is_none() {
-            if monotonic_ns() > deadline {
+        let expect = step.expect;
+        let answer = wait_answer(
+            link,
+            &mut framer,
+            timeout,
+            &label,
+            &mut |class, id, payload| match (nav::decode(class, id, payload), expect) {
+                (Ok(UbxMessage::AckAck { class, id }), Expect::Ack { class: c, id: d })
+                    if (class, id) == (c, d) =>
+                {
+                    Some(Ok(Answer::Ack))
+                }
+                (Ok(UbxMessage::AckNak { class, id }), Expect::Ack { class: c, id: d })
+                    if (class, id) == (c, d) =>
+                {
+                    Some(Err(format!(
+                        "{label}: the receiver answered ACK-NAK: it refused {} (unsupported on this firmware, or a NEO-M8P-0 that cannot be a base?)",
+                        MsgName(class, id)
+                    )))
+                }
+                (Ok(UbxMessage::MonVer(v)), Expect::MonVer) => {
+                    let mut s = format!("{} / {}", v.software, v.hardware);
+                    for e in v.extensions() {
+                        s.push_str(" / ");
+                        s.push_str(e);
+                    }
+                    Some(Ok(Answer::Version(s)))
+                }
+                _ => None,
+            },
+        )?;
+        let answer = match (answer, step.switch_baud) {
+            (Some(a), _) => a,
+            (None, Some(baud)) => {
+                // What arrived around the switch is garbage that may hold a false frame start
+                // (a long false length would swallow the next answers): drop it.
+                framer = Framer::new();
+                verify_baud(link, baud, timeout, &label)?
+            }
+            (None, None) => {
                 return Err(format!(
                     "{label}: no answer within {} ms (receiver not connected, wrong baud rate, or not a u-blox receiver)",
                     timeout.as_millis()
                 ));
             }
-            match link.read_chunk(&mut buf) {
-                ReadOutcome::Data(n) => {
-                    framer.push(0, &buf[..n.min(buf.len())], &mut |ev, _| {
-                        let FramerEvent::Frame(Frame::Ubx(u)) = ev else { return };
-                        if answer.is_some() {
-                            return;
-                        }
-                        match (nav::decode(u.class, u.id, u.payload), step.expect) {
-                            (Ok(UbxMessage::AckAck { class, id }), Expect::Ack { class: c, id: d }) if (class, id) == (c, d) => {
-                                answer = Some(Ok(Answer::Ack));
-                            }
-                            (Ok(UbxMessage::AckNak { class, id }), Expect::Ack { class: c, id: d }) if (class, id) == (c, d) => {
-                                answer = Some(Err(format!(
-                                    "{label}: the receiver answered ACK-NAK: it refused {} (unsupported on this firmware, or a NEO-M8P-0 that cannot be a base?)",
-                                    MsgName(class, id)
-                                )));
-                            }
-                            (Ok(UbxMessage::MonVer(v)), Expect::MonVer) => {
-                                let mut s = format!("{} / {}", v.software, v.hardware);
-                                for e in v.extensions() {
-                                    s.push_str(" / ");
-                                    s.push_str(e);
-                                }
-                                answer = Some(Ok(Answer::Version(s)));
-                            }
-                            _ => {}
-                        }
-                    });
-                }
-                ReadOutcome::Idle | ReadOutcome::Reopened => {}
-                ReadOutcome::Lost(m) => return Err(format!("{label}: {m}")),
-            }
-        }
-        match answer {
-            Some(Ok(a)) => progress(i, step, &a),
-            Some(Err(e)) => return Err(e),
-            None => {}
-        }
+        };
+        progress(i, step, &answer);
     }
     Ok(())
+}
+
+/// After a rate change without its ACK: poll CFG-PRT at the new rate; the receiver must answer
+/// there, reporting that rate.
+fn verify_baud(
+    link: &mut dyn ByteLink,
+    baud: u32,
+    timeout: Duration,
+    label: &str,
+) -> Result<Answer, String> {
+    // Bytes garbled by the switch may hold a false frame start: begin afresh.
+    let mut framer = Framer::new();
+    link.write_all(&cfg_prt_poll_uart1())
+        .map_err(|e| format!("{label}: CFG-PRT poll: {e}"))?;
+    let got = wait_answer(link, &mut framer, timeout, label, &mut |class, id, p| {
+        // The answer is the 20-byte UART1 configuration: baudRate at offset 8.
+        ((class, id) == (0x06, 0x00) && p.len() == 20 && p[0] == 1).then(|| {
+            Ok(Answer::Verified(
+                u32::from_le_bytes([p[8], p[9], p[10], p[11]]).to_string(),
+            ))
+        })
+    })?;
+    match got {
+        Some(Answer::Verified(b)) if b == baud.to_string() => Ok(Answer::Verified(format!(
+            "no ACK across the rate change; a CFG-PRT poll at {baud} Bd confirms UART1 runs at {baud} Bd"
+        ))),
+        Some(Answer::Verified(b)) => Err(format!(
+            "{label}: after the rate change the receiver reports UART1 at {b} Bd, not {baud} Bd"
+        )),
+        _ => Err(format!(
+            "{label}: no ACK, and no answer at {baud} Bd to a CFG-PRT poll within {} ms (the receiver did not switch, or the port is not UART1)",
+            timeout.as_millis()
+        )),
+    }
 }
 
 /// Wait this long without a NAV-SVIN before polling for one.
@@ -560,6 +644,7 @@ mod tests {
             hex("B5 62 06 09 0D 00 00 00 00 00 FF FF 00 00 00 00 00 00 17 31 BF")
         );
         assert_eq!(cfg_dgnss(3), hex("B5 62 06 70 04 00 03 00 00 00 7D 64"));
+        assert_eq!(cfg_prt_poll_uart1(), hex("B5 62 06 00 01 00 01 08 22"));
         assert_eq!(
             UbxPacketRequest::request_for::<MonVer>()
                 .into_packet_bytes()
@@ -643,5 +728,175 @@ mod tests {
         .unwrap();
         assert_eq!(b.len(), 10);
         assert_eq!(b[4].frame, cfg_msg(0xF5, 0x05, PORT_RATES));
+    }
+
+    /// A receiver behind a UART whose two ends must agree on the rate: bytes sent at a rate
+    /// the other end does not use arrive garbled. It ACKs CFG-PRT at the old rate, then
+    /// switches (if `switches`), so the host, already at the new rate, sees garbage.
+    struct UartReceiver {
+        host_baud: u32,
+        rx_baud: u32,
+        switches: bool,
+        ack_after_switch: bool,
+        pending: std::collections::VecDeque<(u32, Vec<u8>)>,
+        log: Vec<String>,
+    }
+
+    impl UartReceiver {
+        fn new(baud: u32, switches: bool) -> Self {
+            Self {
+                host_baud: baud,
+                rx_baud: baud,
+                switches,
+                ack_after_switch: false,
+                pending: Default::default(),
+                log: Vec::new(),
+            }
+        }
+    }
+
+    impl ByteLink for UartReceiver {
+        fn read_chunk(&mut self, buf: &mut [u8]) -> ReadOutcome {
+            let Some((baud, mut bytes)) = self.pending.pop_front() else {
+                std::thread::sleep(Duration::from_millis(1));
+                return ReadOutcome::Idle;
+            };
+            if baud != self.host_baud {
+                // A rate mismatch: framing errors and wrong bits, not the frame.
+                bytes = bytes.iter().map(|b| b.rotate_left(3) ^ 0x5A).collect();
+                bytes.splice(0..0, [0xB5, 0x62, 0x06, 0x00, 0xFF, 0x07]); // a false header
+            }
+            buf[..bytes.len()].copy_from_slice(&bytes);
+            ReadOutcome::Data(bytes.len())
+        }
+        fn write_all(&mut self, f: &[u8]) -> Result<(), String> {
+            let (class, id, len) = (f[2], f[3], u16::from_le_bytes([f[4], f[5]]));
+            self.log
+                .push(format!("write {class:02X}-{id:02X} at {}", self.host_baud));
+            if self.host_baud != self.rx_baud {
+                return Ok(()); // the receiver cannot read it
+            }
+            let mut out = [0u8; 64];
+            match (class, id, len) {
+                (0x06, 0x00, 20) => {
+                    let n = write_ubx(&mut out, 0x05, 0x01, &[class, id]).unwrap();
+                    let new_baud = u32::from_le_bytes(f[14..18].try_into().unwrap());
+                    if self.ack_after_switch {
+                        self.rx_baud = new_baud;
+                    }
+                    self.pending.push_back((self.rx_baud, out[..n].to_vec()));
+                    if self.switches {
+                        self.rx_baud = new_baud;
+                    }
+                }
+                (0x06, 0x00, 1) => {
+                    let prt = cfg_prt_uart1(self.rx_baud, InProtoMask::UBLOX, OutProtoMask::UBLOX);
+                    self.pending.push_back((self.rx_baud, prt));
+                }
+                (0x0A, 0x04, 0) => {
+                    let mut p = [0u8; 40];
+                    p[..8].copy_from_slice(b"ROM CORE");
+                    let n = write_ubx(&mut out, 0x0A, 0x04, &p).unwrap();
+                    self.pending.push_back((self.rx_baud, out[..n].to_vec()));
+                }
+                _ => {
+                    let n = write_ubx(&mut out, 0x05, 0x01, &[class, id]).unwrap();
+                    self.pending.push_back((self.rx_baud, out[..n].to_vec()));
+                }
+            }
+            Ok(())
+        }
+        fn set_baud(&mut self, baud: u32) -> Result<(), String> {
+            self.log.push(format!("host to {baud}"));
+            self.host_baud = baud;
+            Ok(())
+        }
+    }
+
+    fn rover_9600_to_115200() -> Vec<Step> {
+        rover_steps(&RoverOptions {
+            current_baud: 9600,
+            baud: 115_200,
+            rate_hz: 5.0,
+            save: false,
+        })
+        .unwrap()
+    }
+
+    #[test]
+    fn a_garbled_ack_at_the_baud_switch_is_verified_by_a_poll_at_the_new_rate() {
+        let steps = rover_9600_to_115200();
+        let mut rx = UartReceiver::new(9600, true);
+        let mut answers = Vec::new();
+        run_steps(
+            &mut rx,
+            &steps,
+            Duration::from_millis(300),
+            &mut |i, _, a| answers.push((i, a.clone())),
+        )
+        .unwrap();
+        assert_eq!(answers.len(), steps.len());
+        assert_eq!(
+            answers[1].1,
+            Answer::Verified(
+                "no ACK across the rate change; a CFG-PRT poll at 115200 Bd confirms UART1 runs at 115200 Bd"
+                    .into()
+            )
+        );
+        assert!(answers[2..].iter().all(|(_, a)| *a == Answer::Ack));
+        assert_eq!(
+            rx.log[..5],
+            [
+                "write 0A-04 at 9600",
+                "write 06-00 at 9600",
+                "host to 115200",
+                "write 06-00 at 115200", // the poll
+                "write 06-08 at 115200",
+            ]
+        );
+        assert_eq!(rx.rx_baud, 115_200);
+    }
+
+    #[test]
+    fn a_receiver_that_did_not_switch_fails_the_baud_step_plainly() {
+        let steps = rover_9600_to_115200();
+        let mut rx = UartReceiver::new(9600, false);
+        let e = run_steps(
+            &mut rx,
+            &steps,
+            Duration::from_millis(200),
+            &mut |_, _, _| {},
+        )
+        .unwrap_err();
+        assert!(
+            e.starts_with("step 2/10 CFG-PRT UART1 115200 Bd")
+                && e.contains("no ACK, and no answer at 115200 Bd to a CFG-PRT poll within 200 ms"),
+            "{e}"
+        );
+    }
+
+    /// The ACK does arrive at the new rate (the receiver switched before answering): no poll.
+    #[test]
+    fn an_ack_at_the_new_rate_needs_no_poll() {
+        let steps = rover_9600_to_115200();
+        let mut rx = UartReceiver::new(9600, true);
+        rx.ack_after_switch = true;
+        let mut answers = Vec::new();
+        run_steps(
+            &mut rx,
+            &steps,
+            Duration::from_millis(300),
+            &mut |_, _, a| answers.push(a.clone()),
+        )
+        .unwrap();
+        assert!(
+            answers[1..].iter().all(|a| *a == Answer::Ack),
+            "{answers:?}"
+        );
+        assert_eq!(
+            rx.log[3], "write 06-08 at 115200",
+            "no CFG-PRT poll: {:?}",
+            rx.log
+        );
     }
 }
