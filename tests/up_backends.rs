@@ -164,6 +164,10 @@ fn up_runs_gnss_on_a_serial_device_and_the_i2c_and_gpio_sensors_from_captures() 
         let n = fc[format!("{s}_received")].as_u64().unwrap_or(0);
         assert!(n >= 10, "fusion received {n} {s} samples: {fc}");
     }
+    // ... and the GNSS fixes from the serial device were fused, not only received.
+    let fused = fc["gnss_pos_fused"].as_u64().unwrap_or(0);
+    assert!(fused > 0, "no GNSS position fused: {fc}");
+    assert_eq!(fc["gnss_without_position"].as_u64(), Some(0), "{fc}");
     // No ground truth in a pipeline without a simulated sensor.
     assert!(
         j["services"]["sim/truth"]["samples"].as_u64().unwrap_or(0) == 0,
