@@ -369,6 +369,69 @@ mod tests {
         );
     }
 
+    fn nav_frame(id: u8, payload: &[u8]) -> Vec<u8> {
+        let mut f = vec![0u8; payload.len() + 8];
+        let n = write_ubx(&mut f, CLASS_NAV, id, payload).unwrap();
+        f.truncate(n);
+        f
+    }
+
+    /// An epoch's measurement time is the first byte of its first NAV message, also when that
+    /// message is one we do not decode (NAV-DOP, NAV-POSECEF before NAV-PVT, as an M8 sends
+    /// them when so configured); a NAV message of unknown layout neither opens nor splits one.
+    #[test]
+    fn an_undecoded_nav_message_before_nav_pvt_marks_the_epoch_start() {
+        let itow = 345_600_200u32;
+        let mut dop = [0u8; 18];
+        dop[..4].copy_from_slice(&itow.to_le_bytes());
+        let mut posecef = [0u8; 20];
+        posecef[..4].copy_from_slice(&itow.to_le_bytes());
+        let mut hpposecef = [0u8; 28];
+        hpposecef[4..8].copy_from_slice(&itow.to_le_bytes());
+        // NAV-PL (01-62): its iTOW is not at offset 0; the garbage there must be ignored.
+        let pl = [0xEEu8; 52];
+        let eoe = nav_frame(crate::nav::ID_NAV_EOE, &itow.to_le_bytes());
+        let run = |frames: &[(u64, Vec<u8>)]| {
+            let mut d = GnssDecoder::new(
+                EpochConfig::default(),
+                EnuResolver::new(OriginMode::FirstFix),
+            );
+            let mut fixes = Vec::new();
+            for (t, f) in frames {
+                d.feed(*t, f, &mut |e| fixes.push(e.fix), &mut |_| {});
+            }
+            d.flush(&mut |e| fixes.push(e.fix));
+            fixes
+        };
+        let fixes = run(&[
+            (1_000_000_000, nav_frame(0x04, &dop)),
+            (1_001_000_000, nav_frame(0x62, &pl)),
+            (1_002_000_000, nav_frame(0x01, &posecef)),
+            (1_003_000_000, nav_frame(0x13, &hpposecef)),
+            (1_005_000_000, pvt_frame(itow, 0x01)),
+            (1_006_000_000, eoe.clone()),
+        ]);
+        assert_eq!(fixes.len(), 1, "one epoch, not split by NAV-PL");
+        assert_eq!(fixes[0].itow_ms, itow);
+        assert!(fixes[0].has(GnssFix::FLAG_CLOSED_BY_EOE));
+        // 100 ms receiver latency before the NAV-DOP's first byte.
+        assert_eq!(fixes[0].header.t_meas_ns, 900_000_000);
+        // Without them the epoch starts at NAV-PVT.
+        let fixes = run(&[(1_005_000_000, pvt_frame(itow, 0x01)), (1_006_000_000, eoe)]);
+        assert_eq!(fixes[0].header.t_meas_ns, 905_000_000);
+        assert_eq!(crate::nav::nav_itow_ms(CLASS_NAV, 0x62, &pl), None);
+        assert_eq!(
+            crate::nav::nav_itow_ms(0x02, 0x32, &dop),
+            None,
+            "not NAV class"
+        );
+        assert_eq!(
+            crate::nav::nav_itow_ms(CLASS_NAV, 0x04, &dop[..3]),
+            None,
+            "too short"
+        );
+    }
+
     /// Every epoch counter reaches the health report, not only some of them.
     #[test]
     fn every_epoch_counter_is_reported() {

@@ -359,10 +359,12 @@ pub enum UbxMessage<'a> {
     },
     MonVer(MonVer<'a>),
     RxmRtcm(RxmRtcm),
-    /// A valid frame we do not decode (NAV-DOP, NAV-TIMEGPS, ...).
+    /// A valid frame we do not decode (NAV-DOP, NAV-TIMEGPS, ...), with its iTOW when it is
+    /// a NAV message whose layout we know (see [`nav_itow_ms`]).
     Other {
         class: u8,
         id: u8,
+        itow_ms: Option<u32>,
     },
 }
 
@@ -376,9 +378,35 @@ impl UbxMessage<'_> {
             Self::NavSat(s) => Some(s.itow_ms),
             Self::NavSvin(s) => Some(s.itow_ms),
             Self::NavEoe { itow_ms } => Some(*itow_ms),
+            Self::Other { itow_ms, .. } => *itow_ms,
             _ => None,
         }
     }
+}
+
+/// The iTOW of a NAV message we do not otherwise decode, so that an epoch opens (and takes its
+/// first-byte time) at the first NAV message of the epoch even when NAV-DOP or NAV-POSECEF come
+/// before NAV-PVT. Only the layouts of the u-blox M8/F9 descriptions are read: iTOW at offset 0
+/// for most, at offset 4 after a version byte for HPPOSECEF, HPPOSLLH, ODO, RELPOSNED and SVIN.
+/// Anything else (NAV-PL, NAV-EELL, newer or unknown messages) gives none: a wrong offset would
+/// read a false iTOW and split an epoch.
+pub fn nav_itow_ms(class: u8, id: u8, payload: &[u8]) -> Option<u32> {
+    if class != CLASS_NAV {
+        return None;
+    }
+    let offset = match id {
+        // POSECEF, POSLLH, STATUS, DOP, ATT, SOL, PVT, VELECEF, VELNED, TIMEGPS, TIMEUTC, CLOCK,
+        // TIMEGLO, TIMEBDS, TIMEGAL, TIMELS, SVINFO, DGPS, SBAS, ORB, SAT, COV, GEOFENCE,
+        // SLAS, SIG, AOPSTATUS, EOE.
+        0x01 | 0x02 | 0x03 | 0x04 | 0x05 | 0x06 | 0x07 | 0x11 | 0x12 | 0x20 | 0x21 | 0x22
+        | 0x23 | 0x24 | 0x25 | 0x26 | 0x30 | 0x31 | 0x32 | 0x34 | 0x35 | 0x36 | 0x39 | 0x42
+        | 0x43 | 0x60 | 0x61 => 0,
+        // HPPOSECEF, HPPOSLLH, ODO, SVIN, RELPOSNED.
+        0x13 | 0x14 | 0x09 | 0x3B | 0x3C => 4,
+        _ => return None,
+    };
+    let b = payload.get(offset..offset + 4)?;
+    Some(u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
 }
 
 /// A checksum-valid frame whose content is not what its class/id promise.
@@ -696,7 +724,11 @@ pub fn decode(class: u8, id: u8, payload: &[u8]) -> Result<UbxMessage<'_>, Decod
                 msg_type: r.msg_type(),
             }))
         }
-        _ => Ok(UbxMessage::Other { class, id }),
+        _ => Ok(UbxMessage::Other {
+            class,
+            id,
+            itow_ms: nav_itow_ms(class, id, payload),
+        }),
     }
 }
 
@@ -964,7 +996,11 @@ mod tests {
         ));
         assert_eq!(
             decode(0x01, 0x04, &[0; 18]),
-            Ok(UbxMessage::Other { class: 1, id: 4 })
+            Ok(UbxMessage::Other {
+                class: 1,
+                id: 4,
+                itow_ms: Some(0)
+            })
         );
     }
 
