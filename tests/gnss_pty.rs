@@ -511,3 +511,115 @@ fn a_hw_capture_replays_to_the_same_fixes_and_spacing() {
     );
     let _ = std::fs::remove_file(&capture);
 }
+
+/// `agriloc gnss configure base --device PTY --wait-survey` end to end: a fake base on the
+/// master side acknowledges every configuration frame, answers the MON-VER poll, then (once
+/// polled for NAV-SVIN) reports a survey-in converging to valid; the command prints each step,
+/// the progress lines, and exits 0.
+#[test]
+fn configure_base_wait_survey_prints_progress_until_valid() {
+    use agriloc_gnss::framer::{Frame, Framer, FramerEvent, write_ubx};
+    use agriloc_gnss::nav::NavSvin;
+    let pty = Pty::open();
+    let fd = pty.master;
+    let slave = pty.slave_path.clone();
+    let frame = |class: u8, id: u8, p: &[u8]| {
+        let mut f = vec![0u8; p.len() + 8];
+        let n = write_ubx(&mut f, class, id, p).unwrap();
+        f.truncate(n);
+        f
+    };
+    let svin = |itow_ms: u32, dur_s: u32, acc_01mm: u32, valid: bool| {
+        let sv = NavSvin {
+            version: 0,
+            itow_ms,
+            dur_s,
+            mean_ecef_cm: [0; 3],
+            mean_ecef_hp_01mm: [0; 3],
+            mean_acc_01mm: acc_01mm,
+            obs: dur_s,
+            valid,
+            active: !valid,
+        };
+        frame(0x01, 0x3B, &sv.to_payload())
+    };
+    let mut script = vec![
+        svin(1000, 10, 40_000, false),
+        svin(2000, 20, 15_000, false),
+        svin(3000, 30, 9_500, true),
+    ]
+    .into_iter();
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let stop2 = stop.clone();
+    let fake = std::thread::spawn(move || {
+        let mut framer = Framer::new();
+        let mut buf = [0u8; 512];
+        let mut surveying = false;
+        let mut cfg_frames = 0;
+        while !stop2.load(std::sync::atomic::Ordering::Relaxed) {
+            // SAFETY: the test's master fd (non-blocking), valid until the Pty is dropped,
+            // which happens after this thread is joined.
+            let n = unsafe { libc::read(fd, buf.as_mut_ptr().cast(), buf.len()) };
+            let mut replies = Vec::new();
+            if n > 0 {
+                framer.push(0, &buf[..n as usize], &mut |ev, _| {
+                    let FramerEvent::Frame(Frame::Ubx(u)) = ev else {
+                        return;
+                    };
+                    match (u.class, u.id, u.payload.len()) {
+                        (0x0A, 0x04, 0) => {
+                            let mut p = vec![0u8; 40];
+                            p[..12].copy_from_slice(b"ROM CORE 3.0");
+                            p[30..38].copy_from_slice(b"00080000");
+                            replies.push(frame(0x0A, 0x04, &p));
+                        }
+                        (0x01, 0x3B, 0) => surveying = true,
+                        (0x06, id, _) => {
+                            cfg_frames += 1;
+                            replies.push(frame(0x05, 0x01, &[0x06, id]));
+                        }
+                        _ => {}
+                    }
+                });
+            }
+            if surveying && let Some(f) = script.next() {
+                replies.push(f);
+            }
+            for r in replies {
+                pty.write(&r);
+            }
+            std::thread::sleep(Duration::from_millis(10)); // the receiver's pace
+        }
+        (pty, cfg_frames)
+    });
+    let out = Command::new(env!("CARGO_BIN_EXE_agriloc"))
+        .args(["gnss", "configure", "base", "--device", &slave])
+        .args(["--survey-min-s", "30", "--wait-survey", "--timeout", "30"])
+        .output()
+        .unwrap();
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let (_pty, cfg_frames) = fake.join().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(cfg_frames, 10, "every CFG frame of the base list: {text}");
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(
+        lines[0],
+        "[1/11] MON-VER poll (is a u-blox receiver answering?): ROM CORE 3.0 / 00080000"
+    );
+    assert!(lines[1..11].iter().all(|l| l.ends_with(": ACK")), "{text}");
+    assert_eq!(
+        lines[11..],
+        [
+            format!("{slave}: configured (11 steps acknowledged)").as_str(),
+            "survey-in 10 s, mean accuracy 4.000 m, 10 obs, valid 0, active 1",
+            "survey-in 20 s, mean accuracy 1.500 m, 20 obs, valid 0, active 1",
+            "survey-in 30 s, mean accuracy 0.950 m, 30 obs, valid 1, active 0",
+            format!("{slave}: survey-in done: valid after 30 s, mean accuracy 0.950 m").as_str(),
+        ]
+    );
+}
