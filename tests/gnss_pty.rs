@@ -341,8 +341,10 @@ fn hw_producer_reopens_a_replugged_receiver_behind_a_symlink() {
         f.len() >= 5
     });
 
-    // Unplug: the node goes away; the producer's reopen attempts fail until the symlink
-    // names the new node.
+    // Unplug: the name goes away with the node (removed first, so that a pty another process
+    // opens meanwhile, which may reuse the node's number, is never reached through it); the
+    // producer's reopen attempts fail until the name points at the new node.
+    std::fs::remove_file(&link).unwrap();
     first.close();
     let h = wait_health(&health, "the disconnect", |h| {
         h.counter("disconnects").unwrap_or(0) >= 1
@@ -354,9 +356,7 @@ fn hw_producer_reopens_a_replugged_receiver_behind_a_symlink() {
         "{}",
         h.message()
     );
-    let tmp = dir.join("ttyGNSS.new");
-    std::os::unix::fs::symlink(&second.slave_path, &tmp).unwrap();
-    std::fs::rename(&tmp, &link).unwrap();
+    std::os::unix::fs::symlink(&second.slave_path, &link).unwrap();
 
     let before = bench.fixes.len();
     let last_itow = bench.fixes[before - 1].itow_ms;

@@ -235,7 +235,14 @@ mod tests {
                 .into_owned();
             (m, p)
         };
-        let mut link = SerialLink::open(&path, 115_200, Duration::from_millis(20)).unwrap();
+        // Through a name of our own, removed at the unplug: the freed pty number may be taken
+        // by another process's pty at once, which the reopen must not find.
+        let name = std::env::temp_dir().join(format!("agriloc-serial-{}", std::process::id()));
+        let _ = std::fs::remove_file(&name);
+        std::os::unix::fs::symlink(&path, &name).unwrap();
+        let name_s = name.display().to_string();
+        let mut link = SerialLink::open(&name_s, 115_200, Duration::from_millis(20)).unwrap();
+        std::fs::remove_file(&name).unwrap();
         // SAFETY: closing our own fd once: the line hangs up.
         unsafe { libc::close(master) };
         let mut buf = [0u8; 64];
@@ -248,7 +255,7 @@ mod tests {
         }
         let lost = lost.expect("the hang-up is reported");
         assert!(
-            lost.contains(&path) && lost.contains("reopening in 100 ms"),
+            lost.contains(&name_s) && lost.contains("reopening in 100 ms"),
             "{lost}"
         );
         assert!(!link.is_open());
