@@ -11,6 +11,9 @@ use crate::framer::{Corruption, Frame, Framer, FramerEvent, FramerStats};
 use crate::geodesy::EnuResolver;
 use crate::nav::{self, DecodeError, NavSatSummary, NavSvin, UbxMessage};
 
+/// The study's RTK condition: at least this many satellites used above 40 dB-Hz.
+pub const RTK_MIN_SATS_GE40: u8 = 5;
+
 /// The binary stream of a gpsd test log: every leading line that starts with `#` is skipped
 /// (name, chipset, submitter, ...). Data without such a block is returned unchanged.
 pub fn skip_comment_header(data: &[u8]) -> &[u8] {
@@ -185,9 +188,13 @@ impl GnssDecoder {
         });
     }
 
-    /// Closes the open epoch at the end of the input.
+    /// Closes the open epoch at the end of the input (the status line then shows it too).
     pub fn flush(&mut self, on_epoch: &mut dyn FnMut(&Epoch)) {
-        self.epochs.flush(on_epoch);
+        let last = &mut self.last;
+        self.epochs.flush(&mut |e: &Epoch| {
+            *last = Some((e.fix.fix_type, e.fix.carr_soln, e.fix.num_sv, e.fix.h_acc_m));
+            on_epoch(e);
+        });
     }
 
     /// After a device reopen: a partial frame or epoch from before cannot continue.
@@ -236,6 +243,11 @@ impl GnssDecoder {
             h.set_counter("sats_used", sat.used as i64);
             h.set_counter("sats_ge40dbhz", sat.cno_ge40 as i64);
             h.set_counter("sats_used_ge40dbhz", sat.used_cno_ge40 as i64);
+            // The study's RTK condition (on the rover's side: the base must see them too).
+            h.set_counter(
+                "rtk_ready",
+                i64::from(sat.used_cno_ge40 >= RTK_MIN_SATS_GE40),
+            );
         }
         if let Some(sv) = &self.svin {
             h.set_counter("svin_dur_s", sv.dur_s as i64);
@@ -246,22 +258,12 @@ impl GnssDecoder {
         }
     }
 
-    /// A one-line status: survey-in progress while a survey runs, else the fix state.
+    /// A one-line status: survey-in progress while a survey runs (`active`), else the fix
+    /// state. A base in fixed mode, or a rover, sends valid = 0 and active = 0: no survey then.
     pub fn status_line(&self) -> String {
         let mut s = String::new();
-        if let Some(sv) = self.svin.filter(|sv| sv.active || !sv.valid) {
-            let _ = write!(
-                s,
-                "survey-in {} s, mean accuracy {:.3} m, {} obs, {}",
-                sv.dur_s,
-                sv.mean_acc_m(),
-                sv.obs,
-                if sv.active {
-                    "active"
-                } else {
-                    "stopped, not valid"
-                }
-            );
+        if let Some(sv) = self.svin.filter(|sv| sv.active) {
+            s.push_str(&sv.progress_line());
             return s;
         }
         match self.last {
@@ -280,8 +282,13 @@ impl GnssDecoder {
         if let Some(sat) = &self.sat {
             let _ = write!(s, ", {} of {} SV >= 40 dB-Hz", sat.cno_ge40, sat.num_svs);
         }
-        if let Some(sv) = self.svin.filter(|sv| sv.valid && !sv.active) {
-            let _ = write!(s, ", base surveyed ({:.3} m)", sv.mean_acc_m());
+        if let Some(sv) = self.svin.filter(|sv| sv.valid) {
+            let _ = write!(
+                s,
+                ", survey-in done (valid, {:.3} m after {} s)",
+                sv.mean_acc_m(),
+                sv.dur_s
+            );
         }
         s
     }
@@ -307,6 +314,122 @@ mod tests {
         let mut f = [0u8; 100];
         let n = write_ubx(&mut f, CLASS_NAV, ID_NAV_PVT, &pvt.to_payload()).unwrap();
         f[..n].to_vec()
+    }
+
+    fn svin_frame(dur_s: u32, acc_01mm: u32, valid: bool, active: bool) -> Vec<u8> {
+        use crate::nav::{ID_NAV_SVIN, NavSvin};
+        let sv = NavSvin {
+            version: 0,
+            itow_ms: 1000,
+            dur_s,
+            mean_ecef_cm: [0; 3],
+            mean_ecef_hp_01mm: [0; 3],
+            mean_acc_01mm: acc_01mm,
+            obs: dur_s,
+            valid,
+            active,
+        };
+        let mut f = [0u8; 48];
+        let n = write_ubx(&mut f, CLASS_NAV, ID_NAV_SVIN, &sv.to_payload()).unwrap();
+        f[..n].to_vec()
+    }
+
+    fn status_after(frames: &[Vec<u8>]) -> String {
+        let mut d = GnssDecoder::new(
+            EpochConfig::default(),
+            EnuResolver::new(OriginMode::FirstFix),
+        );
+        for f in frames {
+            d.feed(0, f, &mut |_| {}, &mut |_| {});
+        }
+        d.flush(&mut |_| {});
+        d.status_line()
+    }
+
+    /// Survey progress only while the survey runs; "done" once valid; nothing about a survey
+    /// from a base in fixed mode (valid = 0, active = 0).
+    #[test]
+    fn status_line_shows_the_survey_only_while_it_runs() {
+        assert_eq!(
+            status_after(&[pvt_frame(1000, 0x01), svin_frame(125, 13_250, false, true)]),
+            "survey-in 125 s, mean accuracy 1.325 m, 125 obs, valid 0, active 1"
+        );
+        assert_eq!(
+            status_after(&[pvt_frame(1000, 0x01), svin_frame(312, 9_870, true, false)]),
+            "3-D fix, 0 SV, hAcc 0.000 m, survey-in done (valid, 0.987 m after 312 s)"
+        );
+        assert_eq!(
+            status_after(&[pvt_frame(1000, 0x01), svin_frame(0, 0, false, false)]),
+            "3-D fix, 0 SV, hAcc 0.000 m",
+            "fixed-mode base: no survey"
+        );
+        assert_eq!(
+            status_after(&[svin_frame(0, 0, false, false)]),
+            "waiting for the first epoch"
+        );
+    }
+
+    fn nav_frame(id: u8, payload: &[u8]) -> Vec<u8> {
+        let mut f = vec![0u8; payload.len() + 8];
+        let n = write_ubx(&mut f, CLASS_NAV, id, payload).unwrap();
+        f.truncate(n);
+        f
+    }
+
+    /// An epoch's measurement time is the first byte of its first NAV message, also when that
+    /// message is one we do not decode (NAV-DOP, NAV-POSECEF before NAV-PVT, as an M8 sends
+    /// them when so configured); a NAV message of unknown layout neither opens nor splits one.
+    #[test]
+    fn an_undecoded_nav_message_before_nav_pvt_marks_the_epoch_start() {
+        let itow = 345_600_200u32;
+        let mut dop = [0u8; 18];
+        dop[..4].copy_from_slice(&itow.to_le_bytes());
+        let mut posecef = [0u8; 20];
+        posecef[..4].copy_from_slice(&itow.to_le_bytes());
+        let mut hpposecef = [0u8; 28];
+        hpposecef[4..8].copy_from_slice(&itow.to_le_bytes());
+        // NAV-PL (01-62): its iTOW is not at offset 0; the garbage there must be ignored.
+        let pl = [0xEEu8; 52];
+        let eoe = nav_frame(crate::nav::ID_NAV_EOE, &itow.to_le_bytes());
+        let run = |frames: &[(u64, Vec<u8>)]| {
+            let mut d = GnssDecoder::new(
+                EpochConfig::default(),
+                EnuResolver::new(OriginMode::FirstFix),
+            );
+            let mut fixes = Vec::new();
+            for (t, f) in frames {
+                d.feed(*t, f, &mut |e| fixes.push(e.fix), &mut |_| {});
+            }
+            d.flush(&mut |e| fixes.push(e.fix));
+            fixes
+        };
+        let fixes = run(&[
+            (1_000_000_000, nav_frame(0x04, &dop)),
+            (1_001_000_000, nav_frame(0x62, &pl)),
+            (1_002_000_000, nav_frame(0x01, &posecef)),
+            (1_003_000_000, nav_frame(0x13, &hpposecef)),
+            (1_005_000_000, pvt_frame(itow, 0x01)),
+            (1_006_000_000, eoe.clone()),
+        ]);
+        assert_eq!(fixes.len(), 1, "one epoch, not split by NAV-PL");
+        assert_eq!(fixes[0].itow_ms, itow);
+        assert!(fixes[0].has(GnssFix::FLAG_CLOSED_BY_EOE));
+        // 100 ms receiver latency before the NAV-DOP's first byte.
+        assert_eq!(fixes[0].header.t_meas_ns, 900_000_000);
+        // Without them the epoch starts at NAV-PVT.
+        let fixes = run(&[(1_005_000_000, pvt_frame(itow, 0x01)), (1_006_000_000, eoe)]);
+        assert_eq!(fixes[0].header.t_meas_ns, 905_000_000);
+        assert_eq!(crate::nav::nav_itow_ms(CLASS_NAV, 0x62, &pl), None);
+        assert_eq!(
+            crate::nav::nav_itow_ms(0x02, 0x32, &dop),
+            None,
+            "not NAV class"
+        );
+        assert_eq!(
+            crate::nav::nav_itow_ms(CLASS_NAV, 0x04, &dop[..3]),
+            None,
+            "too short"
+        );
     }
 
     /// Every epoch counter reaches the health report, not only some of them.

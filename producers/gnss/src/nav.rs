@@ -280,6 +280,33 @@ impl NavSvin {
     pub fn mean_acc_m(&self) -> f64 {
         self.mean_acc_01mm as f64 * 1e-4
     }
+    /// One progress line: what u-center's survey-in view shows.
+    pub fn progress_line(&self) -> String {
+        format!(
+            "survey-in {} s, mean accuracy {:.3} m, {} obs, valid {}, active {}",
+            self.dur_s,
+            self.mean_acc_m(),
+            self.obs,
+            u8::from(self.valid),
+            u8::from(self.active)
+        )
+    }
+    /// The 40-byte version-0 payload (the simulator's and the tests' receivers send it).
+    pub fn to_payload(&self) -> [u8; 40] {
+        let mut p = [0u8; 40];
+        p[0] = self.version;
+        p[4..8].copy_from_slice(&self.itow_ms.to_le_bytes());
+        p[8..12].copy_from_slice(&self.dur_s.to_le_bytes());
+        for i in 0..3 {
+            p[12 + 4 * i..16 + 4 * i].copy_from_slice(&self.mean_ecef_cm[i].to_le_bytes());
+            p[24 + i] = self.mean_ecef_hp_01mm[i] as u8;
+        }
+        p[28..32].copy_from_slice(&self.mean_acc_01mm.to_le_bytes());
+        p[32..36].copy_from_slice(&self.obs.to_le_bytes());
+        p[36] = u8::from(self.valid);
+        p[37] = u8::from(self.active);
+        p
+    }
     pub fn mean_ecef_m(&self) -> [f64; 3] {
         [0, 1, 2].map(|i| {
             (self.mean_ecef_cm[i] as i64 * 100 + self.mean_ecef_hp_01mm[i] as i64) as f64 * 1e-4
@@ -332,10 +359,12 @@ pub enum UbxMessage<'a> {
     },
     MonVer(MonVer<'a>),
     RxmRtcm(RxmRtcm),
-    /// A valid frame we do not decode (NAV-DOP, NAV-TIMEGPS, ...).
+    /// A valid frame we do not decode (NAV-DOP, NAV-TIMEGPS, ...), with its iTOW when it is
+    /// a NAV message whose layout we know (see [`nav_itow_ms`]).
     Other {
         class: u8,
         id: u8,
+        itow_ms: Option<u32>,
     },
 }
 
@@ -349,9 +378,35 @@ impl UbxMessage<'_> {
             Self::NavSat(s) => Some(s.itow_ms),
             Self::NavSvin(s) => Some(s.itow_ms),
             Self::NavEoe { itow_ms } => Some(*itow_ms),
+            Self::Other { itow_ms, .. } => *itow_ms,
             _ => None,
         }
     }
+}
+
+/// The iTOW of a NAV message we do not otherwise decode, so that an epoch opens (and takes its
+/// first-byte time) at the first NAV message of the epoch even when NAV-DOP or NAV-POSECEF come
+/// before NAV-PVT. Only the layouts of the u-blox M8/F9 descriptions are read: iTOW at offset 0
+/// for most, at offset 4 after a version byte for HPPOSECEF, HPPOSLLH, ODO, RELPOSNED and SVIN.
+/// Anything else (NAV-PL, NAV-EELL, newer or unknown messages) gives none: a wrong offset would
+/// read a false iTOW and split an epoch.
+pub fn nav_itow_ms(class: u8, id: u8, payload: &[u8]) -> Option<u32> {
+    if class != CLASS_NAV {
+        return None;
+    }
+    let offset = match id {
+        // POSECEF, POSLLH, STATUS, DOP, ATT, SOL, PVT, VELECEF, VELNED, TIMEGPS, TIMEUTC, CLOCK,
+        // TIMEGLO, TIMEBDS, TIMEGAL, TIMELS, SVINFO, DGPS, SBAS, ORB, SAT, COV, GEOFENCE,
+        // SLAS, SIG, AOPSTATUS, EOE.
+        0x01 | 0x02 | 0x03 | 0x04 | 0x05 | 0x06 | 0x07 | 0x11 | 0x12 | 0x20 | 0x21 | 0x22
+        | 0x23 | 0x24 | 0x25 | 0x26 | 0x30 | 0x31 | 0x32 | 0x34 | 0x35 | 0x36 | 0x39 | 0x42
+        | 0x43 | 0x60 | 0x61 => 0,
+        // HPPOSECEF, HPPOSLLH, ODO, SVIN, RELPOSNED.
+        0x13 | 0x14 | 0x09 | 0x3B | 0x3C => 4,
+        _ => return None,
+    };
+    let b = payload.get(offset..offset + 4)?;
+    Some(u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
 }
 
 /// A checksum-valid frame whose content is not what its class/id promise.
@@ -669,7 +724,11 @@ pub fn decode(class: u8, id: u8, payload: &[u8]) -> Result<UbxMessage<'_>, Decod
                 msg_type: r.msg_type(),
             }))
         }
-        _ => Ok(UbxMessage::Other { class, id }),
+        _ => Ok(UbxMessage::Other {
+            class,
+            id,
+            itow_ms: nav_itow_ms(class, id, payload),
+        }),
     }
 }
 
@@ -937,7 +996,11 @@ mod tests {
         ));
         assert_eq!(
             decode(0x01, 0x04, &[0; 18]),
-            Ok(UbxMessage::Other { class: 1, id: 4 })
+            Ok(UbxMessage::Other {
+                class: 1,
+                id: 4,
+                itow_ms: Some(0)
+            })
         );
     }
 
@@ -970,6 +1033,7 @@ mod tests {
             panic!()
         };
         assert_eq!((s.dur_s, s.obs, s.valid, s.active), (125, 125, false, true));
+        assert_eq!(s.to_payload(), p, "to_payload is decode's inverse");
         assert!((s.mean_acc_m() - 1.325).abs() < 1e-12);
         let pvt = NavPvt {
             year: 2021,
