@@ -349,6 +349,12 @@ pub fn summary_json(board: &BoardState) -> Value {
         "rms_error_m": c("pose_err_rms_um", 1e-6),
         "max_error_m": c("pose_err_max_um", 1e-6),
         "error_samples": errors.as_ref().and_then(|h| h.counter("pose_err_samples")),
+        "error_poses_seen": errors.as_ref().and_then(|h| h.counter("pose_err_poses_seen")),
+        "error_skipped": {
+            "startup": errors.as_ref().and_then(|h| h.counter("pose_err_startup")),
+            "not_valid": errors.as_ref().and_then(|h| h.counter("pose_err_not_valid")),
+            "nonfinite": errors.as_ref().and_then(|h| h.counter("pose_err_nonfinite")),
+        },
         "final_heading_error_deg": c("heading_err_final_mdeg", 1e-3),
         "rms_heading_error_deg": c("heading_err_rms_mdeg", 1e-3),
         "processes": processes,

@@ -407,7 +407,7 @@ pub fn render(view: &StatusView, now: u64, out: &mut String) {
     if ev.position.count > 0 {
         let _ = writeln!(
             out,
-            "\nVS TRUTH position now {:.3} m  rms {:.3} m  max {:.3} m  heading now {:.2}°  rms {:.2}°  ({} poses, {} unmatched, {} skipped as invalid)",
+            "\nVS TRUTH position now {:.3} m  rms {:.3} m  max {:.3} m  heading now {:.2}°  rms {:.2}°  ({} poses, {} unmatched, skipped: {} start-up, {} not valid, {} non-finite)",
             ev.position.last,
             ev.position.rms(),
             ev.position.max,
@@ -415,15 +415,17 @@ pub fn render(view: &StatusView, now: u64, out: &mut String) {
             ev.heading.rms().to_degrees(),
             ev.position.count,
             ev.unmatched,
-            ev.skipped_invalid
+            ev.skipped_startup,
+            ev.skipped_not_valid,
+            ev.skipped_nonfinite
         );
     } else if view.streams[S_TRUTH].seq.samples == 0 {
         let _ = writeln!(out, "\nVS TRUTH no sim/truth (not a simulated run)");
     } else {
         let _ = writeln!(
             out,
-            "\nVS TRUTH waiting for valid poses ({} skipped as invalid)",
-            ev.skipped_invalid
+            "\nVS TRUTH waiting for valid poses ({} start-up, {} not valid, {} non-finite)",
+            ev.skipped_startup, ev.skipped_not_valid, ev.skipped_nonfinite
         );
     }
 }

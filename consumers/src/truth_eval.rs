@@ -181,8 +181,17 @@ pub struct PoseEvaluator {
     /// Poses that could not be matched with truth (older than the ring, in a truth gap, or
     /// pushed out of the pending queue while truth was missing).
     pub unmatched: u64,
-    /// Poses not evaluated because fusion did not flag them valid (or they were not finite).
-    pub skipped_invalid: u64,
+    /// Every pose handed to [`Self::on_pose`].
+    pub poses_seen: u64,
+    /// Poses with a non-finite position, heading, speed or yaw rate: a broken filter, never
+    /// start-up. Counted apart so a test can demand zero.
+    pub skipped_nonfinite: u64,
+    /// Finite poses fusion did not flag `MODE_OUTPUT_VALID` before its first valid one
+    /// (start-up: the filter is not initialised yet).
+    pub skipped_startup: u64,
+    /// Finite poses not flagged valid after a valid one had been seen (the output was lost).
+    pub skipped_not_valid: u64,
+    seen_valid: bool,
 }
 
 impl Default for PoseEvaluator {
@@ -195,7 +204,11 @@ impl Default for PoseEvaluator {
             position: ErrorStats::default(),
             heading: ErrorStats::default(),
             unmatched: 0,
-            skipped_invalid: 0,
+            poses_seen: 0,
+            skipped_nonfinite: 0,
+            skipped_startup: 0,
+            skipped_not_valid: 0,
+            seen_valid: false,
         }
     }
 }
@@ -213,11 +226,23 @@ impl PoseEvaluator {
 
     /// Evaluates a pose now, or once truth covers its time.
     pub fn on_pose(&mut self, p: &FusedPose) {
-        let finite = p.x_m.is_finite() && p.y_m.is_finite() && p.heading_rad.is_finite();
-        if !finite || p.status.flags & FusionStatus::MODE_OUTPUT_VALID == 0 {
-            self.skipped_invalid += 1;
+        self.poses_seen += 1;
+        let finite = [p.x_m, p.y_m, p.heading_rad, p.speed_mps, p.yaw_rate_rps]
+            .iter()
+            .all(|v| v.is_finite());
+        if !finite {
+            self.skipped_nonfinite += 1;
             return;
         }
+        if p.status.flags & FusionStatus::MODE_OUTPUT_VALID == 0 {
+            if self.seen_valid {
+                self.skipped_not_valid += 1;
+            } else {
+                self.skipped_startup += 1;
+            }
+            return;
+        }
+        self.seen_valid = true;
         let pp = PendingPose {
             t_ns: p.header.t_meas_ns,
             x_m: p.x_m,
@@ -235,6 +260,11 @@ impl PoseEvaluator {
         }
         self.pending[(self.pending_head + self.pending_len) % PENDING_POSES] = pp;
         self.pending_len += 1;
+    }
+
+    /// Poses skipped for any reason (non-finite, start-up, not valid).
+    pub fn skipped(&self) -> u64 {
+        self.skipped_nonfinite + self.skipped_startup + self.skipped_not_valid
     }
 
     /// Poses waiting for truth.
@@ -281,7 +311,10 @@ impl PoseEvaluator {
         health.set_counter("heading_err_max_mdeg", mdeg(self.heading.max));
         health.set_counter("heading_err_final_mdeg", mdeg(self.heading.last));
         health.set_counter("pose_err_unmatched", self.unmatched as i64);
-        health.set_counter("pose_err_skipped", self.skipped_invalid as i64);
+        health.set_counter("pose_err_poses_seen", self.poses_seen as i64);
+        health.set_counter("pose_err_nonfinite", self.skipped_nonfinite as i64);
+        health.set_counter("pose_err_startup", self.skipped_startup as i64);
+        health.set_counter("pose_err_not_valid", self.skipped_not_valid as i64);
         health.set_counter("truth_samples_kept", self.truth.len() as i64);
     }
 }
@@ -401,7 +434,7 @@ mod tests {
         invalid.status.flags = 0;
         ev.on_pose(&invalid);
         assert_eq!(
-            (ev.pending(), ev.position.count, ev.skipped_invalid),
+            (ev.pending(), ev.position.count, ev.skipped_not_valid),
             (1, 0, 1)
         );
         ev.on_truth(&truth(4, 0.0, 0.0, 0.0));
@@ -412,5 +445,40 @@ mod tests {
         ev2.on_truth(&truth(100, 0.0, 0.0, 0.0));
         ev2.on_pose(&pose(50, 0.0, 0.0, 0.0));
         assert_eq!(ev2.unmatched, 1);
+    }
+
+    #[test]
+    fn skipped_poses_are_counted_by_reason() {
+        let mut ev = PoseEvaluator::default();
+        ev.on_truth(&truth(0, 0.0, 0.0, 0.0));
+        ev.on_truth(&truth(100, 0.0, 0.0, 0.0));
+        let mut startup = pose(1, 0.0, 0.0, 0.0);
+        startup.status.flags = 0;
+        ev.on_pose(&startup);
+        ev.on_pose(&startup);
+        ev.on_pose(&pose(2, 0.0, 0.0, 0.0)); // first valid pose
+        ev.on_pose(&startup); // valid output lost later: not start-up
+        let mut nan = pose(3, f64::NAN, 0.0, 0.0);
+        ev.on_pose(&nan);
+        nan.x_m = 0.0;
+        nan.speed_mps = f64::INFINITY; // valid flag set, but a non-finite speed
+        ev.on_pose(&nan);
+        assert_eq!(ev.poses_seen, 6);
+        assert_eq!(ev.position.count, 1);
+        assert_eq!(
+            (
+                ev.skipped_startup,
+                ev.skipped_not_valid,
+                ev.skipped_nonfinite
+            ),
+            (2, 1, 2)
+        );
+        assert_eq!(ev.skipped(), 5);
+        let mut h = Health::zeroed();
+        ev.report(&mut h);
+        assert_eq!(h.counter("pose_err_poses_seen"), Some(6));
+        assert_eq!(h.counter("pose_err_nonfinite"), Some(2));
+        assert_eq!(h.counter("pose_err_startup"), Some(2));
+        assert_eq!(h.counter("pose_err_not_valid"), Some(1));
     }
 }

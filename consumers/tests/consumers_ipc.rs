@@ -353,7 +353,7 @@ fn status_evaluates_the_pose_against_interpolated_truth() {
                 (
                     v.evaluator.position.count,
                     v.evaluator.position.rms(),
-                    v.evaluator.skipped_invalid,
+                    v.evaluator.skipped(),
                     v.streams[5].seq.samples,
                 )
             })
