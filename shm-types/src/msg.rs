@@ -767,6 +767,18 @@ pub struct ControlResponse {
     pub message: [u8; 256],
 }
 
+// The control types cross shared memory too: a layout change must bump their /vN type name.
+const _: () = assert!(
+    size_of::<ControlRequest>() == 1032,
+    "layout of ControlRequest changed: bump its /vN type name"
+);
+const _: () = assert!(align_of::<ControlRequest>() == 4);
+const _: () = assert!(
+    size_of::<ControlResponse>() == 264,
+    "layout of ControlResponse changed: bump its /vN type name"
+);
+const _: () = assert!(align_of::<ControlResponse>() == 4);
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -13,7 +13,7 @@ use core::marker::PhantomData;
 use core::time::Duration;
 
 use iceoryx2::config::Config;
-use iceoryx2::node::NodeCreationFailure;
+use iceoryx2::node::{NodeCreationFailure, NodeView};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::{Publisher as IoxPublisher, PublisherCreateError};
@@ -189,18 +189,167 @@ impl fmt::Display for IpcError {
 
 impl std::error::Error for IpcError {}
 
-/// The iceoryx2 configuration every agriloc process uses. Built in code (not looked up in the
-/// working directory), so a process started from anywhere behaves the same and iceoryx2 never
-/// warns about a missing config file. `AGRILOC_IOX2_CONFIG` may point to a TOML file instead.
+/// The iceoryx2 configuration every agriloc process uses: built in code (not looked up in the
+/// working directory, so a process started from anywhere behaves the same), or read from the
+/// TOML file `AGRILOC_IOX2_CONFIG` names.
+///
+/// It is also installed, once per process, as iceoryx2's *global* configuration: iceoryx2 0.10
+/// falls back to the global one when it cleans up a dead node whose details file cannot be read
+/// (`node/mod.rs`, `remove_stale_resources_impl`). Left alone, that lookup searches the working
+/// directory and the user's and system's config paths, warns "No config file was loaded", and
+/// may clean up under a different root path than the one agriloc uses.
 pub fn iceoryx2_config() -> Result<Config, IpcError> {
-    match std::env::var("AGRILOC_IOX2_CONFIG") {
-        Ok(path) if !path.is_empty() => {
-            let fp = FilePath::new(path.as_bytes())
-                .map_err(|e| IpcError::Node(format!("AGRILOC_IOX2_CONFIG={path}: {e:?}")))?;
-            Config::from_file(&fp)
-                .map_err(|e| IpcError::Node(format!("AGRILOC_IOX2_CONFIG={path}: {e:?}")))
+    static CONFIG: std::sync::OnceLock<Result<Config, String>> = std::sync::OnceLock::new();
+    CONFIG
+        .get_or_init(setup_iceoryx2_config)
+        .clone()
+        .map_err(IpcError::Node)
+}
+
+fn setup_iceoryx2_config() -> Result<Config, String> {
+    if let Ok(path) = std::env::var("AGRILOC_IOX2_CONFIG")
+        && !path.is_empty()
+    {
+        let what = format!("AGRILOC_IOX2_CONFIG={path}");
+        let fp = FilePath::new(path.as_bytes()).map_err(|e| format!("{what}: {e:?}"))?;
+        if !std::path::Path::new(&path).is_file() {
+            return Err(format!("{what}: no such file"));
         }
-        _ => Ok(Config::default()),
+        let global =
+            Config::setup_global_config_from_file(&fp).map_err(|e| format!("{what}: {e:?}"))?;
+        return Ok(global.clone());
+    }
+    let config = Config::default();
+    // The only way iceoryx2 0.10 offers to set its global configuration is from a file: write
+    // this one to a file of our own, load it, remove it.
+    match install_global(&config) {
+        Ok(global) if *global == config => {}
+        Ok(global) => {
+            return Err(format!(
+                "iceoryx2's global configuration (root {}) was set up before agriloc's (root {})",
+                global.global.root_path(),
+                config.global.root_path()
+            ));
+        }
+        // Not fatal: only the dead-node fallback (and its warning) would use another config.
+        Err(e) => eprintln!("agriloc: cannot install the iceoryx2 configuration globally: {e}"),
+    }
+    Ok(config)
+}
+
+fn install_global(config: &Config) -> Result<&'static Config, String> {
+    let text = toml::to_string(config).map_err(|e| format!("serialising: {e}"))?;
+    let path = std::env::temp_dir().join(format!("agriloc-iceoryx2-{}.toml", std::process::id()));
+    std::fs::write(&path, text).map_err(|e| format!("{}: {e}", path.display()))?;
+    let loaded = FilePath::new(path.as_os_str().as_encoded_bytes())
+        .map_err(|e| format!("{}: {e:?}", path.display()))
+        .and_then(|fp| {
+            Config::setup_global_config_from_file(&fp)
+                .map_err(|e| format!("{}: {e:?}", path.display()))
+        });
+    let _ = std::fs::remove_file(&path);
+    loaded
+}
+
+/// What [`Ipc::clean_all_dead_nodes`] did.
+#[derive(Debug, Default)]
+pub struct CleanReport {
+    /// Dead nodes whose resources were removed.
+    pub removed: usize,
+    /// Live nodes (left alone; this process's own node included).
+    pub alive: usize,
+    /// Nodes that are not alive but could not be removed.
+    pub left: Vec<NodeLeft>,
+}
+
+/// A node [`Ipc::clean_all_dead_nodes`] could not remove.
+#[derive(Debug)]
+pub struct NodeLeft {
+    /// iceoryx2's node id (the name of its directory under `<root>/nodes`).
+    pub id: u128,
+    /// `<ns>.<role>` if its details could be read.
+    pub name: Option<String>,
+    pub pid: Option<i32>,
+    pub reason: String,
+}
+
+/// A node directory with no monitor is invisible to iceoryx2 (it lists nodes by their
+/// monitors), so nothing ever removes it: the leftover of a process killed while creating or
+/// dropping its node. One that holds only its details file (no service or port tags, so no
+/// service refers to it) and is older than a node takes to create is removed; any other is
+/// reported.
+fn orphan_node_dirs(config: &Config, listed: &[u128], report: &mut CleanReport) {
+    const MIN_AGE: Duration = Duration::from_secs(10);
+    let dir = config.global.node_dir().to_string();
+    let Ok(entries) = std::fs::read_dir(&dir) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let path = entry.path();
+        let Some(id) = path
+            .file_name()
+            .and_then(|n| n.to_str())
+            .and_then(|n| n.parse::<u128>().ok())
+        else {
+            continue; // monitor files, or not a node
+        };
+        if !path.is_dir() || listed.contains(&id) {
+            continue;
+        }
+        let files: Vec<String> = std::fs::read_dir(&path)
+            .map(|d| {
+                d.flatten()
+                    .map(|e| e.file_name().to_string_lossy().into_owned())
+                    .collect()
+            })
+            .unwrap_or_default();
+        let old_enough = entry
+            .metadata()
+            .and_then(|m| m.modified())
+            .ok()
+            .and_then(|t| t.elapsed().ok())
+            .is_some_and(|age| age >= MIN_AGE);
+        let only_details = files.iter().all(|f| f.ends_with(".details"));
+        let orphan = |reason: String| NodeLeft {
+            id,
+            name: None,
+            pid: None,
+            reason,
+        };
+        if !old_enough {
+            report.left.push(orphan(
+                "no node monitor, but younger than 10 s (being created?): left alone".into(),
+            ));
+        } else if !only_details {
+            report.left.push(orphan(format!(
+                "no node monitor, and it still holds tags ({}): remove {} by hand once no \
+                 process uses those services",
+                files.join(", "),
+                path.display()
+            )));
+        } else {
+            match std::fs::remove_dir_all(&path) {
+                Ok(()) => report.removed += 1,
+                Err(e) => report.left.push(orphan(format!(
+                    "no node monitor; removing {} failed: {e}",
+                    path.display()
+                ))),
+            }
+        }
+    }
+}
+
+fn cleanup_reason(e: iceoryx2::node::NodeCleanupFailure) -> String {
+    use iceoryx2::node::NodeCleanupFailure as F;
+    match e {
+        F::Interrupt => "interrupted by a signal".into(),
+        F::InsufficientPermissions => "no permission to remove its resources".into(),
+        F::VersionMismatch => "it was created by another iceoryx2 version".into(),
+        F::AnotherInstanceIsCleaningUpTheNode => {
+            "another process is cleaning it up right now".into()
+        }
+        F::ResourcesAlreadyCleanedUp => "already cleaned up by another process".into(),
+        F::InternalError => "iceoryx2 internal error while removing its resources".into(),
     }
 }
 
@@ -264,6 +413,65 @@ impl Ipc {
     /// Removes the resources of crashed processes; returns how many nodes were cleaned up.
     pub fn cleanup_dead_nodes(&self) -> usize {
         self.node.try_cleanup_dead_nodes().cleanups as usize
+    }
+
+    /// Visits every iceoryx2 node under this process's root path (every namespace): removes
+    /// the resources of the dead ones, and reports each node it could not remove with the
+    /// reason, so that nothing is left behind silently.
+    pub fn clean_all_dead_nodes(&self) -> Result<CleanReport, IpcError> {
+        let config = self.node.config();
+        let mut states = Vec::new();
+        Node::<ipc::Service>::list(config, |s| {
+            states.push(s);
+            CallbackProgression::Continue
+        })
+        .map_err(|e| IpcError::Node(format!("listing the nodes: {e:?}")))?;
+        let mut report = CleanReport::default();
+        let listed: Vec<u128> = states.iter().map(|s| s.node_id().value()).collect();
+        for state in states {
+            let id = *state.node_id();
+            let pid = id.pid::<ipc::Service>().ok().map(|p| p.value());
+            let left = |name: Option<&NodeName>, reason: String| NodeLeft {
+                id: id.value(),
+                name: name.map(|n| n.as_str().to_owned()),
+                pid,
+                reason,
+            };
+            match state {
+                NodeState::Alive(_) => report.alive += 1,
+                NodeState::Dead(view) => {
+                    let name = view.details().as_ref().map(|d| d.name().clone());
+                    let missing = view.details().is_none();
+                    match view.blocking_remove_stale_resources(Duration::from_secs(1)) {
+                        Ok(()) => report.removed += 1,
+                        Err(e) => {
+                            let mut reason = cleanup_reason(e);
+                            if missing {
+                                reason.push_str(&format!(
+                                    " (its details file is missing: remove {}/{} and its \
+                                     node_monitor files by hand)",
+                                    config.global.node_dir(),
+                                    id.value()
+                                ));
+                            }
+                            report.left.push(left(name.as_ref(), reason));
+                        }
+                    }
+                }
+                NodeState::Inaccessible(_) => report.left.push(left(
+                    None,
+                    "no permission to tell whether its process is alive (another user's?)".into(),
+                )),
+                NodeState::Undefined(_) => report.left.push(left(
+                    None,
+                    "its node files are incomplete or inconsistent (a process killed while \
+                     creating or removing its node?); iceoryx2 cannot remove such a node"
+                        .into(),
+                )),
+            }
+        }
+        orphan_node_dirs(config, &listed, &mut report);
+        Ok(report)
     }
 
     fn service_name(&self, path: &str) -> Result<(String, ServiceName), IpcError> {

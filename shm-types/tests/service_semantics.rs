@@ -79,3 +79,16 @@ fn a_late_subscriber_gets_the_last_sample_from_history() {
     }
     assert_eq!(last, Some((2, Some(42))));
 }
+
+#[test]
+fn iceoryx2s_global_configuration_is_the_one_agriloc_uses() {
+    // iceoryx2 falls back to its global configuration when it cleans up a dead node whose
+    // details cannot be read; it must be agriloc's, not one looked up (with a warning) on disk.
+    let ns = ns("globalcfg");
+    let ipc = Ipc::open(&ns, Role::Status).unwrap();
+    let ours = shm_types::service::iceoryx2_config().unwrap();
+    assert_eq!(shm_types::iceoryx2::config::Config::global_config(), &ours);
+    assert_eq!(ipc.node().config(), &ours);
+    let report = ipc.clean_all_dead_nodes().unwrap();
+    assert!(report.alive >= 1, "{report:?}");
+}

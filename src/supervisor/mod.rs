@@ -98,7 +98,19 @@ const RESTART_BACKOFF_NS: u64 = 2_000_000_000;
 /// starts on the same grid.
 const T0_MARGIN_NS: u64 = 1_000_000_000;
 
+/// `--duration` must be a finite, positive number of seconds: NaN or a negative value would
+/// start the pipeline and stop it at once with a success status.
+fn check_duration(duration_s: Option<f64>) -> Result<(), String> {
+    match duration_s {
+        Some(d) if !(d.is_finite() && d > 0.0) => Err(format!(
+            "--duration {d}: must be a finite number of seconds > 0 (omit it to run until Ctrl-C)"
+        )),
+        _ => Ok(()),
+    }
+}
+
 pub fn demo(args: &DemoArgs) -> Result<(), String> {
+    check_duration(args.duration)?;
     let ns = Namespace::resolve(args.ns.as_deref())?;
     let log = if args.no_log {
         None
@@ -120,6 +132,7 @@ pub fn demo(args: &DemoArgs) -> Result<(), String> {
 }
 
 pub fn up(args: &UpArgs) -> Result<(), String> {
+    check_duration(args.duration)?;
     let mut spec = pipeline::load(&args.config, args.ns.as_deref()).map_err(|e| e.to_string())?;
     if args.duration.is_some() {
         spec.duration_s = args.duration;
@@ -174,8 +187,23 @@ pub fn swap(args: &SwapArgs) -> Result<(), String> {
 pub fn clean(args: &CleanArgs) -> Result<(), String> {
     let ns = Namespace::resolve(args.ns.as_deref())?;
     let ipc = Ipc::open(&ns, Role::Supervisor).map_err(|e| e.to_string())?;
-    let n = ipc.cleanup_dead_nodes();
-    println!("removed the resources of {n} dead node(s)");
+    let r = ipc.clean_all_dead_nodes().map_err(|e| e.to_string())?;
+    println!(
+        "removed the resources of {} dead node(s); {} live node(s) left alone; {} node(s) could not be removed{}",
+        r.removed,
+        r.alive,
+        r.left.len(),
+        if r.left.is_empty() { "" } else { ":" }
+    );
+    for n in &r.left {
+        println!(
+            "  node {} ({}, pid {}): {}",
+            n.id,
+            n.name.as_deref().unwrap_or("name unreadable"),
+            n.pid.map_or_else(|| "?".to_owned(), |p| p.to_string()),
+            n.reason
+        );
+    }
     Ok(())
 }
 
