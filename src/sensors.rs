@@ -24,6 +24,14 @@ pub fn validate_settings(sensor: Source, table: toml::Table) -> Result<(), Confi
         }
         None => return Err(err("backend", "missing".into())),
     }
+    let name = match sensor {
+        Source::Gnss => "gnss",
+        Source::Mag => "mag",
+        Source::Flow => "flow",
+        Source::Odom => "odom",
+        _ => "truth",
+    };
+    agriloc_producer_runtime::producer::check_capture(name, &table)?;
     let origin = agriloc_producer_runtime::settings::COMMAND_LINE;
     use agriloc_producer_runtime::settings::from_table;
     match sensor {

@@ -15,8 +15,9 @@
 //!   magnetometer: the true heading in degrees);
 //! * blank lines and further `#` lines are comments.
 //!
-//! `--capture FILE` writes it from the live device; the `replay` backend plays it through the
-//! same decoder.
+//! The `capture = FILE` setting (or the producers' `--capture FILE` flag, which overrides it)
+//! writes it from whatever feeds the driver — the device (`hw`), the simulated chip (`sim`) or a
+//! capture being replayed; the `replay` backend plays it through the same decoder.
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;

@@ -40,6 +40,11 @@ pub struct ProducerArgs {
     /// Read settings from this file's [sensors.<sensor>] table first (key=value pairs override).
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// Record what the device (or its simulation) sends to FILE: the `capture` setting, which
+    /// this overrides. gnss: every serial read; flow, mag, odom: the agriloc-capture v1 text
+    /// format. Playable with `backend=replay file=FILE`.
+    #[arg(long, value_name = "FILE")]
+    pub capture: Option<PathBuf>,
 }
 
 impl ProducerArgs {
@@ -81,6 +86,23 @@ impl ProducerArgs {
             file_text = None;
         }
         agriloc_scenario::config::merge(&mut table, overrides);
+        if let Some(path) = &self.capture {
+            table.insert(
+                "capture".into(),
+                toml::Value::String(path.display().to_string()),
+            );
+        }
+        check_capture(sensor, &table).map_err(|mut e| {
+            e.file = origin.clone();
+            if self.capture.is_some() {
+                e.field = Some("--capture".into());
+            } else if let Some(text) = &file_text {
+                let key = format!("sensors.{sensor}.capture");
+                e.line = agriloc_scenario::config::find_key_line(text, &key);
+                e.field = Some(key);
+            }
+            e
+        })?;
         Ok((table, origin, file_text))
     }
 
@@ -112,6 +134,46 @@ impl ProducerArgs {
         self.duration
             .filter(|d| d.is_finite() && *d > 0.0)
             .map(|d| monotonic_ns().saturating_add((d * 1e9) as u64))
+    }
+}
+
+/// The backends each sensor can capture from (`capture` setting / `--capture`). A replay
+/// source of gnss and mag reads a file already (copy it instead); a capture setting there
+/// would be ignored, so it is refused.
+pub const CAPTURE_BACKENDS: [(&str, &[&str]); 4] = [
+    ("gnss", &["hw", "sim"]),
+    ("flow", &["hw", "sim", "replay"]),
+    ("mag", &["hw", "sim"]),
+    ("odom", &["hw", "sim", "replay"]),
+];
+
+/// Refuses a `capture` setting for a sensor and backend that cannot capture.
+pub fn check_capture(sensor: &str, table: &toml::Table) -> Result<(), ConfigError> {
+    if !table.contains_key("capture") {
+        return Ok(());
+    }
+    let backend = match table.get("backend") {
+        Some(toml::Value::String(b)) => b.as_str(),
+        _ => "sim",
+    };
+    let refuse = |message: String| ConfigError {
+        file: settings::COMMAND_LINE.into(),
+        line: None,
+        column: None,
+        field: Some("capture".into()),
+        message,
+    };
+    match CAPTURE_BACKENDS.iter().find(|(s, _)| *s == sensor) {
+        Some((_, ok)) if ok.contains(&backend) => Ok(()),
+        Some((_, ok)) => Err(refuse(format!(
+            "{sensor} backend={backend} cannot capture (it plays a file: copy that file); \
+             capture works with backend={}",
+            ok.join(" | ")
+        ))),
+        None => Err(refuse(format!(
+            "the {sensor} producer has no device bytes to capture (capture is for gnss, flow, \
+             mag and odom)"
+        ))),
     }
 }
 

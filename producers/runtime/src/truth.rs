@@ -70,6 +70,13 @@ impl SensorSource for TruthSource {
 
 /// The `agriloc producer truth` role: publishes `sim/truth` for a simulated run.
 pub fn run(args: &crate::ProducerArgs) -> Result<(), String> {
+    if args.capture.is_some() {
+        return Err(
+            "truth --capture: the truth producer has no device bytes to capture (capture is for \
+             gnss, flow, mag and odom)"
+                .into(),
+        );
+    }
     let ctx = args.sim_context().map_err(|e| e.to_string())?;
     let mut src = TruthSource::new(ctx);
     crate::producer::publish(
