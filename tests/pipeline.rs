@@ -30,6 +30,11 @@ fn demo_runs_every_service_at_its_rate_and_follows_the_truth() {
     ]);
     let (st, out, err) = r.finish(Duration::from_secs(180));
     assert!(st.success(), "demo failed: {st}\n{err}");
+    // Every process installs agriloc's iceoryx2 config globally: no lookup on disk, no warning.
+    assert!(
+        !err.contains("No config file was loaded"),
+        "iceoryx2 fell back to its global config:\n{err}"
+    );
     let j = last_json(&out);
 
     // Every service carries data at its rate (±5 %; GNSS ±1 epoch), with no sequence gaps.
@@ -80,6 +85,41 @@ fn demo_runs_every_service_at_its_rate_and_follows_the_truth() {
     // The wheel reports each magnet edge (~5/s at 0.8 m/s) plus heartbeats while slow.
     let odom = j["services"]["sensor/odom"]["samples"].as_f64().unwrap();
     assert!(odom >= 3.0 * DEMO_S, "odometer: {odom} samples");
+
+    // The truth evaluation saw (nearly) every pose and skipped none for being non-finite: a
+    // filter that emits NaN or never flags its output valid cannot pass on RMS alone.
+    let count = |k: &str| {
+        j[k].as_f64()
+            .unwrap_or_else(|| panic!("no {k} in the summary: {j}"))
+    };
+    let skipped = |k: &str| {
+        j["error_skipped"][k]
+            .as_f64()
+            .unwrap_or_else(|| panic!("no error_skipped.{k} in the summary: {j}"))
+    };
+    let seen = count("error_poses_seen");
+    let evaluated = count("error_samples");
+    let startup = skipped("startup");
+    // (status subscribes a moment after fusion starts publishing)
+    assert!(
+        seen >= 0.98 * poses,
+        "the evaluator saw {seen} of {poses} poses"
+    );
+    assert_eq!(skipped("nonfinite"), 0.0, "non-finite poses: {j}");
+    assert_eq!(
+        j["processes"]["guidance"]["counters"]["nonfinite_poses"].as_f64(),
+        Some(0.0),
+        "guidance saw non-finite poses"
+    );
+    // Start-up (not yet valid) is the timer-driven wait for the producers plus initialisation.
+    assert!(
+        startup <= 0.2 * poses,
+        "{startup} of {poses} poses before the output became valid"
+    );
+    assert!(
+        evaluated >= 0.9 * (seen - startup),
+        "{evaluated} poses evaluated of {seen} seen ({startup} start-up): {j}"
+    );
 
     // The first 20 s of the demo scenario are RTK fixed: centimetres.
     let rms = j["rms_error_m"].as_f64().expect("rms_error_m");
@@ -171,24 +211,161 @@ fn a_killed_producer_does_not_stop_fusion_and_its_restart_is_picked_up() {
     assert_ne!(new_pid, pid);
 }
 
+/// Drains `sub` and returns the newest report's counter `name` (and the report's pid).
+fn health_counter(
+    sub: &shm_types::Subscriber<shm_types::Health>,
+    name: &str,
+) -> Option<(u32, i64)> {
+    let mut last = None;
+    while let Ok(Some(h)) = sub.receive() {
+        if let Some(v) = h.counter(name) {
+            last = Some((h.pid, v));
+        }
+    }
+    last
+}
+
+#[test]
+fn without_flow_the_4_ms_timer_keeps_fusion_at_250_hz_until_flow_is_back() {
+    let _g = heavy();
+    let ns = unique_ns("timer");
+    let _sup = Running::spawn(&["demo", "--quiet", "--no-log", "--ns", &ns]);
+    let ipc = Ipc::open(&Namespace::new(&ns).unwrap(), Role::Status).unwrap();
+    let poses = ipc.subscriber(&POSE, 256).unwrap();
+    let flow_health = ipc.subscriber(&health(Role::Flow), 8).unwrap();
+    let fusion_health = ipc.subscriber(&health(Role::Fusion), 8).unwrap();
+    const FLOW: usize = 1;
+    let flow_state = |sub: &shm_types::Subscriber<shm_types::FusedPose>| {
+        let mut last = None;
+        while let Ok(Some(p)) = sub.receive() {
+            last = Some((p.status.source_state[FLOW], p.status.flags));
+        }
+        last
+    };
+    wait_for(Duration::from_secs(60), "flow fused", || {
+        flow_state(&poses).filter(|(s, f)| {
+            *s == FusionStatus::SOURCE_OK && f & FusionStatus::MODE_TIMER_TICK == 0
+        })
+    });
+    let pid = wait_for(Duration::from_secs(10), "a flow health report", || {
+        let mut pid = None;
+        while let Ok(Some(h)) = flow_health.receive() {
+            pid = Some(h.pid);
+        }
+        pid
+    });
+    let (_, timer_before) = wait_for(Duration::from_secs(10), "fusion's timer_steps", || {
+        health_counter(&fusion_health, "timer_steps")
+    });
+    // SAFETY: kill(2) on the flow producer the supervisor started.
+    assert_eq!(unsafe { libc::kill(pid as i32, libc::SIGKILL) }, 0);
+
+    // Timer-driven poses, flow marked lost: collect them until the restarted producer's flow
+    // is fused again, and measure their rate on the publish clock.
+    let mut first: Option<(u64, u64)> = None; // (seq, t_pub_ns)
+    let mut last: Option<(u64, u64)> = None;
+    let mut lost_seen = false;
+    let mut prev_seq: Option<u64> = None;
+    let mut gaps = 0u64;
+    wait_for(Duration::from_secs(60), "flow fused again", || {
+        while let Ok(Some(p)) = poses.receive() {
+            let seq = p.header.seq;
+            if prev_seq.is_some_and(|q| seq != q + 1) {
+                gaps += 1;
+            }
+            prev_seq = Some(seq);
+            let state = p.status.source_state[FLOW];
+            let timer = p.status.flags & FusionStatus::MODE_TIMER_TICK != 0;
+            if state == FusionStatus::SOURCE_LOST && timer {
+                lost_seen = true;
+                first.get_or_insert((seq, p.header.t_pub_ns));
+                last = Some((seq, p.header.t_pub_ns));
+            }
+            if lost_seen && state == FusionStatus::SOURCE_OK && !timer {
+                return Some(());
+            }
+        }
+        None
+    });
+    let ((s0, t0), (s1, t1)) = (first.unwrap(), last.unwrap());
+    let span_s = (t1 - t0) as f64 * 1e-9;
+    let rate_hz = (s1 - s0) as f64 / span_s;
+    assert!(span_s > 1.0, "flow was lost for only {span_s:.2} s");
+    assert!(
+        (200.0..=300.0).contains(&rate_hz),
+        "{} timer poses over {span_s:.2} s: {rate_hz:.1} Hz",
+        s1 - s0
+    );
+    assert_eq!(gaps, 0, "pose sequence gaps while flow was lost");
+    let (_, timer_after) = wait_for(Duration::from_secs(10), "fusion's timer_steps", || {
+        health_counter(&fusion_health, "timer_steps").filter(|(_, v)| *v > timer_before)
+    });
+    assert!(
+        (timer_after - timer_before) as f64 >= 0.9 * (s1 - s0) as f64,
+        "timer_steps {timer_before} → {timer_after} for {} timer poses",
+        s1 - s0
+    );
+    let new_pid = wait_for(
+        Duration::from_secs(10),
+        "the restarted flow producer",
+        || {
+            let mut p = None;
+            while let Ok(Some(h)) = flow_health.receive() {
+                p = Some(h.pid);
+            }
+            p.filter(|&p| p != pid)
+        },
+    );
+    assert_ne!(new_pid, pid);
+}
+
 #[test]
 fn swap_replaces_one_producer_while_fusion_keeps_running() {
     let _g = heavy();
     let ns = unique_ns("swap");
     let _sup = Running::spawn(&["demo", "--quiet", "--no-log", "--ns", &ns]);
     let ipc = Ipc::open(&Namespace::new(&ns).unwrap(), Role::Status).unwrap();
-    let poses = ipc.subscriber(&POSE, 64).unwrap();
+    let poses = ipc.subscriber(&POSE, 256).unwrap();
     let fixes = ipc.subscriber(&GNSS, 32).unwrap();
+    let fusion_health = ipc.subscriber(&health(Role::Fusion), 8).unwrap();
+    let sup_health = ipc.subscriber(&health(Role::Supervisor), 8).unwrap();
     wait_for(Duration::from_secs(60), "GNSS fused", || {
         gnss_state(&poses).filter(|(s, _)| *s == FusionStatus::SOURCE_OK)
     });
-    let (_, seq_before) = gnss_state(&poses).unwrap_or((0, 0));
+    let (fusion_pid, fusion_steps) = wait_for(Duration::from_secs(10), "fusion's health", || {
+        health_counter(&fusion_health, "steps")
+    });
+    let (_, restarts) = wait_for(Duration::from_secs(10), "the supervisor's health", || {
+        health_counter(&sup_health, "restarts")
+    });
+
+    // Every pose from here on: (seq, t_pub_ns) of the first and last, and sequence gaps.
+    struct Track {
+        first: Option<(u64, u64)>,
+        last: Option<(u64, u64)>,
+        gaps: u64,
+    }
+    let mut track = Track {
+        first: None,
+        last: None,
+        gaps: 0,
+    };
+    let drain = |track: &mut Track| {
+        while let Ok(Some(p)) = poses.receive() {
+            let now = (p.header.seq, p.header.t_pub_ns);
+            if track.last.is_some_and(|(q, _)| now.0 != q + 1) {
+                track.gaps += 1;
+            }
+            track.first.get_or_insert(now);
+            track.last = Some(now);
+        }
+    };
 
     let log = concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/../shared/data/ubx/gpsd/ublox-neo-m8p.log"
     );
-    let r = Running::spawn(&[
+    let mut r = Running::spawn(&[
         "swap",
         "gnss",
         "replay",
@@ -197,12 +374,18 @@ fn swap_replaces_one_producer_while_fusion_keeps_running() {
         "--ns",
         &ns,
     ]);
-    let (st, out, err) = r.finish(Duration::from_secs(60));
+    // Keep reading poses while the swap runs (the subscriber's queue holds 1 s).
+    wait_for(Duration::from_secs(60), "the swap command", || {
+        drain(&mut track);
+        r.child.try_wait().ok().flatten()
+    });
+    let (st, out, err) = r.finish(Duration::from_secs(10));
     assert!(st.success(), "swap failed: {err}");
     assert!(out.contains("gnss now runs backend replay"), "{out}");
 
     // Fixes now come from the replay, and fusion never stopped.
     wait_for(Duration::from_secs(20), "a replayed fix", || {
+        drain(&mut track);
         let mut got = None;
         while let Ok(Some(f)) = fixes.receive() {
             if f.header.backend() == Backend::Replay {
@@ -211,12 +394,37 @@ fn swap_replaces_one_producer_while_fusion_keeps_running() {
         }
         got
     });
-    let (_, seq_after) = wait_for(Duration::from_secs(10), "poses after the swap", || {
-        gnss_state(&poses)
-    });
+    // A couple of seconds of poses after the swap.
+    let t_swapped = track.last.map_or(0, |(_, t)| t);
+    wait_for(
+        Duration::from_secs(20),
+        "2 s of poses after the swap",
+        || {
+            drain(&mut track);
+            track
+                .last
+                .filter(|(_, t)| t.saturating_sub(t_swapped) > 2_000_000_000)
+        },
+    );
+    let ((s0, t0), (s1, t1)) = (track.first.unwrap(), track.last.unwrap());
+    let elapsed_s = (t1 - t0) as f64 * 1e-9;
+    let expected = 250.0 * elapsed_s;
+    assert_eq!(track.gaps, 0, "pose sequence gaps across the swap");
     assert!(
-        seq_after > seq_before,
-        "pose seq {seq_before} → {seq_after}"
+        ((s1 - s0) as f64 - expected).abs() <= 0.2 * expected,
+        "pose seq {s0} → {s1} over {elapsed_s:.2} s: expected about {expected:.0} poses"
+    );
+    let (pid_after, steps_after) = wait_for(Duration::from_secs(10), "fusion's health", || {
+        health_counter(&fusion_health, "steps").filter(|(_, s)| *s > fusion_steps)
+    });
+    assert_eq!(pid_after, fusion_pid, "fusion was restarted by the swap");
+    assert!(steps_after > fusion_steps);
+    let (_, restarts_after) = wait_for(Duration::from_secs(10), "the supervisor's health", || {
+        health_counter(&sup_health, "restarts")
+    });
+    assert_eq!(
+        restarts_after, restarts,
+        "a process was restarted during the swap"
     );
 
     // A bad swap is refused before the running producer is touched.
@@ -270,4 +478,205 @@ fn a_second_supervisor_in_the_same_namespace_is_refused() {
         err.contains("another agriloc supervisor is running"),
         "{err}"
     );
+}
+
+#[test]
+fn a_duration_that_is_not_a_positive_number_is_refused_before_anything_starts() {
+    let sim = concat!(env!("CARGO_MANIFEST_DIR"), "/config/pipelines/sim.toml");
+    let ns = unique_ns("baddur");
+    for (cmd, arg) in [
+        ("demo", "--duration=nan"),
+        ("demo", "--duration=-3"),
+        ("demo", "--duration=0"),
+        ("up", "--duration=inf"),
+        ("up", "--duration=-3"),
+    ] {
+        let mut args = vec![cmd];
+        if cmd == "up" {
+            args.push(sim);
+        }
+        args.extend([arg, "--quiet", "--ns", &ns]);
+        let r = Running::spawn(&args);
+        let (st, _, err) = r.finish(Duration::from_secs(30));
+        assert!(!st.success(), "{args:?} was accepted:\n{err}");
+        assert!(
+            err.contains("--duration") && err.contains("must be a finite number of seconds > 0"),
+            "{args:?}: {err}"
+        );
+        assert_eq!(err.trim().lines().count(), 1, "{args:?}: one line:\n{err}");
+    }
+}
+
+#[test]
+fn the_capture_flag_reaches_each_sensors_capture_setting() {
+    let dir = TempDir::new("capture");
+    let ns = unique_ns("capture");
+    // (role, first words of the capture header, data lines at least, seconds of sim: the
+    // robot starts from rest, so the wheel's first magnet edge takes a while)
+    for (sensor, magic, min_lines, duration) in [
+        ("flow", "# agriloc-capture v1 px4flow", 100, "1.5"),
+        ("mag", "# agriloc-capture v1 hmc5883l", 30, "1.5"),
+        ("gnss", "# agriloc-capture v1 gnss", 1, "1.5"),
+        ("odom", "# agriloc-capture v1 odometer", 2, "5"),
+    ] {
+        let path = dir.path(&format!("{sensor}.cap"));
+        let r = Running::spawn(&[
+            "producer",
+            sensor,
+            "--ns",
+            &ns,
+            "--duration",
+            duration,
+            "--capture",
+            path.to_str().unwrap(),
+        ]);
+        let (st, _, err) = r.finish(Duration::from_secs(60));
+        assert!(st.success(), "{sensor} --capture failed: {err}");
+        let text = std::fs::read_to_string(&path)
+            .unwrap_or_else(|e| panic!("{sensor}: no capture at {}: {e}", path.display()));
+        assert!(
+            text.starts_with(magic),
+            "{sensor}: {:?}",
+            text.lines().next()
+        );
+        let data = text
+            .lines()
+            .filter(|l| !l.starts_with('#') && !l.trim().is_empty())
+            .count();
+        assert!(data >= min_lines, "{sensor}: {data} data lines");
+    }
+
+    // A replayed flow capture can itself be captured (the replay feeds the same driver).
+    let again = dir.path("flow-again.cap");
+    let r = Running::spawn(&[
+        "producer",
+        "flow",
+        "backend=replay",
+        &format!("file={}", dir.path("flow.cap").display()),
+        "--ns",
+        &ns,
+        "--duration",
+        "1",
+        "--capture",
+        again.to_str().unwrap(),
+    ]);
+    let (st, _, err) = r.finish(Duration::from_secs(60));
+    assert!(st.success(), "flow replay --capture failed: {err}");
+    assert!(
+        std::fs::read_to_string(&again)
+            .is_ok_and(|t| t.starts_with("# agriloc-capture v1 px4flow")),
+        "no capture of the replay"
+    );
+
+    // Backends that cannot capture refuse, in one line naming the flag or the file's line.
+    let log = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../shared/data/ubx/gpsd/ublox-neo-m8p.log"
+    );
+    let cap = dir.path("x.cap");
+    for args in [
+        vec!["producer", "gnss", "backend=replay"],
+        vec!["producer", "truth"],
+    ] {
+        let file = format!("file={log}");
+        let mut a = args.clone();
+        if args[1] == "gnss" {
+            a.push(&file);
+        }
+        a.extend([
+            "--ns",
+            &ns,
+            "--duration",
+            "1",
+            "--capture",
+            cap.to_str().unwrap(),
+        ]);
+        let r = Running::spawn(&a);
+        let (st, _, err) = r.finish(Duration::from_secs(30));
+        assert!(!st.success(), "{a:?} was accepted");
+        assert!(
+            err.contains("--capture") && err.contains("capture"),
+            "{a:?}: {err}"
+        );
+        assert_eq!(err.trim().lines().count(), 1, "{a:?}: one line:\n{err}");
+        assert!(!cap.exists(), "{a:?} wrote a capture");
+    }
+    let p = dir.path("replay-capture.toml");
+    std::fs::write(
+        &p,
+        format!(
+            "[pipeline]\nseed = 1\n\n[sensors.gnss]\nbackend = \"replay\"\nfile = \"{log}\"\ncapture = \"y.cap\"\n"
+        ),
+    )
+    .unwrap();
+    let r = Running::spawn(&["up", p.to_str().unwrap(), "--ns", &ns]);
+    let (st, _, err) = r.finish(Duration::from_secs(30));
+    assert!(!st.success());
+    let expected = format!(
+        "{}:7: sensors.gnss.capture: gnss backend=replay cannot capture",
+        p.display()
+    );
+    assert!(err.contains(&expected), "expected {expected:?} in:\n{err}");
+}
+
+/// Sets a path's modification time an hour back.
+fn age_one_hour(p: &std::path::Path) {
+    use std::os::unix::ffi::OsStrExt;
+    let c = std::ffi::CString::new(p.as_os_str().as_bytes()).unwrap();
+    let now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_secs() as libc::time_t;
+    let t = libc::timeval {
+        tv_sec: now - 3600,
+        tv_usec: 0,
+    };
+    // SAFETY: a valid C string and two timevals.
+    assert_eq!(unsafe { libc::utimes(c.as_ptr(), [t, t].as_ptr()) }, 0);
+}
+
+#[test]
+fn clean_works_under_a_custom_root_and_reports_what_it_cannot_remove() {
+    let dir = TempDir::new("clean");
+    let root = dir.path("iox2root");
+    let cfg = dir.path("iceoryx2.toml");
+    std::fs::write(
+        &cfg,
+        format!("[global]\nroot-path = \"{}/\"\n", root.display()),
+    )
+    .unwrap();
+    let nodes = root.join("nodes");
+    // A process killed while dropping its node: a directory with only its details file and no
+    // monitor. iceoryx2 lists nodes by monitor, so only agriloc's scan finds it.
+    let orphan = nodes.join("12345678901234567890");
+    std::fs::create_dir_all(&orphan).unwrap();
+    std::fs::write(orphan.join("iox2_node.details"), b"x").unwrap();
+    age_one_hour(&orphan);
+    // One that still holds a service tag is reported, not removed.
+    let tagged = nodes.join("98765432109876543210");
+    std::fs::create_dir_all(&tagged).unwrap();
+    std::fs::write(tagged.join("iox2_0123abcd.service_tag"), b"").unwrap();
+    age_one_hour(&tagged);
+
+    let out = std::process::Command::new(common::exe())
+        .args(["clean", "--ns", &unique_ns("clean")])
+        .env("AGRILOC_IOX2_CONFIG", &cfg)
+        .output()
+        .unwrap();
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert!(out.status.success(), "{stdout}{stderr}");
+    assert!(
+        stdout.contains("removed the resources of 1 dead node(s)"),
+        "{stdout}"
+    );
+    assert!(!orphan.exists(), "the orphan was not removed:\n{stdout}");
+    assert!(tagged.exists());
+    assert!(
+        stdout.contains("node 98765432109876543210") && stdout.contains("still holds tags"),
+        "{stdout}"
+    );
+    assert!(!stderr.contains("No config file was loaded"), "{stderr}");
 }
