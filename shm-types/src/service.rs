@@ -273,6 +273,41 @@ pub struct NodeLeft {
     pub reason: String,
 }
 
+/// A dead node whose clean-up was interrupted after its details file went: iceoryx2 fails on
+/// it for ever (`InternalError`). If all it still holds are tags of services that no longer
+/// exist, nothing refers to it: its directory and monitor files are removed. Returns whether
+/// it was.
+fn remove_half_cleaned(config: &Config, id: u128) -> bool {
+    let node_dir = config.global.node_dir().to_string();
+    let service_dir = config.global.service_dir().to_string();
+    let dir = std::path::Path::new(&node_dir).join(id.to_string());
+    let Ok(entries) = std::fs::read_dir(&dir) else {
+        return false;
+    };
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        match name.strip_suffix("_tag") {
+            // `<prefix><hash>.service_tag` names the service `<prefix><hash>.service`.
+            Some(service) if name.ends_with(".service_tag") => {
+                if std::path::Path::new(&service_dir).join(service).exists() {
+                    return false;
+                }
+            }
+            _ => return false, // a port tag or anything else: resources may remain
+        }
+    }
+    if std::fs::remove_dir_all(&dir).is_err() {
+        return false;
+    }
+    let monitor = format!("{}{id}.node_monitor", config.global.prefix);
+    for suffix in ["", "_context", "_owner_lock"] {
+        let _ = std::fs::remove_file(
+            std::path::Path::new(&node_dir).join(format!("{monitor}{suffix}")),
+        );
+    }
+    true
+}
+
 /// A node directory with no monitor is invisible to iceoryx2 (it lists nodes by their
 /// monitors), so nothing ever removes it: the leftover of a process killed while creating or
 /// dropping its node. One that holds only its details file (no service or port tags, so no
@@ -444,12 +479,15 @@ impl Ipc {
                     let missing = view.details().is_none();
                     match view.blocking_remove_stale_resources(Duration::from_secs(1)) {
                         Ok(()) => report.removed += 1,
+                        Err(_) if missing && remove_half_cleaned(config, id.value()) => {
+                            report.removed += 1;
+                        }
                         Err(e) => {
                             let mut reason = cleanup_reason(e);
                             if missing {
                                 reason.push_str(&format!(
-                                    " (its details file is missing: remove {}/{} and its \
-                                     node_monitor files by hand)",
+                                    " (its details file is missing and it holds tags of live \
+                                     services or ports: see {}/{})",
                                     config.global.node_dir(),
                                     id.value()
                                 ));
