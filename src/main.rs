@@ -92,6 +92,18 @@ enum ProducerRole {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    if matches!(
+        cli.command,
+        Command::Gnss { .. } | Command::Mag { .. } | Command::Replay(_) | Command::Bench { .. }
+    ) {
+        // The offline tools print to stdout for pipes (`agriloc bench accuracy --json | head`):
+        // a closed pipe ends them quietly, as for any Unix filter, instead of a println! panic.
+        // Pipeline roles keep SIGPIPE ignored (Rust's default) and handle EPIPE as an error.
+        // SAFETY: called before any thread exists; restores the default disposition.
+        unsafe {
+            libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+        }
+    }
     let result = match cli.command {
         Command::Demo(a) => supervisor::demo(&a),
         Command::Up(a) => supervisor::up(&a),

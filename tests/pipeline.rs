@@ -69,11 +69,21 @@ fn demo_runs_every_service_at_its_rate_and_follows_the_truth() {
         .unwrap();
     let poses = j["services"]["fusion/pose"]["samples"].as_f64().unwrap();
     let flows = j["services"]["sensor/flow"]["samples"].as_f64().unwrap();
+    // A flow sample that arrives after a timer step already passed its time (the flow producer
+    // was descheduled > 8 ms on this shared machine) is fused but gets no pose of its own:
+    // counted as skipped. Every flow sample is one or the other.
+    let skipped = j["processes"]["fusion"]["counters"]["skipped_triggers"]
+        .as_f64()
+        .unwrap();
     assert_eq!(poses, steps, "one pose per step");
     assert!(
-        (steps - timer_steps - flows).abs() <= 2.0,
-        "flow-triggered steps {} vs {flows} flow samples",
+        (steps - timer_steps + skipped - flows).abs() <= 2.0,
+        "flow-triggered steps {} + {skipped} skipped vs {flows} flow samples",
         steps - timer_steps
+    );
+    assert!(
+        skipped <= flows * 0.01,
+        "{skipped} of {flows} flow samples got no pose of their own"
     );
     assert_eq!(j["services"]["fusion/pose"]["gaps"].as_u64(), Some(0));
     assert_eq!(

@@ -393,8 +393,10 @@ pub struct FusionStatus {
     pub cov_resets: u32,
     /// Per sensor (gnss, flow, mag, odom): `SOURCE_*` state.
     pub source_state: [u8; 4],
-    /// The receiver's current carrier solution (0 none, 1 float, 2 fixed). A float fix is not
-    /// necessarily fused: fusion uses float or plain fixes only while its own σ is worse.
+    /// The receiver's carrier solution (0 none, 1 float, 2 fixed) in the newest GNSS epoch the
+    /// filter processed (on its delayed horizon, ~0.2 s behind the pose); 0 when GNSS is absent
+    /// or lost. A float fix is not necessarily fused: fusion uses float or plain fixes only while
+    /// its own σ is worse.
     pub rtk_state: u8,
     pub _reserved: [u8; 3],
     /// Position resets to GNSS (after a long rejection).
@@ -422,7 +424,8 @@ impl FusionStatus {
     pub const CONTRIB_WHEEL: u32 = 1 << 5;
     /// No absolute position fused within its timeout: the pose is dead-reckoned.
     pub const MODE_DEAD_RECKONING: u32 = 1 << 8;
-    /// Heading has been initialised.
+    /// Heading has been observed since initialisation (a magnetometer heading fused, or a GNSS
+    /// velocity at speed), not merely initialised.
     pub const MODE_YAW_ALIGNED: u32 = 1 << 9;
     /// The pose is usable for guidance (initialised, covariance healthy, aiding within timeout).
     pub const MODE_OUTPUT_VALID: u32 = 1 << 10;

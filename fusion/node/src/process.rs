@@ -144,7 +144,7 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
     let mut own_allocs: u64 = 0;
     let mut own_alloc_steps: u64 = 0;
     let mut ipc_allocs: u64 = 0;
-    let mut connect_allocs: u64 = 0;
+    let mut connect_allocs: u64;
     let mut last_step_ns: u64 = 0;
     let mut last_flow_ns: u64 = 0;
     let mut triggers = [(0u64, 0u64); MAX_TRIGGERS];
@@ -157,9 +157,9 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
     health.publish_now(monotonic_ns());
 
     loop {
-        if stop_requested() || stop_at.is_some_and(|s| monotonic_ns() >= s) {
-            break;
-        }
+        // On stop, one last pass without waiting: what the producers sent before they stopped
+        // is still fused and stepped (they are stopped first), then the final report goes out.
+        let stopping = stop_requested() || stop_at.is_some_and(|s| monotonic_ns() >= s);
         let mut tick = false;
         let mut link_change = false;
         let mut on_link = |ev: LinkEvent, hop: &mut Hop| {
@@ -173,7 +173,7 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
         };
         // Collect the ready tokens first (the poller borrows its event buffer).
         let mut ready = [false; 5];
-        for token in poller.wait(100) {
+        for token in poller.wait(if stopping { 0 } else { 100 }) {
             if let Some(r) = ready.get_mut(token as usize) {
                 *r = true;
             }
@@ -214,13 +214,18 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
             runner.push_odom(s);
         });
         let mut n_trig = 0;
+        let mut skipped_overflow = 0u64;
         drain(&flow, &mut hops[1], |s: &FlowSample| {
             runner.push_flow(s);
             if n_trig < MAX_TRIGGERS {
                 triggers[n_trig] = (s.header.t_meas_ns, monotonic_ns());
                 n_trig += 1;
+            } else {
+                // More than 256 ms of flow in one wake: fused, but no pose at its time.
+                skipped_overflow += 1;
             }
         });
+        skipped_triggers += skipped_overflow;
 
         let mut step_at = |t_k: u64, trigger: Trigger, runner: &mut FusionRunner| {
             let t0 = monotonic_ns();
@@ -297,11 +302,17 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
                     own_alloc_steps,
                     ipc_allocs,
                     connect_allocs,
+                    gnss.link_errors()
+                        + flow.link_errors()
+                        + mag.link_errors()
+                        + odom.link_errors(),
                 ],
                 &mut last_message,
-                gnss.link_errors() + flow.link_errors() + mag.link_errors() + odom.link_errors(),
             );
             health.publish_now(now);
+        }
+        if stopping {
+            break;
         }
     }
     fill_health(
@@ -320,9 +331,9 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
             own_alloc_steps,
             ipc_allocs,
             connect_allocs,
+            gnss.link_errors() + flow.link_errors() + mag.link_errors() + odom.link_errors(),
         ],
         &mut last_message,
-        gnss.link_errors() + flow.link_errors() + mag.link_errors() + odom.link_errors(),
     );
     health.publish_final();
     Ok(())
@@ -348,9 +359,8 @@ fn fill_health(
     hops: &[Hop; 4],
     compute: &LatencyHistogram,
     pose_meas_to_pub: &LatencyHistogram,
-    c: [u64; 9],
+    c: [u64; 10],
     last_message: &mut String,
-    link_errors: u64,
 ) {
     let [
         steps,
@@ -362,6 +372,7 @@ fn fill_health(
         own_alloc_steps,
         ipc_allocs,
         connect_allocs,
+        link_errors,
     ] = c;
     health.set_counter("steps", steps as i64);
     health.set_counter("timer_steps", timer_steps as i64);
