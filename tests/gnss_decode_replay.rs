@@ -1,10 +1,12 @@
 //! `agriloc gnss decode --json` on a real log, and the `replay` backend publishing a real log
 //! through the same decoder into shared memory.
 
-use std::process::{Command, Stdio};
+mod common;
+
+use std::process::Command;
 use std::time::{Duration, Instant};
 
-use shm_types::{Backend, GnssFix, Ipc, Namespace, Role};
+use shm_types::{Backend, GnssFix};
 
 const M8P: &str = concat!(
     env!("CARGO_MANIFEST_DIR"),
@@ -84,46 +86,7 @@ fn decode_json_prints_one_object_per_epoch_and_counts_errors() {
 
 #[test]
 fn replay_backend_publishes_every_epoch_of_a_real_log() {
-    let ns_name = format!("t-gnssreplay-{}", std::process::id());
-    let ns = Namespace::new(&ns_name).unwrap();
-    let ipc = Ipc::open(&ns, Role::Status).unwrap();
-    let sub = ipc.subscriber(&shm_types::service::GNSS, 128).unwrap();
-    let mut child = Command::new(env!("CARGO_BIN_EXE_agriloc"))
-        .args([
-            "producer",
-            "gnss",
-            "--ns",
-            &ns_name,
-            "--duration",
-            "60",
-            "backend=replay",
-            "speed=max",
-        ])
-        .arg(format!("file={M8P}"))
-        .stdout(Stdio::null())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .unwrap();
-    let mut fixes: Vec<GnssFix> = Vec::new();
-    let deadline = Instant::now() + Duration::from_secs(30);
-    let status = loop {
-        sub.update_connections();
-        while let Ok(Some(s)) = sub.receive() {
-            fixes.push(*s);
-        }
-        if let Some(st) = child.try_wait().unwrap() {
-            break st;
-        }
-        assert!(Instant::now() < deadline, "replay did not finish");
-        std::thread::sleep(Duration::from_millis(20));
-    };
-    assert!(
-        status.success(),
-        "the replay producer exits cleanly at the end of the file"
-    );
-    while let Ok(Some(s)) = sub.receive() {
-        fixes.push(*s);
-    }
+    let fixes = common::replay_gnss(M8P, "max", "gnssreplay", Duration::from_secs(30));
     assert_eq!(fixes.len(), 59);
     for w in fixes.windows(2) {
         assert_eq!(
@@ -240,53 +203,6 @@ fn decode_cli_matches_gpsd_tpv_reports_on_every_gpsd_log() {
     assert_eq!(checked, 58 + 22 + 9 + 28 + 1);
 }
 
-/// Plays `log` through `agriloc producer gnss backend=replay speed=max` and returns every
-/// published fix once the producer has exited at the end of the file.
-fn replay_max(log: &str, tag: usize) -> Vec<GnssFix> {
-    let ns_name = format!("t-gnssrp{tag}-{}", std::process::id());
-    let ns = Namespace::new(&ns_name).unwrap();
-    let ipc = Ipc::open(&ns, Role::Status).unwrap();
-    let sub = ipc.subscriber(&shm_types::service::GNSS, 256).unwrap();
-    let mut child = Command::new(env!("CARGO_BIN_EXE_agriloc"))
-        .args([
-            "producer",
-            "gnss",
-            "--ns",
-            &ns_name,
-            "--duration",
-            "60",
-            "backend=replay",
-            "speed=max",
-        ])
-        .arg(format!("file={log}"))
-        .stdout(Stdio::null())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .unwrap();
-    let mut fixes = Vec::new();
-    let deadline = Instant::now() + Duration::from_secs(60);
-    let status = loop {
-        sub.update_connections();
-        while let Ok(Some(s)) = sub.receive() {
-            fixes.push(*s);
-        }
-        if let Some(st) = child.try_wait().unwrap() {
-            break st;
-        }
-        if Instant::now() > deadline {
-            let _ = child.kill();
-            let _ = child.wait();
-            panic!("{log}: replay did not finish");
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    };
-    assert!(status.success(), "{log}: replay exited with {status}");
-    while let Ok(Some(s)) = sub.receive() {
-        fixes.push(*s);
-    }
-    fixes
-}
-
 /// The replay backend and the decode CLI run the same decoder: on every shared log the
 /// published fixes are the decoded epochs, one for one and in order.
 #[test]
@@ -294,7 +210,7 @@ fn replay_backend_publishes_exactly_the_decoded_epochs_of_every_log() {
     let mut total = 0;
     for (i, log) in every_log().iter().enumerate() {
         let decoded = decode_json(log);
-        let fixes = replay_max(log, i);
+        let fixes = common::replay_gnss(log, "max", &format!("gnssrp{i}"), Duration::from_secs(60));
         assert_eq!(fixes.len(), decoded.len(), "{log}: epoch count");
         for (f, e) in fixes.iter().zip(&decoded) {
             let at = format!("{log} iTOW {}", f.itow_ms);
@@ -339,45 +255,9 @@ fn replay_backend_publishes_exactly_the_decoded_epochs_of_every_log() {
 #[test]
 fn replay_at_real_speed_takes_the_logs_span() {
     let log = format!("{UBX_DIR}/gpsd/ublox-neo-m8n.log");
-    let ns_name = format!("t-gnssreal-{}", std::process::id());
-    let ns = Namespace::new(&ns_name).unwrap();
-    let ipc = Ipc::open(&ns, Role::Status).unwrap();
-    let sub = ipc.subscriber(&shm_types::service::GNSS, 64).unwrap();
     let started = Instant::now();
-    let mut child = Command::new(env!("CARGO_BIN_EXE_agriloc"))
-        .args([
-            "producer",
-            "gnss",
-            "--ns",
-            &ns_name,
-            "--duration",
-            "60",
-            "backend=replay",
-            "speed=real",
-        ])
-        .arg(format!("file={log}"))
-        .stdout(Stdio::null())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .unwrap();
-    let mut fixes: Vec<GnssFix> = Vec::new();
-    let deadline = Instant::now() + Duration::from_secs(60);
-    let status = loop {
-        sub.update_connections();
-        while let Ok(Some(s)) = sub.receive() {
-            fixes.push(*s);
-        }
-        if let Some(st) = child.try_wait().unwrap() {
-            break st;
-        }
-        assert!(Instant::now() < deadline, "replay did not finish");
-        std::thread::sleep(Duration::from_millis(20));
-    };
+    let fixes = common::replay_gnss(&log, "real", "gnssreal", Duration::from_secs(60));
     let wall = started.elapsed();
-    assert!(status.success());
-    while let Ok(Some(s)) = sub.receive() {
-        fixes.push(*s);
-    }
     assert_eq!(fixes.len(), 24);
     let (first, last) = (&fixes[0], &fixes[23]);
     let span_ns = last.header.t_meas_ns - first.header.t_meas_ns;

@@ -3,6 +3,8 @@
 //! and publishes `GnssFix` samples, which this test receives from shared memory. Then the fake
 //! receiver is unplugged (master closed) and the producer's health reports the disconnect.
 
+mod common;
+
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -439,43 +441,12 @@ fn a_hw_capture_replays_to_the_same_fixes_and_spacing() {
         text.lines().next().unwrap_or("")
     );
 
-    let ns_name = format!("t-gnsscaprp-{pid}");
-    let ns = Namespace::new(&ns_name).unwrap();
-    let ipc = Ipc::open(&ns, Role::Status).unwrap();
-    let sub = ipc.subscriber(&shm_types::service::GNSS, 256).unwrap();
-    let mut child = Command::new(env!("CARGO_BIN_EXE_agriloc"))
-        .args([
-            "producer",
-            "gnss",
-            "--ns",
-            &ns_name,
-            "--duration",
-            "60",
-            "backend=replay",
-            "speed=max",
-        ])
-        .arg(format!("file={}", capture.display()))
-        .stdout(Stdio::null())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .unwrap();
-    let mut replayed: Vec<GnssFix> = Vec::new();
-    let deadline = Instant::now() + Duration::from_secs(60);
-    let status = loop {
-        sub.update_connections();
-        while let Ok(Some(s)) = sub.receive() {
-            replayed.push(*s);
-        }
-        if let Some(st) = child.try_wait().unwrap() {
-            break st;
-        }
-        assert!(Instant::now() < deadline, "replay did not finish");
-        std::thread::sleep(Duration::from_millis(20));
-    };
-    assert!(status.success(), "replay exited with {status}");
-    while let Ok(Some(s)) = sub.receive() {
-        replayed.push(*s);
-    }
+    let replayed = common::replay_gnss(
+        capture.to_str().unwrap(),
+        "max",
+        "gnsscaprp",
+        Duration::from_secs(60),
+    );
     // The live producer may have been stopped between an epoch's NAV-PVT and its EOE; the
     // replay then closes that epoch at the end of the file.
     let extra = replayed.len().checked_sub(live.len());

@@ -186,3 +186,58 @@ impl Drop for TempDir {
         let _ = std::fs::remove_dir_all(&self.0);
     }
 }
+
+/// Plays `file` through `agriloc producer gnss backend=replay speed=SPEED` in its own
+/// namespace and returns every published fix once the producer has exited cleanly at the end
+/// of the file (killed, reaped and a panic naming the file after `timeout`).
+pub fn replay_gnss(
+    file: &str,
+    speed: &str,
+    tag: &str,
+    timeout: Duration,
+) -> Vec<shm_types::GnssFix> {
+    use shm_types::{Ipc, Namespace, Role};
+    let ns_name = unique_ns(tag);
+    let ns = Namespace::new(&ns_name).unwrap();
+    let ipc = Ipc::open(&ns, Role::Status).unwrap();
+    let sub = ipc.subscriber(&shm_types::service::GNSS, 256).unwrap();
+    let mut child = Command::new(exe())
+        .args([
+            "producer",
+            "gnss",
+            "--ns",
+            &ns_name,
+            "--duration",
+            "600",
+            "backend=replay",
+        ])
+        .arg(format!("speed={speed}"))
+        .arg(format!("file={file}"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap();
+    let mut fixes = Vec::new();
+    let deadline = Instant::now() + timeout;
+    let status = loop {
+        sub.update_connections();
+        while let Ok(Some(s)) = sub.receive() {
+            fixes.push(*s);
+        }
+        if let Some(st) = child.try_wait().unwrap() {
+            break st;
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("{file}: replay did not finish within {timeout:?}");
+        }
+        // Polling interval, not synchronisation: the exit status ends the loop.
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert!(status.success(), "{file}: replay exited with {status}");
+    while let Ok(Some(s)) = sub.receive() {
+        fixes.push(*s);
+    }
+    fixes
+}
