@@ -623,3 +623,99 @@ fn configure_base_wait_survey_prints_progress_until_valid() {
         ]
     );
 }
+
+/// `agriloc gnss configure rover --device PTY --port usb` end to end: a fake receiver on the
+/// master side records every frame and acknowledges it; the CFG-PRT is the USB layout (portID 3,
+/// no mode/baudRate; checksum from a separate Python script) and the output messages go to USB.
+/// `--baud` with `--port usb` is refused before the device is opened.
+#[test]
+fn configure_rover_port_usb_sends_the_usb_cfg_prt() {
+    use agriloc_gnss::framer::{Frame, Framer, FramerEvent, write_ubx};
+    let refused = Command::new(env!("CARGO_BIN_EXE_agriloc"))
+        .args(["gnss", "configure", "rover", "--device", "/nonexistent"])
+        .args(["--port", "usb", "--baud", "115200"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success());
+    assert!(
+        err.contains("--port usb has no baud rate") && err.trim().lines().count() == 1,
+        "{err}"
+    );
+    let pty = Pty::open();
+    let fd = pty.master;
+    let slave = pty.slave_path.clone();
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let stop2 = stop.clone();
+    let fake = std::thread::spawn(move || {
+        let frame = |class: u8, id: u8, p: &[u8]| {
+            let mut f = vec![0u8; p.len() + 8];
+            let n = write_ubx(&mut f, class, id, p).unwrap();
+            f.truncate(n);
+            f
+        };
+        let mut framer = Framer::new();
+        let mut buf = [0u8; 512];
+        let mut got: Vec<Vec<u8>> = Vec::new();
+        while !stop2.load(std::sync::atomic::Ordering::Relaxed) {
+            // SAFETY: the test's master fd (non-blocking), valid until the Pty is dropped,
+            // which happens after this thread is joined.
+            let n = unsafe { libc::read(fd, buf.as_mut_ptr().cast(), buf.len()) };
+            let mut replies = Vec::new();
+            if n > 0 {
+                framer.push(0, &buf[..n as usize], &mut |ev, _| {
+                    let FramerEvent::Frame(Frame::Ubx(u)) = ev else {
+                        return;
+                    };
+                    got.push(u.bytes.to_vec());
+                    if (u.class, u.id) == (0x0A, 0x04) {
+                        let mut p = vec![0u8; 40];
+                        p[..12].copy_from_slice(b"ROM CORE 3.0");
+                        p[30..38].copy_from_slice(b"00080000");
+                        replies.push(frame(0x0A, 0x04, &p));
+                    } else {
+                        replies.push(frame(0x05, 0x01, &[u.class, u.id]));
+                    }
+                });
+            }
+            for r in replies {
+                pty.write(&r);
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        (pty, got)
+    });
+    let out = Command::new(env!("CARGO_BIN_EXE_agriloc"))
+        .args(["gnss", "configure", "rover", "--device", &slave])
+        .args(["--port", "usb", "--no-save"])
+        .output()
+        .unwrap();
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let (_pty, got) = fake.join().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(got.len(), 10, "{text}");
+    assert_eq!(
+        got[1],
+        [
+            0xB5, 0x62, 0x06, 0x00, 0x14, 0x00, 0x03, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00,
+            0x00, 0x00, 0x00, 0x00, 0x21, 0x00, 0x01, 0x00, 0x00, 0x00, 0x00, 0x00, 0x3F, 0x92
+        ],
+        "CFG-PRT USB, in UBX+RTCM3, out UBX"
+    );
+    assert!(
+        got[3..9].iter().all(|f| f[8..14] == [0, 0, 0, 1, 0, 0]),
+        "CFG-MSG rates on USB only"
+    );
+    assert_eq!(lines[1], "[2/10] CFG-PRT USB, in UBX+RTCM3, out UBX: ACK");
+    assert_eq!(lines[3], "[4/10] CFG-MSG NAV-PVT on USB: ACK");
+    assert_eq!(
+        lines[10],
+        format!("{slave}: configured (10 steps acknowledged)")
+    );
+}

@@ -7,7 +7,7 @@ use std::time::Duration;
 use serde_json::json;
 
 use crate::capture::{self, CAPTURE_MAGIC};
-use crate::configure::{self, Answer, BaseMode, BaseOptions, RoverOptions};
+use crate::configure::{self, Answer, BaseMode, BaseOptions, Port, RoverOptions};
 use crate::decoder::{GnssDecoder, skip_comment_header};
 use crate::epoch::{CloseReason, Epoch, EpochConfig};
 use crate::geodesy::{EnuResolver, Geodetic, OriginMode};
@@ -25,7 +25,7 @@ pub enum Command {
         #[arg(long)]
         json: bool,
     },
-    /// Configure a NEO-M8P over its serial port (every step waits for ACK-ACK).
+    /// Configure a NEO-M8P over its serial or USB port (every step waits for ACK-ACK).
     Configure {
         #[command(subcommand)]
         target: ConfigureTarget,
@@ -37,10 +37,14 @@ pub struct PortArgs {
     /// Serial device, e.g. /dev/ttyACM0.
     #[arg(long)]
     pub device: String,
-    /// Baud rate the receiver's port runs at now.
-    #[arg(long, default_value_t = 9600)]
-    pub baud: u32,
-    /// Baud rate to set on UART1 (default: keep --baud).
+    /// The receiver port the host is connected to: it is configured (CFG-PRT) and gets the
+    /// output messages (as does USB).
+    #[arg(long, value_enum, default_value_t = Port::Uart1)]
+    pub port: Port,
+    /// Baud rate the receiver's UART runs at now [default: 9600] (not with --port usb).
+    #[arg(long)]
+    pub baud: Option<u32>,
+    /// Baud rate to set on the UART (default: keep --baud; not with --port usb).
     #[arg(long)]
     pub set_baud: Option<u32>,
     /// Wait this long for each acknowledgement.
@@ -49,6 +53,20 @@ pub struct PortArgs {
     /// Do not save the configuration to flash (CFG-CFG).
     #[arg(long)]
     pub no_save: bool,
+}
+
+impl PortArgs {
+    /// (rate now, rate to set); USB has none, so --baud / --set-baud with it are refused.
+    fn bauds(&self) -> Result<(u32, u32), String> {
+        if !self.port.has_baud() && (self.baud.is_some() || self.set_baud.is_some()) {
+            return Err(
+                "--port usb has no baud rate: drop --baud/--set-baud (they apply to uart1/uart2)"
+                    .into(),
+            );
+        }
+        let baud = self.baud.unwrap_or(9600);
+        Ok((baud, self.set_baud.unwrap_or(baud)))
+    }
 }
 
 #[derive(Debug, clap::Subcommand)]
@@ -225,9 +243,11 @@ fn configure(target: ConfigureTarget) -> Result<(), String> {
     let mut survey_timeout = None;
     let (port, steps) = match target {
         ConfigureTarget::Rover { port, rate_hz } => {
+            let (current_baud, baud) = port.bauds()?;
             let steps = configure::rover_steps(&RoverOptions {
-                current_baud: port.baud,
-                baud: port.set_baud.unwrap_or(port.baud),
+                port: port.port,
+                current_baud,
+                baud,
                 rate_hz,
                 save: !port.no_save,
             })?;
@@ -259,16 +279,20 @@ fn configure(target: ConfigureTarget) -> Result<(), String> {
                     accuracy_limit_m: survey_acc_m,
                 },
             };
+            let (current_baud, baud) = port.bauds()?;
             let steps = configure::base_steps(&BaseOptions {
-                current_baud: port.baud,
-                baud: port.set_baud.unwrap_or(port.baud),
+                port: port.port,
+                current_baud,
+                baud,
                 mode,
                 save: !port.no_save,
             })?;
             (port, steps)
         }
     };
-    let mut link = SerialLink::open(&port.device, port.baud, Duration::from_millis(50))?;
+    // A USB (CDC ACM) device ignores the host's line rate.
+    let (open_baud, _) = port.bauds()?;
+    let mut link = SerialLink::open(&port.device, open_baud, Duration::from_millis(50))?;
     let n = steps.len();
     configure::run_steps(
         &mut link,

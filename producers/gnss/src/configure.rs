@@ -35,8 +35,69 @@ use crate::nav::{self, MsgName, UbxMessage};
 use crate::serial::{ByteLink, ReadOutcome};
 
 /// Output rates per port: DDC (I2C), UART1, UART2, USB, SPI, reserved. On UART1 and USB, so the
-/// receiver talks on whichever connects it to the computer.
+/// receiver talks on whichever connects it to the computer (the default, `--port uart1`).
 pub const PORT_RATES: [u8; 6] = [0, 1, 0, 1, 0, 0];
+
+/// The receiver port the host is connected to, which `configure` sets up (CFG-PRT portID).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum Port {
+    #[default]
+    Uart1,
+    Uart2,
+    Usb,
+}
+
+impl Port {
+    /// CFG-PRT portID: 1 = UART1, 2 = UART2, 3 = USB.
+    pub fn id(self) -> u8 {
+        match self {
+            Port::Uart1 => 1,
+            Port::Uart2 => 2,
+            Port::Usb => 3,
+        }
+    }
+
+    /// Index in CFG-MSG's six rates [DDC, UART1, UART2, USB, SPI, reserved] (equal to the
+    /// portID for these three ports).
+    pub fn rate_index(self) -> usize {
+        match self {
+            Port::Uart1 => 1,
+            Port::Uart2 => 2,
+            Port::Usb => 3,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Port::Uart1 => "UART1",
+            Port::Uart2 => "UART2",
+            Port::Usb => "USB",
+        }
+    }
+
+    /// USB has no baud rate (CFG-PRT's USB layout has no mode/baudRate).
+    pub fn has_baud(self) -> bool {
+        self != Port::Usb
+    }
+}
+
+/// CFG-MSG rates for messages enabled by `configure`: on the configured port and on USB, as
+/// [`PORT_RATES`] does for UART1 (so `--port usb` is USB only, `--port uart2` UART2 + USB).
+pub fn port_rates(port: Port) -> [u8; 6] {
+    let mut r = [0u8; 6];
+    r[port.rate_index()] = 1;
+    r[Port::Usb.rate_index()] = 1;
+    r
+}
+
+/// "UART1+USB", "UART2+USB" or "USB": where [`port_rates`] sends the output.
+fn rates_name(port: Port) -> String {
+    if port == Port::Usb {
+        "USB".into()
+    } else {
+        format!("{}+USB", port.name())
+    }
+}
 
 /// What a step waits for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -52,8 +113,9 @@ pub struct Step {
     pub name: String,
     pub frame: Vec<u8>,
     pub expect: Expect,
-    /// Switch the host port to this baud rate after sending (CFG-PRT changing the rate).
-    pub switch_baud: Option<u32>,
+    /// Switch the host port to this baud rate after sending (CFG-PRT changing the rate of this
+    /// UART, the one the host is on).
+    pub switch_baud: Option<(Port, u32)>,
 }
 
 impl Step {
@@ -77,8 +139,19 @@ fn hand_framed(class: u8, id: u8, payload: &[u8]) -> Vec<u8> {
 
 /// CFG-PRT for UART1: 8N1 at `baud`, with the given protocol masks.
 pub fn cfg_prt_uart1(baud: u32, in_proto: InProtoMask, out_proto: OutProtoMask) -> Vec<u8> {
+    cfg_prt(Port::Uart1, baud, in_proto, out_proto)
+}
+
+/// CFG-PRT for `port` with the given protocol masks: a UART at 8N1 and `baud`; USB in its own
+/// layout (no mode/baudRate: `baud` is not used), hand-framed as the crate has only the UART one.
+pub fn cfg_prt(port: Port, baud: u32, in_proto: InProtoMask, out_proto: OutProtoMask) -> Vec<u8> {
+    let portid = match port {
+        Port::Uart1 => UartPortId::Uart1,
+        Port::Uart2 => UartPortId::Uart2,
+        Port::Usb => return cfg_prt_usb(in_proto, out_proto),
+    };
     CfgPrtUartBuilder {
-        portid: UartPortId::Uart1,
+        portid,
         reserved0: 0,
         tx_ready: 0,
         mode: UartMode::new(DataBits::Eight, Parity::None, StopBits::One),
@@ -90,6 +163,16 @@ pub fn cfg_prt_uart1(baud: u32, in_proto: InProtoMask, out_proto: OutProtoMask) 
     }
     .into_packet_bytes()
     .to_vec()
+}
+
+/// CFG-PRT for USB (portID 3): portID, reserved1, txReady u16, reserved2 u32, reserved3 u32,
+/// inProtoMask u16, outProtoMask u16, reserved4 u16, reserved5 u16 (20 bytes).
+pub fn cfg_prt_usb(in_proto: InProtoMask, out_proto: OutProtoMask) -> Vec<u8> {
+    let mut p = [0u8; 20];
+    p[0] = Port::Usb.id();
+    p[12..14].copy_from_slice(&in_proto.bits().to_le_bytes());
+    p[14..16].copy_from_slice(&out_proto.bits().to_le_bytes());
+    hand_framed(0x06, 0x00, &p)
 }
 
 /// CFG-RATE: measurement period, one solution per measurement, aligned to GPS time.
@@ -190,27 +273,41 @@ fn mon_ver_step() -> Step {
     }
 }
 
+/// CFG-PRT for `port`; `protocols` names the masks ("in UBX, out UBX+RTCM3"). A UART whose rate
+/// changes switches the host too; USB has no rate (asking to change it is an error).
 fn prt_step(
-    name: &str,
+    port: Port,
+    protocols: &str,
     current_baud: u32,
     baud: u32,
     in_proto: InProtoMask,
     out_proto: OutProtoMask,
-) -> Step {
+) -> Result<Step, String> {
+    if !port.has_baud() {
+        if baud != current_baud {
+            return Err("USB has no baud rate: a rate change applies to UART1 or UART2".into());
+        }
+        return Ok(Step::ack(
+            format!("CFG-PRT USB, {protocols}"),
+            &cfg_prt_usb(in_proto, out_proto),
+        ));
+    }
     let mut s = Step::ack(
-        format!("CFG-PRT {name}"),
-        &cfg_prt_uart1(baud, in_proto, out_proto),
+        format!("CFG-PRT {} {baud} Bd, {protocols}", port.name()),
+        &cfg_prt(port, baud, in_proto, out_proto),
     );
     if baud != current_baud {
-        s.switch_baud = Some(baud);
+        s.switch_baud = Some((port, baud));
     }
-    s
+    Ok(s)
 }
 
 /// Rover options.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RoverOptions {
-    /// The rate the port runs at now.
+    /// The receiver port the host is on, which is configured (and gets the output).
+    pub port: Port,
+    /// The rate the port runs at now (a UART's; ignored for USB, which must keep it = `baud`).
     pub current_baud: u32,
     /// The rate to set (CFG-PRT).
     pub baud: u32,
@@ -219,7 +316,7 @@ pub struct RoverOptions {
     pub save: bool,
 }
 
-/// Rover: UART1 UBX + RTCM3 in, UBX out; NAV-PVT + HPPOSLLH + RELPOSNED + SAT + EOE and
+/// Rover: the port (UART1 by default) UBX + RTCM3 in, UBX out; NAV-PVT + HPPOSLLH + RELPOSNED + SAT + EOE and
 /// RXM-RTCM; RTK fixed allowed; nav rate; save.
 pub fn rover_steps(o: &RoverOptions) -> Result<Vec<Step>, String> {
     if !(o.rate_hz.is_finite() && o.rate_hz > 0.0 && o.rate_hz <= 8.0) {
@@ -229,44 +326,46 @@ pub fn rover_steps(o: &RoverOptions) -> Result<Vec<Step>, String> {
         ));
     }
     let period_ms = (1000.0 / o.rate_hz).round() as u16;
-    let rate =
-        |name: &str, frame: [u8; 16]| Step::ack(format!("CFG-MSG {name} on UART1+USB"), &frame);
+    let rates = port_rates(o.port);
+    let on = rates_name(o.port);
+    let rate = |name: &str, frame: [u8; 16]| Step::ack(format!("CFG-MSG {name} on {on}"), &frame);
     let mut steps = vec![
         mon_ver_step(),
         prt_step(
-            &format!("UART1 {} Bd, in UBX+RTCM3, out UBX", o.baud),
+            o.port,
+            "in UBX+RTCM3, out UBX",
             o.current_baud,
             o.baud,
             InProtoMask::UBLOX | InProtoMask::RTCM3,
             OutProtoMask::UBLOX,
-        ),
+        )?,
         Step::ack(
             format!("CFG-RATE {period_ms} ms ({} Hz)", o.rate_hz),
             &cfg_rate(period_ms),
         ),
         rate(
             "NAV-PVT",
-            CfgMsgAllPortsBuilder::set_rate_for::<NavPvt>(PORT_RATES).into_packet_bytes(),
+            CfgMsgAllPortsBuilder::set_rate_for::<NavPvt>(rates).into_packet_bytes(),
         ),
         rate(
             "NAV-HPPOSLLH",
-            CfgMsgAllPortsBuilder::set_rate_for::<NavHpPosLlh>(PORT_RATES).into_packet_bytes(),
+            CfgMsgAllPortsBuilder::set_rate_for::<NavHpPosLlh>(rates).into_packet_bytes(),
         ),
         rate(
             "NAV-RELPOSNED",
-            CfgMsgAllPortsBuilder::set_rate_for::<NavRelPosNed>(PORT_RATES).into_packet_bytes(),
+            CfgMsgAllPortsBuilder::set_rate_for::<NavRelPosNed>(rates).into_packet_bytes(),
         ),
         rate(
             "NAV-SAT",
-            CfgMsgAllPortsBuilder::set_rate_for::<NavSat>(PORT_RATES).into_packet_bytes(),
+            CfgMsgAllPortsBuilder::set_rate_for::<NavSat>(rates).into_packet_bytes(),
         ),
         rate(
             "NAV-EOE",
-            CfgMsgAllPortsBuilder::set_rate_for::<NavEoe>(PORT_RATES).into_packet_bytes(),
+            CfgMsgAllPortsBuilder::set_rate_for::<NavEoe>(rates).into_packet_bytes(),
         ),
         rate(
             "RXM-RTCM",
-            CfgMsgAllPortsBuilder::set_rate_for::<RxmRtcm>(PORT_RATES).into_packet_bytes(),
+            CfgMsgAllPortsBuilder::set_rate_for::<RxmRtcm>(rates).into_packet_bytes(),
         ),
         Step::ack("CFG-DGNSS RTK fixed allowed (mode 3)", &cfg_dgnss(3)),
     ];
@@ -279,6 +378,8 @@ pub fn rover_steps(o: &RoverOptions) -> Result<Vec<Step>, String> {
 /// Base options.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BaseOptions {
+    /// As in [`RoverOptions`].
+    pub port: Port,
     pub current_baud: u32,
     pub baud: u32,
     pub mode: BaseMode,
@@ -288,7 +389,7 @@ pub struct BaseOptions {
 /// RTCM3 messages of a static base: ARP, GPS MSM7, GLONASS MSM7, GLONASS biases (1 Hz).
 pub const BASE_RTCM3: [(u16, u8); 4] = [(1005, 0x05), (1077, 0x4D), (1087, 0x57), (1230, 0xE6)];
 
-/// Base: UART1 UBX in, UBX + RTCM3 out; 1 Hz; survey-in or fixed position; RTCM3
+/// Base: the port (UART1 by default) UBX in, UBX + RTCM3 out; 1 Hz; survey-in or fixed position; RTCM3
 /// 1005/1077/1087/1230 and NAV-SVIN (progress) + NAV-PVT out; save.
 pub fn base_steps(o: &BaseOptions) -> Result<Vec<Step>, String> {
     match o.mode {
@@ -329,31 +430,33 @@ pub fn base_steps(o: &BaseOptions) -> Result<Vec<Step>, String> {
             position.lat_deg, position.lon_deg, position.height_m
         ),
     };
+    let (rates, on) = (port_rates(o.port), rates_name(o.port));
     let mut steps = vec![
         mon_ver_step(),
         prt_step(
-            &format!("UART1 {} Bd, in UBX, out UBX+RTCM3", o.baud),
+            o.port,
+            "in UBX, out UBX+RTCM3",
             o.current_baud,
             o.baud,
             InProtoMask::UBLOX,
             OutProtoMask::UBLOX | OutProtoMask::RTCM3,
-        ),
+        )?,
         Step::ack("CFG-RATE 1000 ms (1 Hz)", &cfg_rate(1000)),
         Step::ack(mode_name, &cfg_tmode3(o.mode)),
     ];
     for (number, id) in BASE_RTCM3 {
         steps.push(Step::ack(
-            format!("CFG-MSG RTCM3 {number} on UART1+USB"),
-            &cfg_msg(0xF5, id, PORT_RATES),
+            format!("CFG-MSG RTCM3 {number} on {on}"),
+            &cfg_msg(0xF5, id, rates),
         ));
     }
     steps.push(Step::ack(
-        "CFG-MSG NAV-SVIN on UART1+USB",
-        &cfg_msg(nav::CLASS_NAV, nav::ID_NAV_SVIN, PORT_RATES),
+        format!("CFG-MSG NAV-SVIN on {on}"),
+        &cfg_msg(nav::CLASS_NAV, nav::ID_NAV_SVIN, rates),
     ));
     steps.push(Step::ack(
-        "CFG-MSG NAV-PVT on UART1+USB",
-        &CfgMsgAllPortsBuilder::set_rate_for::<NavPvt>(PORT_RATES).into_packet_bytes(),
+        format!("CFG-MSG NAV-PVT on {on}"),
+        &CfgMsgAllPortsBuilder::set_rate_for::<NavPvt>(rates).into_packet_bytes(),
     ));
     if o.save {
         steps.push(Step::ack("CFG-CFG save to flash", &cfg_save()));
@@ -374,7 +477,12 @@ pub enum Answer {
 
 /// CFG-PRT poll for UART1 (the receiver answers with that port's configuration).
 pub fn cfg_prt_poll_uart1() -> Vec<u8> {
-    hand_framed(0x06, 0x00, &[1])
+    cfg_prt_poll(Port::Uart1)
+}
+
+/// CFG-PRT poll for `port` (the receiver answers with that port's configuration).
+pub fn cfg_prt_poll(port: Port) -> Vec<u8> {
+    hand_framed(0x06, 0x00, &[port.id()])
 }
 
 /// Recognises a frame (class, id, payload) as a step's answer or its refusal.
@@ -434,7 +542,7 @@ pub fn run_steps(
         let label = format!("step {}/{} {}", i + 1, steps.len(), step.name);
         link.write_all(&step.frame)
             .map_err(|e| format!("{label}: {e}"))?;
-        if let Some(b) = step.switch_baud {
+        if let Some((_, b)) = step.switch_baud {
             link.set_baud(b).map_err(|e| format!("{label}: {e}"))?;
         }
         let expect = step.expect;
@@ -470,11 +578,11 @@ pub fn run_steps(
         )?;
         let answer = match (answer, step.switch_baud) {
             (Some(a), _) => a,
-            (None, Some(baud)) => {
+            (None, Some((port, baud))) => {
                 // What arrived around the switch is garbage that may hold a false frame start
                 // (a long false length would swallow the next answers): drop it.
                 framer = Framer::new();
-                verify_baud(link, baud, timeout, &label)?
+                verify_baud(link, port, baud, timeout, &label)?
             }
             (None, None) => {
                 return Err(format!(
@@ -492,31 +600,33 @@ pub fn run_steps(
 /// there, reporting that rate.
 fn verify_baud(
     link: &mut dyn ByteLink,
+    port: Port,
     baud: u32,
     timeout: Duration,
     label: &str,
 ) -> Result<Answer, String> {
     // Bytes garbled by the switch may hold a false frame start: begin afresh.
     let mut framer = Framer::new();
-    link.write_all(&cfg_prt_poll_uart1())
+    link.write_all(&cfg_prt_poll(port))
         .map_err(|e| format!("{label}: CFG-PRT poll: {e}"))?;
     let got = wait_answer(link, &mut framer, timeout, label, &mut |class, id, p| {
-        // The answer is the 20-byte UART1 configuration: baudRate at offset 8.
-        ((class, id) == (0x06, 0x00) && p.len() == 20 && p[0] == 1).then(|| {
+        // The answer is the port's 20-byte UART configuration: baudRate at offset 8.
+        ((class, id) == (0x06, 0x00) && p.len() == 20 && p[0] == port.id()).then(|| {
             Ok(Answer::Verified(
                 u32::from_le_bytes([p[8], p[9], p[10], p[11]]).to_string(),
             ))
         })
     })?;
+    let name = port.name();
     match got {
         Some(Answer::Verified(b)) if b == baud.to_string() => Ok(Answer::Verified(format!(
-            "no ACK across the rate change; a CFG-PRT poll at {baud} Bd confirms UART1 runs at {baud} Bd"
+            "no ACK across the rate change; a CFG-PRT poll at {baud} Bd confirms {name} runs at {baud} Bd"
         ))),
         Some(Answer::Verified(b)) => Err(format!(
-            "{label}: after the rate change the receiver reports UART1 at {b} Bd, not {baud} Bd"
+            "{label}: after the rate change the receiver reports {name} at {b} Bd, not {baud} Bd"
         )),
         _ => Err(format!(
-            "{label}: no ACK, and no answer at {baud} Bd to a CFG-PRT poll within {} ms (the receiver did not switch, or the port is not UART1)",
+            "{label}: no ACK, and no answer at {baud} Bd to a CFG-PRT poll within {} ms (the receiver did not switch, or the host is not on its {name})",
             timeout.as_millis()
         )),
     }
@@ -653,6 +763,98 @@ mod tests {
         );
     }
 
+    /// The other ports' frames, from the M8 receiver description's CFG-PRT layouts (UART:
+    /// portID, reserved, txReady, mode 0x08C0 = 8N1, baudRate, inProtoMask, outProtoMask, flags,
+    /// reserved; USB portID 3: portID, reserved, txReady, two reserved u32, inProtoMask,
+    /// outProtoMask, two reserved u16) and CFG-MSG's rates [DDC, UART1, UART2, USB, SPI, -], with
+    /// checksums computed by a separate Python script (Fletcher-8 over class..payload), not by
+    /// this crate.
+    #[test]
+    fn uart2_and_usb_frames_match_the_spec_bytes() {
+        let rtcm_in = InProtoMask::UBLOX | InProtoMask::RTCM3;
+        assert_eq!(
+            cfg_prt(Port::Usb, 115_200, rtcm_in, OutProtoMask::UBLOX),
+            hex(
+                "B5 62 06 00 14 00 03 00 00 00 00 00 00 00 00 00 00 00 21 00 01 00 00 00 00 00 3F 92"
+            ),
+            "USB: no mode, no baud rate"
+        );
+        assert_eq!(
+            cfg_prt_usb(
+                InProtoMask::UBLOX,
+                OutProtoMask::UBLOX | OutProtoMask::RTCM3
+            ),
+            hex(
+                "B5 62 06 00 14 00 03 00 00 00 00 00 00 00 00 00 00 00 01 00 21 00 00 00 00 00 3F 52"
+            )
+        );
+        assert_eq!(
+            cfg_prt(Port::Uart2, 115_200, rtcm_in, OutProtoMask::UBLOX),
+            hex(
+                "B5 62 06 00 14 00 02 00 00 00 C0 08 00 00 00 C2 01 00 21 00 01 00 00 00 00 00 C9 56"
+            )
+        );
+        assert_eq!(cfg_prt_poll(Port::Uart2), hex("B5 62 06 00 01 00 02 09 23"));
+        assert_eq!(cfg_prt_poll(Port::Usb), hex("B5 62 06 00 01 00 03 0A 24"));
+        assert_eq!(port_rates(Port::Uart1), PORT_RATES);
+        assert_eq!(port_rates(Port::Uart2), [0, 0, 1, 1, 0, 0]);
+        assert_eq!(port_rates(Port::Usb), [0, 0, 0, 1, 0, 0]);
+        assert_eq!(
+            CfgMsgAllPortsBuilder::set_rate_for::<NavPvt>(port_rates(Port::Usb))
+                .into_packet_bytes()
+                .to_vec(),
+            hex("B5 62 06 01 08 00 01 07 00 00 00 01 00 00 18 DF"),
+            "NAV-PVT on USB only"
+        );
+        assert_eq!(
+            cfg_msg(0x01, 0x07, port_rates(Port::Uart2)),
+            hex("B5 62 06 01 08 00 01 07 00 00 01 01 00 00 19 E3"),
+            "NAV-PVT on UART2 + USB"
+        );
+        assert_eq!(
+            cfg_msg(0xF5, 0x05, port_rates(Port::Uart2)),
+            hex("B5 62 06 01 08 00 F5 05 00 00 01 01 00 00 0B 75"),
+            "RTCM3 1005 on UART2 + USB"
+        );
+    }
+
+    #[test]
+    fn usb_steps_have_no_baud_switch_and_refuse_a_rate_change() {
+        let usb = |current_baud, baud| RoverOptions {
+            port: Port::Usb,
+            current_baud,
+            baud,
+            rate_hz: 5.0,
+            save: false,
+        };
+        let r = rover_steps(&usb(9600, 9600)).unwrap();
+        assert_eq!(r[1].name, "CFG-PRT USB, in UBX+RTCM3, out UBX");
+        assert_eq!(r[1].switch_baud, None);
+        assert_eq!(
+            r[1].frame,
+            cfg_prt_usb(InProtoMask::UBLOX | InProtoMask::RTCM3, OutProtoMask::UBLOX)
+        );
+        assert_eq!(r[3].name, "CFG-MSG NAV-PVT on USB");
+        assert_eq!(r[3].frame[6..14], [0x01, 0x07, 0, 0, 0, 1, 0, 0]);
+        let e = rover_steps(&usb(9600, 115_200)).unwrap_err();
+        assert!(e.starts_with("USB has no baud rate"), "{e}");
+        let b = base_steps(&BaseOptions {
+            port: Port::Uart2,
+            current_baud: 9600,
+            baud: 9600,
+            mode: BaseMode::SurveyIn {
+                min_duration_s: 60,
+                accuracy_limit_m: 1.0,
+            },
+            save: false,
+        })
+        .unwrap();
+        assert_eq!(b[1].name, "CFG-PRT UART2 9600 Bd, in UBX, out UBX+RTCM3");
+        assert_eq!(b[1].frame[6], 2, "portID 2");
+        assert_eq!(b[4].name, "CFG-MSG RTCM3 1005 on UART2+USB");
+        assert_eq!(b[4].frame, cfg_msg(0xF5, 0x05, [0, 0, 1, 1, 0, 0]));
+    }
+
     /// The crate's CFG-TMODE3 mode values are wrong (its SURVEY_IN = 2 = fixed mode): ours
     /// writes the protocol's 1 (survey-in) and 2 (fixed, with the LLA flag) in the X2 field.
     #[test]
@@ -698,6 +900,7 @@ mod tests {
     #[test]
     fn step_lists() {
         let r = rover_steps(&RoverOptions {
+            port: Port::Uart1,
             current_baud: 9600,
             baud: 115_200,
             rate_hz: 5.0,
@@ -705,10 +908,11 @@ mod tests {
         })
         .unwrap();
         assert_eq!(r.len(), 11);
-        assert_eq!(r[1].switch_baud, Some(115_200));
+        assert_eq!(r[1].switch_baud, Some((Port::Uart1, 115_200)));
         assert_eq!(r[2].frame, cfg_rate(200));
         assert!(
             rover_steps(&RoverOptions {
+                port: Port::Uart1,
                 current_baud: 9600,
                 baud: 9600,
                 rate_hz: 10.0,
@@ -717,6 +921,7 @@ mod tests {
             .is_err()
         );
         let b = base_steps(&BaseOptions {
+            port: Port::Uart1,
             current_baud: 115_200,
             baud: 115_200,
             mode: BaseMode::SurveyIn {
@@ -790,7 +995,8 @@ mod tests {
                     }
                 }
                 (0x06, 0x00, 1) => {
-                    let prt = cfg_prt_uart1(self.rx_baud, InProtoMask::UBLOX, OutProtoMask::UBLOX);
+                    let port = [Port::Uart1, Port::Uart2, Port::Usb][usize::from(f[6]) - 1];
+                    let prt = cfg_prt(port, self.rx_baud, InProtoMask::UBLOX, OutProtoMask::UBLOX);
                     self.pending.push_back((self.rx_baud, prt));
                 }
                 (0x0A, 0x04, 0) => {
@@ -815,6 +1021,7 @@ mod tests {
 
     fn rover_9600_to_115200() -> Vec<Step> {
         rover_steps(&RoverOptions {
+            port: Port::Uart1,
             current_baud: 9600,
             baud: 115_200,
             rate_hz: 5.0,
@@ -855,6 +1062,39 @@ mod tests {
             ]
         );
         assert_eq!(rx.rx_baud, 115_200);
+    }
+
+    /// On UART2 the poll asks for UART2 (portID 2) and the answer must be UART2's.
+    #[test]
+    fn a_uart2_baud_switch_is_verified_by_polling_uart2() {
+        let steps = rover_steps(&RoverOptions {
+            port: Port::Uart2,
+            current_baud: 9600,
+            baud: 115_200,
+            rate_hz: 5.0,
+            save: false,
+        })
+        .unwrap();
+        assert_eq!(steps[1].switch_baud, Some((Port::Uart2, 115_200)));
+        let mut rx = UartReceiver::new(9600, true);
+        let mut answers = Vec::new();
+        run_steps(
+            &mut rx,
+            &steps,
+            Duration::from_millis(300),
+            &mut |_, _, a| answers.push(a.clone()),
+        )
+        .unwrap();
+        assert_eq!(
+            answers[1],
+            Answer::Verified(
+                "no ACK across the rate change; a CFG-PRT poll at 115200 Bd confirms UART2 runs at 115200 Bd"
+                    .into()
+            )
+        );
+        // The answer to a poll for another port (p[0] != 2) would not have been taken.
+        let prt_writes = rx.log.iter().filter(|l| l.starts_with("write 06-00"));
+        assert_eq!(prt_writes.count(), 2, "CFG-PRT and its poll: {:?}", rx.log);
     }
 
     #[test]

@@ -5,7 +5,9 @@ use std::io::{Read, Write};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-use agriloc_gnss::configure::{self, Answer, BaseMode, BaseOptions, RoverOptions, Step, run_steps};
+use agriloc_gnss::configure::{
+    self, Answer, BaseMode, BaseOptions, Port, RoverOptions, Step, run_steps,
+};
 use agriloc_gnss::framer::{Frame, Framer, FramerEvent, write_ubx};
 use agriloc_gnss::serial::SerialLink;
 use serialport::{SerialPort, TTYPort};
@@ -167,6 +169,44 @@ const BASE_FRAMES: [(&str, &str); 11] = [
     ),
 ];
 
+/// `--port usb`: CFG-PRT in the USB layout (portID 3, no mode/baudRate), the output messages on
+/// USB only (rates [0, 0, 0, 1, 0, 0]); the other frames as on UART1. Checksums from the same
+/// separate Python script.
+const ROVER_USB_FRAMES: [(&str, &str); 11] = [
+    ROVER_FRAMES[0],
+    (
+        "CFG-PRT USB in UBX+RTCM3 out UBX",
+        "B5 62 06 00 14 00 03 00 00 00 00 00 00 00 00 00 00 00 21 00 01 00 00 00 00 00 3F 92",
+    ),
+    ROVER_FRAMES[2],
+    (
+        "CFG-MSG NAV-PVT on USB",
+        "B5 62 06 01 08 00 01 07 00 00 00 01 00 00 18 DF",
+    ),
+    (
+        "CFG-MSG NAV-HPPOSLLH on USB",
+        "B5 62 06 01 08 00 01 14 00 00 00 01 00 00 25 3A",
+    ),
+    (
+        "CFG-MSG NAV-RELPOSNED on USB",
+        "B5 62 06 01 08 00 01 3C 00 00 00 01 00 00 4D 52",
+    ),
+    (
+        "CFG-MSG NAV-SAT on USB",
+        "B5 62 06 01 08 00 01 35 00 00 00 01 00 00 46 21",
+    ),
+    (
+        "CFG-MSG NAV-EOE on USB",
+        "B5 62 06 01 08 00 01 61 00 00 00 01 00 00 72 55",
+    ),
+    (
+        "CFG-MSG RXM-RTCM on USB",
+        "B5 62 06 01 08 00 02 32 00 00 00 01 00 00 44 14",
+    ),
+    ROVER_FRAMES[9],
+    ROVER_FRAMES[10],
+];
+
 fn hex(s: &str) -> Vec<u8> {
     s.split_whitespace()
         .map(|b| u8::from_str_radix(b, 16).unwrap())
@@ -188,6 +228,7 @@ fn frames(steps: &[Step]) -> Vec<Vec<u8>> {
 #[test]
 fn rover_configuration_sends_the_exact_frames_and_waits_for_each_ack() {
     let steps = configure::rover_steps(&RoverOptions {
+        port: Port::Uart1,
         current_baud: 115_200,
         baud: 115_200,
         rate_hz: 5.0,
@@ -212,8 +253,34 @@ fn rover_configuration_sends_the_exact_frames_and_waits_for_each_ack() {
 }
 
 #[test]
+fn rover_configuration_on_usb_sends_the_usb_frames() {
+    let steps = configure::rover_steps(&RoverOptions {
+        port: Port::Usb,
+        current_baud: 9600,
+        baud: 9600,
+        rate_hz: 5.0,
+        save: true,
+    })
+    .unwrap();
+    assert!(steps.iter().all(|s| s.switch_baud.is_none()));
+    let (master, mut link) = link();
+    let got = fake_receiver(master, frames(&steps), |_| Some(true));
+    let mut answers = 0;
+    run_steps(&mut link, &steps, Duration::from_secs(3), &mut |_, _, _| {
+        answers += 1
+    })
+    .unwrap();
+    assert_frames(
+        &got.recv_timeout(Duration::from_secs(20)).unwrap(),
+        &ROVER_USB_FRAMES,
+    );
+    assert_eq!(answers, steps.len());
+}
+
+#[test]
 fn base_configuration_sends_the_spec_frames_and_waits_for_each_ack() {
     let steps = configure::base_steps(&BaseOptions {
+        port: Port::Uart1,
         current_baud: 115_200,
         baud: 115_200,
         mode: BaseMode::SurveyIn {
@@ -240,6 +307,7 @@ fn base_configuration_sends_the_spec_frames_and_waits_for_each_ack() {
 #[test]
 fn a_nak_stops_the_run_and_names_the_step() {
     let steps = configure::base_steps(&BaseOptions {
+        port: Port::Uart1,
         current_baud: 115_200,
         baud: 115_200,
         mode: BaseMode::SurveyIn {
@@ -268,6 +336,7 @@ fn a_nak_stops_the_run_and_names_the_step() {
 #[test]
 fn a_silent_receiver_times_out_plainly() {
     let steps = configure::rover_steps(&RoverOptions {
+        port: Port::Uart1,
         current_baud: 9600,
         baud: 9600,
         rate_hz: 5.0,
