@@ -10,58 +10,8 @@ use std::time::{Duration, Instant};
 use agriloc_gnss::sim::SimReceiver;
 use agriloc_producer_runtime::SimContext;
 use agriloc_scenario::Scenario;
+use common::pty::Pty;
 use common::{Running, TempDir, heavy, last_json, unique_ns};
-
-/// A pseudo-terminal whose slave side plays the receiver's serial port.
-struct Pty {
-    master: libc::c_int,
-    slave_path: String,
-}
-
-impl Pty {
-    fn open() -> Self {
-        // SAFETY: plain libc calls on descriptors this test owns; results are checked.
-        unsafe {
-            let m = libc::posix_openpt(libc::O_RDWR | libc::O_NOCTTY | libc::O_NONBLOCK);
-            assert!(m >= 0, "posix_openpt failed");
-            assert_eq!(libc::fcntl(m, libc::F_SETFD, libc::FD_CLOEXEC), 0);
-            assert_eq!(libc::grantpt(m), 0);
-            assert_eq!(libc::unlockpt(m), 0);
-            let mut name = [0 as libc::c_char; 128];
-            assert_eq!(libc::ptsname_r(m, name.as_mut_ptr(), name.len()), 0);
-            let path = std::ffi::CStr::from_ptr(name.as_ptr())
-                .to_string_lossy()
-                .into_owned();
-            let cpath = std::ffi::CString::new(path.clone()).unwrap();
-            let s = libc::open(cpath.as_ptr(), libc::O_RDWR | libc::O_NOCTTY);
-            assert!(s >= 0, "cannot open {path}");
-            let mut t: libc::termios = std::mem::zeroed();
-            assert_eq!(libc::tcgetattr(s, &mut t), 0);
-            libc::cfmakeraw(&mut t);
-            assert_eq!(libc::tcsetattr(s, libc::TCSANOW, &t), 0);
-            libc::close(s);
-            Self {
-                master: m,
-                slave_path: path,
-            }
-        }
-    }
-
-    fn write(&self, data: &[u8]) {
-        // SAFETY: valid fd and buffer (non-blocking: a full buffer drops the rest, like a UART).
-        unsafe { libc::write(self.master, data.as_ptr().cast(), data.len()) };
-        let mut buf = [0u8; 256];
-        // SAFETY: discard what the producer writes (nothing is expected); non-blocking.
-        unsafe { while libc::read(self.master, buf.as_mut_ptr().cast(), buf.len()) > 0 {} }
-    }
-}
-
-impl Drop for Pty {
-    fn drop(&mut self) {
-        // SAFETY: our own fd, closed once.
-        unsafe { libc::close(self.master) };
-    }
-}
 
 #[test]
 fn up_runs_gnss_on_a_serial_device_and_the_i2c_and_gpio_sensors_from_captures() {
@@ -145,6 +95,7 @@ fn up_runs_gnss_on_a_serial_device_and_the_i2c_and_gpio_sensors_from_captures() 
         bytes.clear();
         rx.produce(&mut bytes);
         pty.write(&bytes);
+        pty.drain();
     };
     let (out, err) = (sup.stdout(), sup.stderr());
     assert!(status.success(), "up failed: {status}\n{err}");
