@@ -285,7 +285,8 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
         }
 
         let now = monotonic_ns();
-        if health.is_due(now) {
+        // Health is filled when due and once more on the way out (the final report).
+        if health.is_due(now) || stopping {
             fill_health(
                 &mut health,
                 &runner,
@@ -309,32 +310,12 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
                 ],
                 &mut last_message,
             );
+            if stopping {
+                break;
+            }
             health.publish_now(now);
         }
-        if stopping {
-            break;
-        }
     }
-    fill_health(
-        &mut health,
-        &runner,
-        &hops,
-        &compute,
-        &pose_meas_to_pub,
-        [
-            steps,
-            timer_steps,
-            skipped_triggers,
-            overruns,
-            publish_errors,
-            own_allocs,
-            own_alloc_steps,
-            ipc_allocs,
-            connect_allocs,
-            gnss.link_errors() + flow.link_errors() + mag.link_errors() + odom.link_errors(),
-        ],
-        &mut last_message,
-    );
     health.publish_final();
     Ok(())
 }
