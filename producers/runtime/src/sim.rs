@@ -102,6 +102,28 @@ pub fn drive_until<S: crate::SensorSource>(
     Ok(samples)
 }
 
+/// Drives `src` to `warm_up_ns` (first reads, buffers sized), then to `until_ns` while counting
+/// this thread's heap allocations: the hot-path allocation tests of every sensor crate. Returns
+/// (samples, allocations) of the second stretch. Panics (it is a test helper) if the calling
+/// binary has not installed `shm_types::alloc::CountingAllocator`, whose count would otherwise
+/// be 0 by construction.
+pub fn count_allocations_driving<S: crate::SensorSource>(
+    src: &mut S,
+    clock: Option<&VirtualClock>,
+    warm_up_ns: u64,
+    until_ns: u64,
+) -> Result<(u64, u64), crate::SourceError> {
+    use shm_types::alloc::{allocations_this_thread, counting_installed};
+    assert!(
+        counting_installed(),
+        "install shm_types::alloc::CountingAllocator as the global allocator first"
+    );
+    drive_until(src, clock, warm_up_ns)?;
+    let before = allocations_this_thread();
+    let samples = drive_until(src, clock, until_ns)?;
+    Ok((samples, allocations_this_thread() - before))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
