@@ -49,34 +49,52 @@ impl Drop for Producer {
     }
 }
 
-#[test]
-fn hw_producer_reads_a_pty_and_publishes_fixes() {
-    let ns_name = format!("t-gnsspty-{}", std::process::id());
-    let mut pty = Pty::open();
+/// `agriloc producer gnss backend=hw device=DEVICE` in namespace `ns_name`, plus a status-role
+/// handle with subscribers to its fixes and its health.
+struct HwProducer {
+    producer: Producer,
+    sub: Subscriber<GnssFix>,
+    health: Subscriber<shm_types::Health>,
+    _ipc: Ipc,
+}
+
+fn start_hw_producer(ns_name: &str, device: &str, duration_s: u32, extra: &[String]) -> HwProducer {
     let child = Command::new(env!("CARGO_BIN_EXE_agriloc"))
-        .args([
-            "producer",
-            "gnss",
-            "--ns",
-            &ns_name,
-            "--duration",
-            "60",
-            "backend=hw",
-        ])
-        .arg(format!("device={}", pty.slave_path))
+        .args(["producer", "gnss", "--ns", ns_name, "--duration"])
+        .arg(duration_s.to_string())
+        .arg("backend=hw")
+        .arg(format!("device={device}"))
+        .args(extra)
         .arg("read_timeout_ms=20")
         .stdout(Stdio::null())
         .stderr(Stdio::inherit())
         .spawn()
         .expect("spawn agriloc");
-    let mut producer = Producer(child);
-
-    let ns = Namespace::new(&ns_name).unwrap();
+    let producer = Producer(child);
+    let ns = Namespace::new(ns_name).unwrap();
     let ipc = Ipc::open(&ns, Role::Status).unwrap();
     let sub = ipc.subscriber(&shm_types::service::GNSS, 64).unwrap();
     let health = ipc
         .subscriber(&shm_types::service::health(Role::Gnss), 16)
         .unwrap();
+    HwProducer {
+        producer,
+        sub,
+        health,
+        _ipc: ipc,
+    }
+}
+
+#[test]
+fn hw_producer_reads_a_pty_and_publishes_fixes() {
+    let ns_name = format!("t-gnsspty-{}", std::process::id());
+    let mut pty = Pty::open();
+    let HwProducer {
+        mut producer,
+        sub,
+        health,
+        _ipc,
+    } = start_hw_producer(&ns_name, &pty.slave_path, 60, &[]);
 
     // The fake receiver: the simulator's exact M8P bytes (RTK fixed at the start of the demo
     // scenario), one epoch every 50 ms.
@@ -249,29 +267,12 @@ fn hw_producer_reopens_a_replugged_receiver_behind_a_symlink() {
     assert_ne!(first.slave_path, second.slave_path);
     std::os::unix::fs::symlink(&first.slave_path, &link).unwrap();
 
-    let child = Command::new(env!("CARGO_BIN_EXE_agriloc"))
-        .args([
-            "producer",
-            "gnss",
-            "--ns",
-            &ns_name,
-            "--duration",
-            "90",
-            "backend=hw",
-        ])
-        .arg(format!("device={}", link.display()))
-        .arg("read_timeout_ms=20")
-        .stdout(Stdio::null())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("spawn agriloc");
-    let mut producer = Producer(child);
-    let ns = Namespace::new(&ns_name).unwrap();
-    let ipc = Ipc::open(&ns, Role::Status).unwrap();
-    let sub = ipc.subscriber(&shm_types::service::GNSS, 64).unwrap();
-    let health = ipc
-        .subscriber(&shm_types::service::health(Role::Gnss), 16)
-        .unwrap();
+    let HwProducer {
+        mut producer,
+        sub,
+        health,
+        _ipc,
+    } = start_hw_producer(&ns_name, link.to_str().unwrap(), 90, &[]);
 
     let ctx = SimContext::new(Scenario::default(), Some(5), 1_000_000_000);
     let mut bench = Bench::new(&ctx);
@@ -339,27 +340,17 @@ fn a_hw_capture_replays_to_the_same_fixes_and_spacing() {
     let capture = std::env::temp_dir().join(format!("agriloc-gnss-capture-{pid}.txt"));
     let ns_name = format!("t-gnsscap-{pid}");
     let pty = Pty::open();
-    let child = Command::new(env!("CARGO_BIN_EXE_agriloc"))
-        .args([
-            "producer",
-            "gnss",
-            "--ns",
-            &ns_name,
-            "--duration",
-            "60",
-            "backend=hw",
-        ])
-        .arg(format!("device={}", pty.slave_path))
-        .arg(format!("capture={}", capture.display()))
-        .arg("read_timeout_ms=20")
-        .stdout(Stdio::null())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("spawn agriloc");
-    let mut producer = Producer(child);
-    let ns = Namespace::new(&ns_name).unwrap();
-    let ipc = Ipc::open(&ns, Role::Status).unwrap();
-    let sub = ipc.subscriber(&shm_types::service::GNSS, 64).unwrap();
+    let HwProducer {
+        mut producer,
+        sub,
+        health: _,
+        _ipc,
+    } = start_hw_producer(
+        &ns_name,
+        &pty.slave_path,
+        60,
+        &[format!("capture={}", capture.display())],
+    );
     let ctx = SimContext::new(Scenario::default(), Some(5), 1_000_000_000);
     let mut bench = Bench::new(&ctx);
     bench.feed_until(&pty, &mut producer, &sub, "live", |f| f.len() >= 12);
