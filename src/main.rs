@@ -7,6 +7,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod bench;
+mod logcmd;
 mod replay;
 mod sensors;
 mod supervisor;
@@ -69,6 +70,11 @@ enum Command {
     },
     /// Run the fusion core again on a logged run's inputs and compare every pose bit for bit.
     Replay(replay::ReplayArgs),
+    /// A run's log (all its segments as one): info, cat, recover.
+    Log {
+        #[command(subcommand)]
+        cmd: logcmd::LogCmd,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -94,7 +100,11 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     if matches!(
         cli.command,
-        Command::Gnss { .. } | Command::Mag { .. } | Command::Replay(_) | Command::Bench { .. }
+        Command::Gnss { .. }
+            | Command::Mag { .. }
+            | Command::Replay(_)
+            | Command::Log { .. }
+            | Command::Bench { .. }
     ) {
         // The offline tools print to stdout for pipes (`agriloc bench accuracy --json | head`):
         // a closed pipe ends them quietly, as for any Unix filter, instead of a println! panic.
@@ -123,6 +133,7 @@ fn main() -> ExitCode {
         Command::Gnss { cmd } => agriloc_gnss::cli::run(cmd),
         Command::Mag { cmd } => agriloc_hmc5883l::cli::run(cmd),
         Command::Replay(a) => replay::run(&a),
+        Command::Log { cmd } => logcmd::run(&cmd),
         Command::Bench { cmd } => bench::run(cmd),
     };
     match result {

@@ -10,7 +10,7 @@
 
 use std::path::PathBuf;
 
-use agriloc_consumers::logfile::{LoggedSample, read_log_recover};
+use agriloc_consumers::logfile::{LoggedSample, read_run};
 use agriloc_fusion::FusionConfig;
 use agriloc_fusion_node::runner::{FusionRunner, Trigger};
 use shm_types::{FlowSample, FusedPose, FusionStatus, GnssFix, MagSample, WheelOdom};
@@ -236,10 +236,14 @@ fn load_config(
 }
 
 pub fn run(args: &ReplayArgs) -> Result<(), String> {
-    let (log, warning) = read_log_recover(&args.log)?;
-    if let Some(w) = warning {
-        eprintln!("agriloc replay: {w}");
+    // Every segment of the run (one per logger generation), each up to its last closed chunk.
+    let run = read_run(&args.log)?;
+    for g in &run.segments {
+        if let Some(w) = &g.damage {
+            eprintln!("agriloc replay: {}: {w}", g.path.display());
+        }
     }
+    let log = run.log;
     let meta = log.metadata(agriloc_consumers::logfile::METADATA_RUN);
     let (config, origin) = load_config(args, meta)?;
     let r = replay(&log.records, config)?;

@@ -26,7 +26,7 @@
 use std::borrow::Cow;
 use std::collections::BTreeMap;
 use std::io::{Seek, Write};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use mcap::records::{MessageHeader, Metadata, Record};
@@ -615,6 +615,350 @@ impl LogReader {
     }
 }
 
+// ---------------------------------------------------------------------------------------------
+// Segments: one file per logger generation, read back as one run
+// ---------------------------------------------------------------------------------------------
+
+/// The MCAP magic that ends a finished file (and starts every file).
+const MCAP_MAGIC: &[u8] = b"\x89MCAP0\r\n";
+/// Most segments one base path may have (a bound, so a full directory cannot loop for ever).
+pub const MAX_SEGMENTS: u32 = 10_000;
+
+/// The path of segment `k` of a run logged to `base`: `run.mcap`, `run.1.mcap`, `run.2.mcap`, …
+pub fn segment_path(base: &Path, k: u32) -> PathBuf {
+    if k == 0 {
+        return base.to_path_buf();
+    }
+    let stem = base
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let name = match base.extension() {
+        Some(ext) => format!("{stem}.{k}.{}", ext.to_string_lossy()),
+        None => format!("{stem}.{k}"),
+    };
+    base.with_file_name(name)
+}
+
+/// The base path and segment index of a segment path (`run.3.mcap` → (`run.mcap`, 3)); a path
+/// that is not a numbered segment is segment 0 of itself.
+pub fn segment_of(path: &Path) -> (PathBuf, u32) {
+    let stem = path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    if let Some((base_stem, digits)) = stem.rsplit_once('.')
+        && let Ok(k) = digits.parse::<u32>()
+        && k > 0
+        && !base_stem.is_empty()
+        && digits == k.to_string()
+    {
+        let name = match path.extension() {
+            Some(ext) => format!("{base_stem}.{}", ext.to_string_lossy()),
+            None => base_stem.to_owned(),
+        };
+        return (path.with_file_name(name), k);
+    }
+    (path.to_path_buf(), 0)
+}
+
+/// Why a new segment could not be created.
+#[derive(Debug)]
+pub enum SegmentError {
+    /// Every name up to [`MAX_SEGMENTS`] exists.
+    Exhausted(PathBuf),
+    Io(PathBuf, std::io::Error),
+}
+
+impl std::fmt::Display for SegmentError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Exhausted(p) => write!(
+                f,
+                "{}: {MAX_SEGMENTS} segments exist already; choose another --out",
+                p.display()
+            ),
+            Self::Io(p, e) => write!(f, "cannot create {}: {e}", p.display()),
+        }
+    }
+}
+
+impl std::error::Error for SegmentError {}
+
+/// A freshly created segment file.
+#[derive(Debug)]
+pub struct NewSegment {
+    pub file: std::fs::File,
+    pub path: PathBuf,
+    pub index: u32,
+}
+
+/// Creates the first free segment of `base` with `O_CREAT | O_EXCL`: an existing file is never
+/// opened for writing, so nothing recorded can be truncated or overwritten, also when two
+/// loggers race for the same name.
+pub fn create_segment(base: &Path) -> Result<NewSegment, SegmentError> {
+    let (base, _) = segment_of(base);
+    for k in 0..MAX_SEGMENTS {
+        let path = segment_path(&base, k);
+        match std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&path)
+        {
+            Ok(file) => {
+                return Ok(NewSegment {
+                    file,
+                    path,
+                    index: k,
+                });
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
+            Err(e) => return Err(SegmentError::Io(path, e)),
+        }
+    }
+    Err(SegmentError::Exhausted(base))
+}
+
+/// Every existing segment of the run `path` belongs to (any of its segments may be given), in
+/// segment order: (index, path).
+pub fn existing_segments(path: &Path) -> Vec<(u32, PathBuf)> {
+    let (base, _) = segment_of(path);
+    let dir = match base.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    let mut out: Vec<(u32, PathBuf)> = std::fs::read_dir(&dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter_map(|e| {
+            let p = base.with_file_name(e.file_name());
+            let (b, k) = segment_of(&p);
+            (b == base).then_some((k, p))
+        })
+        .collect();
+    out.sort();
+    out
+}
+
+/// True if the file ends with the MCAP magic (its writer finished it).
+pub fn is_finished(path: &Path) -> std::io::Result<bool> {
+    use std::io::{Read, SeekFrom};
+    let mut f = std::fs::File::open(path)?;
+    let len = f.metadata()?.len();
+    if len < 2 * MCAP_MAGIC.len() as u64 {
+        return Ok(false);
+    }
+    f.seek(SeekFrom::End(-(MCAP_MAGIC.len() as i64)))?;
+    let mut tail = [0u8; 8];
+    f.read_exact(&mut tail)?;
+    Ok(tail == MCAP_MAGIC)
+}
+
+/// The `agriloc.run` metadata of a log file, read from its beginning only (it is written right
+/// after the schemas and channels, so also an unfinished file has it).
+pub fn run_metadata_of(path: &Path) -> Option<BTreeMap<String, String>> {
+    use std::io::Read;
+    let mut head = Vec::new();
+    std::fs::File::open(path)
+        .ok()?
+        .take(4 << 20)
+        .read_to_end(&mut head)
+        .ok()?;
+    let (log, _) = LogReader::parse(&head, true);
+    log.metadata(METADATA_RUN).cloned()
+}
+
+/// One segment of a run as read.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SegmentInfo {
+    pub index: u32,
+    pub path: PathBuf,
+    pub run_id: String,
+    /// Records in the file.
+    pub records: u64,
+    /// Records also in an earlier segment (a restarted logger receives each service's last
+    /// sample again: history 1), left out of the merged run.
+    pub duplicates: u64,
+    /// The file was finished by its logger (summary and footer written).
+    pub finished: bool,
+    /// Why reading stopped early (a killed logger's last, unclosed chunk), if it did.
+    pub damage: Option<String>,
+}
+
+/// A run read from all its segments: one [`LogReader`] holding every record once, in segment
+/// order, and what each segment contributed.
+#[derive(Debug, Clone, Default)]
+pub struct RunLog {
+    pub log: LogReader,
+    pub segments: Vec<SegmentInfo>,
+}
+
+/// Reads the run that `path` (any of its segments) belongs to: every segment of the same base
+/// path with the same `run_id` as `path`, each read up to its first damaged record (a logger
+/// killed with SIGKILL leaves every closed chunk readable), merged into one log with the
+/// samples an earlier segment holds already left out.
+pub fn read_run(path: impl AsRef<Path>) -> Result<RunLog, String> {
+    let path = path.as_ref();
+    let run_id = |m: Option<&BTreeMap<String, String>>| {
+        m.and_then(|m| m.get("run_id")).cloned().unwrap_or_default()
+    };
+    let (first, first_damage) = read_log_recover(path)?;
+    let wanted = run_id(first.metadata(METADATA_RUN));
+    let mut out = RunLog::default();
+    let mut seen: std::collections::BTreeSet<(Arc<str>, u32, u64, u64)> = Default::default();
+    let mut channel_of: BTreeMap<Arc<str>, u16> = BTreeMap::new();
+    let segments = if wanted.is_empty() {
+        // A log from before segments: only the file itself.
+        vec![(segment_of(path).1, path.to_path_buf())]
+    } else {
+        existing_segments(path)
+    };
+    for (index, seg_path) in segments {
+        let (log, damage) = if seg_path == path {
+            (first.clone(), first_damage.clone())
+        } else {
+            read_log_recover(&seg_path)?
+        };
+        let id = run_id(log.metadata(METADATA_RUN));
+        if id != wanted {
+            continue;
+        }
+        let mut info = SegmentInfo {
+            index,
+            path: seg_path.clone(),
+            run_id: id,
+            records: log.records.len() as u64,
+            duplicates: 0,
+            finished: is_finished(&seg_path).unwrap_or(false),
+            damage,
+        };
+        for c in log.channels.values() {
+            if !channel_of.contains_key(&c.service) {
+                let id = out.log.channels.len() as u16;
+                channel_of.insert(c.service.clone(), id);
+                out.log.channels.insert(id, c.clone());
+            }
+        }
+        for r in log.records {
+            if let Some(h) = header_of(&r.bytes) {
+                let key = (r.service.clone(), h.producer_pid, h.seq, h.t_pub_ns);
+                if !seen.insert(key) {
+                    info.duplicates += 1;
+                    continue;
+                }
+            }
+            out.log.records.push(r);
+        }
+        out.log.metadata.extend(log.metadata);
+        out.segments.push(info);
+    }
+    Ok(out)
+}
+
+/// Writes `log` as a complete MCAP file (schemas, channels, every metadata record, every record
+/// in order, summary and footer) plus an `agriloc.recovered` metadata record naming `source`
+/// and why its reading stopped: `mcap recover` for a segment a killed logger left unfinished.
+pub fn write_recovered<W: Write + Seek>(
+    log: &LogReader,
+    sink: W,
+    source: &str,
+    damage: Option<&str>,
+) -> Result<W, String> {
+    let mut mcap = WriteOptions::new()
+        .profile(PROFILE)
+        .library(format!(
+            "agriloc-log-recover/{} {}",
+            env!("CARGO_PKG_VERSION"),
+            mcap::LIBRARY_IDENTIFIER
+        ))
+        .compression(Some(Compression::Zstd))
+        .compression_threads(0)
+        .create(sink)
+        .map_err(|e| format!("MCAP header: {e}"))?;
+    let mut channel_of: BTreeMap<Arc<str>, u16> = BTreeMap::new();
+    for c in log.channels.values() {
+        let schema = mcap
+            .add_schema(&c.type_name, &c.schema_encoding, &c.schema)
+            .map_err(|e| format!("MCAP schema {}: {e}", c.type_name))?;
+        let id = mcap
+            .add_channel(schema, &c.service, &c.message_encoding, &c.metadata)
+            .map_err(|e| format!("MCAP channel {}: {e}", c.service))?;
+        channel_of.insert(c.service.clone(), id);
+    }
+    for (name, metadata) in &log.metadata {
+        mcap.write_metadata(&Metadata {
+            name: name.clone(),
+            metadata: metadata.clone(),
+        })
+        .map_err(|e| format!("MCAP metadata: {e}"))?;
+    }
+    for r in &log.records {
+        let channel_id = *channel_of
+            .get(&r.service)
+            .ok_or_else(|| format!("record on {} has no channel", r.service))?;
+        mcap.write_to_known_channel(
+            &MessageHeader {
+                channel_id,
+                sequence: r.sequence,
+                log_time: r.log_time_ns,
+                publish_time: r.publish_time_ns,
+            },
+            &r.bytes,
+        )
+        .map_err(|e| format!("MCAP write: {e}"))?;
+    }
+    mcap.write_metadata(&Metadata {
+        name: "agriloc.recovered".to_owned(),
+        metadata: BTreeMap::from([
+            ("source".to_owned(), source.to_owned()),
+            ("records".to_owned(), log.records.len().to_string()),
+            (
+                "stopped_at".to_owned(),
+                damage.unwrap_or("end of file").to_owned(),
+            ),
+        ]),
+    })
+    .map_err(|e| format!("MCAP metadata: {e}"))?;
+    mcap.finish().map_err(|e| format!("MCAP finish: {e}"))?;
+    Ok(mcap.into_inner())
+}
+
+impl RunLog {
+    /// Segment by segment, then the merged run's [`LogReader::describe`].
+    pub fn describe(&self) -> String {
+        use std::fmt::Write as _;
+        let mut s = String::new();
+        let _ = writeln!(
+            s,
+            "{} segment(s), {} records after removing duplicates",
+            self.segments.len(),
+            self.log.records.len()
+        );
+        for g in &self.segments {
+            let _ = writeln!(
+                s,
+                "  segment {} {}: {} records ({} already in an earlier segment), {}{}",
+                g.index,
+                g.path.display(),
+                g.records,
+                g.duplicates,
+                if g.finished {
+                    "finished"
+                } else {
+                    "unfinished (logger killed): read up to its last closed chunk"
+                },
+                g.damage
+                    .as_ref()
+                    .map(|d| format!("; stopped at: {d}"))
+                    .unwrap_or_default()
+            );
+        }
+        s.push_str(&self.log.describe());
+        s
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -819,6 +1163,84 @@ mod tests {
         let h = header_of(scrambled::<GnssFix>(99).as_bytes()).unwrap();
         assert_eq!(h, scrambled::<GnssFix>(99).header);
         assert!(header_of(&[0u8; 31]).is_none());
+    }
+
+    #[test]
+    fn segments_are_numbered_created_exclusively_and_merged_without_duplicates() {
+        let base = Path::new("/d/run.mcap");
+        assert_eq!(segment_path(base, 0), base);
+        assert_eq!(segment_path(base, 3), Path::new("/d/run.3.mcap"));
+        assert_eq!(segment_of(Path::new("/d/run.3.mcap")), (base.into(), 3));
+        assert_eq!(segment_of(base), (base.into(), 0));
+        // Not segment numbers: 0, leading zeros, a name that is only digits.
+        for p in ["/d/run.0.mcap", "/d/run.03.mcap", "/d/7.mcap"] {
+            assert_eq!(segment_of(Path::new(p)), (PathBuf::from(p), 0), "{p}");
+        }
+
+        let dir = std::env::temp_dir().join(format!("agriloc-seg-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let base = dir.join("run.mcap");
+        std::fs::write(&base, b"precious").unwrap();
+        // An existing file is never opened for writing: the next free number is taken.
+        let seg = create_segment(&base).unwrap();
+        assert_eq!((seg.index, seg.path.clone()), (1, dir.join("run.1.mcap")));
+        assert_eq!(std::fs::read(&base).unwrap(), b"precious");
+        drop(seg);
+        std::fs::remove_file(&base).unwrap();
+
+        // Two segments of one run with the history sample repeated at the start of the second,
+        // and a third segment of another run: read as one run of two segments.
+        let write_seg = |k: u32, run: &str, seqs: std::ops::Range<u64>| {
+            let services = logged_services();
+            let meta = BTreeMap::from([("run_id".to_owned(), run.to_owned())]);
+            let mut w = LogWriter::new(
+                Cursor::new(Vec::new()),
+                LogCompression::Zstd,
+                "t",
+                &services,
+                &meta,
+            )
+            .unwrap();
+            for seq in seqs {
+                let mut f = scrambled::<FlowSample>(seq);
+                f.header_mut().producer_pid = 7;
+                w.write(1, seq, 0, seq, f.as_bytes()).unwrap();
+            }
+            let bytes = w.finish(BTreeMap::new()).unwrap().into_inner();
+            std::fs::write(segment_path(&base, k), bytes).unwrap();
+        };
+        write_seg(0, "a", 0..10);
+        write_seg(1, "a", 9..20);
+        write_seg(2, "b", 0..5);
+        let run = read_run(dir.join("run.1.mcap")).unwrap();
+        assert_eq!(run.segments.len(), 2, "{}", run.describe());
+        assert_eq!(run.segments[1].duplicates, 1);
+        let seqs: Vec<u64> = run
+            .log
+            .samples(&FLOW)
+            .unwrap()
+            .iter()
+            .map(|f| f.header.seq)
+            .collect();
+        assert_eq!(seqs, (0..20).collect::<Vec<_>>());
+        assert!(run.segments.iter().all(|g| g.finished));
+        assert_eq!(
+            read_run(dir.join("run.2.mcap")).unwrap().log.records.len(),
+            5
+        );
+
+        // A recovered copy of a cut file reads strictly and holds what recovery read.
+        let (bytes, _) = write_all(LogCompression::Zstd);
+        let cut = &bytes[..bytes.len() * 3 / 4];
+        let (part, why) = LogReader::parse(cut, true);
+        let fixed = write_recovered(&part, Cursor::new(Vec::new()), "cut", why.as_deref())
+            .unwrap()
+            .into_inner();
+        let back = LogReader::from_bytes(&fixed).unwrap();
+        assert_eq!(back.records, part.records);
+        assert_eq!(back.metadata("agriloc.recovered").unwrap()["source"], "cut");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]

@@ -11,6 +11,11 @@
 //! drains the queue, writes the `agriloc.logger.summary` metadata and finishes the file, and the
 //! logger publishes its final health report.
 //!
+//! The file is a new *segment* ([`crate::logfile::create_segment`]): `--out run.mcap` writes
+//! `run.mcap` if it does not exist, else the first free `run.N.mcap`; an existing file is never
+//! opened for writing. A logger that is refused (another live logger in the namespace) is refused
+//! before it creates anything.
+//!
 //! Subscribers use the largest buffer the QoS allows (256 samples per stream: ≥ 1 s at 250 Hz;
 //! 16 health reports: 8 s at 2 Hz).
 
@@ -36,7 +41,10 @@ use shm_types::service::{FLOW, GNSS, MAG, ODOM, POSE, ServiceSpec, TRUTH, health
 use shm_types::{Backend, Health, HealthReporter, Ipc, LinkEvent, Message, Role, Subscriber};
 
 use crate::RunControl;
-use crate::logfile::{LogCompression, LogWriter, LoggedService, logged_services};
+use crate::logfile::{
+    LogCompression, LogWriter, LoggedService, NewSegment, create_segment, existing_segments,
+    is_finished, logged_services, run_metadata_of,
+};
 use crate::record_queue::{RecordMeta, RecordQueue};
 use crate::stream_stats::StreamStats;
 
@@ -61,6 +69,12 @@ pub struct LoggerArgs {
     /// supervisor records the effective fusion configuration here, so a replay needs nothing else.
     #[arg(long = "meta", value_name = "KEY=VALUE")]
     pub meta: Vec<String>,
+    /// The run this logger records (written into each segment; `agriloc replay` and
+    /// `agriloc log` merge the segments of one run). Default: the run of the newest existing
+    /// segment if a killed logger of the same namespace and parent left it unfinished, else a
+    /// new one.
+    #[arg(long)]
+    pub run_id: Option<String>,
 }
 
 /// Logger parameters (the library form of [`LoggerArgs`]).
@@ -79,6 +93,8 @@ pub struct LoggerConfig {
     /// check the overflow accounting (tests) and the queue's depth in seconds (benchmarks).
     /// Ignored once the logger is stopping.
     pub stall_writer: Option<Arc<AtomicBool>>,
+    /// See [`LoggerArgs::run_id`].
+    pub run_id: Option<String>,
 }
 
 impl LoggerConfig {
@@ -91,6 +107,7 @@ impl LoggerConfig {
             flush_period_ns: 1_000_000_000,
             run_metadata: BTreeMap::new(),
             stall_writer: None,
+            run_id: None,
         }
     }
 }
@@ -104,6 +121,9 @@ pub struct LoggerSummary {
     pub queue_overflow: u64,
     pub write_errors: u64,
     pub file_bytes: u64,
+    /// The segment written (`run.mcap`, or `run.N.mcap` when earlier segments exist).
+    pub path: PathBuf,
+    pub segment: u32,
 }
 
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
@@ -133,6 +153,7 @@ pub fn run(args: &LoggerArgs) -> Result<(), String> {
     if args.flush_interval.is_finite() && args.flush_interval > 0.0 {
         cfg.flush_period_ns = (args.flush_interval * 1e9) as u64;
     }
+    cfg.run_id = args.run_id.clone();
     cfg.run_metadata
         .insert("scenario".to_owned(), args.common.scenario.clone());
     for kv in &args.meta {
@@ -246,22 +267,31 @@ pub fn run_loop(ipc: &Ipc, cfg: &LoggerConfig, ctl: &RunControl) -> Result<Logge
         RecordQueue::new(cfg.small_slots, cfg.large_slots),
         services.len(),
     ));
-    let file =
-        File::create(&cfg.out).map_err(|e| format!("cannot create {}: {e}", cfg.out.display()))?;
-    let sink = CountingFile::new(file, shared.file_bytes.clone());
-    let writer = LogWriter::new(
-        sink,
-        cfg.compression,
-        ipc.namespace().as_str(),
-        &services,
-        &cfg.run_metadata,
-    )
-    .map_err(|e| format!("{}: {e}", cfg.out.display()))?;
-
+    // Everything that can refuse this logger (a second live logger holds `health/logger`)
+    // comes before the file is created: a refused logger touches no file.
     let taps = services
         .iter()
         .map(|s| open_tap(ipc, s))
         .collect::<Result<Vec<_>, _>>()?;
+    let mut health = HealthReporter::new(ipc, Backend::Derived).map_err(|e| e.to_string())?;
+    let segment = create_segment(&cfg.out).map_err(|e| e.to_string())?;
+    let out = segment.path.clone();
+    let mut run_metadata = cfg.run_metadata.clone();
+    run_metadata.extend(segment_metadata(ipc, cfg, &segment));
+    let sink = CountingFile::new(segment.file, shared.file_bytes.clone());
+    let mut writer = LogWriter::new(
+        sink,
+        cfg.compression,
+        ipc.namespace().as_str(),
+        &services,
+        &run_metadata,
+    )
+    .map_err(|e| format!("{}: {e}", out.display()))?;
+    // The header, schemas, channels and run metadata reach the disk at once: a logger killed
+    // before its first flush still leaves a readable, attributable segment.
+    writer
+        .flush()
+        .map_err(|e| format!("{}: {e}", out.display()))?;
     let now = monotonic_ns();
     let mut counters: Vec<TapCounters> = services
         .iter()
@@ -274,7 +304,7 @@ pub fn run_loop(ipc: &Ipc, cfg: &LoggerConfig, ctl: &RunControl) -> Result<Logge
 
     let writer_thread = {
         let shared = shared.clone();
-        let path = cfg.out.clone();
+        let path = out.clone();
         let flush = cfg.flush_period_ns;
         let services = services.clone();
         let stall = cfg.stall_writer.clone();
@@ -284,7 +314,6 @@ pub fn run_loop(ipc: &Ipc, cfg: &LoggerConfig, ctl: &RunControl) -> Result<Logge
             .map_err(|e| format!("cannot start the writer thread: {e}"))?
     };
 
-    let mut health = HealthReporter::new(ipc, Backend::Derived).map_err(|e| e.to_string())?;
     let timer = TimerFd::periodic(Duration::from_millis(100))
         .map_err(|e| format!("logger: timerfd: {e}"))?;
     // An allocation-free epoll set (iceoryx2's WaitSet allocates on every wait): token i is
@@ -347,14 +376,7 @@ pub fn run_loop(ipc: &Ipc, cfg: &LoggerConfig, ctl: &RunControl) -> Result<Logge
         let now = monotonic_ns();
         if now.saturating_sub(last_health_ns) >= HEALTH_PERIOD_NS {
             last_health_ns = now;
-            fill_health(
-                &mut health,
-                &mut counters,
-                &shared,
-                high_water,
-                &cfg.out,
-                now,
-            );
+            fill_health(&mut health, &mut counters, &shared, high_water, &out, now);
             health.set_counter("loop_allocs_bound", loop_allocations as i64);
             health.set_counter("connect_allocations", connect_allocations as i64);
             health.publish_now(now);
@@ -373,20 +395,15 @@ pub fn run_loop(ipc: &Ipc, cfg: &LoggerConfig, ctl: &RunControl) -> Result<Logge
         .unwrap_or_else(|_| Err("the writer thread panicked".to_owned()));
 
     let now = monotonic_ns();
-    fill_health(
-        &mut health,
-        &mut counters,
-        &shared,
-        high_water,
-        &cfg.out,
-        now,
-    );
-    let summary = logger_summary(&services, &counters, &shared);
+    fill_health(&mut health, &mut counters, &shared, high_water, &out, now);
+    let mut summary = logger_summary(&services, &counters, &shared);
+    summary.path = out.clone();
+    summary.segment = segment.index;
     match &writer_result {
         Err(e) => health.set_message(e),
         Ok(()) => health.set_message(&format!(
             "closed {}: {} records, {} bytes",
-            cfg.out.display(),
+            out.display(),
             summary.records_written,
             summary.file_bytes
         )),
@@ -394,6 +411,42 @@ pub fn run_loop(ipc: &Ipc, cfg: &LoggerConfig, ctl: &RunControl) -> Result<Logge
     health.publish_final();
     writer_result?;
     Ok(summary)
+}
+
+/// The segment's place in its run: `segment`, `segment_base`, `run_id`, `parent_pid` (see
+/// [`LoggerArgs::run_id`] for how a restarted logger continues its predecessor's run).
+fn segment_metadata(ipc: &Ipc, cfg: &LoggerConfig, seg: &NewSegment) -> BTreeMap<String, String> {
+    let ns = ipc.namespace().as_str();
+    let parent = std::os::unix::process::parent_id().to_string();
+    let previous = existing_segments(&seg.path)
+        .into_iter()
+        .rfind(|(k, _)| *k < seg.index);
+    let inherited = previous.and_then(|(_, p)| {
+        let m = run_metadata_of(&p)?;
+        let same = m.get("namespace").map(String::as_str) == Some(ns)
+            && m.get("parent_pid") == Some(&parent)
+            && !is_finished(&p).unwrap_or(true);
+        same.then(|| m.get("run_id").cloned()).flatten()
+    });
+    let run_id = cfg.run_id.clone().or(inherited).unwrap_or_else(|| {
+        let unix_ns = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_nanos())
+            .unwrap_or(0);
+        format!("{ns}-{}-{unix_ns}", std::process::id())
+    });
+    let base = crate::logfile::segment_of(&seg.path).0;
+    BTreeMap::from([
+        ("segment".to_owned(), seg.index.to_string()),
+        (
+            "segment_base".to_owned(),
+            base.file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default(),
+        ),
+        ("run_id".to_owned(), run_id),
+        ("parent_pid".to_owned(), parent),
+    ])
 }
 
 fn fill_health(
@@ -426,6 +479,10 @@ fn fill_health(
     health.set_counter("queue_depth", shared.queue.len() as i64);
     health.set_counter("queue_high_water", high_water as i64);
     health.set_counter("flushes", shared.flushes.load(Ordering::Relaxed) as i64);
+    health.set_counter(
+        "records_flushed",
+        shared.records_flushed.load(Ordering::Relaxed) as i64,
+    );
     health.report().set_latency(*lock(&shared.recv_to_write));
     if write_errors > 0 {
         health.set_state(Health::STATE_DEGRADED);
@@ -502,6 +559,8 @@ fn logger_summary(
         queue_overflow: counters.iter().map(|c| c.dropped).sum(),
         write_errors: shared.write_errors.load(Ordering::Relaxed),
         file_bytes: shared.file_bytes.load(Ordering::Relaxed),
+        path: PathBuf::new(),
+        segment: 0,
     }
 }
 
@@ -519,6 +578,8 @@ struct WriterShared {
     write_errors: AtomicU64,
     file_bytes: Arc<AtomicU64>,
     flushes: AtomicU64,
+    /// Records written up to the last flush: what a SIGKILL cannot take from the file.
+    records_flushed: AtomicU64,
     error: Mutex<Option<String>>,
     recv_to_write: Mutex<LatencyStats>,
     writer_thread: Mutex<Option<thread::Thread>>,
@@ -536,6 +597,7 @@ impl WriterShared {
             write_errors: AtomicU64::new(0),
             file_bytes: Arc::new(AtomicU64::new(0)),
             flushes: AtomicU64::new(0),
+            records_flushed: AtomicU64::new(0),
             error: Mutex::new(None),
             recv_to_write: Mutex::new(LatencyHistogram::new("recv_to_write").stats()),
             writer_thread: Mutex::new(None),
@@ -615,6 +677,10 @@ fn writer_main(
                 *lock(&shared.error) = Some(format!("{}: {e}", path.display()));
             } else {
                 shared.flushes.fetch_add(1, Ordering::Relaxed);
+                shared.records_flushed.store(
+                    shared.records_written.load(Ordering::Relaxed),
+                    Ordering::Relaxed,
+                );
             }
         }
         if now.saturating_sub(last_stats) >= 250_000_000 {
