@@ -27,6 +27,11 @@ pub struct FusionConfig {
     /// filter makes, so the published pose never jumps by a whole correction (PX4
     /// `EKF2_TAU_POS` = 0.25 s). 0 applies corrections at once.
     pub output_tau_s: f64,
+    /// The output predictor moves the published pose towards the filter's by at most this
+    /// speed (m/s) while it spreads a correction: 1 m/s is 4 mm between 250 Hz poses, so even
+    /// a position reset after a long outage reaches the pose without a step. The offset still
+    /// owed is in the published covariance and the protection level.
+    pub output_max_correction_mps: f64,
     /// The flow and wheel scales are estimated only while GNSS speed information (an RTK-fixed
     /// position or a GNSS velocity) was fused within this time. Without it only their product
     /// with the speed is observable, and a first-order EKF would drift them; they are then
@@ -42,6 +47,7 @@ pub struct FusionConfig {
     pub mag: MagConfig,
     pub wheel: WheelConfig,
     pub status: StatusConfig,
+    pub integrity: IntegrityConfig,
 }
 
 impl Default for FusionConfig {
@@ -51,6 +57,7 @@ impl Default for FusionConfig {
             horizon_ms: 200,
             max_future_ms: 1000,
             output_tau_s: 0.25,
+            output_max_correction_mps: 1.0,
             scale_estimation_window_s: 2.0,
             scale_estimation_min_speed_mps: 0.1,
             init: InitConfig::default(),
@@ -60,6 +67,7 @@ impl Default for FusionConfig {
             mag: MagConfig::default(),
             wheel: WheelConfig::default(),
             status: StatusConfig::default(),
+            integrity: IntegrityConfig::default(),
         }
     }
 }
@@ -173,14 +181,29 @@ pub struct GnssConfig {
     pub fixed_floor_m: f64,
     pub float_floor_m: f64,
     pub gnss3d_floor_m: f64,
-    /// After any transition into RTK fixed, the fix must stay fixed this long before the fixed
-    /// floor is used (a fresh fix can be a wrong integer ambiguity); until then it counts as float.
+    /// After any transition into RTK fixed, the fix must stay fixed this long (and pass the
+    /// trust check below) before the fixed floor is used: a fresh fix can be a wrong integer
+    /// ambiguity or still carry the float bias. Until then it is fused as a degraded fix at
+    /// `candidate_floor_m`.
     pub fixed_hold_s: f64,
-    /// Degraded fixes (float, 3-D) carry errors correlated over tens of seconds; fused at 5 Hz
-    /// as if white they would drag a centimetre dead-reckoned estimate to their decimetre bias.
-    /// So they are fused only while the filter's own horizontal σ exceeds their floor times
-    /// this factor: they then bound the error growth without overruling better dead reckoning.
-    pub degraded_fuse_sigma_ratio: f64,
+    /// Degraded fixes (float, 3-D, and RTK fixed not yet trusted) carry a slowly wandering
+    /// bias (Gauss–Markov, correlated over tens of seconds), not white noise: fused at 5 Hz
+    /// at their σ they would claim √N more information than they hold and collapse the
+    /// filter's σ below their bias. So each is gated at its σ but fused with its variance
+    /// times `degraded_correlation_s / Δt` (Δt since the previous degraded fusion, ≥ 1): over
+    /// one correlation time the filter gains one measurement's worth, whatever its own σ.
+    pub degraded_correlation_s: f64,
+    /// σ floor of an RTK-fixed epoch that is not yet trusted: right after reacquisition it can
+    /// still carry the decaying float bias, or a wrong integer fix (decimetres).
+    pub candidate_floor_m: f64,
+    /// A run of RTK fixed is trusted (fused at `fixed_floor_m`) only after `fixed_hold_s`
+    /// and once its last `trust_epochs` innovations against the filter are consistent: the
+    /// newest within the gate at the fix's own σ, and all spread (max − min per axis) at most
+    /// `trust_spread_m` — a decaying bias or a wrong fix moves against the dead-reckoned
+    /// track, a filter that merely drifted moves slowly. A trusted fix that fails the gate
+    /// loses the trust.
+    pub trust_epochs: u32,
+    pub trust_spread_m: f64,
     /// Quality checks (PX4 EKF2_REQ_*): satellites, PDOP, reported hAcc.
     pub min_num_sv: u8,
     pub max_p_dop: f64,
@@ -194,7 +217,10 @@ pub struct GnssConfig {
     pub plausibility_margin_m: f64,
     pub plausibility_k_sigma: f64,
     /// Usable fixes rejected continuously for this long reset the position to GNSS (PX4 7 s;
-    /// a 1 m/s robot cannot wait that long). Counted, and the reset delta is reported.
+    /// a 1 m/s robot cannot wait that long) — an RTK fixed run only once it is self-consistent
+    /// (spread within `trust_spread_m`). The reset inflates the position covariance to the
+    /// disagreement and fuses the fix, so the heading and biases stay; the output predictor
+    /// spreads the step. Counted, and the delta is reported.
     pub reset_after_s: f64,
     /// Fuse the receiver's velocity (helps heading observability at speed).
     pub vel_enabled: bool,
@@ -216,8 +242,11 @@ impl Default for GnssConfig {
             fixed_floor_m: 0.02,
             float_floor_m: 0.15,
             gnss3d_floor_m: 1.5,
-            fixed_hold_s: 1.0,
-            degraded_fuse_sigma_ratio: 1.0,
+            fixed_hold_s: 2.0,
+            degraded_correlation_s: 10.0,
+            candidate_floor_m: 0.15,
+            trust_epochs: 10,
+            trust_spread_m: 0.03,
             min_num_sv: 6,
             max_p_dop: 2.5,
             max_h_acc_m: 3.0,
@@ -434,6 +463,39 @@ impl Default for WheelConfig {
     }
 }
 
+/// The horizontal protection level published on every pose (README "Integrity"):
+/// `hpl = k(risk)·σ_max + |output offset| + fault allowance`, with k = √(−2 ln risk) (the
+/// Rayleigh quantile of the larger axis: conservative for an elongated ellipse).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct IntegrityConfig {
+    /// Probability per pose that the horizontal error exceeds the protection level while the
+    /// pose is flagged `INTEGRITY_OK` (1e-4 → k = 4.29).
+    pub risk_per_pose: f64,
+    /// Allowance for an undetected fault of a trusted RTK fix: an epoch just inside the gate
+    /// (√13.8 · √(1² + 2²) cm ≈ 8 cm off) moves a converged filter by its gain (≈ 0.2) — 1.7 cm;
+    /// a persistent one fails the gate within an epoch or two and ends the trust.
+    pub rtk_fault_m: f64,
+    /// Allowance while the position rests on degraded fixes (float, 3-D, untrusted fixed):
+    /// their bias beyond the σ they are gated at (float hAcc is optimistic).
+    pub degraded_fault_m: f64,
+    /// Allowance per metre travelled since the last fused absolute position: what dead
+    /// reckoning can err beyond its model (tilt on the magnetometer, a scale error beyond
+    /// its prior, an unmodelled gyro bias change).
+    pub dead_reckoning_fault_per_m: f64,
+}
+
+impl Default for IntegrityConfig {
+    fn default() -> Self {
+        Self {
+            risk_per_pose: 1e-4,
+            rtk_fault_m: 0.02,
+            degraded_fault_m: 0.10,
+            dead_reckoning_fault_per_m: 0.005,
+        }
+    }
+}
+
 /// Timeouts behind the status flags.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -642,10 +704,9 @@ impl FusionConfig {
             ("gnss.vel_floor_mps", g.vel_floor_mps),
             ("gnss.vel_gate_nis", g.vel_gate_nis),
             ("gnss.max_s_acc_mps", g.max_s_acc_mps),
-            (
-                "gnss.degraded_fuse_sigma_ratio",
-                g.degraded_fuse_sigma_ratio,
-            ),
+            ("gnss.degraded_correlation_s", g.degraded_correlation_s),
+            ("gnss.candidate_floor_m", g.candidate_floor_m),
+            ("gnss.trust_spread_m", g.trust_spread_m),
         ] {
             if !pos(v) {
                 return bad(k, "must be > 0");
@@ -653,6 +714,28 @@ impl FusionConfig {
         }
         if !nonneg(g.fixed_hold_s) {
             return bad("gnss.fixed_hold_s", "must be >= 0");
+        }
+        let i = &self.integrity;
+        if !(i.risk_per_pose > 0.0 && i.risk_per_pose < 0.5) {
+            return bad("integrity.risk_per_pose", "must be within (0, 0.5)");
+        }
+        for (k, v) in [
+            ("integrity.rtk_fault_m", i.rtk_fault_m),
+            ("integrity.degraded_fault_m", i.degraded_fault_m),
+            (
+                "integrity.dead_reckoning_fault_per_m",
+                i.dead_reckoning_fault_per_m,
+            ),
+        ] {
+            if !nonneg(v) {
+                return bad(k, "must be >= 0");
+            }
+        }
+        if !pos(self.output_max_correction_mps) {
+            return bad("output_max_correction_mps", "must be > 0");
+        }
+        if !(1..=crate::aid::gnss::TRUST_WINDOW as u32).contains(&g.trust_epochs) {
+            return bad("gnss.trust_epochs", "must be within 1..=32");
         }
         if !nonneg(g.plausibility_margin_m) {
             return bad("gnss.plausibility_margin_m", "must be >= 0");

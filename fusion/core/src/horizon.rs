@@ -326,16 +326,19 @@ impl DelayedFilter {
                 self.add_correction(d);
                 self.t_last_abs_fix_ns = t;
                 if class == crate::aid::gnss::FixClass::Fixed
+                    && self.gnss.trusted()
                     && self.ekf.x[V].abs() >= self.scale_min_speed_mps
                 {
                     self.t_last_gnss_speed_ns = t;
                 }
             }
-            R::Reset(_) => {
+            R::Reset(d) => {
+                // Spread by the output predictor like any correction (its delta is reported).
+                self.add_correction(d);
                 self.reset_happened = true;
                 self.t_last_abs_fix_ns = t;
             }
-            R::NotNeeded | R::Rejected | R::Fault => {}
+            R::Rejected | R::Fault => {}
         }
         if let Some(d) = self.gnss.fuse_velocity(&mut self.ekf, g, t) {
             self.add_correction(d);

@@ -28,8 +28,8 @@
 //!   uncertainty carried): the flow and wheel scales, and the position in their updates,
 //!   while no GNSS speed information is fused (otherwise a first-order EKF drifts them).
 //! * **Aiding** ([`aid`], one file per source): GNSS position with lever arm and σ floors per
-//!   carrier state, degraded solutions only while the filter is worse, plausibility bound and
-//!   reset, GNSS velocity; PX4Flow velocity at the sensor point (ω × r modelled, noise by
+//!   carrier state, degraded solutions fused with bias-inflated noise, RTK fixed trusted only
+//!   after a consistent window, plausibility bound and reset, GNSS velocity; PX4Flow velocity at the sensor point (ω × r modelled, noise by
 //!   quality and window) and gyro (integral quantisation: a zero reading carries no bias);
 //!   magnetometer heading with bias and a disturbance detector; wheel speed at the interval
 //!   midpoint with slip detection and heartbeats. The gyro and magnetometer biases may move
@@ -38,7 +38,10 @@
 //!   inputs wait in an ordered buffer and are fused there in the total order
 //!   `(t_meas, sensor, generation, seq)`, predicting exactly to each measurement time.
 //! * **Output predictor** ([`predictor`]): the delayed state carried to `t_now` with the flow
-//!   samples of the last `H`, corrections spread over τ = 0.25 s.
+//!   samples of the last `H`, corrections (resets included) spread over τ = 0.25 s, at most
+//!   1 m/s.
+//! * **Integrity** (`Fusion::protect`): a horizontal protection level on every pose, and
+//!   `INTEGRITY_OK` when the filter vouches for it (README "Integrity").
 //!
 //! ## Timing contract
 //! * [`Fusion::push`] every received measurement, in any interleaving of the streams (each
@@ -108,6 +111,13 @@ pub struct Fusion {
     invalid: [u32; 4],
     late: [u32; 4],
     overflow: [u32; 4],
+    /// √(−2 ln risk): the protection level's multiple of σ_max.
+    pl_k: f64,
+    /// Distance travelled (m) since the last trusted RTK fix (or initialisation), for the
+    /// dead-reckoning fault allowance; the fusion time of that fix; the last output time.
+    pl_dr_dist_m: f64,
+    pl_ref_fuse_ns: i64,
+    pl_t_prev_ns: i64,
 }
 
 impl Fusion {
@@ -126,7 +136,7 @@ impl Fusion {
                 horizon_ns + max_future_ns,
             )),
             filter: DelayedFilter::new(&config),
-            predictor: OutputPredictor::new(config.output_tau_s),
+            predictor: OutputPredictor::new(config.output_tau_s, config.output_max_correction_mps),
             streams: [StreamTracker::default(); 4],
             was_initialised: false,
             t_last_step_ns: i64::MIN,
@@ -134,6 +144,10 @@ impl Fusion {
             invalid: [0; 4],
             late: [0; 4],
             overflow: [0; 4],
+            pl_k: libm::sqrt(-2.0 * libm::log(config.integrity.risk_per_pose)),
+            pl_dr_dist_m: 0.0,
+            pl_ref_fuse_ns: i64::MIN,
+            pl_t_prev_ns: i64::MIN,
             config,
         })
     }
@@ -212,9 +226,11 @@ impl Fusion {
         let (correction, _reset) = self.filter.take_correction();
         if self.filter.initialised && !self.was_initialised {
             self.predictor.clear();
+            self.pl_dr_dist_m = 0.0;
         }
         self.was_initialised = self.filter.initialised;
         let t_out = t_now_ns.max(self.filter.ekf.t_ns);
+        let (mut offset_xy_m, mut filter_sigma_m) = (0.0, f64::INFINITY);
         let mut out = if self.filter.initialised {
             let recent = self.filter.recent_flow().map(|(t, m)| (*t, m));
             let buffered = self.buffer.iter().filter_map(|e| match &e.m.kind {
@@ -233,6 +249,8 @@ impl Fusion {
                 let w = &mut self.filter.watermark_ns[Sensor::Flow.index()];
                 *w = (*w).max(pose.t_last_flow_ns);
             }
+            offset_xy_m = pose.offset_xy_m;
+            filter_sigma_m = pose.filter_sigma_xy_m;
             Output {
                 t_ns: t_out,
                 t_horizon_ns: self.filter.ekf.t_ns,
@@ -242,13 +260,69 @@ impl Fusion {
                 speed_mps: pose.speed_mps,
                 yaw_rate_rps: pose.yaw_rate_rps,
                 cov: pose.cov,
+                hpl_m: f64::INFINITY,
+                integrity_risk: self.config.integrity.risk_per_pose,
                 status: Status::default(),
             }
         } else {
             Output::uninitialised(t_now_ns, self.filter.t_consumed_ns)
         };
         out.status = self.status(t_now_ns, trigger, &out);
+        self.protect(&mut out, filter_sigma_m, offset_xy_m);
         out
+    }
+
+    /// The protection level and the integrity flags (README "Integrity"):
+    /// `hpl = k·σ_max + |offset| + fault`, k = √(−2 ln risk), σ_max of the filter's predicted
+    /// pose, the offset still being spread (the published pose is the filter's plus it) as a
+    /// bias, and the fault allowance of what the position rests on — a trusted RTK
+    /// fix (`rtk_fault_m`) or degraded GNSS / nothing (`degraded_fault_m`) — plus
+    /// `dead_reckoning_fault_per_m` per metre since the last trusted fix. While a usable fix
+    /// disagrees with the filter, the level also covers their separation (one of the two is
+    /// right). `INTEGRITY_OK` = valid output, no conflict flagged, finite level.
+    fn protect(&mut self, out: &mut Output, filter_sigma_m: f64, offset_xy_m: f64) {
+        let f = &self.filter;
+        if !f.initialised {
+            self.pl_t_prev_ns = i64::MIN;
+            return;
+        }
+        let ic = &self.config.integrity;
+        let g = &f.gnss;
+        let trusted_fuse = g.last_fused_trusted == Some(true);
+        if trusted_fuse && g.pos.t_last_fuse_ns != self.pl_ref_fuse_ns {
+            self.pl_ref_fuse_ns = g.pos.t_last_fuse_ns;
+            self.pl_dr_dist_m = 0.0;
+        } else if self.pl_t_prev_ns != i64::MIN {
+            let dt = (out.t_ns - self.pl_t_prev_ns).max(0) as f64 * 1e-9;
+            self.pl_dr_dist_m += out.speed_mps.abs() * dt;
+        }
+        self.pl_t_prev_ns = out.t_ns;
+        let base = if trusted_fuse {
+            ic.rtk_fault_m
+        } else {
+            ic.degraded_fault_m
+        };
+        let fault = base + ic.dead_reckoning_fault_per_m * self.pl_dr_dist_m;
+        let mut hpl = self.pl_k * filter_sigma_m + offset_xy_m + fault;
+        let st = &mut out.status;
+        if g.separation_m > 0.0 {
+            hpl = hpl.max(g.separation_m + offset_xy_m);
+            st.flags |= flags::INTEGRITY_GNSS_DISAGREES;
+        }
+        if st.flags & flags::CONTRIB_GNSS_POS != 0 {
+            st.flags |= if trusted_fuse && g.trusted() {
+                flags::INTEGRITY_RTK_TRUSTED
+            } else {
+                flags::INTEGRITY_GNSS_DEGRADED
+            };
+        }
+        out.hpl_m = hpl;
+        if st.flags & flags::MODE_OUTPUT_VALID != 0
+            && st.flags & flags::INTEGRITY_CONFLICT == 0
+            && hpl.is_finite()
+        {
+            st.flags |= flags::INTEGRITY_OK;
+        }
     }
 
     fn status(&self, t_now_ns: i64, trigger: Trigger, out: &Output) -> Status {

@@ -17,6 +17,22 @@ pub mod flags {
     pub const MODE_TIMER_TICK: u32 = 1 << 11;
     pub const MODE_AT_REST: u32 = 1 << 12;
 
+    /// The filter vouches for this pose: the horizontal error is within `hpl_m` except with
+    /// probability `integrity_risk`. Set only when the output is valid and no conflict is
+    /// flagged (`INTEGRITY_CONFLICT`); a pose without it must not be steered on.
+    pub const INTEGRITY_OK: u32 = 1 << 16;
+    /// The position rests on a trusted RTK fixed run (held, consistent over its window).
+    pub const INTEGRITY_RTK_TRUSTED: u32 = 1 << 17;
+    /// The position rests on degraded GNSS (float, 3-D, or RTK fixed not yet trusted), fused
+    /// with bias-inflated noise.
+    pub const INTEGRITY_GNSS_DEGRADED: u32 = 1 << 18;
+    /// The newest usable GNSS fix disagrees with the filter beyond its own accuracy: one of
+    /// them is wrong, and the protection level covers their separation.
+    pub const INTEGRITY_GNSS_DISAGREES: u32 = 1 << 19;
+    /// Sources disagree and none could be isolated (set by the cross-source checks): the
+    /// filter cannot vouch for the pose, `INTEGRITY_OK` is never set with it.
+    pub const INTEGRITY_CONFLICT: u32 = 1 << 20;
+
     pub const SOURCE_ABSENT: u8 = 0;
     pub const SOURCE_OK: u8 = 1;
     pub const SOURCE_LOST: u8 = 2;
@@ -32,9 +48,9 @@ pub struct Status {
     pub source_state: [u8; 4],
     /// The receiver's carrier solution in the newest GNSS epoch the delayed filter has
     /// processed (so ~`horizon_ms` behind the pose), fused or not: 0 no fix (or GNSS absent /
-    /// lost), 1 float, 2 fixed. It reports the receiver, not what was fused: float and plain
-    /// fixes are fused only while the filter's own σ is worse, a fixed one only after
-    /// `gnss.fixed_hold_s`; `CONTRIB_GNSS_POS` says whether GNSS position is being fused.
+    /// lost), 1 float, 2 fixed. It reports the receiver, not what was fused: a fixed run is
+    /// trusted only after `gnss.fixed_hold_s` and its consistency check
+    /// (`INTEGRITY_RTK_TRUSTED`); `CONTRIB_GNSS_POS` says whether GNSS position is being fused.
     pub rtk_state: u8,
     /// Innovation-gate, plausibility and slip rejections per sensor (samples).
     pub rejected: [u32; 4],
@@ -76,6 +92,12 @@ pub struct Output {
     pub yaw_rate_rps: f64,
     /// Row-major 5×5 covariance over [x, y, ψ, v, ω].
     pub cov: [f64; 25],
+    /// Horizontal protection level (m): the radius the position error stays inside except
+    /// with probability `integrity_risk` (README "Integrity"); only meaningful with
+    /// `flags::INTEGRITY_OK`.
+    pub hpl_m: f64,
+    /// The per-pose probability `hpl_m` is stated for (`integrity.risk_per_pose`).
+    pub integrity_risk: f64,
     pub status: Status,
 }
 
@@ -96,6 +118,8 @@ impl Output {
             speed_mps: 0.0,
             yaw_rate_rps: 0.0,
             cov,
+            hpl_m: f64::INFINITY,
+            integrity_risk: 0.0,
             status: Status::default(),
         }
     }
@@ -105,11 +129,20 @@ impl Output {
         self.status.flags & flags::MODE_OUTPUT_VALID != 0
     }
 
+    /// `INTEGRITY_OK` is set (the filter vouches for `hpl_m`).
+    pub fn integrity_ok(&self) -> bool {
+        self.status.flags & flags::INTEGRITY_OK != 0
+    }
+
     /// 1-σ horizontal uncertainty (m): sqrt of the larger eigenvalue of the xy block.
     pub fn sigma_xy_m(&self) -> f64 {
-        let (a, b, d) = (self.cov[0], self.cov[1], self.cov[6]);
-        let tr = 0.5 * (a + d);
-        let det = a * d - b * b;
-        libm::sqrt((tr + libm::sqrt((tr * tr - det).max(0.0))).max(0.0))
+        sigma_xy(self.cov[0], self.cov[1], self.cov[6])
     }
+}
+
+/// √ of the larger eigenvalue of [[a, b], [b, d]].
+pub(crate) fn sigma_xy(a: f64, b: f64, d: f64) -> f64 {
+    let tr = 0.5 * (a + d);
+    let det = a * d - b * b;
+    libm::sqrt((tr + libm::sqrt((tr * tr - det).max(0.0))).max(0.0))
 }

@@ -7,9 +7,9 @@
 //!   trapezoidal in speed and yaw rate, with the current flow-scale and gyro-bias estimates.
 //! * Corrections the delayed filter makes are spread over `output_tau_s` (PX4 `EKF2_TAU_POS`):
 //!   the output keeps an offset that absorbs each correction and decays exponentially, so the
-//!   published pose moves smoothly; the offset is added to the published variances, so the
-//!   covariance stays honest. Position resets are not smoothed: they jump, and their delta is
-//!   reported.
+//!   published pose moves smoothly, and never faster than `output_max_correction_mps`; the
+//!   offset is added to the published variances and to the protection level, so both stay
+//!   honest. Position resets are spread the same way (their delta is reported).
 //! * Without flow (timer tick, dropout) the last speed and yaw rate are held: dead reckoning.
 
 use crate::aid::flow::sample_motion;
@@ -34,11 +34,16 @@ pub struct PredictedPose {
     pub cov: [f64; 25],
     /// Newest flow sample time used.
     pub t_last_flow_ns: i64,
+    /// Horizontal size of the correction still being spread (m).
+    pub offset_xy_m: f64,
+    /// 1-σ horizontal uncertainty of the predicted filter pose, before the offset (m).
+    pub filter_sigma_xy_m: f64,
 }
 
 #[derive(Debug, Clone)]
 pub struct OutputPredictor {
     tau_s: f64,
+    max_correction_mps: f64,
     /// Absorbed corrections [x, y, ψ], decaying with τ.
     offset: [f64; 3],
     t_last_ns: i64,
@@ -64,9 +69,10 @@ fn integrate(pose: &mut (f64, f64, f64, f64, f64), v: f64, w: f64, dt: f64) {
 }
 
 impl OutputPredictor {
-    pub fn new(tau_s: f64) -> Self {
+    pub fn new(tau_s: f64, max_correction_mps: f64) -> Self {
         Self {
             tau_s,
+            max_correction_mps,
             offset: [0.0; 3],
             t_last_ns: i64::MIN,
         }
@@ -91,9 +97,18 @@ impl OutputPredictor {
             } else {
                 ((t_now_ns - self.t_last_ns).max(0) as f64) * 1e-9
             };
-            let decay = libm::exp(-dt / self.tau_s);
+            let keep = libm::exp(-dt / self.tau_s);
+            // The horizontal part of the decay is rate-limited: a large correction (a reset)
+            // is paid out at most `max_correction_mps`, so no pose steps by more than that.
+            let (dx, dy) = (self.offset[0] * (1.0 - keep), self.offset[1] * (1.0 - keep));
+            let paid = libm::hypot(dx, dy);
+            let max = self.max_correction_mps * dt;
+            let f = if paid > max { max / paid } else { 1.0 };
+            self.offset[0] -= dx * f;
+            self.offset[1] -= dy * f;
+            self.offset[2] *= keep;
             for (o, c) in self.offset.iter_mut().zip(correction) {
-                *o = *o * decay - c;
+                *o -= c;
             }
             self.offset[2] = wrap_pi(self.offset[2]);
         }
@@ -121,11 +136,17 @@ impl OutputPredictor {
         let mut recent = [(e.x[V], e.x[W]); RATE_WINDOW];
         let mut n_recent = 0usize;
         let mut t_last_flow = i64::MIN;
+        // Flow speed samples integrated in the window, and the newest one's ground distance.
+        let (mut n_speed, mut h_m) = (0u32, 0.0);
         for (ti, m) in flows {
             if ti <= t || ti > t_now_ns {
                 continue;
             }
             let (vi, wi) = sample_motion(flow_cfg, m, k_f, b_g);
+            if vi.is_some() {
+                n_speed += 1;
+                h_m = m.ground_distance_m;
+            }
             let (vi, wi) = (vi.unwrap_or(v), wi.unwrap_or(w));
             let dt = (ti - t) as f64 * 1e-9;
             integrate(&mut pose, 0.5 * (v + vi), 0.5 * (w + wi), dt);
@@ -148,6 +169,20 @@ impl OutputPredictor {
         // Covariance: one process step over the whole window (it is short) from the state.
         let dt_win = ((t_now_ns - e.t_ns).max(0) as f64) * 1e-9;
         let mut p = e.p;
+        if n_speed > 0 {
+            // The window's displacement is integrated from measured flow speeds, so its speed
+            // error is the flow's (noise and scale), not the random walk the delayed state's
+            // speed has grown since its last flow fusion: cap σ_v there (scaling the row and
+            // column keeps P positive semi-definite).
+            let cap = (flow_cfg.los_noise_rps * h_m).powi(2) + p[(KF, KF)] * v * v;
+            if p[(V, V)] > cap && cap > 0.0 {
+                let f = libm::sqrt(cap / p[(V, V)]);
+                for j in 0..N {
+                    p[(V, j)] *= f;
+                    p[(j, V)] *= f;
+                }
+            }
+        }
         if dt_win > 0.0 {
             let jac = ProcessJacobian::at(e.x[PSI], e.x[V], e.x[W], dt_win);
             propagate_covariance(&mut p, &jac, q, dt_win);
@@ -158,6 +193,7 @@ impl OutputPredictor {
                 cov[i * 5 + j] = p[(i, j)];
             }
         }
+        let filter_sigma_xy_m = crate::output::sigma_xy(cov[0], cov[1], cov[6]);
         for k in 0..3 {
             cov[k * 5 + k] += self.offset[k] * self.offset[k];
         }
@@ -169,6 +205,8 @@ impl OutputPredictor {
             yaw_rate_rps: sw / n as f64,
             cov,
             t_last_flow_ns: t_last_flow,
+            offset_xy_m: libm::hypot(self.offset[0], self.offset[1]),
+            filter_sigma_xy_m,
         }
     }
 }
@@ -193,14 +231,31 @@ mod tests {
 
     #[test]
     fn corrections_are_absorbed_then_decay() {
-        let mut o = OutputPredictor::new(0.25);
+        let mut o = OutputPredictor::new(0.25, 1.0);
         o.absorb(0, [0.0; 3]);
         o.absorb(4_000_000, [0.08, 0.0, 0.0]);
         assert!((o.offset()[0] + 0.08).abs() < 1e-15);
         o.absorb(254_000_000, [0.0; 3]);
         assert!((o.offset()[0] + 0.08 * (-1.0f64).exp()).abs() < 1e-12);
-        let mut none = OutputPredictor::new(0.0);
+        let mut none = OutputPredictor::new(0.0, 1.0);
         none.absorb(0, [0.5, 0.5, 0.5]);
         assert_eq!(none.offset(), [0.0; 3]);
+    }
+
+    #[test]
+    fn a_large_correction_is_paid_out_at_the_rate_limit() {
+        // A 2 m reset: τ alone would pay 3.2 cm in the first 4 ms; the limit pays 4 mm.
+        let mut o = OutputPredictor::new(0.25, 1.0);
+        o.absorb(0, [0.0; 3]);
+        o.absorb(4_000_000, [2.0, 0.0, 0.0]);
+        let mut prev = o.offset()[0];
+        let mut max_step = 0.0f64;
+        for k in 2..2000 {
+            o.absorb(k * 4_000_000, [0.0; 3]);
+            max_step = max_step.max((o.offset()[0] - prev).abs());
+            prev = o.offset()[0];
+        }
+        assert!((max_step - 0.004).abs() < 1e-12, "{max_step}");
+        assert!(prev.abs() < 1e-3, "paid out within 8 s: {prev}");
     }
 }

@@ -1,12 +1,21 @@
 //! GNSS RTK antenna position (with lever arm) and velocity.
 //!
-//! * σ = max(hAcc, floor of the carrier state): fixed 2 cm, float 15 cm, 3-D 1.5 m; a fix that
-//!   just became fixed counts as float until it has stayed fixed for `fixed_hold_s`.
-//! * Degraded solutions (float, 3-D) are fused only while the filter is worse than they are
-//!   (their errors are correlated over tens of seconds; see `GnssConfig`).
+//! * σ = max(hAcc, floor of the carrier state): fixed 2 cm (once trusted), float 15 cm, 3-D
+//!   1.5 m.
+//! * Degraded solutions (float, 3-D, RTK fixed not yet trusted) are gated at their σ and fused
+//!   whenever they agree with the filter, with their variance inflated for their wandering
+//!   bias (`degraded_correlation_s`): they bound the dead-reckoning error without ever
+//!   collapsing σ below the bias they may carry.
+//! * Trust: a run of RTK fixed is fused at its 2 cm floor only after `fixed_hold_s` and
+//!   `trust_epochs` consistent epochs (within the gate at the candidate floor, innovations
+//!   spread ≤ `trust_spread_m`): a fresh fix still carrying the float bias, or a wrong integer
+//!   fix, moves against the dead-reckoned track and is held off.
 //! * Gate: 2-D NIS, plus a physical-plausibility bound on the innovation.
-//! * Reset: usable fixes rejected for `reset_after_s` reset the position to GNSS (counted, the
-//!   delta is reported and not smoothed by the output predictor).
+//! * Disagreement: the separation between the filter and a usable fix it rejects (or does not
+//!   trust yet while they disagree) is kept for the protection level.
+//! * Reset: usable fixes rejected for `reset_after_s` (an RTK fixed run only once it is
+//!   self-consistent) move the position to GNSS by inflating the position covariance to the
+//!   disagreement and fusing the fix (counted, delta reported; the output spreads it).
 
 use crate::aid::{AidRecord, Outcome, Unusable, fuse_scalar, innovation_cov2, nis2, row};
 use crate::config::{GnssConfig, s_to_ns};
@@ -14,12 +23,15 @@ use crate::ekf::{Ekf, NumericalFault};
 use crate::input::GnssMeas;
 use crate::state::{PSI, PX, PY, V, W, sin_cos};
 
+/// Longest trust window (epochs) `gnss.trust_epochs` may ask for.
+pub const TRUST_WINDOW: usize = 32;
+
 /// What the receiver's solution is worth to the filter.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum FixClass {
-    /// RTK fixed, held for `fixed_hold_s`.
+    /// RTK fixed (trusted or not yet: see [`GnssAid::trusted`]).
     Fixed,
-    /// RTK float, or fixed still within its hold time.
+    /// RTK float.
     Float,
     /// Plain 3-D GNSS / DGNSS.
     Gnss3d,
@@ -30,10 +42,8 @@ pub enum FixClass {
 pub enum PositionResult {
     /// Fused; the change of [x, y, ψ] it caused.
     Fused([f64; 3]),
-    /// Valid but not fused (degraded solution not needed).
-    NotNeeded,
     Rejected,
-    /// Position reset to GNSS; the jump [Δx, Δy, Δψ].
+    /// Position moved to GNSS after a persistent disagreement; the change [Δx, Δy, Δψ].
     Reset([f64; 3]),
     Fault,
 }
@@ -43,11 +53,27 @@ pub struct GnssAid {
     cfg: GnssConfig,
     hold_ns: i64,
     reset_after_ns: i64,
+    degraded_corr_ns: i64,
     /// Position and velocity records.
     pub pos: AidRecord,
     pub vel: AidRecord,
     /// Start of the current run of RTK-fixed epochs (`i64::MIN` if not fixed).
     fixed_since_ns: i64,
+    /// The current RTK-fixed run is trusted (fused at the fixed floor).
+    trusted: bool,
+    /// Innovations of the current fixed run's recent epochs (ring), for the trust check.
+    window: [[f64; 2]; TRUST_WINDOW],
+    window_len: usize,
+    window_head: usize,
+    /// Last fusion of a degraded (inflated) fix.
+    t_last_degraded_ns: i64,
+    /// First epoch of the current disagreement at the fixes' own claim (`i64::MIN`: none).
+    disagree_since_ns: i64,
+    /// Class and trust of the last fused position (`None` before any).
+    pub last_fused_trusted: Option<bool>,
+    /// |innovation| + the gate radius of the fix's own σ, while the newest usable epoch
+    /// disagrees with the filter (0 when they agree): the protection level covers both.
+    pub separation_m: f64,
     /// Carrier solution of the last processed epoch (0 without a 3-D fix).
     pub rtk_state: u8,
     pub last_class: Option<FixClass>,
@@ -61,9 +87,18 @@ impl GnssAid {
             cfg: cfg.clone(),
             hold_ns: s_to_ns(cfg.fixed_hold_s),
             reset_after_ns: s_to_ns(cfg.reset_after_s),
+            degraded_corr_ns: s_to_ns(cfg.degraded_correlation_s),
             pos: AidRecord::default(),
             vel: AidRecord::default(),
             fixed_since_ns: i64::MIN,
+            trusted: false,
+            window: [[0.0; 2]; TRUST_WINDOW],
+            window_len: 0,
+            window_head: 0,
+            t_last_degraded_ns: i64::MIN,
+            disagree_since_ns: i64::MIN,
+            last_fused_trusted: None,
+            separation_m: 0.0,
             rtk_state: 0,
             last_class: None,
             resets: 0,
@@ -75,6 +110,17 @@ impl GnssAid {
         self.cfg.lever_arm_m
     }
 
+    /// The current RTK-fixed run is trusted.
+    pub fn trusted(&self) -> bool {
+        self.trusted
+    }
+
+    fn end_fixed_run(&mut self) {
+        self.fixed_since_ns = i64::MIN;
+        self.trusted = false;
+        self.window_len = 0;
+    }
+
     /// Quality checks and carrier class of one epoch, with its position σ; tracks the
     /// fixed hold. Every epoch must pass through here, in time order.
     pub fn classify(&mut self, m: &GnssMeas, t_ns: i64) -> Result<(FixClass, f64), Unusable> {
@@ -84,7 +130,7 @@ impl GnssAid {
                 self.fixed_since_ns = t_ns;
             }
         } else {
-            self.fixed_since_ns = i64::MIN;
+            self.end_fixed_run();
         }
         self.rtk_state = if has_fix { m.carr_soln.min(2) } else { 0 };
         if !self.cfg.enabled {
@@ -102,8 +148,8 @@ impl GnssAid {
             return Err(Unusable::QualityChecks);
         }
         let class = match m.carr_soln {
-            2 if t_ns - self.fixed_since_ns >= self.hold_ns => FixClass::Fixed,
-            1 | 2 => FixClass::Float,
+            2 => FixClass::Fixed,
+            1 => FixClass::Float,
             _ => FixClass::Gnss3d,
         };
         let floor = match class {
@@ -132,6 +178,30 @@ impl GnssAid {
         (h, hx, hy)
     }
 
+    fn remember(&mut self, nu: [f64; 2]) {
+        self.window[self.window_head] = nu;
+        self.window_head = (self.window_head + 1) % TRUST_WINDOW;
+        self.window_len = (self.window_len + 1).min(TRUST_WINDOW);
+    }
+
+    /// The last `trust_epochs` innovations of this fixed run are all there and spread at most
+    /// `trust_spread_m` per axis.
+    fn run_is_steady(&self) -> bool {
+        let n = self.cfg.trust_epochs as usize;
+        if self.window_len < n {
+            return false;
+        }
+        let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+        for k in 0..n {
+            let nu = self.window[(self.window_head + TRUST_WINDOW - 1 - k) % TRUST_WINDOW];
+            for a in 0..2 {
+                lo[a] = lo[a].min(nu[a]);
+                hi[a] = hi[a].max(nu[a]);
+            }
+        }
+        (0..2).all(|a| hi[a] - lo[a] <= self.cfg.trust_spread_m)
+    }
+
     /// Fuses the antenna position of a classified epoch.
     pub fn fuse_position(
         &mut self,
@@ -142,20 +212,25 @@ impl GnssAid {
         t_ns: i64,
     ) -> PositionResult {
         let z = [m.enu_m[0], m.enu_m[1]];
-        let r = sigma_m * sigma_m;
-        let sigma_filter = libm::sqrt(ekf.sigma_xy_sq());
-        if class != FixClass::Fixed && sigma_filter < sigma_m * self.cfg.degraded_fuse_sigma_ratio {
-            self.pos.unusable(Unusable::NotNeeded, 1);
-            return PositionResult::NotNeeded;
-        }
         let (h, hx, hy) = self.model(ekf);
         let nu = [z[0] - h[0], z[1] - h[1]];
-        let (a, b, d) = innovation_cov2(ekf, &hx, &hy, r, r);
+        let gate = self.cfg.pos_gate_nis;
+        // The fix at the σ it claims, and (for RTK fixed not yet trusted) at the candidate floor.
+        let r_claim = sigma_m * sigma_m;
+        let (a, b, d) = innovation_cov2(ekf, &hx, &hy, r_claim, r_claim);
+        let nis_claim = nis2(nu, a, b, d);
+        let sigma_test = if class == FixClass::Fixed && !self.trusted {
+            sigma_m.max(self.cfg.candidate_floor_m)
+        } else {
+            sigma_m
+        };
+        let r_test = sigma_test * sigma_test;
+        let (a, b, d) = innovation_cov2(ekf, &hx, &hy, r_test, r_test);
         let nis = nis2(nu, a, b, d);
         self.pos
-            .tested(t_ns, z, [r, r], nu, [a, d], nis / self.cfg.pos_gate_nis);
+            .tested(t_ns, z, [r_test, r_test], nu, [a, d], nis / gate);
         let mut why = None;
-        if !(nis <= self.cfg.pos_gate_nis) {
+        if !(nis <= gate) {
             why = Some(Outcome::Gate);
         }
         if self.pos.t_last_fuse_ns != i64::MIN {
@@ -163,20 +238,78 @@ impl GnssAid {
             let k = self.cfg.plausibility_k_sigma;
             let bound = self.cfg.plausibility_max_speed_mps * gap_s
                 + self.cfg.plausibility_margin_m
-                + k * sigma_m
+                + k * sigma_test
                 + k * libm::sqrt(ekf.p[(PX, PX)] + ekf.p[(PY, PY)]);
             if !(libm::hypot(nu[0], nu[1]) <= bound) {
                 why = Some(Outcome::Plausibility);
             }
         }
+        // Disagreeing at the fix's own claim: one of the two is wrong, the PL covers both.
+        self.separation_m = if nis_claim <= gate {
+            0.0
+        } else {
+            libm::hypot(nu[0], nu[1]) + libm::sqrt(gate) * sigma_m
+        };
+        if self.separation_m == 0.0 {
+            self.disagree_since_ns = i64::MIN;
+        } else if self.disagree_since_ns == i64::MIN {
+            self.disagree_since_ns = t_ns;
+        }
+        if class == FixClass::Fixed {
+            if self.trusted && why.is_some() {
+                // A trusted fix the filter cannot follow: the run must earn its trust again.
+                self.trusted = false;
+                self.window_len = 0;
+            }
+            self.remember(nu);
+            if !self.trusted
+                && why.is_none()
+                && t_ns.saturating_sub(self.fixed_since_ns) >= self.hold_ns
+                && self.run_is_steady()
+            {
+                if nis_claim <= gate {
+                    self.trusted = true;
+                    self.separation_m = 0.0;
+                } else if self.pos.t_last_fuse_ns != i64::MIN
+                    && self.t_disagreeing_since(t_ns) >= self.reset_after_ns
+                {
+                    // Steady for its whole window, and the filter has disagreed with it for
+                    // `reset_after_s`: the filter is the one that is wrong.
+                    self.trusted = true;
+                    self.separation_m = 0.0;
+                    return self.reset_position(ekf, m, r_claim, t_ns);
+                }
+            }
+        }
         if let Some(why) = why {
             self.pos.rejected(t_ns, why, 1);
-            let resettable = matches!(class, FixClass::Fixed | FixClass::Float);
-            if resettable && t_ns - self.pos.t_rejecting_since_ns >= self.reset_after_ns {
-                return self.reset_position(ekf, z, r, t_ns);
+            let resettable = match class {
+                FixClass::Fixed => self.run_is_steady(),
+                FixClass::Float => true,
+                FixClass::Gnss3d => false,
+            };
+            if resettable
+                && t_ns.saturating_sub(self.pos.t_rejecting_since_ns) >= self.reset_after_ns
+            {
+                let fixed = class == FixClass::Fixed;
+                self.trusted = fixed;
+                self.separation_m = 0.0;
+                return self.reset_position(ekf, m, if fixed { r_claim } else { r_test }, t_ns);
             }
             return PositionResult::Rejected;
         }
+        let trusted = class == FixClass::Fixed && self.trusted;
+        let r = if trusted {
+            r_claim
+        } else {
+            // Degraded: one correlation time's worth of information, whatever the rate.
+            let dt = if self.t_last_degraded_ns == i64::MIN {
+                self.degraded_corr_ns
+            } else {
+                (t_ns - self.t_last_degraded_ns).max(1)
+            };
+            r_test * (self.degraded_corr_ns as f64 / dt as f64).max(1.0)
+        };
         let before = [ekf.x[PX], ekf.x[PY], ekf.x[PSI]];
         let fused = fuse_scalar(ekf, &hx, nu[0], r, &[]).and_then(|()| {
             // Re-evaluate y after the x update (the lever-arm term is nonlinear in ψ).
@@ -186,6 +319,10 @@ impl GnssAid {
         match fused {
             Ok(()) => {
                 self.pos.fused(t_ns, 1);
+                self.last_fused_trusted = Some(trusted);
+                if !trusted {
+                    self.t_last_degraded_ns = t_ns;
+                }
                 PositionResult::Fused([
                     ekf.x[PX] - before[0],
                     ekf.x[PY] - before[1],
@@ -199,23 +336,45 @@ impl GnssAid {
         }
     }
 
-    fn reset_position(&mut self, ekf: &mut Ekf, z: [f64; 2], r: f64, t_ns: i64) -> PositionResult {
-        let p = self.reference_point(z, ekf.x[PSI]);
-        let delta = [p[0] - ekf.x[PX], p[1] - ekf.x[PY], 0.0];
-        ekf.x[PX] = p[0];
-        ekf.x[PY] = p[1];
-        for i in 0..crate::state::N {
-            for j in [PX, PY] {
-                ekf.p[(i, j)] = 0.0;
-                ekf.p[(j, i)] = 0.0;
-            }
+    /// How long the current disagreement (fixes at their claim vs the filter) has lasted.
+    fn t_disagreeing_since(&self, t_ns: i64) -> i64 {
+        if self.disagree_since_ns == i64::MIN {
+            0
+        } else {
+            t_ns - self.disagree_since_ns
         }
-        ekf.p[(PX, PX)] = r;
-        ekf.p[(PY, PY)] = r;
+    }
+
+    /// Moves the filter to the fix: the position covariance is inflated by the disagreement
+    /// (so P covers it honestly, and the heading, speed and biases keep their estimates and
+    /// correlations), then the fix is fused.
+    fn reset_position(&mut self, ekf: &mut Ekf, m: &GnssMeas, r: f64, t_ns: i64) -> PositionResult {
+        let (h, hx, _) = self.model(ekf);
+        let nu = [m.enu_m[0] - h[0], m.enu_m[1] - h[1]];
+        let before = [ekf.x[PX], ekf.x[PY], ekf.x[PSI]];
+        let grow = nu[0] * nu[0] + nu[1] * nu[1];
+        ekf.p[(PX, PX)] += grow;
+        ekf.p[(PY, PY)] += grow;
+        let fused = fuse_scalar(ekf, &hx, nu[0], r, &[]).and_then(|()| {
+            let (h, _, hy) = self.model(ekf);
+            fuse_scalar(ekf, &hy, m.enu_m[1] - h[1], r, &[])
+        });
+        if fused.is_err() {
+            self.pos.fault();
+            return PositionResult::Fault;
+        }
+        let delta = [
+            ekf.x[PX] - before[0],
+            ekf.x[PY] - before[1],
+            crate::state::wrap_pi(ekf.x[PSI] - before[2]),
+        ];
         self.resets = self.resets.saturating_add(1);
         self.last_reset_delta = delta;
+        self.disagree_since_ns = i64::MIN;
+        self.window_len = 0;
         // The reset is the fusion of this fix.
         self.pos.fused(t_ns, 0);
+        self.last_fused_trusted = Some(self.trusted);
         PositionResult::Reset(delta)
     }
 
@@ -308,28 +467,98 @@ mod tests {
     }
 
     #[test]
-    fn fixed_needs_its_hold_time_and_hacc_is_floored() {
-        let mut g = GnssAid::new(&GnssConfig::default());
-        let m = fix(2, 0.003, 0.0, 0.0);
-        assert_eq!(g.classify(&m, 0), Ok((FixClass::Float, 0.15)));
-        assert_eq!(g.classify(&m, 999_000_000).unwrap().0, FixClass::Float);
-        assert_eq!(g.classify(&m, 1_000_000_000), Ok((FixClass::Fixed, 0.02)));
-        // Float resets the hold.
+    fn fixed_is_trusted_only_after_its_hold_and_a_steady_window() {
+        let cfg = GnssConfig::default();
+        let mut g = GnssAid::new(&cfg);
+        let mut ekf = ekf_at(0.0, 0.0, 0.0, 0.05);
+        let m = fix(2, 0.003, 0.30, 0.0);
+        assert_eq!(g.classify(&m, 0), Ok((FixClass::Fixed, 0.02)));
+        let mut t = 0;
+        while t < s_to_ns(cfg.fixed_hold_s) {
+            assert!(g.classify(&m, t).is_ok());
+            assert!(matches!(
+                g.fuse_position(&mut ekf, &m, FixClass::Fixed, 0.02, t),
+                PositionResult::Fused(_)
+            ));
+            assert!(!g.trusted(), "trusted at {t}");
+            t += 200_000_000;
+        }
+        assert!(
+            ekf.p[(PX, PX)].sqrt() > 0.02,
+            "untrusted epochs are fused with bias-inflated noise: σ {}",
+            ekf.p[(PX, PX)].sqrt()
+        );
+        g.classify(&m, t).unwrap();
+        g.fuse_position(&mut ekf, &m, FixClass::Fixed, 0.02, t);
+        assert!(g.trusted());
+        assert!(ekf.p[(PX, PX)].sqrt() < 0.02);
+        // Float ends the run; the next fixed run starts over.
         assert_eq!(
-            g.classify(&fix(1, 0.2, 0.0, 0.0), 1_200_000_000),
+            g.classify(&fix(1, 0.2, 0.0, 0.0), t + 200_000_000),
             Ok((FixClass::Float, 0.2))
         );
-        assert_eq!(g.classify(&m, 1_400_000_000).unwrap().0, FixClass::Float);
+        assert!(!g.trusted());
         let mut no = m;
         no.fix_type = 0;
-        assert_eq!(g.classify(&no, 1_600_000_000), Err(Unusable::NoFix));
+        assert_eq!(g.classify(&no, t + 400_000_000), Err(Unusable::NoFix));
         assert_eq!(g.rtk_state, 0);
         let mut few = m;
         few.num_sv = 4;
         assert_eq!(
-            g.classify(&few, 1_800_000_000),
+            g.classify(&few, t + 600_000_000),
             Err(Unusable::QualityChecks)
         );
+    }
+
+    #[test]
+    fn a_fix_whose_bias_still_decays_is_not_trusted() {
+        // 20 cm decaying with τ = 2 s: its innovations move 4 cm over the 2 s window at first.
+        let cfg = GnssConfig::default();
+        let mut g = GnssAid::new(&cfg);
+        let mut ekf = ekf_at(0.0, 0.0, 0.0, 0.10);
+        let mut trusted_at = None;
+        for k in 0..60 {
+            let t = k * 200_000_000;
+            let bias = 0.20 * (-(t as f64 * 1e-9) / 2.0).exp();
+            let m = fix(2, 0.003, 0.30 + bias, 0.0);
+            g.classify(&m, t).unwrap();
+            g.fuse_position(&mut ekf, &m, FixClass::Fixed, 0.02, t);
+            if g.trusted() && trusted_at.is_none() {
+                trusted_at = Some((t as f64 * 1e-9, bias, ekf.x[PX]));
+            }
+        }
+        let (t, bias, x) = trusted_at.expect("trusted once the bias has decayed");
+        assert!(bias < 0.03, "trusted at {t} s with {bias} m of bias left");
+        assert!(
+            x.abs() < 0.05,
+            "the untrusted epochs did not drag the filter: {x}"
+        );
+    }
+
+    #[test]
+    fn degraded_fixes_are_fused_with_bias_inflated_noise() {
+        let cfg = GnssConfig::default();
+        let mut g = GnssAid::new(&cfg);
+        let mut ekf = ekf_at(0.0, 0.0, 0.0, 0.03);
+        // 10 s of float at 5 Hz, 20 cm off: consistent with the gate, fused every epoch, but
+        // worth one measurement per correlation time — σ does not collapse to 15/√50 cm.
+        for k in 0..50 {
+            let t = k * 200_000_000;
+            let m = fix(1, 0.12, 0.5, 0.0);
+            let (class, sigma) = g.classify(&m, t).unwrap();
+            assert!(matches!(
+                g.fuse_position(&mut ekf, &m, class, sigma, t),
+                PositionResult::Fused(_)
+            ));
+        }
+        let sigma = ekf.p[(PX, PX)].sqrt();
+        assert!(sigma > 0.025, "σ {sigma}");
+        assert!(
+            ekf.x[PX] < 0.10,
+            "pulled {} m towards a 20 cm bias",
+            ekf.x[PX]
+        );
+        assert_eq!(g.last_fused_trusted, Some(false));
     }
 
     #[test]
@@ -363,27 +592,12 @@ mod tests {
     }
 
     #[test]
-    fn degraded_fixes_only_bound_a_worse_filter() {
-        let mut g = GnssAid::new(&GnssConfig::default());
-        let mut good = ekf_at(0.0, 0.0, 0.0, 0.03);
-        let m = fix(1, 0.12, 0.5, 0.0);
-        assert_eq!(
-            g.fuse_position(&mut good, &m, FixClass::Float, 0.15, 1),
-            PositionResult::NotNeeded
-        );
-        let mut poor = ekf_at(0.0, 0.0, 0.0, 0.4);
-        assert!(matches!(
-            g.fuse_position(&mut poor, &m, FixClass::Float, 0.15, 2),
-            PositionResult::Fused(_)
-        ));
-    }
-
-    #[test]
     fn a_glitch_is_rejected_then_a_persistent_offset_resets_the_position() {
         let cfg = GnssConfig::default();
         let mut g = GnssAid::new(&cfg);
         let mut ekf = ekf_at(0.0, 0.0, 0.0, 0.02);
         let ok = fix(2, 0.003, 0.30, 0.0);
+        g.classify(&ok, 0).unwrap();
         assert!(matches!(
             g.fuse_position(&mut ekf, &ok, FixClass::Fixed, 0.02, 0),
             PositionResult::Fused(_)
@@ -391,14 +605,17 @@ mod tests {
         // 2 m off: rejected by the gate, and by the plausibility bound.
         let far = fix(2, 0.003, 2.30, 0.0);
         let mut t = 200_000_000;
+        g.classify(&far, t).unwrap();
         assert_eq!(
             g.fuse_position(&mut ekf, &far, FixClass::Fixed, 0.02, t),
             PositionResult::Rejected
         );
         assert_eq!(g.pos.last_outcome, Outcome::Plausibility);
+        assert!(g.separation_m > 1.9, "the PL must cover the disagreement");
         let mut last = PositionResult::Rejected;
         while t < 200_000_000 + s_to_ns(cfg.reset_after_s) {
             t += 200_000_000;
+            g.classify(&far, t).unwrap();
             last = g.fuse_position(&mut ekf, &far, FixClass::Fixed, 0.02, t);
         }
         match last {
@@ -406,8 +623,13 @@ mod tests {
             other => panic!("expected a reset, got {other:?}"),
         }
         assert_eq!(g.resets, 1);
-        assert!((ekf.x[PX] - 2.0).abs() < 1e-9);
-        assert!((ekf.p[(PX, PX)] - 0.0004).abs() < 1e-12);
+        assert!((ekf.x[PX] - 2.0).abs() < 1e-3);
+        // The covariance was inflated to the disagreement, then the fix fused: σ ≈ its 2 cm.
+        assert!((ekf.p[(PX, PX)].sqrt() - 0.02).abs() < 1e-3);
+        assert!(
+            g.trusted(),
+            "a steady run that outlived the filter is trusted"
+        );
     }
 
     #[test]

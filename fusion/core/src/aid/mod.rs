@@ -24,7 +24,8 @@ pub enum Unusable {
     NoFix,
     /// GNSS: satellites, PDOP or hAcc / sAcc outside the configured limits.
     QualityChecks,
-    /// GNSS float / 3-D while the filter is better than that solution's floor.
+    /// No longer produced (degraded GNSS is now fused with bias-inflated noise whenever it
+    /// agrees); kept so that every other reason keeps its index.
     NotNeeded,
     /// Flow: quality below the minimum (bad light, no texture).
     LowQuality,
