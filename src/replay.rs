@@ -66,7 +66,7 @@ pub struct ReplayReport {
 /// trigger's receive time (which are stamps of the live run, not outputs of the filter).
 fn differences(live: &FusedPose, replayed: &FusedPose) -> Option<String> {
     let f = |a: f64, b: f64| a.to_bits() == b.to_bits();
-    let checks: [(&str, bool); 12] = [
+    let checks: [(&str, bool); 14] = [
         (
             "t_meas_ns",
             live.header.t_meas_ns == replayed.header.t_meas_ns,
@@ -91,6 +91,11 @@ fn differences(live: &FusedPose, replayed: &FusedPose) -> Option<String> {
             live.t_last_abs_fix_ns == replayed.t_last_abs_fix_ns,
         ),
         ("status", live.status == replayed.status),
+        ("hpl_m", f(live.hpl_m, replayed.hpl_m)),
+        (
+            "integrity_risk",
+            f(live.integrity_risk, replayed.integrity_risk),
+        ),
     ];
     let bad: Vec<&str> = checks
         .iter()

@@ -45,7 +45,7 @@ fn main() {
     let ipc = Ipc::open(&ns, Role::Fusion).unwrap();
     let mut publisher = ipc.publisher(&POSE, Backend::Derived).unwrap();
     let mut pose = FusedPose::zeroed();
-    pose.status.flags = FusionStatus::MODE_OUTPUT_VALID;
+    pose.status.flags = FusionStatus::MODE_OUTPUT_VALID | FusionStatus::INTEGRITY_OK;
     pose.y_m = 5.01;
     // One pose until guidance answers (it is connected), then 250 Hz.
     while ready_rx.try_recv().is_err() {

@@ -13,6 +13,9 @@
 //! * `final_error_m`, `rms_error_m`, `max_error_m`, `error_samples`, `final_heading_error_deg`,
 //!   `rms_heading_error_deg`: fused pose vs ground truth, from the report that carries the
 //!   `pose_err_*` counters (the status view; `null` when no such report exists);
+//! * `integrity`: `poses_ok` (evaluated poses flagged `INTEGRITY_OK`), `misleading` (of those,
+//!   error beyond the protection level), `outside_ellipse_999`, and the protection level while
+//!   RTK fixed is trusted, `pl_rtk_fixed_{mean,p95,max}_m`, from the same report;
 //! * `processes`: role → `{state, pid, backend, uptime_s, reports, final, message, counters}`;
 //! * `complete`: every process that reported has sent its final report.
 
@@ -354,6 +357,16 @@ pub fn summary_json(board: &BoardState) -> Value {
             "startup": errors.as_ref().and_then(|h| h.counter("pose_err_startup")),
             "not_valid": errors.as_ref().and_then(|h| h.counter("pose_err_not_valid")),
             "nonfinite": errors.as_ref().and_then(|h| h.counter("pose_err_nonfinite")),
+        },
+        "integrity": {
+            "poses_ok": errors.as_ref().and_then(|h| h.counter("pose_integrity_ok")),
+            "misleading": errors.as_ref().and_then(|h| h.counter("pose_misleading")),
+            "outside_ellipse_999": errors
+                .as_ref()
+                .and_then(|h| h.counter("pose_outside_ellipse_999")),
+            "pl_rtk_fixed_mean_m": c("pl_rtk_fixed_mean_um", 1e-6),
+            "pl_rtk_fixed_p95_m": c("pl_rtk_fixed_p95_um", 1e-6),
+            "pl_rtk_fixed_max_m": c("pl_rtk_fixed_max_um", 1e-6),
         },
         "final_heading_error_deg": c("heading_err_final_mdeg", 1e-3),
         "rms_heading_error_deg": c("heading_err_rms_mdeg", 1e-3),

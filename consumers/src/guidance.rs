@@ -69,7 +69,8 @@ pub enum GuidanceOutput {
     },
     /// Beyond a row end or turning between rows: no row to follow.
     Headland,
-    /// The pose is not usable (not flagged valid by fusion, or not finite).
+    /// The pose is not usable: not flagged valid, or valid but without `INTEGRITY_OK` (fusion
+    /// cannot vouch for it), or not finite.
     InvalidPose,
 }
 
@@ -83,6 +84,8 @@ pub struct Guidance {
     pub end_to_end: LatencyHistogram,
     pub invalid_poses: u64,
     pub nonfinite_poses: u64,
+    /// Of the invalid poses: flagged valid but without `INTEGRITY_OK`.
+    pub no_integrity_poses: u64,
     /// Failed receives on the pose subscriber (the drain stops; the next wake-up retries).
     pub receive_errors: u64,
     pub row_changes: u64,
@@ -109,6 +112,7 @@ impl Guidance {
             end_to_end: LatencyHistogram::new("end_to_end"),
             invalid_poses: 0,
             nonfinite_poses: 0,
+            no_integrity_poses: 0,
             receive_errors: 0,
             row_changes: 0,
             headland_entries: 0,
@@ -142,6 +146,8 @@ impl Guidance {
                 self.invalid_poses += 1;
                 if !pose_is_finite(pose) {
                     self.nonfinite_poses += 1;
+                } else if pose.status.flags & FusionStatus::MODE_OUTPUT_VALID != 0 {
+                    self.no_integrity_poses += 1;
                 }
             }
             GuidanceOutput::OnRow { rel, .. } => {
@@ -165,7 +171,7 @@ impl Guidance {
 
     /// The guidance quantity for a pose, without touching the counters.
     pub fn evaluate(&self, pose: &FusedPose) -> GuidanceOutput {
-        if !pose_is_finite(pose) || pose.status.flags & FusionStatus::MODE_OUTPUT_VALID == 0 {
+        if !pose_is_finite(pose) || !pose.integrity_ok() {
             return GuidanceOutput::InvalidPose;
         }
         match self
@@ -202,6 +208,7 @@ impl Guidance {
         health.set_counter("duplicates", self.stats.seq.duplicates as i64);
         health.set_counter("publishers_seen", self.stats.seq.publishers_seen as i64);
         health.set_counter("invalid_poses", self.invalid_poses as i64);
+        health.set_counter("no_integrity_poses", self.no_integrity_poses as i64);
         health.set_counter("nonfinite_poses", self.nonfinite_poses as i64);
         health.set_counter("receive_errors", self.receive_errors as i64);
         health.set_counter("row_changes", self.row_changes as i64);
@@ -421,7 +428,7 @@ mod tests {
         p.x_m = x;
         p.y_m = y;
         p.heading_rad = heading;
-        p.status.flags = FusionStatus::MODE_OUTPUT_VALID;
+        p.status.flags = FusionStatus::MODE_OUTPUT_VALID | FusionStatus::INTEGRITY_OK;
         p
     }
 
@@ -515,11 +522,20 @@ mod tests {
         let mut p = pose_at(f64::NAN, 5.0, 0.0);
         p.header.seq = 1;
         assert_eq!(g.on_pose(&p, 2), GuidanceOutput::InvalidPose);
-        assert_eq!((g.invalid_poses, g.nonfinite_poses), (2, 1));
+        // Valid, but fusion cannot vouch for it: not guided either.
+        let mut p = pose_at(15.0, 5.0, 0.0);
+        p.header.seq = 2;
+        p.status.flags = FusionStatus::MODE_OUTPUT_VALID | FusionStatus::INTEGRITY_CONFLICT;
+        assert_eq!(g.on_pose(&p, 3), GuidanceOutput::InvalidPose);
+        assert_eq!(
+            (g.invalid_poses, g.nonfinite_poses, g.no_integrity_poses),
+            (3, 1, 1)
+        );
         let mut h = Health::zeroed();
-        g.report(&mut h, 3);
-        assert_eq!(h.counter("invalid_poses"), Some(2));
-        assert_eq!(h.counter("poses"), Some(2));
+        g.report(&mut h, 4);
+        assert_eq!(h.counter("invalid_poses"), Some(3));
+        assert_eq!(h.counter("no_integrity_poses"), Some(1));
+        assert_eq!(h.counter("poses"), Some(3));
     }
 
     #[test]

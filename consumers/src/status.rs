@@ -266,7 +266,7 @@ fn rtk_name(s: u8) -> &'static str {
 
 /// Names of the set `CONTRIB_*` and `MODE_*` flags.
 pub fn flag_names(flags: u32, out: &mut String) {
-    const NAMES: [(u32, &str); 11] = [
+    const NAMES: [(u32, &str); 16] = [
         (FusionStatus::CONTRIB_GNSS_POS, "gnss-pos"),
         (FusionStatus::CONTRIB_GNSS_VEL, "gnss-vel"),
         (FusionStatus::CONTRIB_FLOW, "flow"),
@@ -278,6 +278,11 @@ pub fn flag_names(flags: u32, out: &mut String) {
         (FusionStatus::MODE_OUTPUT_VALID, "valid"),
         (FusionStatus::MODE_TIMER_TICK, "timer-tick"),
         (FusionStatus::MODE_AT_REST, "at-rest"),
+        (FusionStatus::INTEGRITY_OK, "INTEGRITY-OK"),
+        (FusionStatus::INTEGRITY_RTK_TRUSTED, "rtk-trusted"),
+        (FusionStatus::INTEGRITY_GNSS_DEGRADED, "gnss-degraded"),
+        (FusionStatus::INTEGRITY_GNSS_DISAGREES, "GNSS-DISAGREES"),
+        (FusionStatus::INTEGRITY_CONFLICT, "CONFLICT"),
     ];
     let mut first = true;
     for (bit, name) in NAMES {
@@ -291,6 +296,15 @@ pub fn flag_names(flags: u32, out: &mut String) {
     }
     if first {
         out.push('-');
+    }
+}
+
+/// The protection level, or "none" when fusion does not vouch for the pose.
+fn pl_text(p: &FusedPose) -> String {
+    if p.integrity_ok() {
+        format!("{:.3}", p.hpl_m)
+    } else {
+        "none".into()
     }
 }
 
@@ -340,9 +354,10 @@ pub fn render(view: &StatusView, now: u64, out: &mut String) {
             flag_names(st.flags, out);
             let _ = writeln!(
                 out,
-                "\n  RTK {}  σxy {:.3} m  cov resets {}  pos resets {}",
+                "\n  RTK {}  σxy {:.3} m  PL {} m  cov resets {}  pos resets {}",
                 rtk_name(st.rtk_state),
                 p.sigma_xy_m(),
+                pl_text(p),
                 st.cov_resets,
                 st.pos_resets
             );
@@ -512,9 +527,10 @@ pub fn render_line(view: &StatusView, now: u64, out: &mut String) {
     if let Some(p) = &view.last_pose {
         let _ = write!(
             out,
-            " rtk {} σ {:.3}m",
+            " rtk {} σ {:.3}m PL {}m",
             rtk_name(p.status.rtk_state),
-            p.sigma_xy_m()
+            p.sigma_xy_m(),
+            pl_text(p)
         );
     }
     out.push_str(" |");

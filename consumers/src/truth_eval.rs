@@ -1,6 +1,9 @@
 //! Evaluation of the fused pose against ground truth (simulated runs): truth is interpolated at
 //! the pose's `t_meas_ns` from a small ring of `sim/truth` samples, and the position and heading
-//! errors are accumulated (RMS, max, latest). Fixed-size arrays only: allocation-free per sample.
+//! errors are accumulated (RMS, max, latest), with the integrity figures: *misleading* poses
+//! (flagged `INTEGRITY_OK` while the error exceeds the protection level), poses outside their
+//! own 99.9 % ellipse, and the protection level while RTK fixed is trusted (mean, p95, max).
+//! Fixed-size arrays only: allocation-free per sample.
 
 use agriloc_scenario::wrap_pi;
 use shm_types::{FusedPose, FusionStatus, GroundTruth, Health};
@@ -11,6 +14,10 @@ pub const TRUTH_RING: usize = 1024;
 pub const PENDING_POSES: usize = 512;
 /// Truth samples further apart than this are not interpolated across (a gap in truth).
 pub const MAX_TRUTH_SPACING_NS: u64 = 100_000_000;
+/// χ²₂ 99.9 %: a pose whose NEES exceeds it lies outside its own 99.9 % ellipse.
+pub const NEES_999_2D: f64 = 13.82;
+/// The protection-level histogram: 1 mm bins up to 0.5 m (above: the last bin).
+const PL_BINS: usize = 500;
 
 /// A truth point (m, rad).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -165,6 +172,60 @@ struct PendingPose {
     x_m: f64,
     y_m: f64,
     heading_rad: f64,
+    /// xx, xy, yy of the position covariance.
+    cov_xy: [f64; 3],
+    hpl_m: f64,
+    integrity_ok: bool,
+    rtk_trusted: bool,
+}
+
+/// The protection level while RTK fixed is trusted: mean, p95 (1 mm histogram) and max.
+#[derive(Debug, Clone)]
+pub struct PlStats {
+    pub count: u64,
+    sum: f64,
+    pub max: f64,
+    bins: [u32; PL_BINS],
+}
+
+impl Default for PlStats {
+    fn default() -> Self {
+        Self {
+            count: 0,
+            sum: 0.0,
+            max: 0.0,
+            bins: [0; PL_BINS],
+        }
+    }
+}
+
+impl PlStats {
+    pub fn record(&mut self, pl_m: f64) {
+        self.count += 1;
+        self.sum += pl_m;
+        self.max = self.max.max(pl_m);
+        let bin = ((pl_m * 1000.0) as usize).min(PL_BINS - 1);
+        self.bins[bin] = self.bins[bin].saturating_add(1);
+    }
+    pub fn mean(&self) -> f64 {
+        if self.count == 0 {
+            0.0
+        } else {
+            self.sum / self.count as f64
+        }
+    }
+    /// The upper edge of the bin holding the 95th percentile (m).
+    pub fn p95(&self) -> f64 {
+        let need = (self.count as f64 * 0.95).ceil() as u64;
+        let mut seen = 0u64;
+        for (k, n) in self.bins.iter().enumerate() {
+            seen += u64::from(*n);
+            if seen >= need && need > 0 {
+                return (k + 1) as f64 * 1e-3;
+            }
+        }
+        0.0
+    }
 }
 
 /// Fused pose vs ground truth.
@@ -191,6 +252,13 @@ pub struct PoseEvaluator {
     pub skipped_startup: u64,
     /// Finite poses not flagged valid after a valid one had been seen (the output was lost).
     pub skipped_not_valid: u64,
+    /// Evaluated poses fusion vouched for (`INTEGRITY_OK`), and of those: misleading (error
+    /// beyond the protection level) and outside their own 99.9 % ellipse.
+    pub integrity_ok: u64,
+    pub misleading: u64,
+    pub outside_ellipse_999: u64,
+    /// Protection level of the poses vouched for while RTK fixed is trusted.
+    pub pl_rtk_fixed: PlStats,
     seen_valid: bool,
 }
 
@@ -208,6 +276,10 @@ impl Default for PoseEvaluator {
             skipped_nonfinite: 0,
             skipped_startup: 0,
             skipped_not_valid: 0,
+            integrity_ok: 0,
+            misleading: 0,
+            outside_ellipse_999: 0,
+            pl_rtk_fixed: PlStats::default(),
             seen_valid: false,
         }
     }
@@ -248,6 +320,10 @@ impl PoseEvaluator {
             x_m: p.x_m,
             y_m: p.y_m,
             heading_rad: p.heading_rad,
+            cov_xy: [p.cov[0], p.cov[1], p.cov[6]],
+            hpl_m: p.hpl_m,
+            integrity_ok: p.integrity_ok(),
+            rtk_trusted: p.status.flags & FusionStatus::INTEGRITY_RTK_TRUSTED != 0,
         };
         if self.pending_len == 0 && self.try_evaluate(&pp) {
             return;
@@ -287,8 +363,21 @@ impl PoseEvaluator {
     fn try_evaluate(&mut self, pp: &PendingPose) -> bool {
         match self.truth.lookup(pp.t_ns) {
             Lookup::At(t) => {
-                self.position.record((pp.x_m - t.x_m).hypot(pp.y_m - t.y_m));
+                let (ex, ey) = (pp.x_m - t.x_m, pp.y_m - t.y_m);
+                let e = ex.hypot(ey);
+                self.position.record(e);
                 self.heading.record(wrap_pi(pp.heading_rad - t.heading_rad));
+                if pp.integrity_ok {
+                    self.integrity_ok += 1;
+                    self.misleading += u64::from(!(e <= pp.hpl_m));
+                    let [a, b, d] = pp.cov_xy;
+                    let det = a * d - b * b;
+                    let nees = (d * ex * ex - 2.0 * b * ex * ey + a * ey * ey) / det;
+                    self.outside_ellipse_999 += u64::from(!(det > 0.0 && nees <= NEES_999_2D));
+                    if pp.rtk_trusted {
+                        self.pl_rtk_fixed.record(pp.hpl_m);
+                    }
+                }
                 true
             }
             Lookup::Unavailable => {
@@ -315,6 +404,14 @@ impl PoseEvaluator {
         health.set_counter("pose_err_nonfinite", self.skipped_nonfinite as i64);
         health.set_counter("pose_err_startup", self.skipped_startup as i64);
         health.set_counter("pose_err_not_valid", self.skipped_not_valid as i64);
+        health.set_counter("pose_integrity_ok", self.integrity_ok as i64);
+        health.set_counter("pose_misleading", self.misleading as i64);
+        health.set_counter("pose_outside_ellipse_999", self.outside_ellipse_999 as i64);
+        let pl = &self.pl_rtk_fixed;
+        health.set_counter("pl_rtk_fixed_samples", pl.count as i64);
+        health.set_counter("pl_rtk_fixed_mean_um", um(pl.mean()));
+        health.set_counter("pl_rtk_fixed_p95_um", um(pl.p95()));
+        health.set_counter("pl_rtk_fixed_max_um", um(pl.max));
         health.set_counter("truth_samples_kept", self.truth.len() as i64);
     }
 }
@@ -381,7 +478,12 @@ mod tests {
         p.x_m = x;
         p.y_m = y;
         p.heading_rad = h;
-        p.status.flags = FusionStatus::MODE_OUTPUT_VALID;
+        p.status.flags = FusionStatus::MODE_OUTPUT_VALID
+            | FusionStatus::INTEGRITY_OK
+            | FusionStatus::INTEGRITY_RTK_TRUSTED;
+        p.cov[0] = 0.01f64.powi(2);
+        p.cov[6] = 0.01f64.powi(2);
+        p.hpl_m = 0.035;
         p
     }
 
@@ -423,6 +525,15 @@ mod tests {
         assert_eq!(h.counter("pose_err_final_um"), Some(40_000));
         assert_eq!(h.counter("pose_err_rms_um"), Some(35_355)); // sqrt((25·9 + 25·16)/50) cm
         assert_eq!(h.counter("heading_err_final_mdeg"), Some(1000));
+        // σ 1 cm, PL 3.5 cm: the 4 cm errors are misleading and outside the 99.9 % ellipse
+        // (NEES 16 > 13.82); the 3 cm ones are neither (NEES 9).
+        assert_eq!(ev.integrity_ok, 50);
+        assert_eq!(ev.misleading, 25);
+        assert_eq!(ev.outside_ellipse_999, 25);
+        assert_eq!(h.counter("pose_misleading"), Some(25));
+        assert_eq!(h.counter("pl_rtk_fixed_samples"), Some(50));
+        assert_eq!(h.counter("pl_rtk_fixed_max_um"), Some(35_000));
+        assert_eq!(h.counter("pl_rtk_fixed_p95_um"), Some(36_000));
     }
 
     #[test]

@@ -236,7 +236,8 @@ fn pose_at(x: f64, y: f64, heading: f64) -> FusedPose {
     p.x_m = x;
     p.y_m = y;
     p.heading_rad = heading;
-    p.status.flags = FusionStatus::MODE_OUTPUT_VALID | FusionStatus::CONTRIB_FLOW;
+    p.status.flags =
+        FusionStatus::MODE_OUTPUT_VALID | FusionStatus::INTEGRITY_OK | FusionStatus::CONTRIB_FLOW;
     p
 }
 

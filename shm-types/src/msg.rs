@@ -432,6 +432,17 @@ impl FusionStatus {
     /// This step was triggered by the 4 ms fallback timer (no flow sample).
     pub const MODE_TIMER_TICK: u32 = 1 << 11;
     pub const MODE_AT_REST: u32 = 1 << 12;
+    /// The filter vouches for the pose: its horizontal error is within `FusedPose::hpl_m`
+    /// except with probability `FusedPose::integrity_risk`. Without it, do not steer on it.
+    pub const INTEGRITY_OK: u32 = 1 << 16;
+    /// The position rests on a trusted RTK fixed run.
+    pub const INTEGRITY_RTK_TRUSTED: u32 = 1 << 17;
+    /// The position rests on degraded GNSS (float, 3-D, RTK fixed not yet trusted).
+    pub const INTEGRITY_GNSS_DEGRADED: u32 = 1 << 18;
+    /// The newest usable GNSS fix disagrees with the filter; `hpl_m` covers the separation.
+    pub const INTEGRITY_GNSS_DISAGREES: u32 = 1 << 19;
+    /// Sources disagree and none could be isolated: `INTEGRITY_OK` is never set with it.
+    pub const INTEGRITY_CONFLICT: u32 = 1 << 20;
 
     /// Never seen.
     pub const SOURCE_ABSENT: u8 = 0;
@@ -443,10 +454,11 @@ impl FusionStatus {
     pub const SOURCE_REJECTING: u8 = 3;
 }
 
-/// The fused pose, 448 bytes. Guidance reads it in place in shared memory.
+/// The fused pose, 464 bytes. Guidance reads it in place in shared memory.
+/// v2: `hpl_m` and `integrity_risk` appended (the `INTEGRITY_*` flags are in `status.flags`).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Zeroable, PlainOldDataWithoutPadding)]
-#[type_name("agriloc::FusedPose/v1")]
+#[type_name("agriloc::FusedPose/v2")]
 pub struct FusedPose {
     /// `t_meas_ns` = the time the pose refers to (t_k, the trigger time).
     pub header: SampleHeader,
@@ -472,10 +484,22 @@ pub struct FusedPose {
     /// Time of the last fused absolute (GNSS) position, 0 if none yet.
     pub t_last_abs_fix_ns: u64,
     pub status: FusionStatus,
+    /// Horizontal protection level (m): the radius the position error stays inside except
+    /// with probability `integrity_risk`; meaningful only with `FusionStatus::INTEGRITY_OK`
+    /// (README "Integrity"). Infinite before initialisation.
+    pub hpl_m: f64,
+    /// The per-pose probability `hpl_m` is stated for (e.g. 1e-4).
+    pub integrity_risk: f64,
 }
-message!(FusedPose, "agriloc::FusedPose/v1", Source::Pose, size = 448);
+message!(FusedPose, "agriloc::FusedPose/v2", Source::Pose, size = 464);
 
 impl FusedPose {
+    /// `MODE_OUTPUT_VALID` and `INTEGRITY_OK` are set: the pose may be steered on.
+    pub fn integrity_ok(&self) -> bool {
+        let need = FusionStatus::MODE_OUTPUT_VALID | FusionStatus::INTEGRITY_OK;
+        self.status.flags & need == need
+    }
+
     /// 1-σ horizontal position uncertainty (m): sqrt of the larger eigenvalue of the xy block.
     pub fn sigma_xy_m(&self) -> f64 {
         let (a, b, d) = (self.cov[0], self.cov[1], self.cov[6]);

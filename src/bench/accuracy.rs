@@ -50,7 +50,7 @@ fn run_fusion(rec: &Recording, cfg: &FusionConfig, trace: Option<&Path>) -> Resu
             let mut w = std::io::BufWriter::new(f);
             writeln!(
                 w,
-                "t_s,x_m,y_m,heading_rad,speed_mps,yaw_rate_rps,true_x_m,true_y_m,true_heading_rad,err_m,heading_err_deg,sigma_xy_m,flags,rtk_state,true_yaw_rate_rps,delayed_yaw_rate_rps,gyro_bias_rps,flow_scale,wheel_scale,mag_bias_rad,nees_xy,sigma_heading_rad,sigma_speed_mps,sigma_gyro_bias_rps,sigma_flow_scale,sigma_wheel_scale"
+                "t_s,x_m,y_m,heading_rad,speed_mps,yaw_rate_rps,true_x_m,true_y_m,true_heading_rad,err_m,heading_err_deg,sigma_xy_m,flags,rtk_state,true_yaw_rate_rps,delayed_yaw_rate_rps,gyro_bias_rps,flow_scale,wheel_scale,mag_bias_rad,nees_xy,sigma_heading_rad,sigma_speed_mps,sigma_gyro_bias_rps,sigma_flow_scale,sigma_wheel_scale,hpl_m"
             )
             .map_err(|e| e.to_string())?;
             Some(w)
@@ -76,6 +76,8 @@ fn run_fusion(rec: &Recording, cfg: &FusionConfig, trace: Option<&Path>) -> Resu
             heading_rad: Some(o.heading_rad),
             nees,
             valid: o.is_valid(),
+            hpl_m: Some(o.hpl_m),
+            integrity_ok: o.integrity_ok(),
         });
         if let Some(w) = &mut csv {
             let (x, sd) =
@@ -89,7 +91,7 @@ fn run_fusion(rec: &Recording, cfg: &FusionConfig, trace: Option<&Path>) -> Resu
                     });
             let _ = writeln!(
                 w,
-                "{t:.4},{:.5},{:.5},{:.6},{:.4},{:.5},{:.5},{:.5},{:.6},{:.5},{:.4},{:.5},{:#x},{},{:.5},{:.5},{:.6},{:.5},{:.5},{:.5},{:.3},{:.6},{:.5},{:.6},{:.6},{:.6}",
+                "{t:.4},{:.5},{:.5},{:.6},{:.4},{:.5},{:.5},{:.5},{:.6},{:.5},{:.4},{:.5},{:#x},{},{:.5},{:.5},{:.6},{:.5},{:.5},{:.5},{:.3},{:.6},{:.5},{:.6},{:.6},{:.6},{:.5}",
                 o.x_m,
                 o.y_m,
                 o.heading_rad,
@@ -114,7 +116,8 @@ fn run_fusion(rec: &Recording, cfg: &FusionConfig, trace: Option<&Path>) -> Resu
                 sd[3],
                 sd[5],
                 sd[6],
-                sd[7]
+                sd[7],
+                o.hpl_m
             );
         }
         last = Some(*o);
@@ -222,6 +225,8 @@ fn run_baseline(rec: &Recording, kind: ThesisFilter, row: &RowLine) -> Value {
                     heading_rad: None,
                     nees: (k.p[(0, 0)] > 0.0).then(|| (e * e / k.p[(0, 0)], 1)),
                     valid: true,
+                    hpl_m: None,
+                    integrity_ok: false,
                 });
             }
             _ => {}
@@ -308,7 +313,7 @@ fn cell(v: Option<f64>, scale: f64, prec: usize) -> String {
 /// The human-readable table.
 pub fn print_table(rows: &[Value]) {
     println!(
-        "{:<16} {:<13} {:>7} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>7} {:>6} {:>7} {:>7}  rejected g/f/m/w",
+        "{:<16} {:<13} {:>7} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>7} {:>6} {:>7} {:>7} {:>5} {:>5} {:>6} {:>6}  rejected g/f/m/w",
         "scenario",
         "filter",
         "dist m",
@@ -321,7 +326,11 @@ pub fn print_table(rows: &[Value]) {
         "hdg °",
         "NEES",
         "dist %",
-        "XTE cm"
+        "XTE cm",
+        "MI",
+        "out",
+        "PL fx",
+        "PLmax"
     );
     for r in rows {
         let rej = r.get("rejected").filter(|j| !j.is_null()).map_or_else(
@@ -335,7 +344,7 @@ pub fn print_table(rows: &[Value]) {
             },
         );
         println!(
-            "{:<16} {:<13} {:>7} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>7} {:>6} {:>7} {:>7}  {}",
+            "{:<16} {:<13} {:>7} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>7} {:>6} {:>7} {:>7} {:>5} {:>5} {:>6} {:>6}  {}",
             r.get("scenario").and_then(Value::as_str).unwrap_or(""),
             r.get("filter").and_then(Value::as_str).unwrap_or(""),
             cell(num(r, "distance_m"), 1.0, 1),
@@ -349,21 +358,27 @@ pub fn print_table(rows: &[Value]) {
             cell(num(r, "nees_in_band"), 100.0, 1),
             cell(num(r, "distance_err_pct"), 1.0, 3),
             cell(num(r, "xte_rms_m"), 100.0, 2),
+            cell(num(r, "misleading_poses"), 1.0, 0),
+            cell(num(r, "outside_ellipse_999_poses"), 1.0, 0),
+            cell(num(r, "pl_fixed_mean_m"), 100.0, 2),
+            cell(num(r, "pl_fixed_max_m"), 100.0, 2),
             rej,
         );
     }
     println!(
         "(ATE = RMSE of all valid steps; fixed = while RTK fixed ≥ 3 s; outage = error at the end of the \
          first no-fix window; jump = max |e(t) − e(t_end)| of the error \
-         vector over the 2 s after a window without RTK fixed ends (the correction on \
-         reacquisition), worst window; step = largest step-to-step change of the error within 5 s \
-         after such a window; NEES = % of steps inside the 95 % χ² band; dist % = straight \
+         vector over the 7 s after a window without RTK fixed ends (the correction on \
+         reacquisition), worst window; step = largest step-to-step change of the error within 7 s \
+         after such a window; MI = misleading poses (INTEGRITY_OK, error > PL); out = of \
+         those vouched for, outside their 99.9 % ellipse; PL fx / PLmax = protection level \
+         while RTK fixed ≥ 3 s, mean / max; NEES = % of steps inside the 95 % χ² band; dist % = straight \
          runs only; all in cm unless marked)"
     );
 }
 
 /// Metrics summarised over seeds, and whether larger is worse.
-const SUMMARISED: [(&str, bool); 13] = [
+const SUMMARISED: [(&str, bool); 17] = [
     ("ate_rmse_m", true),
     ("ate_rmse_fixed_m", true),
     ("max_err_m", true),
@@ -377,6 +392,10 @@ const SUMMARISED: [(&str, bool); 13] = [
     ("xte_rms_m", true),
     ("distance_err_pct", true),
     ("dr_distance_err_pct", true),
+    ("misleading_poses", true),
+    ("outside_ellipse_999_poses", true),
+    ("pl_fixed_mean_m", true),
+    ("pl_fixed_max_m", true),
 ];
 
 /// A metric of the scenario's 30 s no-fix window (`end_err_m`, `jump_m`), if it has one; a
@@ -463,7 +482,7 @@ pub fn summarise(rows: &[Value]) -> Vec<Value> {
 /// The summary table: mean (worst) per metric.
 pub fn print_summary(rows: &[Value]) {
     println!(
-        "{:<16} {:<13} {:>15} {:>15} {:>15} {:>15} {:>13} {:>15} {:>15} {:>15}",
+        "{:<16} {:<13} {:>15} {:>15} {:>15} {:>15} {:>13} {:>15} {:>15} {:>15} {:>13} {:>15} {:>15}",
         "scenario",
         "filter",
         "ATE cm",
@@ -473,7 +492,10 @@ pub fn print_summary(rows: &[Value]) {
         "hdg °",
         "NEES %",
         "dist %",
-        "DR dist %"
+        "DR dist %",
+        "MI",
+        "PL fixed cm",
+        "PL max cm"
     );
     let pair = |r: &Value, k: &str, scale: f64, prec: usize| match (
         num(r, k),
@@ -484,7 +506,7 @@ pub fn print_summary(rows: &[Value]) {
     };
     for r in rows {
         println!(
-            "{:<16} {:<13} {:>15} {:>15} {:>15} {:>15} {:>13} {:>15} {:>15} {:>15}",
+            "{:<16} {:<13} {:>15} {:>15} {:>15} {:>15} {:>13} {:>15} {:>15} {:>15} {:>13} {:>15} {:>15}",
             r.get("scenario").and_then(Value::as_str).unwrap_or(""),
             r.get("filter").and_then(Value::as_str).unwrap_or(""),
             pair(r, "ate_rmse_m", 100.0, 2),
@@ -495,6 +517,9 @@ pub fn print_summary(rows: &[Value]) {
             pair(r, "nees_in_band", 100.0, 1),
             pair(r, "distance_err_pct", 1.0, 3),
             pair(r, "dr_distance_err_pct", 1.0, 3),
+            pair(r, "misleading_poses", 1.0, 0),
+            pair(r, "pl_fixed_mean_m", 100.0, 2),
+            pair(r, "pl_fixed_max_m", 100.0, 2),
         );
     }
 }
@@ -569,6 +594,33 @@ pub fn print_targets(rows: &[Value]) {
             100.0,
         );
         line("heading RMSE", r, "heading_rmse_deg", 1.0, true, "°", 1.0);
+        line(
+            "misleading poses (error > PL, vouched)",
+            r,
+            "misleading_poses",
+            0.0,
+            true,
+            "",
+            1.0,
+        );
+        line(
+            "protection level while RTK fixed, max",
+            r,
+            "pl_fixed_max_m",
+            0.10,
+            true,
+            "cm",
+            100.0,
+        );
+        line(
+            "largest pose step after a window",
+            r,
+            "max_step_jump_m",
+            0.01,
+            true,
+            "cm",
+            100.0,
+        );
         line(
             "distance error, fused (straight run)",
             r,

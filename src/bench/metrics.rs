@@ -9,11 +9,14 @@ pub const NEES_BAND_1: (f64, f64) = (0.000_982, 5.024);
 pub const NEES_BAND_2: (f64, f64) = (0.050_6, 7.378);
 
 /// After a window without RTK fixed, the correction the pose undergoes is measured over this
-/// long: the filter holds a new fix 1 s before trusting it, GNSS arrives ~0.1 s late and the
-/// output predictor spreads the correction over τ = 0.25 s, so 2 s covers the whole pull-in.
-const REACQUIRE_CORRECTION_S: f64 = 2.0;
+/// long: the filter trusts a new fix only after it held 2 s and stayed steady over its window
+/// (longer while a decaying bias moves it), GNSS arrives ~0.1 s late and the output predictor
+/// spreads the correction (τ = 0.25 s, ≤ 1 m/s), so 7 s covers the whole pull-in.
+const REACQUIRE_CORRECTION_S: f64 = 7.0;
 /// Step-to-step discontinuities are looked for this long after a window ends.
-const REACQUIRE_STEP_WINDOW_S: f64 = 5.0;
+const REACQUIRE_STEP_WINDOW_S: f64 = 7.0;
+/// χ²₂ 99.9 %.
+const NEES_999_2D: f64 = 13.82;
 /// "While RTK fixed" = fixed for at least this long (the filter's fixed hold is 1 s).
 const FIXED_SETTLED_S: f64 = 3.0;
 
@@ -28,6 +31,10 @@ pub struct Sample {
     /// Normalised estimation error squared and its degrees of freedom.
     pub nees: Option<(f64, usize)>,
     pub valid: bool,
+    /// Horizontal protection level, and whether the filter vouched for it (`INTEGRITY_OK`);
+    /// `None` for filters without one.
+    pub hpl_m: Option<f64>,
+    pub integrity_ok: bool,
 }
 
 /// A window of the scenario without RTK fixed.
@@ -66,6 +73,14 @@ pub struct Evaluator {
     n_xte: u64,
     windows: Vec<Window>,
     prev_err: Option<(f64, f64)>,
+    /// Poses vouched for; of those misleading (error > PL) and outside the 99.9 % ellipse;
+    /// the worst error / PL; the PL while RTK fixed (settled).
+    integrity_ok: u64,
+    misleading: u64,
+    outside_ellipse: u64,
+    max_err_over_pl: f64,
+    pl_fixed: Vec<f64>,
+    has_pl: bool,
     /// (time, pose) at motion start, at the stop, and at the end (straight runs).
     start: Option<(f64, f64)>,
     stop: Option<(f64, f64)>,
@@ -114,6 +129,12 @@ impl Evaluator {
             n_xte: 0,
             windows,
             prev_err: None,
+            integrity_ok: 0,
+            misleading: 0,
+            outside_ellipse: 0,
+            max_err_over_pl: 0.0,
+            pl_fixed: Vec::new(),
+            has_pl: false,
             start: None,
             stop: None,
             end: None,
@@ -139,9 +160,25 @@ impl Evaluator {
         let e = ex.hypot(ey);
         self.sum_e2 += e * e;
         self.max_err = self.max_err.max(e);
-        if self.settled_fixed(t) {
+        let fixed = self.settled_fixed(t);
+        if fixed {
             self.sum_e2_fixed += e * e;
             self.n_fixed += 1;
+        }
+        if let Some(pl) = s.hpl_m {
+            self.has_pl = true;
+            if s.integrity_ok {
+                self.integrity_ok += 1;
+                self.misleading += u64::from(!(e <= pl));
+                self.max_err_over_pl = self.max_err_over_pl.max(e / pl);
+                self.outside_ellipse += u64::from(
+                    s.nees
+                        .is_some_and(|(n, dof)| dof == 2 && !(n <= NEES_999_2D)),
+                );
+                if fixed {
+                    self.pl_fixed.push(pl);
+                }
+            }
         }
         if let Some(h) = s.heading_rad {
             let dh = wrap_pi(h - truth.heading_rad);
@@ -208,6 +245,11 @@ impl Evaluator {
         let jump = max_of(|w| w.jump_m);
         let step_jump = max_of(|w| w.step_jump_m);
         let straight = self.ctx.scenario.trajectory.rows == 1;
+        let mut pl = self.pl_fixed.clone();
+        pl.sort_by(f64::total_cmp);
+        let pl_at =
+            |q: f64| (!pl.is_empty()).then(|| pl[((pl.len() - 1) as f64 * q).round() as usize]);
+        let has = |v: u64| self.has_pl.then_some(v);
         let distance = self.tr.length_m();
         let pct = |a: Option<(f64, f64)>, b: Option<(f64, f64)>| match (a, b) {
             (Some(a), Some(b)) if straight => {
@@ -231,6 +273,13 @@ impl Evaluator {
             "heading_rmse_deg": rms(self.sum_h2, self.n_h).map(f64::to_degrees),
             "nees_in_band": (self.n_nees > 0).then(|| self.nees_in as f64 / self.n_nees as f64),
             "xte_rms_m": rms(self.sum_xte2, self.n_xte),
+            "integrity_ok_poses": has(self.integrity_ok),
+            "misleading_poses": has(self.misleading),
+            "outside_ellipse_999_poses": has(self.outside_ellipse),
+            "max_err_over_pl": (self.has_pl && self.integrity_ok > 0).then_some(self.max_err_over_pl),
+            "pl_fixed_mean_m": (!pl.is_empty()).then(|| pl.iter().sum::<f64>() / pl.len() as f64),
+            "pl_fixed_p95_m": pl_at(0.95),
+            "pl_fixed_max_m": pl.last().copied(),
             "distance_err_pct": pct(self.start, self.end),
             "dr_distance_err_pct": pct(self.start, self.stop),
             "outages": self.windows.iter().map(|w| json!({

@@ -138,6 +138,8 @@ pub fn pose_from(out: &Output, trigger: Trigger) -> FusedPose {
     }
     let st = &out.status;
     p.t_last_abs_fix_ns = ns_u64(st.t_last_abs_fix_ns);
+    p.hpl_m = out.hpl_m;
+    p.integrity_risk = out.integrity_risk;
     p.status = FusionStatus {
         flags: st.flags,
         cov_resets: st.cov_resets,
@@ -174,6 +176,14 @@ mod tests {
             (core::MODE_OUTPUT_VALID, shm::MODE_OUTPUT_VALID),
             (core::MODE_TIMER_TICK, shm::MODE_TIMER_TICK),
             (core::MODE_AT_REST, shm::MODE_AT_REST),
+            (core::INTEGRITY_OK, shm::INTEGRITY_OK),
+            (core::INTEGRITY_RTK_TRUSTED, shm::INTEGRITY_RTK_TRUSTED),
+            (core::INTEGRITY_GNSS_DEGRADED, shm::INTEGRITY_GNSS_DEGRADED),
+            (
+                core::INTEGRITY_GNSS_DISAGREES,
+                shm::INTEGRITY_GNSS_DISAGREES,
+            ),
+            (core::INTEGRITY_CONFLICT, shm::INTEGRITY_CONFLICT),
         ] {
             assert_eq!(a, b);
         }

@@ -25,6 +25,8 @@ use crate::state::{PSI, PX, PY, V, W, sin_cos};
 
 /// Longest trust window (epochs) `gnss.trust_epochs` may ask for.
 pub const TRUST_WINDOW: usize = 32;
+/// A fixed run with no epoch for longer than this (5 missing epochs at 5 Hz) has ended.
+const MAX_RUN_GAP_NS: i64 = 1_000_000_000;
 
 /// What the receiver's solution is worth to the filter.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -59,6 +61,8 @@ pub struct GnssAid {
     pub vel: AidRecord,
     /// Start of the current run of RTK-fixed epochs (`i64::MIN` if not fixed).
     fixed_since_ns: i64,
+    /// Time of the previous epoch seen by `classify` (`i64::MIN` before the first).
+    t_prev_epoch_ns: i64,
     /// The current RTK-fixed run is trusted (fused at the fixed floor).
     trusted: bool,
     /// Innovations of the current fixed run's recent epochs (ring), for the trust check.
@@ -91,6 +95,7 @@ impl GnssAid {
             pos: AidRecord::default(),
             vel: AidRecord::default(),
             fixed_since_ns: i64::MIN,
+            t_prev_epoch_ns: i64::MIN,
             trusted: false,
             window: [[0.0; 2]; TRUST_WINDOW],
             window_len: 0,
@@ -125,6 +130,14 @@ impl GnssAid {
     /// fixed hold. Every epoch must pass through here, in time order.
     pub fn classify(&mut self, m: &GnssMeas, t_ns: i64) -> Result<(FixClass, f64), Unusable> {
         let has_fix = m.gnss_fix_ok && (3..=4).contains(&m.fix_type);
+        // Epochs missing for a while (the receiver silent, or epochs without a position)
+        // break a fixed run as a no-fix epoch would: what returns must earn its trust again.
+        let gap = self.t_prev_epoch_ns != i64::MIN
+            && t_ns.saturating_sub(self.t_prev_epoch_ns) > MAX_RUN_GAP_NS;
+        self.t_prev_epoch_ns = t_ns;
+        if gap {
+            self.end_fixed_run();
+        }
         if has_fix && m.carr_soln == 2 {
             if self.fixed_since_ns == i64::MIN {
                 self.fixed_since_ns = t_ns;
@@ -508,6 +521,26 @@ mod tests {
             g.classify(&few, t + 600_000_000),
             Err(Unusable::QualityChecks)
         );
+    }
+
+    #[test]
+    fn a_silent_receiver_ends_the_fixed_run() {
+        // No epochs at all through an outage (not even no-fix ones): the run still ends.
+        let mut g = GnssAid::new(&GnssConfig::default());
+        let mut ekf = ekf_at(0.0, 0.0, 0.0, 0.05);
+        let m = fix(2, 0.003, 0.30, 0.0);
+        let mut t = 0;
+        while !g.trusted() {
+            g.classify(&m, t).unwrap();
+            g.fuse_position(&mut ekf, &m, FixClass::Fixed, 0.02, t);
+            t += 200_000_000;
+            assert!(t < 10_000_000_000);
+        }
+        t += 30_000_000_000;
+        g.classify(&m, t).unwrap();
+        assert!(!g.trusted());
+        g.fuse_position(&mut ekf, &m, FixClass::Fixed, 0.02, t);
+        assert!(!g.trusted(), "a returning fix must hold again");
     }
 
     #[test]
