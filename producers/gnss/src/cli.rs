@@ -25,6 +25,29 @@ pub enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Re-time a plain log as a UART delivers it (optionally without NAV-EOE), print when its
+    /// epochs close with and without early closing (learned message set, idle line), and
+    /// optionally write it as a capture (`backend=replay file=...`).
+    Pace {
+        file: PathBuf,
+        /// Remove every NAV-EOE (a receiver that does not send it).
+        #[arg(long)]
+        strip_eoe: bool,
+        #[arg(long, default_value_t = 115_200)]
+        baud: u32,
+        /// From an epoch's iTOW to its first byte on the wire.
+        #[arg(long, default_value_t = 30.0)]
+        output_delay_ms: f64,
+        /// Receiver latency of the meas → publish figure (the producer's receiver_latency_ms).
+        #[arg(long, default_value_t = 100.0)]
+        receiver_latency_ms: f64,
+        /// Write the paced stream as an agriloc capture (a new file: never overwritten).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Print a JSON object instead of text.
+        #[arg(long)]
+        json: bool,
+    },
     /// Configure a NEO-M8P over its serial or USB port (every step waits for ACK-ACK).
     Configure {
         #[command(subcommand)]
@@ -108,6 +131,127 @@ pub fn run(cmd: Command) -> Result<(), String> {
     match cmd {
         Command::Decode { file, json } => decode(&file, json),
         Command::Configure { target } => configure(target),
+        Command::Pace {
+            file,
+            strip_eoe,
+            baud,
+            output_delay_ms,
+            receiver_latency_ms,
+            out,
+            json,
+        } => pace(
+            &file,
+            &crate::paced::PaceOptions {
+                baud,
+                output_delay_ms,
+                strip_eoe,
+                ..Default::default()
+            },
+            receiver_latency_ms,
+            out.as_deref(),
+            json,
+        ),
+    }
+}
+
+/// `agriloc gnss pace FILE ...`.
+fn pace(
+    file: &std::path::Path,
+    o: &crate::paced::PaceOptions,
+    receiver_latency_ms: f64,
+    out: Option<&std::path::Path>,
+    as_json: bool,
+) -> Result<(), String> {
+    use crate::paced::{measure, p50_max_ms};
+    let name = file.display().to_string();
+    if !(receiver_latency_ms.is_finite() && (0.0..=2000.0).contains(&receiver_latency_ms)) {
+        return Err("--receiver-latency-ms: must be within 0..2000".into());
+    }
+    if o.baud == 0 {
+        return Err("--baud: must be > 0".into());
+    }
+    let data = std::fs::read(file).map_err(|e| format!("{name}: {e}"))?;
+    let paced = crate::paced::pace(skip_comment_header(&data), o);
+    let config = EpochConfig {
+        receiver_latency_ns: (receiver_latency_ms * 1e6) as u64,
+        idle_gap_ns: crate::epoch::idle_gap_ns(o.baud, crate::epoch::IDLE_GAP_CHARS),
+        ..EpochConfig::default()
+    };
+    let mut rows = Vec::new();
+    for (label, cfg) in [("before", config.without_early_close()), ("after", config)] {
+        let closed = measure(&paced, cfg);
+        let (p50, max) = p50_max_ms(
+            closed
+                .iter()
+                .map(|c| c.after_first_byte_ns + cfg.receiver_latency_ns),
+        );
+        let (last_p50, last_max) = p50_max_ms(closed.iter().map(|c| c.after_last_byte_ns));
+        let mut by: std::collections::BTreeMap<&str, u64> = Default::default();
+        for c in &closed {
+            *by.entry(close_name(c.closed_by)).or_default() += 1;
+        }
+        rows.push(json!({
+            "early_close": label,
+            "epochs": closed.len(),
+            "meas_to_publish_p50_ms": p50,
+            "meas_to_publish_max_ms": max,
+            "close_after_last_byte_p50_ms": last_p50,
+            "close_after_last_byte_max_ms": last_max,
+            "closed_by": by,
+        }));
+    }
+    if let Some(path) = out {
+        if path.exists() {
+            return Err(format!("{}: exists; not overwritten", path.display()));
+        }
+        let mut cap = capture::CaptureFile::create(
+            path,
+            &[
+                ("backend", "paced".to_owned()),
+                ("baud", o.baud.to_string()),
+                ("source", name.clone()),
+                ("strip_eoe", o.strip_eoe.to_string()),
+            ],
+        )?;
+        for r in &paced.records {
+            cap.record(r.t_rel_ns, &r.bytes)?;
+        }
+    }
+    if as_json {
+        println!(
+            "{}",
+            json!({ "file": name, "baud": o.baud, "strip_eoe": o.strip_eoe, "runs": rows })
+        );
+    } else {
+        for r in &rows {
+            println!(
+                "{name}{}: {} closing: {} epochs, meas -> publish p50 {:.1} ms max {:.1} ms, close after last byte p50 {:.2} ms max {:.2} ms, closed by {}",
+                if o.strip_eoe { " (EOE stripped)" } else { "" },
+                r["early_close"].as_str().unwrap_or(""),
+                r["epochs"],
+                r["meas_to_publish_p50_ms"].as_f64().unwrap_or(f64::NAN),
+                r["meas_to_publish_max_ms"].as_f64().unwrap_or(f64::NAN),
+                r["close_after_last_byte_p50_ms"]
+                    .as_f64()
+                    .unwrap_or(f64::NAN),
+                r["close_after_last_byte_max_ms"]
+                    .as_f64()
+                    .unwrap_or(f64::NAN),
+                r["closed_by"]
+            );
+        }
+    }
+    Ok(())
+}
+
+fn close_name(why: CloseReason) -> &'static str {
+    match why {
+        CloseReason::Eoe => "eoe",
+        CloseReason::NewItow => "new_itow",
+        CloseReason::MessageSet => "message_set",
+        CloseReason::Idle => "idle",
+        CloseReason::Timeout => "timeout",
+        CloseReason::Flush => "end_of_input",
     }
 }
 
@@ -148,12 +292,7 @@ fn epoch_json(e: &Epoch) -> serde_json::Value {
         "relpos_valid": f.has(GnssFix::FLAG_RELPOS_VALID),
         "relpos_carr_soln": f.relpos_carr_soln,
         "enu_first_fix_m": f.has(GnssFix::FLAG_ENU_VALID).then_some(f.enu_m),
-        "closed_by": match e.closed_by {
-            CloseReason::Eoe => "eoe",
-            CloseReason::NewItow => "new_itow",
-            CloseReason::Timeout => "timeout",
-            CloseReason::Flush => "end_of_input",
-        },
+        "closed_by": close_name(e.closed_by),
     })
 }
 

@@ -66,8 +66,10 @@ impl core::fmt::Display for Diagnostic {
 pub struct DecoderStats {
     /// Checksum-valid UBX frames whose payload did not decode (length, version, content).
     pub decode_errors: u64,
-    /// Of those: unsupported message versions (e.g. NAV-RELPOSNED v1).
+    /// Of those: unsupported message versions (e.g. NAV-RELPOSNED v2).
     pub unsupported_version: u64,
+    /// Of those: impossible values (latitude, longitude, fix type, iTOW, hAcc 0 with a fix).
+    pub out_of_range: u64,
     pub rxm_rtcm: u64,
     pub rxm_rtcm_crc_failed: u64,
     pub ack: u64,
@@ -137,6 +139,10 @@ impl GnssDecoder {
             svin,
             last,
         } = self;
+        epochs.bytes_arrived(t_ns, &mut |e: &Epoch| {
+            *last = Some((e.fix.fix_type, e.fix.carr_soln, e.fix.num_sv, e.fix.h_acc_m));
+            on_epoch(e);
+        });
         framer.push(t_ns, bytes, &mut |ev, info| match ev {
             FramerEvent::Corrupt(what) => on_diag(Diagnostic::Corrupt {
                 offset: info.offset,
@@ -164,8 +170,10 @@ impl GnssDecoder {
                 }
                 Err(what) => {
                     stats.decode_errors += 1;
-                    if matches!(what, DecodeError::UnsupportedVersion { .. }) {
-                        stats.unsupported_version += 1;
+                    match what {
+                        DecodeError::UnsupportedVersion { .. } => stats.unsupported_version += 1,
+                        DecodeError::OutOfRange { .. } => stats.out_of_range += 1,
+                        _ => {}
                     }
                     on_diag(Diagnostic::Decode {
                         offset: info.offset,
@@ -220,12 +228,16 @@ impl GnssDecoder {
             ("bytes_in", fs.bytes_in),
             ("decode_errors", s.decode_errors),
             ("unsupported_version", s.unsupported_version),
+            ("out_of_range", s.out_of_range),
             ("rxm_rtcm", s.rxm_rtcm),
             ("rxm_rtcm_crc_failed", s.rxm_rtcm_crc_failed),
             ("epochs", es.epochs),
             ("epochs_closed_eoe", es.closed_by_eoe),
             ("epochs_closed_new_itow", es.closed_by_new_itow),
             ("epochs_closed_timeout", es.closed_by_timeout),
+            ("epochs_closed_set", es.closed_by_message_set),
+            ("epochs_closed_idle", es.closed_by_idle),
+            ("nav_after_close", es.after_close),
             ("epochs_without_pvt", es.without_pvt),
             ("hppos_invalid", es.hppos_invalid),
             ("carr_soln_reserved", es.carr_soln_reserved),
@@ -309,6 +321,7 @@ mod tests {
             flags,
             lat_e7: 484_000_000,
             lon_e7: 117_000_000,
+            h_acc_mm: 1500,
             ..Default::default()
         };
         let mut f = [0u8; 100];
@@ -356,11 +369,11 @@ mod tests {
         );
         assert_eq!(
             status_after(&[pvt_frame(1000, 0x01), svin_frame(312, 9_870, true, false)]),
-            "3-D fix, 0 SV, hAcc 0.000 m, survey-in done (valid, 0.987 m after 312 s)"
+            "3-D fix, 0 SV, hAcc 1.500 m, survey-in done (valid, 0.987 m after 312 s)"
         );
         assert_eq!(
             status_after(&[pvt_frame(1000, 0x01), svin_frame(0, 0, false, false)]),
-            "3-D fix, 0 SV, hAcc 0.000 m",
+            "3-D fix, 0 SV, hAcc 1.500 m",
             "fixed-mode base: no survey"
         );
         assert_eq!(
@@ -436,7 +449,7 @@ mod tests {
     #[test]
     fn every_epoch_counter_is_reported() {
         let mut d = GnssDecoder::new(
-            EpochConfig::default(),
+            EpochConfig::default().without_early_close(),
             EnuResolver::new(OriginMode::FirstFix),
         );
         let mut fixes = Vec::new();
@@ -457,5 +470,8 @@ mod tests {
         assert_eq!(h.counter("epochs_closed_new_itow"), Some(2));
         assert_eq!(h.counter("hppos_invalid"), Some(0));
         assert_eq!(h.counter("epochs"), Some(2));
+        for name in ["epochs_closed_set", "epochs_closed_idle", "nav_after_close"] {
+            assert_eq!(h.counter(name), Some(0), "{name}");
+        }
     }
 }

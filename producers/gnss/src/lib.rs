@@ -9,6 +9,8 @@
 //! * [`decoder`] — the chain above, shared by every backend and by `agriloc gnss decode`;
 //! * [`serial`] — the real link (`serialport`, reopen with backoff) behind a byte-link trait;
 //! * [`sim`] — the simulated receiver: ground truth → the UBX bytes the M8P sends;
+//! * [`paced`] — a plain log re-timed as a UART delivers it (optionally without NAV-EOE), and
+//!   the epoch-closing delay measured on it;
 //! * [`capture`] — raw-byte capture with host time stamps, and replay input;
 //! * [`configure`] — `agriloc gnss configure rover|base`, every step acknowledged;
 //! * [`source`] — the hw / sim / replay `SensorSource`s;
@@ -22,6 +24,7 @@ pub mod epoch;
 pub mod framer;
 pub mod geodesy;
 pub mod nav;
+pub mod paced;
 pub mod serial;
 pub mod sim;
 pub mod source;
@@ -41,6 +44,11 @@ use crate::epoch::EpochConfig;
 use crate::geodesy::{EnuResolver, Geodetic, OriginMode};
 use crate::serial::SerialLink;
 use crate::source::{HwSource, ReplaySource, SimSource, Speed};
+
+/// The largest epoch [`GnssSettings::worst_delay_ms`] allows for: NAV-PVT, HPPOSLLH,
+/// RELPOSNED v1 and a NAV-SAT of 40 satellites (100 + 44 + 72 + 488 bytes) plus NAV-DOP,
+/// POSECEF, VELECEF and TIMEGPS (~130 bytes): about 840 bytes; 1000 with margin.
+pub const MAX_EPOCH_BYTES: u32 = 1000;
 
 /// Which backend feeds the decoder.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
@@ -84,6 +92,11 @@ pub struct GnssSettings {
     pub receiver_latency_ms: f64,
     /// An epoch without NAV-EOE and without a following epoch is closed after this long.
     pub epoch_timeout_ms: f64,
+    /// Without NAV-EOE: an epoch closes when the line was idle this many character times
+    /// (at `baud`, 8N1; at least 2 ms) after its NAV-PVT. 0: never by idle.
+    pub epoch_idle_chars: u32,
+    /// Without NAV-EOE: close an epoch once the receiver's learned message set is complete.
+    pub epoch_learn_set: bool,
     pub origin: OriginSetting,
     /// `[lat_deg, lon_deg, height_m]` of the datum (`origin = "datum"`).
     pub datum: Option<[f64; 3]>,
@@ -105,6 +118,8 @@ impl Default for GnssSettings {
             read_timeout_ms: 50,
             receiver_latency_ms: 100.0,
             epoch_timeout_ms: 500.0,
+            epoch_idle_chars: epoch::IDLE_GAP_CHARS,
+            epoch_learn_set: true,
             origin: OriginSetting::Base,
             datum: None,
             base: None,
@@ -143,6 +158,9 @@ impl GnssSettings {
         if !(1..=1000).contains(&self.read_timeout_ms) {
             return Err("gnss setting read_timeout_ms: must be within 1..1000".into());
         }
+        if self.epoch_idle_chars > 10_000 {
+            return Err("gnss setting epoch_idle_chars: must be within 0..10000".into());
+        }
         if self.baud == 0 {
             return Err("gnss setting baud: must be > 0".into());
         }
@@ -172,7 +190,23 @@ impl GnssSettings {
         EpochConfig {
             receiver_latency_ns: (self.receiver_latency_ms * 1e6).round() as u64,
             timeout_ns: (self.epoch_timeout_ms * 1e6).round() as u64,
+            idle_gap_ns: match self.epoch_idle_chars {
+                0 => 0,
+                n => epoch::idle_gap_ns(self.baud, n),
+            },
+            learn_message_set: self.epoch_learn_set,
         }
+    }
+
+    /// The worst delay from a fix's time of validity to its publication that these settings
+    /// lead to, in ms: the receiver's latency, plus the sending of an epoch of up to
+    /// [`MAX_EPOCH_BYTES`] at `baud`, plus the idle gap that closes it without NAV-EOE (the
+    /// learned message set usually closes it sooner). Fusion's delayed horizon must cover it
+    /// (`agriloc up` sets `fusion.horizon_ms` from it unless the file does).
+    pub fn worst_delay_ms(&self) -> f64 {
+        let c = self.epoch_config();
+        let send_ns = MAX_EPOCH_BYTES as f64 * 10.0 / f64::from(self.baud.max(1)) * 1e9;
+        self.receiver_latency_ms + (send_ns + c.idle_gap_ns as f64) * 1e-6
     }
 
     /// The origin mode; `sim_base` is the simulator's base (= the scenario datum), used when no

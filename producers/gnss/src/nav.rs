@@ -11,8 +11,9 @@
 //!    m (233.223 instead of 233.5227): we combine the `*_raw()` integers (1e-9 deg, 0.1 mm).
 //! 3. `PositionLLA` from NAV-PVT carries hMSL in `alt` (not the ellipsoid height that geodesy
 //!    needs): we keep `height_mm` (ellipsoid) and `hmsl_mm` apart.
-//! 4. proto23 maps NAV-RELPOSNED by length only: we check `version == 0` and 40 bytes, so a v1
-//!    (F9, 64 bytes) is reported as unsupported, never read with the v0 layout.
+//! 4. proto23 maps NAV-RELPOSNED by length only and has no version 1: we check the version
+//!    byte and read v0 (40 bytes) through the crate, v1 (F9, 64 bytes, with the dual-antenna
+//!    heading) from its bytes; neither is ever read with the other's layout.
 //! 5. NAV-SVIN (0x01 0x3B) is not decoded by the crate under proto23: decoded here from bytes.
 //!
 //! No allocation, no `std`.
@@ -209,15 +210,25 @@ impl NavHpPosLlh {
     }
 }
 
-/// UBX-NAV-RELPOSNED version 0 (40 bytes, what the NEO-M8P sends), wire units.
+/// UBX-NAV-RELPOSNED, wire units: version 0 (40 bytes, what the NEO-M8P sends) or version 1
+/// (64 bytes, F9: adds the vector's length and heading, read when the rover is a moving base's
+/// partner — dual-antenna heading — and flagged by `relPosHeadingValid`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct NavRelPosNed {
+    pub version: u8,
     pub ref_station_id: u16,
     pub itow_ms: u32,
     pub rel_pos_cm: [i32; 3],
     pub rel_pos_hp_01mm: [i8; 3],
     pub acc_01mm: [u32; 3],
     pub flags: u32,
+    /// Version 1 only (0 in version 0): relPosLength (cm) + relPosHPLength (0.1 mm).
+    pub length_cm: i32,
+    pub length_hp_01mm: i8,
+    /// Version 1 only: relPosHeading (1e-5 deg), accLength (0.1 mm), accHeading (1e-5 deg).
+    pub heading_e5: i32,
+    pub acc_length_01mm: u32,
+    pub acc_heading_e5: u32,
 }
 
 impl NavRelPosNed {
@@ -227,6 +238,23 @@ impl NavRelPosNed {
     pub const FLAG_IS_MOVING: u32 = 1 << 5;
     pub const FLAG_REF_POS_MISS: u32 = 1 << 6;
     pub const FLAG_REF_OBS_MISS: u32 = 1 << 7;
+    /// Version 1: relPosHeading is valid (the rover's base is a moving base on the vehicle).
+    pub const FLAG_REL_POS_HEADING_VALID: u32 = 1 << 8;
+
+    /// The dual-antenna heading (deg, clockwise from north, base → rover) and its accuracy,
+    /// when the message carries a valid one (version 1, relPosHeadingValid).
+    pub fn heading_deg(&self) -> Option<(f64, f64)> {
+        (self.version == 1 && self.flags & Self::FLAG_REL_POS_HEADING_VALID != 0).then(|| {
+            (
+                self.heading_e5 as f64 * 1e-5,
+                self.acc_heading_e5 as f64 * 1e-5,
+            )
+        })
+    }
+    /// Version 1: the vector's length (m), exact from its cm + 0.1 mm parts.
+    pub fn length_m(&self) -> f64 {
+        (self.length_cm as i64 * 100 + self.length_hp_01mm as i64) as f64 * 1e-4
+    }
 
     pub fn rel_pos_valid(&self) -> bool {
         self.flags & Self::FLAG_REL_POS_VALID != 0
@@ -423,6 +451,53 @@ pub enum DecodeError {
     UnsupportedVersion { class: u8, id: u8, version: u8 },
     /// The crate rejected the payload (invalid field content).
     Invalid { class: u8, id: u8 },
+    /// A checksum-valid message with an impossible value (latitude beyond ±90°, longitude
+    /// beyond ±180°, fix type > 5, iTOW ≥ one week, hAcc 0 with a fix): refused.
+    OutOfRange {
+        class: u8,
+        id: u8,
+        field: &'static str,
+    },
+}
+
+/// One GPS week in ms: every iTOW is below it.
+pub const WEEK_MS: u32 = 604_800_000;
+
+/// The range checks of [`DecodeError::OutOfRange`] on a decoded message.
+fn check_ranges(class: u8, id: u8, msg: &UbxMessage<'_>) -> Result<(), DecodeError> {
+    let bad = |field| Err(DecodeError::OutOfRange { class, id, field });
+    let lat_lon_ok = |lat_e9: i64, lon_e9: i64| {
+        lat_e9.abs() <= 90_000_000_000 && lon_e9.abs() <= 180_000_000_000
+    };
+    if msg.itow_ms().is_some_and(|t| t >= WEEK_MS) {
+        return bad("iTOW");
+    }
+    match msg {
+        UbxMessage::NavPvt(p) => {
+            if p.fix_type > 5 {
+                return bad("fixType");
+            }
+            if (p.lat_e7 as i64).abs() > 900_000_000 {
+                return bad("lat");
+            }
+            if (p.lon_e7 as i64).abs() > 1_800_000_000 {
+                return bad("lon");
+            }
+            if p.gnss_fix_ok() && matches!(p.fix_type, 2..=4) && p.h_acc_mm == 0 {
+                return bad("hAcc");
+            }
+        }
+        UbxMessage::NavHpPosLlh(h) if !h.invalid_llh() => {
+            if !lat_lon_ok(h.lat_e9(), 0) {
+                return bad("lat");
+            }
+            if !lat_lon_ok(0, h.lon_e9()) {
+                return bad("lon");
+            }
+        }
+        _ => {}
+    }
+    Ok(())
 }
 
 impl core::fmt::Display for DecodeError {
@@ -440,10 +515,15 @@ impl core::fmt::Display for DecodeError {
             ),
             Self::UnsupportedVersion { class, id, version } => write!(
                 f,
-                "{}: message version {version} is not supported (only version 0)",
+                "{}: message version {version} is not supported",
                 MsgName(class, id)
             ),
             Self::Invalid { class, id } => write!(f, "{}: invalid payload", MsgName(class, id)),
+            Self::OutOfRange { class, id, field } => write!(
+                f,
+                "{}: {field} out of range, message refused",
+                MsgName(class, id)
+            ),
         }
     }
 }
@@ -507,8 +587,14 @@ fn expect_len(class: u8, id: u8, payload: &[u8], expected: usize) -> Result<(), 
     }
 }
 
-/// Decodes one checked UBX frame's payload.
+/// Decodes one checked UBX frame's payload; a message with an impossible value is refused.
 pub fn decode(class: u8, id: u8, payload: &[u8]) -> Result<UbxMessage<'_>, DecodeError> {
+    let msg = decode_fields(class, id, payload)?;
+    check_ranges(class, id, &msg)?;
+    Ok(msg)
+}
+
+fn decode_fields(class: u8, id: u8, payload: &[u8]) -> Result<UbxMessage<'_>, DecodeError> {
     let invalid = DecodeError::Invalid { class, id };
     match (class, id) {
         (CLASS_NAV, ID_NAV_PVT) => {
@@ -576,31 +662,60 @@ pub fn decode(class: u8, id: u8, payload: &[u8]) -> Result<UbxMessage<'_>, Decod
             }))
         }
         (CLASS_NAV, ID_NAV_RELPOSNED) => {
-            // Version first: a v1 (64 bytes) must be named as such, not as a length error.
+            // Version first: each has its own layout, never one read as the other.
             let version = payload.first().copied().unwrap_or(0);
-            if version != 0 {
-                return Err(DecodeError::UnsupportedVersion { class, id, version });
+            match version {
+                0 => {
+                    expect_len(class, id, payload, 40)?;
+                    let Ok(PacketRef::NavRelPosNed(r)) = Proto23::match_packet(class, id, payload)
+                    else {
+                        return Err(invalid);
+                    };
+                    Ok(UbxMessage::NavRelPosNed(NavRelPosNed {
+                        version: 0,
+                        ref_station_id: r.ref_station_id(),
+                        itow_ms: r.itow(),
+                        rel_pos_cm: [
+                            r.rel_pos_n_cm_raw(),
+                            r.rel_pos_e_cm_raw(),
+                            r.rel_pos_d_cm_raw(),
+                        ],
+                        rel_pos_hp_01mm: [
+                            r.rel_pos_hp_n_mm_raw(),
+                            r.rel_pos_hp_e_mm_raw(),
+                            r.rel_pos_hp_d_mm_raw(),
+                        ],
+                        acc_01mm: [r.acc_n_mm_raw(), r.acc_e_mm_raw(), r.acc_d_mm_raw()],
+                        flags: r.flags_raw(),
+                        ..Default::default()
+                    }))
+                }
+                // u-blox F9 interface description: under proto23 the crate has no v1 (it comes
+                // back as Unknown), so it is read from bytes here.
+                1 => {
+                    expect_len(class, id, payload, 64)?;
+                    let hp = |o: usize| payload[o] as i8;
+                    Ok(UbxMessage::NavRelPosNed(NavRelPosNed {
+                        version: 1,
+                        ref_station_id: u16::from_le_bytes([payload[2], payload[3]]),
+                        itow_ms: le_u32(payload, 4),
+                        rel_pos_cm: [le_i32(payload, 8), le_i32(payload, 12), le_i32(payload, 16)],
+                        length_cm: le_i32(payload, 20),
+                        heading_e5: le_i32(payload, 24),
+                        rel_pos_hp_01mm: [hp(32), hp(33), hp(34)],
+                        length_hp_01mm: hp(35),
+                        acc_01mm: [
+                            le_u32(payload, 36),
+                            le_u32(payload, 40),
+                            le_u32(payload, 44),
+                        ],
+                        acc_length_01mm: le_u32(payload, 48),
+                        acc_heading_e5: le_u32(payload, 52),
+                        flags: le_u32(payload, 60),
+                    }))
+                }
+                _ => Err(DecodeError::UnsupportedVersion { class, id, version }),
             }
-            expect_len(class, id, payload, 40)?;
-            let Ok(PacketRef::NavRelPosNed(r)) = Proto23::match_packet(class, id, payload) else {
-                return Err(invalid);
-            };
-            Ok(UbxMessage::NavRelPosNed(NavRelPosNed {
-                ref_station_id: r.ref_station_id(),
-                itow_ms: r.itow(),
-                rel_pos_cm: [
-                    r.rel_pos_n_cm_raw(),
-                    r.rel_pos_e_cm_raw(),
-                    r.rel_pos_d_cm_raw(),
-                ],
-                rel_pos_hp_01mm: [
-                    r.rel_pos_hp_n_mm_raw(),
-                    r.rel_pos_hp_e_mm_raw(),
-                    r.rel_pos_hp_d_mm_raw(),
-                ],
-                acc_01mm: [r.acc_n_mm_raw(), r.acc_e_mm_raw(), r.acc_d_mm_raw()],
-                flags: r.flags_raw(),
-            }))
         }
         (CLASS_NAV, ID_NAV_SAT) => {
             if payload.len() < 8 || !(payload.len() - 8).is_multiple_of(12) {
@@ -972,16 +1087,22 @@ mod tests {
     /// Defect 4: version guard; v1 RELPOSNED and wrong lengths are named errors.
     #[test]
     fn version_and_length_guards() {
-        let mut v1 = [0u8; 64];
-        v1[0] = 1;
+        let mut v2 = [0u8; 64];
+        v2[0] = 2;
         assert_eq!(
-            decode(0x01, 0x3C, &v1),
+            decode(0x01, 0x3C, &v2),
             Err(DecodeError::UnsupportedVersion {
                 class: 1,
                 id: 0x3C,
-                version: 1
+                version: 2
             })
         );
+        let mut v1_short = [0u8; 40];
+        v1_short[0] = 1;
+        assert!(matches!(
+            decode(0x01, 0x3C, &v1_short),
+            Err(DecodeError::BadLength { expected: 64, .. })
+        ));
         assert!(matches!(
             decode(0x01, 0x07, &[0; 91]),
             Err(DecodeError::BadLength { expected: 92, .. })
@@ -1050,5 +1171,174 @@ mod tests {
         assert_eq!(ms % 86_400_000, ((18 * 60 + 18) * 60 + 55) * 1000 + 750);
         assert_eq!(civil_from_days(ms.div_euclid(86_400_000)), (2021, 6, 10));
         assert_eq!(NavPvt { valid: 0, ..pvt }.utc_unix_ms(), None);
+    }
+}
+
+#[cfg(test)]
+mod v1_and_range_tests {
+    use super::*;
+    use crate::decoder::GnssDecoder;
+    use crate::epoch::EpochConfig;
+    use crate::geodesy::{EnuResolver, OriginMode};
+
+    /// Fletcher-8 over class..payload, written out here (not the framer's).
+    fn checksum(body: &[u8]) -> [u8; 2] {
+        let (mut a, mut b) = (0u8, 0u8);
+        for x in body {
+            a = a.wrapping_add(*x);
+            b = b.wrapping_add(a);
+        }
+        [a, b]
+    }
+
+    /// A NAV-RELPOSNED v1 frame of a rover beside a moving base, byte by byte from the u-blox
+    /// F9 interface description (UBX-NAV-RELPOSNED, version 0x01, 64 bytes): base → rover
+    /// N 1.2345 m, E −0.5646 m, D 0.0123 m, length 1.3575 m, heading 335.42296° (acc 0.5°),
+    /// flags 0x137 = gnssFixOK, diffSoln, relPosValid, carrSoln fixed, isMoving,
+    /// relPosHeadingValid.
+    #[test]
+    fn relposned_v1_from_the_interface_description() {
+        #[rustfmt::skip]
+        let payload: [u8; 64] = [
+            0x01, 0x00, 0x05, 0x00,             // version 1, reserved0, refStationId 5
+            0xE8, 0x03, 0x00, 0x00,             // iTOW 1000 ms
+            0x7B, 0x00, 0x00, 0x00,             // relPosN 123 cm
+            0xC8, 0xFF, 0xFF, 0xFF,             // relPosE −56 cm
+            0x01, 0x00, 0x00, 0x00,             // relPosD 1 cm
+            0x88, 0x00, 0x00, 0x00,             // relPosLength 136 cm
+            0x98, 0xD0, 0xFF, 0x01,             // relPosHeading 33 542 296 × 1e-5 = 335.42296°
+            0x00, 0x00, 0x00, 0x00,             // reserved1
+            0x2D, 0xD2, 0x17, 0xE7,             // HP N +45, E −46, D +23, length −25 (0.1 mm)
+            0x64, 0x00, 0x00, 0x00,             // accN 100 × 0.1 mm
+            0x78, 0x00, 0x00, 0x00,             // accE 120
+            0xC8, 0x00, 0x00, 0x00,             // accD 200
+            0x6E, 0x00, 0x00, 0x00,             // accLength 110
+            0x50, 0xC3, 0x00, 0x00,             // accHeading 50 000 × 1e-5 = 0.5°
+            0x00, 0x00, 0x00, 0x00,             // reserved2
+            0x37, 0x01, 0x00, 0x00,             // flags 0x137
+        ];
+        let mut frame = vec![0xB5, 0x62, 0x01, 0x3C, 64, 0];
+        frame.extend_from_slice(&payload);
+        let ck = checksum(&frame[2..]);
+        frame.extend_from_slice(&ck);
+        // The framer takes it and the decoder reads every field.
+        let mut d = GnssDecoder::new(
+            EpochConfig::default(),
+            EnuResolver::new(OriginMode::FirstFix),
+        );
+        let mut diags = Vec::new();
+        d.feed(0, &frame, &mut |_| {}, &mut |g| diags.push(g));
+        assert_eq!(d.framer_stats().ubx_frames, 1);
+        assert!(diags.is_empty(), "{diags:?}");
+        let Ok(UbxMessage::NavRelPosNed(r)) = decode(0x01, 0x3C, &payload) else {
+            panic!("not decoded");
+        };
+        assert_eq!((r.version, r.ref_station_id, r.itow_ms), (1, 5, 1000));
+        assert_eq!(r.rel_pos_01mm(), [12_345, -5_646, 123]);
+        assert_eq!(r.length_cm * 100 + r.length_hp_01mm as i32, 13_575);
+        assert!((r.length_m() - 1.3575).abs() < 1e-12);
+        assert_eq!(r.acc_01mm, [100, 120, 200]);
+        assert_eq!(r.acc_length_01mm, 110);
+        assert_eq!(r.carr_soln_raw(), 2);
+        assert!(r.rel_pos_valid());
+        let (h, acc) = r.heading_deg().expect("relPosHeadingValid");
+        assert!(
+            (h - 335.42296).abs() < 1e-9 && (acc - 0.5).abs() < 1e-9,
+            "{h} {acc}"
+        );
+        // Without relPosHeadingValid the heading is not offered.
+        let mut p2 = payload;
+        p2[61] = 0;
+        let Ok(UbxMessage::NavRelPosNed(r2)) = decode(0x01, 0x3C, &p2) else {
+            panic!()
+        };
+        assert_eq!(r2.heading_deg(), None);
+    }
+
+    fn pvt(f: impl FnOnce(&mut NavPvt)) -> [u8; 92] {
+        let mut p = NavPvt {
+            itow_ms: 345_600_000,
+            fix_type: 3,
+            flags: 0x01,
+            lat_e7: 484_000_000,
+            lon_e7: 117_000_000,
+            h_acc_mm: 1200,
+            ..Default::default()
+        };
+        f(&mut p);
+        p.to_payload()
+    }
+
+    /// Checksum-valid frames with impossible values are refused (never an epoch), named and
+    /// counted; the limits themselves pass.
+    #[test]
+    fn impossible_values_are_refused_and_counted() {
+        let refused = |payload: [u8; 92], field: &str| {
+            assert_eq!(
+                decode(0x01, 0x07, &payload),
+                Err(DecodeError::OutOfRange {
+                    class: 1,
+                    id: 7,
+                    field: match field {
+                        "lat" => "lat",
+                        "lon" => "lon",
+                        "fixType" => "fixType",
+                        "iTOW" => "iTOW",
+                        _ => "hAcc",
+                    }
+                }),
+                "{field}"
+            );
+        };
+        refused(pvt(|p| p.lat_e7 = 900_000_001), "lat");
+        refused(pvt(|p| p.lat_e7 = -900_000_001), "lat");
+        refused(pvt(|p| p.lon_e7 = 1_800_000_001), "lon");
+        refused(pvt(|p| p.fix_type = 6), "fixType");
+        refused(pvt(|p| p.itow_ms = 604_800_000), "iTOW");
+        refused(pvt(|p| p.h_acc_mm = 0), "hAcc");
+        // The limits are possible values; hAcc 0 without a fix is what a cold receiver sends.
+        for ok in [
+            pvt(|p| p.lat_e7 = 900_000_000),
+            pvt(|p| p.lon_e7 = -1_800_000_000),
+            pvt(|p| p.itow_ms = 604_799_999),
+            pvt(|p| p.fix_type = 5),
+            pvt(|p| {
+                p.fix_type = 0;
+                p.flags = 0;
+                p.h_acc_mm = 0;
+            }),
+        ] {
+            assert!(decode(0x01, 0x07, &ok).is_ok());
+        }
+        let eoe_bad = 604_800_001u32.to_le_bytes();
+        assert!(matches!(
+            decode(0x01, 0x61, &eoe_bad),
+            Err(DecodeError::OutOfRange { field: "iTOW", .. })
+        ));
+        // Through the chain: counted, reported, not published.
+        let mut d = GnssDecoder::new(
+            EpochConfig::default(),
+            EnuResolver::new(OriginMode::FirstFix),
+        );
+        let mut fixes = 0;
+        let mut diags = Vec::new();
+        let mut f = [0u8; 100];
+        for payload in [pvt(|p| p.lat_e7 = 950_000_000), pvt(|p| p.h_acc_mm = 0)] {
+            let n = crate::framer::write_ubx(&mut f, 0x01, 0x07, &payload).unwrap();
+            d.feed(0, &f[..n], &mut |_| fixes += 1, &mut |g| {
+                diags.push(g.to_string())
+            });
+        }
+        d.flush(&mut |_| fixes += 1);
+        assert_eq!(fixes, 0);
+        assert_eq!(d.stats().out_of_range, 2);
+        assert_eq!(d.stats().decode_errors, 2);
+        assert!(
+            diags[0].contains("NAV-PVT: lat out of range, message refused"),
+            "{diags:?}"
+        );
+        let mut h = <shm_types::Health as shm_types::Message>::zeroed();
+        d.report(&mut h);
+        assert_eq!(h.counter("out_of_range"), Some(2));
     }
 }

@@ -29,6 +29,9 @@ pub trait ByteLink {
     fn read_chunk(&mut self, buf: &mut [u8]) -> ReadOutcome;
     /// Writes all of `data` (configuration frames).
     fn write_all(&mut self, data: &[u8]) -> Result<(), String>;
+    /// Waits of the next reads at most this long, never longer than the link's own timeout
+    /// (an epoch closing on an idle gap is noticed when the gap ends, not 50 ms later).
+    fn limit_read_wait(&mut self, _max_wait: Duration) {}
     /// Changes the host side's baud rate (links without one ignore it).
     fn set_baud(&mut self, _baud: u32) -> Result<(), String> {
         Ok(())
@@ -137,6 +140,14 @@ impl SerialLink {
 }
 
 impl ByteLink for SerialLink {
+    fn limit_read_wait(&mut self, max_wait: Duration) {
+        let wait = max_wait.clamp(Duration::from_millis(1), self.timeout);
+        if let Some(p) = &mut self.port {
+            // Stores the value for the next poll(2); no system call.
+            let _ = p.set_timeout(wait);
+        }
+    }
+
     fn read_chunk(&mut self, buf: &mut [u8]) -> ReadOutcome {
         let Some(port) = &mut self.port else {
             let now = monotonic_ns();

@@ -75,7 +75,13 @@ impl<L: ByteLink> SensorSource for HwSource<L> {
         None
     }
 
-    fn poll(&mut self, _now_ns: u64, emit: &mut dyn FnMut(GnssFix)) -> Result<(), SourceError> {
+    fn poll(&mut self, now_ns: u64, emit: &mut dyn FnMut(GnssFix)) -> Result<(), SourceError> {
+        // An open epoch's idle gap or timeout ends the wait early (1 s bounds a far deadline).
+        let wait_ns = self.decoder.deadline_ns().map_or(1_000_000_000, |d| {
+            d.saturating_sub(now_ns.max(monotonic_ns()))
+        });
+        self.link
+            .limit_read_wait(std::time::Duration::from_nanos(wait_ns.min(1_000_000_000)));
         let out = self.link.read_chunk(&mut self.buf[..]);
         let t = monotonic_ns();
         match out {
@@ -366,6 +372,7 @@ mod tests {
             itow_ms: 1000,
             fix_type: 3,
             flags: 0x01,
+            h_acc_mm: 1500,
             ..Default::default()
         };
         let mut sat = [0u8; 8 + 12 * 2];
@@ -441,6 +448,7 @@ mod tests {
             fix_type: 3,
             flags: 0x01,
             num_sv: 9,
+            h_acc_mm: 1500,
             ..Default::default()
         };
         let mut f = [0u8; 128];

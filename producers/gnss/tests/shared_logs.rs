@@ -333,26 +333,47 @@ fn corrupt_pyubx2_streams_lose_only_the_corrupt_frames() {
     );
 }
 
+/// The ZED-X20P log's NAV-RELPOSNED are version 1 (64 bytes): decoded with the v1 layout,
+/// never refused or read as v0. The receiver had no base (flags 0x1: gnssFixOK only, a zero
+/// vector, no heading): every field is checked against that, and the length against the norm
+/// of (N, E, D), as the interface description defines it.
 #[test]
-fn relposned_v1_is_never_read_as_v0() {
-    let (epochs, d, diags) = decode(&read("pyubx2/pygpsdata-NAV-ZED-X20P.log"), 37);
+fn relposned_v1_is_decoded_with_its_own_layout() {
+    let data = read("pyubx2/pygpsdata-NAV-ZED-X20P.log");
+    let mut v1 = Vec::new();
+    let mut fr = Framer::new();
+    fr.push(0, &data, &mut |ev, _| {
+        if let FramerEvent::Frame(Frame::Ubx(u)) = ev
+            && (u.class, u.id) == (0x01, 0x3C)
+        {
+            v1.push((u.payload.len(), u.payload.to_vec()));
+        }
+    });
+    assert_eq!(v1.len(), 2);
+    for (len, payload) in v1 {
+        assert_eq!(len, 64);
+        let r = nav::decode(0x01, 0x3C, &payload);
+        let Ok(UbxMessage::NavRelPosNed(r)) = r else {
+            panic!("{r:?}")
+        };
+        assert_eq!((r.version, r.flags), (1, 0x1));
+        assert!(!r.rel_pos_valid());
+        let n = r.rel_pos_ned_m();
+        let norm = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+        assert!((r.length_m() - norm).abs() <= 2e-4);
+        assert_eq!(r.heading_deg(), None);
+        assert!(r.itow_ms < nav::WEEK_MS);
+    }
+    let (epochs, d, diags) = decode(&data, 37);
     assert_eq!(d.framer_stats().ubx_frames, 60);
-    assert_eq!(d.stats().unsupported_version, 2);
-    assert_eq!(diags.len(), 2);
-    for g in &diags {
-        assert!(
-            g.to_string().contains("NAV-RELPOSNED: message version 1"),
-            "{g}"
-        );
-    }
+    assert_eq!(d.stats().unsupported_version, 0);
+    assert!(diags.is_empty(), "{diags:?}");
     assert_eq!(epochs.len(), 2);
-    for e in &epochs {
-        assert!(!e.fix.has(GnssFix::FLAG_HAS_RELPOS));
-        assert!(
-            e.fix.has(GnssFix::FLAG_HIGH_PRECISION),
-            "its HPPOSLLH is used"
-        );
-    }
+    assert!(
+        epochs
+            .iter()
+            .all(|e| e.fix.has(GnssFix::FLAG_HIGH_PRECISION))
+    );
 }
 
 #[test]
