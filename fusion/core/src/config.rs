@@ -19,6 +19,8 @@ pub struct FusionConfig {
     pub step_us: u32,
     /// Delayed-fusion horizon (ms): the filter state lives at `t_now − horizon`. Must exceed
     /// the largest input latency (GNSS ≈ 100–120 ms) plus jitter; PX4 `EKF2_DELAY_MAX` = 200 ms.
+    /// `agriloc up` sets it from the configured sources' worst delay when the file does not
+    /// ([`FusionConfig::horizon_ms_for_delay`]), and records it with the run's configuration.
     pub horizon_ms: u32,
     /// Inputs stamped more than this after the newest step time are refused as "from the
     /// future" (a clock fault); they would otherwise sit in the buffer forever.
@@ -42,6 +44,29 @@ pub struct FusionConfig {
     pub mag: MagConfig,
     pub wheel: WheelConfig,
     pub status: StatusConfig,
+}
+
+/// Bounds of a horizon chosen from the sources' delays: never below PX4's 200 ms (the default),
+/// never above 1 s (the output predictor then extrapolates too far on flow alone).
+pub const AUTO_HORIZON_MIN_MS: u32 = 200;
+pub const AUTO_HORIZON_MAX_MS: u32 = 1000;
+/// Margin over the worst delay: the IPC hop, the fusion loop's wake-up (one 4 ms step) and
+/// scheduling jitter on a loaded computer.
+pub const AUTO_HORIZON_MARGIN_MS: f64 = 20.0;
+
+impl FusionConfig {
+    /// The horizon that covers a source whose samples reach fusion at most `worst_delay_ms`
+    /// after their measurement time: the delay plus [`AUTO_HORIZON_MARGIN_MS`], rounded up to
+    /// 10 ms, within [`AUTO_HORIZON_MIN_MS`, `AUTO_HORIZON_MAX_MS`]. A pure function of the
+    /// configuration (never adapted at run time), so a replay with the recorded configuration
+    /// stays bit-identical.
+    pub fn horizon_ms_for_delay(worst_delay_ms: f64) -> u32 {
+        if !worst_delay_ms.is_finite() {
+            return AUTO_HORIZON_MAX_MS;
+        }
+        let ms = ((worst_delay_ms.max(0.0) + AUTO_HORIZON_MARGIN_MS) / 10.0).ceil() * 10.0;
+        (ms.min(f64::from(AUTO_HORIZON_MAX_MS)) as u32).max(AUTO_HORIZON_MIN_MS)
+    }
 }
 
 impl Default for FusionConfig {
@@ -802,6 +827,12 @@ mod tests {
         assert_eq!(c.gnss.lever_arm_m, [0.30, 0.0]);
         assert_eq!(c.flow.position_m, [0.25, 0.0]);
         assert_eq!((c.step_us, c.horizon_ms), (4000, 200));
+        // The horizon from a source's worst delay: margin, 10 ms steps, bounds.
+        assert_eq!(FusionConfig::horizon_ms_for_delay(100.0), 200);
+        assert_eq!(FusionConfig::horizon_ms_for_delay(189.6), 210);
+        assert_eq!(FusionConfig::horizon_ms_for_delay(400.0), 420);
+        assert_eq!(FusionConfig::horizon_ms_for_delay(5000.0), 1000);
+        assert_eq!(FusionConfig::horizon_ms_for_delay(f64::NAN), 1000);
     }
 
     #[test]

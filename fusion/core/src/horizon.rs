@@ -44,6 +44,9 @@ pub struct DelayedFilter {
     /// heading a filter starts with (one magnetometer sample, possibly uncalibrated, or one
     /// course) is a guess until then.
     pub yaw_observed: bool,
+    /// Initialised from GNSS alone without a heading (at rest, no magnetometer): the position
+    /// follows each fix and the heading is unknown until the course over ground gives one.
+    pub heading_unknown: bool,
     /// Time up to which measurements have been consumed (≥ `ekf.t_ns`).
     pub t_consumed_ns: i64,
     pub gnss: GnssAid,
@@ -118,6 +121,7 @@ impl DelayedFilter {
             ekf: Ekf::new(Vec9::zeros(), Mat9::identity(), i64::MIN),
             initialised: false,
             yaw_observed: false,
+            heading_unknown: false,
             t_consumed_ns: i64::MIN,
             gnss: GnssAid::new(&cfg.gnss),
             flow: FlowAid::new(&cfg.flow),
@@ -225,6 +229,7 @@ impl DelayedFilter {
         self.restarts = self.restarts.saturating_add(1);
         self.initialised = false;
         self.yaw_observed = false;
+        self.heading_unknown = false;
         self.t_last_abs_fix_ns = i64::MIN;
         self.recent_len = 0;
     }
@@ -249,8 +254,11 @@ impl DelayedFilter {
         let faults_before = self.faults();
         match &e.m.kind {
             MeasurementKind::Gnss(g) => self.process_gnss(g, t),
+            // While the heading is unknown (GNSS alone so far) the filter only holds the fix:
+            // the other sources wait as before initialisation, the magnetometer to start the
+            // full initialisation at the next fix.
             MeasurementKind::Flow(f) => {
-                if self.initialised {
+                if self.initialised && !self.heading_unknown {
                     let obs = self.scales_observable(t);
                     let d = self.flow.process(&mut self.ekf, f, t, obs);
                     self.add_correction(d);
@@ -260,7 +268,7 @@ impl DelayedFilter {
                 }
             }
             MeasurementKind::Mag(m) => {
-                if self.initialised {
+                if self.initialised && !self.heading_unknown {
                     let fused_before = self.mag.record.fused;
                     let d = self.mag.process(&mut self.ekf, m, t);
                     self.add_correction(d);
@@ -270,7 +278,7 @@ impl DelayedFilter {
                 }
             }
             MeasurementKind::Wheel(wm) => {
-                if self.initialised {
+                if self.initialised && !self.heading_unknown {
                     let speed_ref = self.speed_ref(t);
                     let obs = self.scales_observable(t);
                     let d = self.wheel.process(&mut self.ekf, wm, t, speed_ref, obs);
@@ -302,10 +310,14 @@ impl DelayedFilter {
 
     fn process_gnss(&mut self, g: &GnssMeas, t: i64) {
         let class = self.gnss.classify(g, t);
-        if !self.initialised {
+        if !self.initialised || self.heading_unknown {
             match class {
+                // A heading source (magnetometer, course at speed) initialises fully; without
+                // one, GNSS alone gives a position with an unknown heading.
                 Ok((_, sigma)) => {
-                    if !self.try_initialise(g, sigma, t) {
+                    if !self.try_initialise(g, sigma, t)
+                        && !self.initialise_without_heading(g, sigma, t)
+                    {
                         self.gnss.pos.unusable(Unusable::NotInitialised, 1);
                     }
                 }
@@ -420,10 +432,62 @@ impl DelayedFilter {
             return false;
         }
         self.initialised = true;
+        self.heading_unknown = false;
         self.yaw_observed = false;
         self.t_last_abs_fix_ns = t;
         self.gnss.pos.fused(t, 1);
         self.recent_len = 0;
+        true
+    }
+
+    /// GNSS alone, at rest (no magnetometer, no course yet): the filter starts from the fix
+    /// with an unknown heading, and follows every later fix the same way until a heading source
+    /// appears. The antenna is somewhere on the lever-arm circle around the reference point, so
+    /// the reference point is the fix with the circle's exact second moment (|l|²/2 per axis)
+    /// added to the fix's variance, plus the motion allowed below the course speed within one
+    /// 0.2 s epoch; the heading is uniform (variance π²/3), uncorrelated, and speed and yaw rate
+    /// are held at 0 (an unknown heading gives a motion no direction). Not `yaw_observed`.
+    fn initialise_without_heading(&mut self, g: &GnssMeas, sigma: f64, t: i64) -> bool {
+        let ic = self.init_cfg.clone();
+        let sq = |v: f64| v * v;
+        let [lx, ly] = self.gnss.lever_arm_m();
+        let var_pos = sq(sigma) + 0.5 * (sq(lx) + sq(ly)) + sq(ic.course_min_speed_mps * 0.2);
+        let mut x = Vec9::zeros();
+        x[PX] = g.enu_m[0];
+        x[PY] = g.enu_m[1];
+        x[KF] = 1.0;
+        x[KW] = 1.0;
+        let mut p = Mat9::zeros();
+        p[(PX, PX)] = var_pos;
+        p[(PY, PY)] = var_pos;
+        p[(PSI, PSI)] = sq(core::f64::consts::PI) / 3.0;
+        p[(V, V)] = sq(ic.speed_sigma_mps);
+        p[(W, W)] = sq(ic.yaw_rate_sigma_rps);
+        p[(BG, BG)] = sq(ic.gyro_bias_sigma_rps);
+        p[(KF, KF)] = sq(ic.flow_scale_sigma);
+        p[(KW, KW)] = sq(ic.wheel_scale_sigma);
+        p[(BPSI, BPSI)] = sq(ic.mag_bias_sigma_rad);
+        if self.initialised {
+            // Keep the learned biases and scales; only the pose starts over.
+            for k in [BG, KF, KW, BPSI] {
+                x[k] = self.ekf.x[k];
+                p[(k, k)] = self.ekf.p[(k, k)];
+            }
+        }
+        let mut ekf = Ekf::new(x, p, t);
+        if ekf.condition().is_err() {
+            return false;
+        }
+        let first = !self.initialised;
+        self.ekf = ekf;
+        self.initialised = true;
+        self.heading_unknown = true;
+        self.yaw_observed = false;
+        self.t_last_abs_fix_ns = t;
+        self.gnss.pos.fused(t, 1);
+        if first {
+            self.recent_len = 0;
+        }
         true
     }
 

@@ -107,7 +107,49 @@ pub struct Fusion {
     last_seen_ns: [i64; 4],
     invalid: [u32; 4],
     late: [u32; 4],
+    /// How far behind the horizon late inputs were, per sensor (ns): min, max.
+    late_by_ns: [(i64, i64); 4],
     overflow: [u32; 4],
+}
+
+/// The late inputs of one sensor: how many, and by how much they missed the horizon.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Lateness {
+    pub count: u32,
+    /// Measurement time behind the consumed horizon (ns), smallest and largest seen.
+    pub min_ns: i64,
+    pub max_ns: i64,
+    /// The horizon they missed (ns).
+    pub horizon_ns: i64,
+}
+
+impl Lateness {
+    /// Why a source is not (fully) fused, in words: `gnss: 233 of 233 late by 25–400 ms past
+    /// the 200 ms horizon: ...` with the remedy for that source.
+    pub fn explain(&self, sensor: Sensor, received: u64) -> String {
+        let ms = |ns: i64| (ns as f64 * 1e-6).round() as i64;
+        let remedy = match sensor {
+            Sensor::Gnss => "enable NAV-EOE or raise fusion.horizon_ms",
+            _ => "raise fusion.horizon_ms",
+        };
+        let (lo, hi) = (ms(self.min_ns), ms(self.max_ns));
+        let range = if lo == hi {
+            format!("{lo} ms")
+        } else {
+            format!("{lo}–{hi} ms")
+        };
+        format!(
+            "{}: {} of {received} late by {range} past the {} ms horizon: {remedy}",
+            match sensor {
+                Sensor::Gnss => "gnss",
+                Sensor::Flow => "flow",
+                Sensor::Mag => "mag",
+                Sensor::Wheel => "odom",
+            },
+            self.count,
+            ms(self.horizon_ns)
+        )
+    }
 }
 
 impl Fusion {
@@ -133,6 +175,7 @@ impl Fusion {
             last_seen_ns: [i64::MIN; 4],
             invalid: [0; 4],
             late: [0; 4],
+            late_by_ns: [(i64::MAX, i64::MIN); 4],
             overflow: [0; 4],
             config,
         })
@@ -179,6 +222,10 @@ impl Fusion {
         let t_fuse = self.fuse_time(m);
         if t_fuse <= self.filter.t_consumed_ns {
             self.late[i] = self.late[i].saturating_add(1);
+            let by = self.filter.t_consumed_ns.saturating_sub(t_fuse);
+            let (lo, hi) = &mut self.late_by_ns[i];
+            *lo = (*lo).min(by);
+            *hi = (*hi).max(by);
             return Err(Rejection::Late);
         }
         if self
@@ -329,6 +376,17 @@ impl Fusion {
             s.flags |= flags::MODE_AT_REST;
         }
         s
+    }
+
+    /// The late inputs of `sensor` so far, `None` if there were none.
+    pub fn lateness(&self, sensor: Sensor) -> Option<Lateness> {
+        let i = sensor.index();
+        (self.late[i] > 0).then(|| Lateness {
+            count: self.late[i],
+            min_ns: self.late_by_ns[i].0,
+            max_ns: self.late_by_ns[i].1,
+            horizon_ns: self.horizon_ns,
+        })
     }
 
     /// Every aiding source's record (innovations, test ratios, counts), for health reports.
