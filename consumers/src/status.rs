@@ -252,6 +252,7 @@ fn source_state_name(s: u8) -> &'static str {
         FusionStatus::SOURCE_OK => "ok",
         FusionStatus::SOURCE_LOST => "LOST",
         FusionStatus::SOURCE_REJECTING => "REJECTING",
+        FusionStatus::SOURCE_ISOLATED => "ISOLATED",
         _ => "?",
     }
 }
@@ -266,7 +267,7 @@ fn rtk_name(s: u8) -> &'static str {
 
 /// Names of the set `CONTRIB_*` and `MODE_*` flags.
 pub fn flag_names(flags: u32, out: &mut String) {
-    const NAMES: [(u32, &str); 11] = [
+    const NAMES: [(u32, &str); 12] = [
         (FusionStatus::CONTRIB_GNSS_POS, "gnss-pos"),
         (FusionStatus::CONTRIB_GNSS_VEL, "gnss-vel"),
         (FusionStatus::CONTRIB_FLOW, "flow"),
@@ -278,6 +279,7 @@ pub fn flag_names(flags: u32, out: &mut String) {
         (FusionStatus::MODE_OUTPUT_VALID, "valid"),
         (FusionStatus::MODE_TIMER_TICK, "timer-tick"),
         (FusionStatus::MODE_AT_REST, "at-rest"),
+        (FusionStatus::INTEGRITY_CONFLICT, "CONFLICT"),
     ];
     let mut first = true;
     for (bit, name) in NAMES {

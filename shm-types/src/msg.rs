@@ -432,6 +432,9 @@ impl FusionStatus {
     /// This step was triggered by the 4 ms fallback timer (no flow sample).
     pub const MODE_TIMER_TICK: u32 = 1 << 11;
     pub const MODE_AT_REST: u32 = 1 << 12;
+    /// Speed sources disagree and none could be isolated: covariance inflated, the pose
+    /// cannot be vouched for.
+    pub const INTEGRITY_CONFLICT: u32 = 1 << 20;
 
     /// Never seen.
     pub const SOURCE_ABSENT: u8 = 0;
@@ -441,6 +444,8 @@ impl FusionStatus {
     pub const SOURCE_LOST: u8 = 2;
     /// Arriving but rejected (gate, quality).
     pub const SOURCE_REJECTING: u8 = 3;
+    /// Arriving, but disagreeing with the other sources: isolated, not fused.
+    pub const SOURCE_ISOLATED: u8 = 4;
 }
 
 /// The fused pose, 448 bytes. Guidance reads it in place in shared memory.

@@ -42,6 +42,7 @@ pub struct FusionConfig {
     pub mag: MagConfig,
     pub wheel: WheelConfig,
     pub status: StatusConfig,
+    pub consistency: ConsistencyConfig,
 }
 
 impl Default for FusionConfig {
@@ -60,6 +61,7 @@ impl Default for FusionConfig {
             mag: MagConfig::default(),
             wheel: WheelConfig::default(),
             status: StatusConfig::default(),
+            consistency: ConsistencyConfig::default(),
         }
     }
 }
@@ -295,6 +297,9 @@ pub struct FlowConfig {
     pub gyro_gate_sd: f64,
     /// L3GD20 at ±250 °/s.
     pub max_yaw_rate_rps: f64,
+    /// Velocity noise adapted to the innovations (texture, light, height the quality map
+    /// does not see).
+    pub adaptive: AdaptiveConfig,
 }
 
 impl Default for FlowConfig {
@@ -317,6 +322,12 @@ impl Default for FlowConfig {
             gyro_quantum_rad: 1e-4,
             gyro_gate_sd: 100.0,
             max_yaw_rate_rps: 4.3,
+            adaptive: AdaptiveConfig {
+                enabled: true,
+                window: 50,
+                max_factor: 16.0,
+                correlated: false,
+            },
         }
     }
 }
@@ -356,6 +367,11 @@ pub struct MagConfig {
     pub disturbance_threshold_rad: f64,
     pub disturbance_window_s: f64,
     pub disturbance_max_s: f64,
+    /// Heading noise adapted to the innovations: on uneven ground a level magnetometer's
+    /// heading carries the tilt (no accelerometer to level it), ~3° zero-mean at ±2–3° of
+    /// pitch and roll, far above `heading_noise_rad`. 25 fused headings = 5 s; up to 64×
+    /// the nominal variance (σ 1.15° → 9°).
+    pub adaptive: AdaptiveConfig,
 }
 
 impl Default for MagConfig {
@@ -372,6 +388,12 @@ impl Default for MagConfig {
             disturbance_threshold_rad: 0.026,
             disturbance_window_s: 2.0,
             disturbance_max_s: 30.0,
+            adaptive: AdaptiveConfig {
+                enabled: true,
+                window: 25,
+                max_factor: 64.0,
+                correlated: true,
+            },
         }
     }
 }
@@ -411,6 +433,8 @@ pub struct WheelConfig {
     pub heartbeat_max_bound_mps: f64,
     /// Edge intervals longer than this carry no current speed information.
     pub max_interval_s: f64,
+    /// Speed noise adapted to the innovations (soil, bumps).
+    pub adaptive: AdaptiveConfig,
 }
 
 impl Default for WheelConfig {
@@ -430,6 +454,98 @@ impl Default for WheelConfig {
             max_midpoint_shift_s: 0.1,
             heartbeat_max_bound_mps: 0.3,
             max_interval_s: 1.0,
+            adaptive: AdaptiveConfig {
+                enabled: true,
+                window: 20,
+                max_factor: 16.0,
+                correlated: false,
+            },
+        }
+    }
+}
+
+/// Innovation-based adaptive measurement noise (`aid::consistency::AdaptiveNoise`).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AdaptiveConfig {
+    pub enabled: bool,
+    /// Tested innovations in the window (fused-rate samples, at most 64).
+    pub window: u32,
+    /// Upper bound on the factor applied to the nominal noise variance (the lower bound is 1:
+    /// the nominal noise is what the sensor delivers at its best).
+    pub max_factor: f64,
+    /// The noise may be correlated between fused samples (tilt on bumps): the factor also
+    /// covers the innovations' lag-1 autocorrelation.
+    pub correlated: bool,
+}
+
+impl Default for AdaptiveConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            window: 25,
+            max_factor: 16.0,
+            correlated: false,
+        }
+    }
+}
+
+/// Cross-source speed consistency (`aid::consistency::SpeedMonitor`).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ConsistencyConfig {
+    pub enabled: bool,
+    /// Cross-check period (s) on the filter's time.
+    pub tick_s: f64,
+    /// Comparisons older than this leave a pair's window (s).
+    pub window_s: f64,
+    /// A pair needs this many comparisons in its window before it says anything.
+    pub min_comparisons: u32,
+    /// One-signed test: |Σd|/√n above this is a persistent offset (z; 3.3 is 99.9 %, more
+    /// because readings a tick apart are not independent).
+    pub one_sided_z: f64,
+    /// Consecutive ticks a source must be the odd one out before it is isolated.
+    pub isolate_ticks: u32,
+    /// An isolated source is used again after its pairs agreed for this long (s).
+    pub release_s: f64,
+    /// Flow readings bit-identical this long while another source moves: frozen (s).
+    pub frozen_s: f64,
+    /// "Moves": a trusted source's speed at least this (m/s).
+    pub moving_speed_mps: f64,
+    /// The conflict flag and inflation stay this long after the last conflicting tick (s).
+    pub conflict_hold_s: f64,
+    /// Tolerances added to each reading's own variance: a relative one (scale factors not yet
+    /// calibrated: flow ±2 % per unit, wheel radius on soil), a floor, and the speed change
+    /// allowed between two readings' times (m/s²).
+    pub relative_tolerance: f64,
+    pub speed_floor_mps: f64,
+    pub accel_tolerance_mps2: f64,
+    /// A reading is fresh for a tick while younger than this (s): flow is fused at 50 Hz,
+    /// the wheel reports an edge every ~0.1 s at row speed, GNSS at 5 Hz.
+    pub flow_max_age_s: f64,
+    pub wheel_max_age_s: f64,
+    pub gnss_max_age_s: f64,
+}
+
+impl Default for ConsistencyConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            tick_s: 0.1,
+            window_s: 2.0,
+            min_comparisons: 3,
+            one_sided_z: 4.0,
+            isolate_ticks: 2,
+            release_s: 3.0,
+            frozen_s: 0.1,
+            moving_speed_mps: 0.2,
+            conflict_hold_s: 1.0,
+            relative_tolerance: 0.03,
+            speed_floor_mps: 0.01,
+            accel_tolerance_mps2: 1.0,
+            flow_max_age_s: 0.1,
+            wheel_max_age_s: 0.3,
+            gnss_max_age_s: 0.3,
         }
     }
 }
@@ -751,6 +867,73 @@ impl FusionConfig {
             return bad(
                 "wheel.max_midpoint_shift_s",
                 "must be >= 0 and shorter than the horizon",
+            );
+        }
+        for (k, a) in [
+            ("flow.adaptive", &self.flow.adaptive),
+            ("mag.adaptive", &self.mag.adaptive),
+            ("wheel.adaptive", &self.wheel.adaptive),
+        ] {
+            if !(1..=crate::aid::consistency::ADAPTIVE_CAP as u32).contains(&a.window) {
+                return bad(
+                    match k {
+                        "flow.adaptive" => "flow.adaptive.window",
+                        "mag.adaptive" => "mag.adaptive.window",
+                        _ => "wheel.adaptive.window",
+                    },
+                    "must be within 1..=64",
+                );
+            }
+            if !(a.max_factor.is_finite() && a.max_factor >= 1.0) {
+                return bad(
+                    match k {
+                        "flow.adaptive" => "flow.adaptive.max_factor",
+                        "mag.adaptive" => "mag.adaptive.max_factor",
+                        _ => "wheel.adaptive.max_factor",
+                    },
+                    "must be >= 1",
+                );
+            }
+        }
+        let c = &self.consistency;
+        for (k, v) in [
+            ("consistency.tick_s", c.tick_s),
+            ("consistency.window_s", c.window_s),
+            ("consistency.one_sided_z", c.one_sided_z),
+            ("consistency.release_s", c.release_s),
+            ("consistency.frozen_s", c.frozen_s),
+            ("consistency.moving_speed_mps", c.moving_speed_mps),
+            ("consistency.flow_max_age_s", c.flow_max_age_s),
+            ("consistency.wheel_max_age_s", c.wheel_max_age_s),
+            ("consistency.gnss_max_age_s", c.gnss_max_age_s),
+        ] {
+            if !pos(v) {
+                return bad(k, "must be > 0");
+            }
+        }
+        for (k, v) in [
+            ("consistency.conflict_hold_s", c.conflict_hold_s),
+            ("consistency.relative_tolerance", c.relative_tolerance),
+            ("consistency.speed_floor_mps", c.speed_floor_mps),
+            ("consistency.accel_tolerance_mps2", c.accel_tolerance_mps2),
+        ] {
+            if !nonneg(v) {
+                return bad(k, "must be >= 0");
+            }
+        }
+        if c.min_comparisons == 0
+            || c.min_comparisons as usize > crate::aid::consistency::PAIR_WINDOW_CAP
+        {
+            return bad("consistency.min_comparisons", "must be within 1..=32");
+        }
+        if c.isolate_ticks == 0 {
+            return bad("consistency.isolate_ticks", "must be >= 1");
+        }
+        // A pair compared every tick must fit its window in the fixed buffer.
+        if c.window_s / c.tick_s > crate::aid::consistency::PAIR_WINDOW_CAP as f64 {
+            return bad(
+                "consistency.window_s",
+                "must be at most 32 ticks (consistency.tick_s)",
             );
         }
         let s = &self.status;

@@ -5,6 +5,7 @@
 //! never at step times, so the delayed state after consuming a set of measurements does not
 //! depend on when the steps happened: the same inputs give the same state, bit for bit.
 
+use crate::aid::consistency::{SpeedMonitor, SpeedSource};
 use crate::aid::flow::FlowAid;
 use crate::aid::gnss::GnssAid;
 use crate::aid::mag::MagAid;
@@ -50,6 +51,8 @@ pub struct DelayedFilter {
     pub flow: FlowAid,
     pub mag: MagAid,
     pub wheel: WheelAid,
+    /// Cross-source speed consistency: isolation and conflict.
+    pub consistency: SpeedMonitor,
     /// Change of [x, y, ψ] made by updates since the last [`DelayedFilter::take_correction`].
     correction: [f64; 3],
     /// Position resets since the last take (their jump is reported, not smoothed).
@@ -123,6 +126,7 @@ impl DelayedFilter {
             flow: FlowAid::new(&cfg.flow),
             mag: MagAid::new(&cfg.mag),
             wheel: WheelAid::new(&cfg.wheel),
+            consistency: SpeedMonitor::new(&cfg.consistency),
             correction: [0.0; 3],
             reset_happened: false,
             cov_resets: 0,
@@ -252,7 +256,17 @@ impl DelayedFilter {
             MeasurementKind::Flow(f) => {
                 if self.initialised {
                     let obs = self.scales_observable(t);
+                    self.flow.isolated = self.consistency.is_isolated(SpeedSource::Flow);
+                    self.flow.gyro_isolated = self.consistency.gyro_frozen;
+                    self.flow.extra_var = self.consistency.conflict_var(t);
+                    if crate::aid::flow::check_flow(self.flow.config(), f).is_ok() {
+                        self.consistency
+                            .observe_flow_raw(t, f.velocity_body_mps, f.yaw_rate_rps);
+                    }
                     let d = self.flow.process(&mut self.ekf, f, t, obs);
+                    if let Some((tw, v, var)) = self.flow.witness.take() {
+                        self.consistency.observe(SpeedSource::Flow, tw, v, var);
+                    }
                     self.add_correction(d);
                     self.remember_flow(t, f);
                 } else {
@@ -273,7 +287,12 @@ impl DelayedFilter {
                 if self.initialised {
                     let speed_ref = self.speed_ref(t);
                     let obs = self.scales_observable(t);
+                    self.wheel.isolated = self.consistency.is_isolated(SpeedSource::Wheel);
+                    self.wheel.extra_var = self.consistency.conflict_var(t);
                     let d = self.wheel.process(&mut self.ekf, wm, t, speed_ref, obs);
+                    if let Some((tw, v, var)) = self.wheel.witness.take() {
+                        self.consistency.observe(SpeedSource::Wheel, tw, v, var);
+                    }
                     self.add_correction(d);
                 } else {
                     self.wheel.record.unusable(Unusable::NotInitialised, 1);
@@ -281,6 +300,33 @@ impl DelayedFilter {
             }
         }
         if self.faults() != faults_before {
+            self.numerical_fault();
+        }
+        if self.initialised {
+            self.cross_check(t);
+        }
+    }
+
+    /// Runs the speed cross-check and acts on it: an isolated source's pull on the speed and
+    /// position is covered by inflating their variances (so that the good sources, GNSS
+    /// included, are accepted again instead of gated out); a conflict keeps the speed
+    /// variance at least half the disagreement.
+    fn cross_check(&mut self, t: i64) {
+        let r = self.consistency.tick(t);
+        let before = self.ekf.p;
+        if let Some((_, consensus, since_s)) = r.newly_isolated {
+            let dv = self.ekf.x[V] - consensus;
+            self.ekf.p[(V, V)] += dv * dv;
+            let dp = dv * since_s;
+            self.ekf.p[(PX, PX)] += dp * dp;
+            self.ekf.p[(PY, PY)] += dp * dp;
+        }
+        if r.conflict_delta_mps > 0.0 {
+            let h = 0.5 * r.conflict_delta_mps;
+            let p = &mut self.ekf.p[(V, V)];
+            *p = p.max(h * h);
+        }
+        if self.ekf.p != before && self.ekf.condition().is_err() {
             self.numerical_fault();
         }
     }
@@ -297,7 +343,11 @@ impl DelayedFilter {
         let fresh = |r: Option<(i64, f64)>, max_ns: i64| {
             r.filter(|(tr, _)| t_ns - tr <= max_ns).map(|(_, v)| v)
         };
-        fresh(self.flow.speed_ref, 200_000_000).or(fresh(self.gnss_speed_ref, 500_000_000))
+        let flow = fresh(self.flow.speed_ref, 200_000_000)
+            .filter(|_| !self.consistency.is_isolated(SpeedSource::Flow));
+        let gnss = fresh(self.gnss_speed_ref, 500_000_000)
+            .filter(|_| !self.consistency.is_isolated(SpeedSource::Gnss));
+        flow.or(gnss)
     }
 
     fn process_gnss(&mut self, g: &GnssMeas, t: i64) {
@@ -336,6 +386,19 @@ impl DelayedFilter {
                 self.t_last_abs_fix_ns = t;
             }
             R::NotNeeded | R::Rejected | R::Fault => {}
+        }
+        // The receiver's own forward speed, fused or not: the monitor's GNSS witness.
+        if let Some(ve) = g.vel_en_mps
+            && g.gnss_fix_ok
+        {
+            let (s, c) = sin_cos(self.ekf.x[PSI]);
+            let ly = self.gnss.lever_arm_m()[1];
+            let fwd = c * ve[0] + s * ve[1] + self.ekf.x[W] * ly;
+            self.consistency
+                .observe(SpeedSource::Gnss, t, fwd, g.s_acc_mps * g.s_acc_mps);
+        }
+        if self.consistency.is_isolated(SpeedSource::Gnss) {
+            return;
         }
         if let Some(d) = self.gnss.fuse_velocity(&mut self.ekf, g, t) {
             self.add_correction(d);
@@ -436,6 +499,17 @@ impl DelayedFilter {
             gyro: self.flow.gyro,
             mag: self.mag.record,
             wheel: self.wheel.record,
+        }
+    }
+
+    /// The sensor's speed is isolated by the consistency monitor (the magnetometer has no
+    /// speed; GNSS only its velocity).
+    pub fn is_isolated(&self, s: Sensor) -> bool {
+        match s {
+            Sensor::Gnss => self.consistency.is_isolated(SpeedSource::Gnss),
+            Sensor::Flow => self.consistency.is_isolated(SpeedSource::Flow),
+            Sensor::Wheel => self.consistency.is_isolated(SpeedSource::Wheel),
+            Sensor::Mag => false,
         }
     }
 

@@ -77,6 +77,21 @@ use predictor::OutputPredictor;
 use state::{Mat9, Vec9};
 use validate::StreamTracker;
 
+/// The consistency monitor's view (`aid::consistency`), for health and benchmarks.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ConsistencyReport {
+    /// Per speed source (flow, wheel, GNSS velocity): isolated now, and how often it was.
+    pub isolated: [bool; 3],
+    pub isolations: [u32; 3],
+    /// The flow reads bit-identical values while another source moves.
+    pub flow_frozen: bool,
+    /// Conflict episodes, and whether one is on.
+    pub conflicts: u32,
+    pub in_conflict: bool,
+    /// Adaptive noise factor on the nominal variance: flow, wheel, magnetometer.
+    pub noise_factor: [f64; 3],
+}
+
 /// What triggered a step.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Trigger {
@@ -216,9 +231,32 @@ impl Fusion {
         self.was_initialised = self.filter.initialised;
         let t_out = t_now_ns.max(self.filter.ekf.t_ns);
         let mut out = if self.filter.initialised {
-            let recent = self.filter.recent_flow().map(|(t, m)| (*t, m));
+            // An isolated flow does not drive the output either (the delayed state's speed
+            // and yaw rate are then held over the horizon), nor does a sample whose speed the
+            // delayed state cannot explain (a sensor that froze a moment ago).
+            let flow_isolated = self.filter.is_isolated(Sensor::Flow);
+            let (x, p, t_state) = (&self.filter.ekf.x, &self.filter.ekf.p, self.filter.ekf.t_ns);
+            let flow_cfg = self.filter.flow.config();
+            let accel = self.config.consistency.accel_tolerance_mps2;
+            let usable = |t: i64, m: &FlowMeas| {
+                !flow_isolated
+                    && aid::flow::plausible_for_output(
+                        flow_cfg,
+                        m,
+                        x[state::KF],
+                        x[state::V],
+                        p[(state::V, state::V)],
+                        (t - t_state) as f64 * 1e-9,
+                        accel,
+                    )
+            };
+            let recent = self
+                .filter
+                .recent_flow()
+                .map(|(t, m)| (*t, m))
+                .filter(|(t, m)| usable(*t, m));
             let buffered = self.buffer.iter().filter_map(|e| match &e.m.kind {
-                MeasurementKind::Flow(f) => Some((e.t_fuse_ns, f)),
+                MeasurementKind::Flow(f) if usable(e.t_fuse_ns, f) => Some((e.t_fuse_ns, f)),
                 _ => None,
             });
             let pose = self.predictor.predict(
@@ -276,6 +314,8 @@ impl Fusion {
                 flags::SOURCE_ABSENT
             } else if t_now_ns.saturating_sub(self.last_seen_ns[i]) > self.lost_ns[i] {
                 flags::SOURCE_LOST
+            } else if f.is_isolated(sensor) {
+                flags::SOURCE_ISOLATED
             } else if f.initialised && r.contributing(t_state, self.contrib_ns[i]) {
                 flags::SOURCE_OK
             } else {
@@ -315,6 +355,9 @@ impl Fusion {
         if f.yaw_observed {
             s.flags |= flags::MODE_YAW_ALIGNED;
         }
+        if f.consistency.in_conflict(t_state) {
+            s.flags |= flags::INTEGRITY_CONFLICT;
+        }
         let motion_aided =
             s.flags & (flags::CONTRIB_FLOW | flags::CONTRIB_WHEEL | flags::CONTRIB_GNSS_POS) != 0;
         if motion_aided && out.sigma_xy_m() <= self.config.status.valid_max_sigma_xy_m {
@@ -340,6 +383,24 @@ impl Fusion {
     pub fn delayed_state(&self) -> Option<(Vec9, Mat9, i64)> {
         let e = &self.filter.ekf;
         self.filter.initialised.then_some((e.x, e.p, e.t_ns))
+    }
+
+    /// Cross-source consistency and adaptive noise, for health reports.
+    pub fn consistency(&self) -> ConsistencyReport {
+        let f = &self.filter;
+        let m = &f.consistency;
+        ConsistencyReport {
+            isolated: m.isolated,
+            isolations: m.isolations,
+            flow_frozen: m.flow_frozen,
+            conflicts: m.conflicts,
+            in_conflict: m.in_conflict(f.ekf.t_ns),
+            noise_factor: [
+                f.flow.noise_factor(),
+                f.wheel.noise_factor(),
+                f.mag.noise_factor(),
+            ],
+        }
     }
 
     /// Slip rejections of the wheel (a subset of its `rejected` count).

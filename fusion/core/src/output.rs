@@ -16,11 +16,16 @@ pub mod flags {
     pub const MODE_OUTPUT_VALID: u32 = 1 << 10;
     pub const MODE_TIMER_TICK: u32 = 1 << 11;
     pub const MODE_AT_REST: u32 = 1 << 12;
+    /// Speed sources disagree and none could be isolated: the speed covariance is inflated
+    /// to cover the disagreement, and the pose cannot be vouched for.
+    pub const INTEGRITY_CONFLICT: u32 = 1 << 20;
 
     pub const SOURCE_ABSENT: u8 = 0;
     pub const SOURCE_OK: u8 = 1;
     pub const SOURCE_LOST: u8 = 2;
     pub const SOURCE_REJECTING: u8 = 3;
+    /// Arriving, but disagreeing with the other sources: isolated, not fused.
+    pub const SOURCE_ISOLATED: u8 = 4;
 }
 
 /// Per-source and whole-filter status (after PX4 EKF2's control / fault / innovation status).

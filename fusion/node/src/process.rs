@@ -399,6 +399,20 @@ fn fill_health(
         health.set_counter(&format!("{name}_rejected"), a.rejected as i64);
         health.set_counter(&format!("{name}_unusable"), a.unusable as i64);
     }
+    // Cross-source consistency (whether a source is isolated now is its `source_state` on the
+    // pose): isolation and conflict episodes, frozen flow, adaptive noise factors (× 1000).
+    let c = runner.consistency();
+    for (i, name) in ["flow", "wheel", "gnss_vel"].iter().enumerate() {
+        health.set_counter(&format!("{name}_isolations"), i64::from(c.isolations[i]));
+    }
+    health.set_counter("flow_frozen", i64::from(c.flow_frozen));
+    health.set_counter("speed_conflicts", i64::from(c.conflicts));
+    for (i, name) in ["flow", "wheel", "mag"].iter().enumerate() {
+        health.set_counter(
+            &format!("{name}_noise_factor_milli"),
+            (c.noise_factor[i] * 1000.0) as i64,
+        );
+    }
     let (restarts, buffered) = runner.restarts_and_buffered();
     health.set_counter("filter_restarts", restarts as i64);
     health.set_counter("inputs_buffered", buffered as i64);

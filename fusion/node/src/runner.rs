@@ -93,6 +93,11 @@ impl FusionRunner {
         self.core.aid_records()
     }
 
+    /// Cross-source consistency and adaptive noise, for health.
+    pub fn consistency(&self) -> agriloc_fusion::ConsistencyReport {
+        self.core.consistency()
+    }
+
     /// Filter restarts (re-initialisations) and inputs waiting on the horizon, for health.
     pub fn restarts_and_buffered(&self) -> (u32, usize) {
         (self.core.restarts(), self.core.buffered())
@@ -174,6 +179,7 @@ mod tests {
             (core::MODE_OUTPUT_VALID, shm::MODE_OUTPUT_VALID),
             (core::MODE_TIMER_TICK, shm::MODE_TIMER_TICK),
             (core::MODE_AT_REST, shm::MODE_AT_REST),
+            (core::INTEGRITY_CONFLICT, shm::INTEGRITY_CONFLICT),
         ] {
             assert_eq!(a, b);
         }
@@ -182,6 +188,7 @@ mod tests {
             (core::SOURCE_OK, shm::SOURCE_OK),
             (core::SOURCE_LOST, shm::SOURCE_LOST),
             (core::SOURCE_REJECTING, shm::SOURCE_REJECTING),
+            (core::SOURCE_ISOLATED, shm::SOURCE_ISOLATED),
         ] {
             assert_eq!(a, b);
         }

@@ -14,6 +14,7 @@
 //! * Without GNSS speed information the scale and the position are consider states in the
 //!   velocity update (see `fuse_flow`).
 
+use crate::aid::consistency::AdaptiveNoise;
 use crate::aid::{AidRecord, Outcome, Unusable, fuse_scalar, row};
 use crate::config::FlowConfig;
 use crate::ekf::{Ekf, NumericalFault};
@@ -113,6 +114,17 @@ pub struct FlowAid {
     /// Reference-point speed from the last fused flow measurement (time, m/s), the wheel's
     /// slip reference.
     pub speed_ref: Option<(i64, f64)>,
+    /// The reference-point speed this sensor reads (time, m/s, variance), fused or not: the
+    /// consistency monitor's flow witness.
+    pub witness: Option<(i64, f64, f64)>,
+    /// Set by the consistency monitor: the velocity disagrees with the other sources and
+    /// is not fused (the gyro is unaffected).
+    pub isolated: bool,
+    /// Extra velocity variance while the sources conflict (m²/s²).
+    pub extra_var: f64,
+    /// Set by the consistency monitor when the whole frame is frozen (gyro included).
+    pub gyro_isolated: bool,
+    adaptive: AdaptiveNoise,
 }
 
 impl FlowAid {
@@ -124,6 +136,11 @@ impl FlowAid {
             flow_acc: Accumulator::default(),
             gyro_acc: Accumulator::default(),
             speed_ref: None,
+            witness: None,
+            isolated: false,
+            extra_var: 0.0,
+            gyro_isolated: false,
+            adaptive: AdaptiveNoise::new(&cfg.adaptive),
         }
     }
 
@@ -155,6 +172,10 @@ impl FlowAid {
             return [0.0; 3];
         }
         match check_gyro(&self.cfg, m) {
+            Ok(()) if self.gyro_isolated => {
+                self.gyro_acc = Accumulator::default();
+                self.gyro.rejected(t_ns, Outcome::Isolated, 1);
+            }
             Ok(()) => {
                 let t = m.integration_s;
                 let white = self.cfg.gyro_noise_rps * window_noise_factor(&self.cfg, t);
@@ -230,8 +251,23 @@ impl FlowAid {
         ([k * vs[0], k * vs[1]], hx, hy)
     }
 
+    /// The factor the innovations put on the nominal velocity noise variance.
+    pub fn noise_factor(&self) -> f64 {
+        self.adaptive.factor()
+    }
+
     fn fuse_flow(&mut self, ekf: &mut Ekf, t_ns: i64, scale_observable: bool) {
-        let (z, r, n) = self.flow_acc.take();
+        let (z, r_nominal, n) = self.flow_acc.take();
+        let [_, ry] = self.cfg.position_m;
+        let k = ekf.x[KF];
+        let speed = z[0] / k + ekf.x[W] * ry;
+        let scale_sd = libm::sqrt(ekf.p[(KF, KF)].max(0.0)) / k;
+        self.witness = Some((
+            t_ns,
+            speed,
+            r_nominal * self.adaptive.factor() / (k * k) + (speed * scale_sd) * (speed * scale_sd),
+        ));
+        let r = r_nominal * self.adaptive.factor() + self.extra_var;
         let (h, hx, hy) = self.model(ekf);
         let nu = [z[0] - h[0], z[1] - h[1]];
         let sx = ekf.innovation_variance(&hx, r);
@@ -239,6 +275,12 @@ impl FlowAid {
         let g2 = self.cfg.gate_sd * self.cfg.gate_sd;
         let ratio = (nu[0] * nu[0] / (g2 * sx)).max(nu[1] * nu[1] / (g2 * sy));
         self.flow.tested(t_ns, z, [r, r], nu, [sx, sy], ratio);
+        if self.isolated {
+            self.flow.rejected(t_ns, Outcome::Isolated, n);
+            return;
+        }
+        self.adaptive.add(nu[0], sx - r, r_nominal);
+        self.adaptive.add(nu[1], sy - r, r_nominal);
         if !(ratio <= 1.0) {
             // Either axis failing rejects both (PX4).
             self.flow.rejected(t_ns, Outcome::Gate, n);
@@ -258,7 +300,6 @@ impl FlowAid {
         match fused {
             Ok(()) => {
                 self.flow.fused(t_ns, n);
-                let [_, ry] = self.cfg.position_m;
                 self.speed_ref = Some((t_ns, z[0] / ekf.x[KF] + ekf.x[W] * ry));
             }
             Err(NumericalFault) => self.flow.fault(),
@@ -288,6 +329,27 @@ pub fn sample_motion(
         m.velocity_body_mps[0] / k_f + w_for_arm * cfg.position_m[1]
     });
     (v, w)
+}
+
+/// Whether a not-yet-fused flow sample may drive the output predictor: its speed within
+/// 4 SD of the delayed state's speed, plus what an acceleration of `accel_mps2` changes over
+/// `dt_s`. A sensor that freezes or lies would otherwise move the published pose before the
+/// filter (200 ms behind) has seen a single one of its samples.
+pub fn plausible_for_output(
+    cfg: &FlowConfig,
+    m: &FlowMeas,
+    k_f: f64,
+    v_state: f64,
+    var_v: f64,
+    dt_s: f64,
+    accel_mps2: f64,
+) -> bool {
+    let Ok(sigma) = check_flow(cfg, m) else {
+        return true; // not used for speed by the predictor anyway
+    };
+    let v = m.velocity_body_mps[0] / k_f;
+    let bound = 4.0 * libm::sqrt(var_v.max(0.0) + sigma * sigma) + accel_mps2 * dt_s.abs();
+    (v - v_state).abs() <= bound
 }
 
 #[cfg(test)]

@@ -14,6 +14,7 @@
 
 use core::f64::consts::FRAC_PI_2;
 
+use crate::aid::consistency::AdaptiveNoise;
 use crate::aid::{AidRecord, Outcome, Unusable, fuse_scalar, row};
 use crate::config::MagConfig;
 use crate::ekf::{Ekf, NumericalFault};
@@ -58,6 +59,8 @@ pub struct MagAid {
     sum_dt_ns: i64,
     /// The last heading seen (for initialisation).
     pub candidate: Option<HeadingCandidate>,
+    /// Heading noise from the innovations: tilt on uneven ground (see `MagConfig::adaptive`).
+    adaptive: AdaptiveNoise,
 }
 
 impl MagAid {
@@ -78,6 +81,7 @@ impl MagAid {
             t_first_ns: 0,
             sum_dt_ns: 0,
             candidate: None,
+            adaptive: AdaptiveNoise::new(&cfg.adaptive),
         }
     }
 
@@ -144,15 +148,23 @@ impl MagAid {
         // Age of the mean sample time relative to the state.
         let age_s = (t_ns - self.t_first_ns) as f64 * 1e-9 - self.sum_dt_ns as f64 * 1e-9 / nf;
         let psi_then = ekf.x[PSI] - ekf.x[W] * age_s;
-        if self.disturbance(wrap_pi(z - psi_then), t_ns) {
-            self.record.unusable(Unusable::Disturbance, n);
-            return [0.0; 3];
-        }
         let h = row(&[(PSI, 1.0), (W, -age_s), (BPSI, 1.0)]);
         let predicted = psi_then + ekf.x[BPSI];
         let nu = wrap_pi(z - predicted);
-        let r = self.cfg.heading_noise_rad * self.cfg.heading_noise_rad;
+        let r_nominal = self.cfg.heading_noise_rad * self.cfg.heading_noise_rad;
+        let r = r_nominal * self.adaptive.factor();
         let s = ekf.innovation_variance(&h, r);
+        // Every usable heading feeds the noise estimate, disturbed or not: tilt noise on
+        // bumps would otherwise look like a disturbance and never be learnt.
+        self.adaptive.add(nu, s - r, r_nominal);
+        // The detector compares two headings 2 s apart: its threshold must stay above their
+        // noise (√2 σ, 3 SD), up to 4× the configured one.
+        let thr = self.cfg.disturbance_threshold_rad;
+        let thr = (3.0 * libm::sqrt(2.0 * r)).clamp(thr, 4.0 * thr);
+        if self.disturbance(wrap_pi(z - psi_then), t_ns, thr) {
+            self.record.unusable(Unusable::Disturbance, n);
+            return [0.0; 3];
+        }
         let g = self.cfg.gate_sd;
         let ratio = nu * nu / (g * g * s);
         self.record
@@ -175,6 +187,11 @@ impl MagAid {
 }
 
 impl MagAid {
+    /// The factor the innovations put on the nominal heading noise variance.
+    pub fn noise_factor(&self) -> f64 {
+        self.adaptive.factor()
+    }
+
     fn push_history(&mut self, t_ns: i64, d: f64) {
         self.history[self.history_head] = (t_ns, d);
         self.history_head = (self.history_head + 1) % HISTORY;
@@ -192,8 +209,7 @@ impl MagAid {
 
     /// Updates the disturbance detector with the difference `d` = magnetic − filter heading;
     /// true while the magnetometer is disturbed.
-    fn disturbance(&mut self, d: f64, t_ns: i64) -> bool {
-        let thr = self.cfg.disturbance_threshold_rad;
+    fn disturbance(&mut self, d: f64, t_ns: i64, thr: f64) -> bool {
         if let Some((since, d_before)) = self.disturbed {
             let back = wrap_pi(d - d_before).abs() <= thr;
             if !back && t_ns - since <= self.max_disturbed_ns {
@@ -305,7 +321,7 @@ mod tests {
                 0.0
             };
             let d = 0.01 + ramp;
-            flagged.push(a.disturbance(d, t));
+            flagged.push(a.disturbance(d, t, cfg.disturbance_threshold_rad));
         }
         let first = flagged.iter().position(|&f| f).unwrap();
         // 1.5° after the onset at 1°/s, inside the 2 s window: ≈ 1.6 s after 5 s.
@@ -321,7 +337,12 @@ mod tests {
         assert_eq!(a.disturbances, 1);
         // A slow drift (gyro-bias-like, 0.1°/s) is never a disturbance.
         let mut b = MagAid::new(&cfg);
-        assert!((0..200).all(|k| !b.disturbance((0.1 * k as f64 * 0.2).to_radians(), k * period)));
+        let thr = cfg.disturbance_threshold_rad;
+        assert!((0..200).all(|k| !b.disturbance(
+            (0.1 * k as f64 * 0.2).to_radians(),
+            k * period,
+            thr
+        )));
     }
 
     #[test]

@@ -5,6 +5,7 @@
 //! as a whole on the prior, then fused as sequential scalars with the model re-evaluated in
 //! between (exact for the linear parts, PX4's treatment of flow Y for the rest).
 
+pub mod consistency;
 pub mod flow;
 pub mod gnss;
 pub mod mag;
@@ -110,6 +111,8 @@ pub enum Outcome {
     Plausibility,
     /// Wheel slip ratio against the flow / GNSS speed.
     Slip,
+    /// The source disagrees with the others and is isolated (`aid::consistency`).
+    Isolated,
     Unusable(Unusable),
     /// The update was refused by the covariance checks.
     Fault,

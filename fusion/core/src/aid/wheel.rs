@@ -11,6 +11,7 @@
 //!   as a speed uniform in [0, bound] while the bound is tight.
 //! * Hall pulses carry no direction: the model uses |·|.
 
+use crate::aid::consistency::AdaptiveNoise;
 use crate::aid::{AidRecord, Outcome, Unusable, fuse_scalar, row};
 use crate::config::WheelConfig;
 use crate::ekf::{Ekf, NumericalFault};
@@ -23,6 +24,16 @@ pub struct WheelAid {
     pub record: AidRecord,
     /// Slip rejections (a subset of `record.rejected`).
     pub slip_rejections: u32,
+    /// The reference-point speed this wheel reads (time, m/s, variance), fused or not: the
+    /// consistency monitor's wheel witness.
+    pub witness: Option<(i64, f64, f64)>,
+    /// Set by the consistency monitor: the wheel disagrees with the others, not fused.
+    pub isolated: bool,
+    /// Extra variance while the sources conflict (m²/s²). The slip test stays: with two
+    /// sources that disagree and no third, the flow (which reads the ground, not the wheel's
+    /// grip) stays the reference, and the conflict inflation keeps the speed honest.
+    pub extra_var: f64,
+    adaptive: AdaptiveNoise,
 }
 
 impl WheelAid {
@@ -31,6 +42,10 @@ impl WheelAid {
             cfg: cfg.clone(),
             record: AidRecord::default(),
             slip_rejections: 0,
+            witness: None,
+            isolated: false,
+            extra_var: 0.0,
+            adaptive: AdaptiveNoise::new(&cfg.adaptive),
         }
     }
 
@@ -70,10 +85,30 @@ impl WheelAid {
         };
         let y = self.cfg.lateral_m;
         let (v, w, k) = (ekf.x[V], ekf.x[W], ekf.x[KW]);
+        // The wheel's own reading of the reference-point speed (forward motion assumed:
+        // Hall pulses carry no direction).
+        let scale_sd = libm::sqrt(ekf.p[(KW, KW)].max(0.0)) / k;
+        let speed = z / k + w * y;
+        self.witness = Some((
+            t_ns,
+            speed,
+            r / (k * k) + (speed * scale_sd) * (speed * scale_sd),
+        ));
+        let r_nominal = r;
+        if !heartbeat {
+            r = r * self.adaptive.factor() + self.extra_var;
+        }
         let vw = v - w * y;
         let sgn = if vw >= 0.0 { 1.0 } else { -1.0 };
         let h = row(&[(V, sgn * k), (W, -sgn * k * y), (KW, sgn * vw)]);
         let nu = z - sgn * k * vw;
+        if self.isolated {
+            let s = ekf.innovation_variance(&h, r);
+            self.record
+                .tested(t_ns, [z, 0.0], [r, 0.0], [nu, 0.0], [s, 0.0], f64::INFINITY);
+            self.record.rejected(t_ns, Outcome::Isolated, 1);
+            return [0.0; 3];
+        }
         if !heartbeat && let Some(v_ref) = speed_ref {
             let v_ref_w = (v_ref - w * y).abs();
             let slip = (z / k - v_ref_w).abs() / v_ref_w.max(self.cfg.slip_min_ref_speed_mps);
@@ -95,6 +130,9 @@ impl WheelAid {
             }
         }
         let s = ekf.innovation_variance(&h, r);
+        if !heartbeat {
+            self.adaptive.add(nu, s - r, r_nominal);
+        }
         let ratio = nu * nu / (self.cfg.gate_nis * s);
         self.record
             .tested(t_ns, [z, 0.0], [r, 0.0], [nu, 0.0], [s, 0.0], ratio);
@@ -114,6 +152,13 @@ impl WheelAid {
             ekf.x[PY] - before[1],
             wrap_pi(ekf.x[PSI] - before[2]),
         ]
+    }
+}
+
+impl WheelAid {
+    /// The factor the innovations put on the nominal speed noise variance.
+    pub fn noise_factor(&self) -> f64 {
+        self.adaptive.factor()
     }
 }
 
