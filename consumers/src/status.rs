@@ -252,6 +252,7 @@ fn source_state_name(s: u8) -> &'static str {
         FusionStatus::SOURCE_OK => "ok",
         FusionStatus::SOURCE_LOST => "LOST",
         FusionStatus::SOURCE_REJECTING => "REJECTING",
+        FusionStatus::SOURCE_ISOLATED => "ISOLATED",
         _ => "?",
     }
 }
