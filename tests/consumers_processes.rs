@@ -107,7 +107,14 @@ fn consumer_processes_log_guide_evaluate_and_stop_cleanly() {
         p.t_trigger_meas_ns = t;
         p.x_m = x;
         p.y_m = 5.02;
-        p.status.flags = FusionStatus::MODE_OUTPUT_VALID | FusionStatus::CONTRIB_FLOW;
+        p.status.flags = FusionStatus::MODE_OUTPUT_VALID
+            | FusionStatus::INTEGRITY_OK
+            | FusionStatus::INTEGRITY_RTK_TRUSTED
+            | FusionStatus::CONTRIB_FLOW;
+        // σ 1 cm, PL 10 cm: the 2 cm error is neither misleading nor outside the ellipse.
+        p.cov[0] = 1e-4;
+        p.cov[6] = 1e-4;
+        p.hpl_m = 0.10;
         let sent = pose_pub.publish(&p).unwrap();
         p.header.seq = sent.seq;
         p.header.t_pub_ns = sent.t_pub_ns;
@@ -151,6 +158,20 @@ fn consumer_processes_log_guide_evaluate_and_stop_cleanly() {
     assert_eq!(counter(&board, Role::Guidance, "xte_mm"), Some(20));
     assert_eq!(counter(&board, Role::Guidance, "heading_err_mdeg"), Some(0));
     assert_eq!(counter(&board, Role::Guidance, "gaps"), Some(0));
+    // Status: every pose vouched for, none misleading, PL while RTK fixed 10 cm.
+    assert_eq!(
+        counter(&board, Role::Status, "pose_integrity_ok"),
+        Some(100)
+    );
+    assert_eq!(counter(&board, Role::Status, "pose_misleading"), Some(0));
+    assert_eq!(
+        counter(&board, Role::Status, "pose_outside_ellipse_999"),
+        Some(0)
+    );
+    assert_eq!(
+        counter(&board, Role::Status, "pl_rtk_fixed_max_um"),
+        Some(100_000)
+    );
     // Guidance's loop does not allocate once connected (the binary installs the counting
     // allocator); connecting to the publisher did, inside iceoryx2.
     assert_eq!(counter(&board, Role::Guidance, "loop_allocations"), Some(0));
