@@ -329,7 +329,7 @@ pub fn print_table(rows: &[Value]) {
         "XTE cm",
         "MI",
         "out",
-        "PL fx",
+        "PL95",
         "PLmax"
     );
     for r in rows {
@@ -360,7 +360,7 @@ pub fn print_table(rows: &[Value]) {
             cell(num(r, "xte_rms_m"), 100.0, 2),
             cell(num(r, "misleading_poses"), 1.0, 0),
             cell(num(r, "outside_ellipse_999_poses"), 1.0, 0),
-            cell(num(r, "pl_fixed_mean_m"), 100.0, 2),
+            cell(num(r, "pl_fixed_p95_m"), 100.0, 2),
             cell(num(r, "pl_fixed_max_m"), 100.0, 2),
             rej,
         );
@@ -371,14 +371,14 @@ pub fn print_table(rows: &[Value]) {
          vector over the 7 s after a window without RTK fixed ends (the correction on \
          reacquisition), worst window; step = largest step-to-step change of the error within 7 s \
          after such a window; MI = misleading poses (INTEGRITY_OK, error > PL); out = of \
-         those vouched for, outside their 99.9 % ellipse; PL fx / PLmax = protection level \
-         while RTK fixed ≥ 3 s, mean / max; NEES = % of steps inside the 95 % χ² band; dist % = straight \
+         those vouched for, outside their 99.9 % ellipse; PL95 / PLmax = protection level \
+         while RTK fixed ≥ 3 s, p95 / max; NEES = % of steps inside the 95 % χ² band; dist % = straight \
          runs only; all in cm unless marked)"
     );
 }
 
 /// Metrics summarised over seeds, and whether larger is worse.
-const SUMMARISED: [(&str, bool); 17] = [
+const SUMMARISED: [(&str, bool); 18] = [
     ("ate_rmse_m", true),
     ("ate_rmse_fixed_m", true),
     ("max_err_m", true),
@@ -395,6 +395,7 @@ const SUMMARISED: [(&str, bool); 17] = [
     ("misleading_poses", true),
     ("outside_ellipse_999_poses", true),
     ("pl_fixed_mean_m", true),
+    ("pl_fixed_p95_m", true),
     ("pl_fixed_max_m", true),
 ];
 
@@ -494,7 +495,7 @@ pub fn print_summary(rows: &[Value]) {
         "dist %",
         "DR dist %",
         "MI",
-        "PL fixed cm",
+        "PL p95 cm",
         "PL max cm"
     );
     let pair = |r: &Value, k: &str, scale: f64, prec: usize| match (
@@ -518,7 +519,7 @@ pub fn print_summary(rows: &[Value]) {
             pair(r, "distance_err_pct", 1.0, 3),
             pair(r, "dr_distance_err_pct", 1.0, 3),
             pair(r, "misleading_poses", 1.0, 0),
-            pair(r, "pl_fixed_mean_m", 100.0, 2),
+            pair(r, "pl_fixed_p95_m", 100.0, 2),
             pair(r, "pl_fixed_max_m", 100.0, 2),
         );
     }
@@ -602,6 +603,15 @@ pub fn print_targets(rows: &[Value]) {
             true,
             "",
             1.0,
+        );
+        line(
+            "protection level while RTK fixed, p95",
+            r,
+            "pl_fixed_p95_m",
+            0.10,
+            true,
+            "cm",
+            100.0,
         );
         line(
             "protection level while RTK fixed, max",

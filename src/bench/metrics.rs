@@ -141,10 +141,12 @@ impl Evaluator {
         }
     }
 
+    /// RTK fixed for the last 3 s — of the run: before it started the receiver was not fixed.
     fn settled_fixed(&self, t_s: f64) -> bool {
         let g = &self.ctx.scenario.gnss;
-        (0..=(FIXED_SETTLED_S * 10.0) as u32)
-            .all(|k| g.state_at(t_s - 0.1 * f64::from(k)) == RtkState::Fixed)
+        t_s >= FIXED_SETTLED_S
+            && (0..=(FIXED_SETTLED_S * 10.0) as u32)
+                .all(|k| g.state_at(t_s - 0.1 * f64::from(k)) == RtkState::Fixed)
     }
 
     pub fn observe(&mut self, s: &Sample) {

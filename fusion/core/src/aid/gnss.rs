@@ -69,6 +69,10 @@ pub struct GnssAid {
     window: [[f64; 2]; TRUST_WINDOW],
     window_len: usize,
     window_head: usize,
+    /// Sum of the position corrections this run's own degraded fusions made: added back to
+    /// the innovations the trust check compares, so that pulling the filter towards the fix
+    /// does not read as the fix moving.
+    run_shift: [f64; 2],
     /// Last fusion of a degraded (inflated) fix.
     t_last_degraded_ns: i64,
     /// First epoch of the current disagreement at the fixes' own claim (`i64::MIN`: none).
@@ -100,6 +104,7 @@ impl GnssAid {
             window: [[0.0; 2]; TRUST_WINDOW],
             window_len: 0,
             window_head: 0,
+            run_shift: [0.0; 2],
             t_last_degraded_ns: i64::MIN,
             disagree_since_ns: i64::MIN,
             last_fused_trusted: None,
@@ -123,7 +128,12 @@ impl GnssAid {
     fn end_fixed_run(&mut self) {
         self.fixed_since_ns = i64::MIN;
         self.trusted = false;
+        self.clear_window();
+    }
+
+    fn clear_window(&mut self) {
         self.window_len = 0;
+        self.run_shift = [0.0; 2];
     }
 
     /// Quality checks and carrier class of one epoch, with its position σ; tracks the
@@ -192,7 +202,7 @@ impl GnssAid {
     }
 
     fn remember(&mut self, nu: [f64; 2]) {
-        self.window[self.window_head] = nu;
+        self.window[self.window_head] = [nu[0] + self.run_shift[0], nu[1] + self.run_shift[1]];
         self.window_head = (self.window_head + 1) % TRUST_WINDOW;
         self.window_len = (self.window_len + 1).min(TRUST_WINDOW);
     }
@@ -272,7 +282,7 @@ impl GnssAid {
             if self.trusted && why.is_some() {
                 // A trusted fix the filter cannot follow: the run must earn its trust again.
                 self.trusted = false;
-                self.window_len = 0;
+                self.clear_window();
             }
             self.remember(nu);
             if !self.trusted
@@ -335,6 +345,10 @@ impl GnssAid {
                 self.last_fused_trusted = Some(trusted);
                 if !trusted {
                     self.t_last_degraded_ns = t_ns;
+                    if class == FixClass::Fixed {
+                        self.run_shift[0] += ekf.x[PX] - before[0];
+                        self.run_shift[1] += ekf.x[PY] - before[1];
+                    }
                 }
                 PositionResult::Fused([
                     ekf.x[PX] - before[0],
@@ -384,7 +398,7 @@ impl GnssAid {
         self.resets = self.resets.saturating_add(1);
         self.last_reset_delta = delta;
         self.disagree_since_ns = i64::MIN;
-        self.window_len = 0;
+        self.clear_window();
         // The reset is the fusion of this fix.
         self.pos.fused(t_ns, 0);
         self.last_fused_trusted = Some(self.trusted);
