@@ -395,8 +395,8 @@ pub struct FusionStatus {
     pub source_state: [u8; 4],
     /// The receiver's carrier solution (0 none, 1 float, 2 fixed) in the newest GNSS epoch the
     /// filter processed (on its delayed horizon, ~0.2 s behind the pose); 0 when GNSS is absent
-    /// or lost. A float fix is not necessarily fused: fusion uses float or plain fixes only while
-    /// its own σ is worse.
+    /// or lost. A fix is not necessarily fused as it claims: float and plain fixes (and RTK
+    /// fixed until it is trusted, `INTEGRITY_RTK_TRUSTED`) are fused with bias-inflated noise.
     pub rtk_state: u8,
     pub _reserved: [u8; 3],
     /// Position resets to GNSS (after a long rejection).
