@@ -364,6 +364,14 @@ pub fn render(view: &StatusView, now: u64, out: &mut String) {
                     st.late[i]
                 );
             }
+            // Late inputs are never fused: say why, with fusion's own words (how late, the
+            // horizon, the remedy), from its health report.
+            if st.late.iter().any(|&n| n > 0)
+                && let Some(f) = view.board.state.get(Role::Fusion)
+                && !f.report.message().is_empty()
+            {
+                let _ = writeln!(out, "  not fused: {}", f.report.message());
+            }
             let _ = writeln!(
                 out,
                 "  pose x {:.3} m  y {:.3} m  heading {:.2}°  speed {:.2} m/s  yaw rate {:.2}°/s",

@@ -408,11 +408,22 @@ fn fill_health(
         .filter(|(i, _)| hops[*i].received == 0)
         .map(|(_, n)| *n)
         .collect();
-    let msg = if missing.is_empty() {
-        String::new()
-    } else {
-        format!("no samples yet from: {}", missing.join(", "))
-    };
+    // Why a source is not fused, loudest first: late inputs (with how late, and the remedy).
+    let mut why: Vec<String> = Vec::new();
+    for (i, sensor) in agriloc_fusion::Sensor::ALL.into_iter().enumerate() {
+        let name = ["gnss", "flow", "mag", "odom"][i];
+        // Only a late source takes counter slots (the report has 64).
+        if let Some(l) = runner.lateness(sensor) {
+            health.set_counter(&format!("{name}_late"), i64::from(l.count));
+            health.set_counter(&format!("{name}_late_min_ms"), l.min_ns / 1_000_000);
+            health.set_counter(&format!("{name}_late_max_ms"), l.max_ns / 1_000_000);
+            why.push(l.explain(sensor, hops[i].received));
+        }
+    }
+    if !missing.is_empty() {
+        why.push(format!("no samples yet from: {}", missing.join(", ")));
+    }
+    let msg = why.join("; ");
     if msg != *last_message {
         health.set_message(&msg);
         *last_message = msg;

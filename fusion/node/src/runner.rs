@@ -93,6 +93,11 @@ impl FusionRunner {
         self.core.aid_records()
     }
 
+    /// Late inputs of one sensor (how many, by how much), for health.
+    pub fn lateness(&self, sensor: agriloc_fusion::Sensor) -> Option<agriloc_fusion::Lateness> {
+        self.core.lateness(sensor)
+    }
+
     /// Filter restarts (re-initialisations) and inputs waiting on the horizon, for health.
     pub fn restarts_and_buffered(&self) -> (u32, usize) {
         (self.core.restarts(), self.core.buffered())
