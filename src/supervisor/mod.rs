@@ -493,6 +493,15 @@ impl Supervisor {
             agriloc_scenario::config::merge(&mut merged, fusion);
             fusion = merged;
         }
+        // The delayed horizon covers the receiver's worst delay (latency + sending + closing an
+        // epoch without EOE) unless the file sets it: a function of the configuration, written
+        // into the recorded configuration, so a replay runs with the same horizon.
+        if !fusion.contains_key("horizon_ms")
+            && let Some(gnss) = self.gnss_settings()?
+        {
+            let h = agriloc_fusion::FusionConfig::horizon_ms_for_delay(gnss.worst_delay_ms());
+            fusion.insert("horizon_ms".into(), toml::Value::Integer(i64::from(h)));
+        }
         let mut doc = toml::Table::new();
         doc.insert("fusion".into(), toml::Value::Table(fusion));
         let text = toml::to_string(&doc).map_err(|e| format!("fusion configuration: {e}"))?;
@@ -502,6 +511,28 @@ impl Supervisor {
         self.fusion_config_file = path;
         self.fusion_config_text = text;
         Ok(())
+    }
+
+    /// The GNSS producer's settings as it will read them (the file's `[sensors.gnss]` table,
+    /// then the command line's `key=value`), if the pipeline runs one.
+    fn gnss_settings(&self) -> Result<Option<agriloc_gnss::GnssSettings>, String> {
+        let Some(spec) = self.spec.sensors.iter().find(|s| s.sensor == Source::Gnss) else {
+            return Ok(None);
+        };
+        let mut table = self
+            .spec
+            .config_file
+            .as_ref()
+            .and_then(|f| std::fs::read_to_string(f).ok())
+            .and_then(|t| t.parse::<toml::Table>().ok())
+            .and_then(|d| d.get("sensors")?.get("gnss")?.as_table().cloned())
+            .unwrap_or_default();
+        let over =
+            agriloc_scenario::config::parse_pairs(&spec.settings).map_err(|e| e.to_string())?;
+        agriloc_scenario::config::merge(&mut table, over);
+        agriloc_scenario::config::from_table(table, agriloc_scenario::config::COMMAND_LINE)
+            .map(Some)
+            .map_err(|e| format!("sensors.gnss: {e}"))
     }
 
     /// A file of this run: next to the log, else in the temporary directory.

@@ -461,7 +461,9 @@ impl DelayedFilter {
         p[(PX, PX)] = var_pos;
         p[(PY, PY)] = var_pos;
         p[(PSI, PSI)] = sq(core::f64::consts::PI) / 3.0;
-        p[(V, V)] = sq(ic.speed_sigma_mps);
+        // Below the course speed (else the course would have initialised fully): uniform in
+        // [0, course_min_speed].
+        p[(V, V)] = sq(ic.course_min_speed_mps) / 3.0;
         p[(W, W)] = sq(ic.yaw_rate_sigma_rps);
         p[(BG, BG)] = sq(ic.gyro_bias_sigma_rps);
         p[(KF, KF)] = sq(ic.flow_scale_sigma);
