@@ -415,8 +415,10 @@ fn fill_health(
         // Only a late source takes counter slots (the report has 64).
         if let Some(l) = runner.lateness(sensor) {
             health.set_counter(&format!("{name}_late"), i64::from(l.count));
-            health.set_counter(&format!("{name}_late_min_ms"), l.min_ns / 1_000_000);
-            health.set_counter(&format!("{name}_late_max_ms"), l.max_ns / 1_000_000);
+            // Rounded to the ms, as the message says them.
+            let ms = |ns: i64| (ns + 500_000).div_euclid(1_000_000);
+            health.set_counter(&format!("{name}_late_min_ms"), ms(l.min_ns));
+            health.set_counter(&format!("{name}_late_max_ms"), ms(l.max_ns));
             why.push(l.explain(sensor, hops[i].received));
         }
     }
