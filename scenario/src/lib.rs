@@ -8,9 +8,12 @@
 //! Scenarios come from TOML files or from the built-ins ([`Scenario::builtin`]): `demo` (the
 //! default, ~2.5 min), `field` (≥ 500 m serpentine with float, no-fix, dropout, slip),
 //! `stress` (120 s outage, long bad light, magnetic disturbance), `thesis-straight` (4.27 m at
-//! 0.2 m/s, GNSS only at start and stop).
+//! 0.2 m/s, GNSS only at start and stop), and the integrity suite ([`INTEGRITY`]: bumpy ground,
+//! long degraded-GNSS stretches, false fixes, a frozen flow sensor, mud), whose hard
+//! parameters are drawn per seed ([`Scenario::for_seed`]).
 
 pub mod config;
+pub mod ground;
 pub mod model;
 pub mod rng;
 pub mod trajectory;
@@ -18,6 +21,7 @@ pub mod trajectory;
 use serde::Deserialize;
 
 pub use config::{ConfigError, parse_toml};
+pub use ground::GroundTilt;
 pub use model::*;
 pub use rng::{GaussMarkov, Rng};
 pub use trajectory::{RowLine, RowRelation, SegmentKind, Trajectory, TruthState, wrap_pi};
@@ -38,6 +42,9 @@ pub struct Scenario {
     pub mag: MagModel,
     pub odom: OdomModel,
     pub truth: TruthModel,
+    pub ground: GroundModel,
+    /// Parameters drawn per seed (applied by [`Scenario::for_seed`]).
+    pub vary: VariationSpec,
 }
 
 impl Default for Scenario {
@@ -53,12 +60,79 @@ impl Default for Scenario {
             mag: MagModel::default(),
             odom: OdomModel::default(),
             truth: TruthModel::default(),
+            ground: GroundModel::default(),
+            vary: VariationSpec::default(),
         }
     }
 }
 
 /// Names of the built-in scenarios.
-pub const BUILTIN: [&str; 4] = ["demo", "field", "stress", "thesis-straight"];
+pub const BUILTIN: [&str; 8] = [
+    "demo",
+    "field",
+    "stress",
+    "thesis-straight",
+    "bumpy-outage",
+    "false-fix",
+    "frozen-flow",
+    "mud",
+];
+
+/// The integrity suite: data the filter was not tuned on (issue 11), each varied per seed.
+pub const INTEGRITY: [&str; 4] = ["bumpy-outage", "false-fix", "frozen-flow", "mud"];
+
+/// What every integrity scenario shares: three 60 m rows (≈ 260 s), bumpy ground whose tilt
+/// gives the level-assumed magnetometer ≈ 3° of zero-mean heading noise (1.5° RMS roll and
+/// pitch × tan 64°), and per seed a flow scale error within ±2 %, a gyro z bias of
+/// 0.003–0.005 rad/s, a receiver latency 10–20 ms off the configured one, a float solution
+/// wandering by 10–30 cm, and every event shifted by up to ±6 s.
+fn integrity_base(name: &str) -> Scenario {
+    let mut s = Scenario {
+        name: name.into(),
+        ..Default::default()
+    };
+    s.trajectory = TrajectorySpec {
+        rows: 3,
+        row_length_m: 60.0,
+        start_wait_s: 5.0,
+        ..Default::default()
+    };
+    s.ground.tilt_sigma_deg = 1.5;
+    s.gnss.windows.clear();
+    s.flow.windows.clear();
+    s.odom.slips.clear();
+    s.gnss.fix_decay_s = 3.0;
+    s.vary = VariationSpec {
+        event_shift_s: Some([-6.0, 6.0]),
+        flow_scale: Some([0.98, 1.02]),
+        gyro_bias_z_rps: Some([0.003, 0.005]),
+        gnss_latency_error_ms: Some([10.0, 20.0]),
+        float_sigma_m: Some([0.10, 0.30]),
+        false_fix_offset_m: Some([0.20, 0.40]),
+    };
+    s
+}
+
+/// Start time (s) of headland turn `n` of a trajectory (the turn's first segment).
+fn turn_start_s(spec: &TrajectorySpec, n: u32) -> f64 {
+    Trajectory::new(spec)
+        .ok()
+        .and_then(|t| {
+            t.segments()
+                .iter()
+                .find(|s| s.kind == SegmentKind::Turn(n))
+                .map(|s| s.t0)
+        })
+        .unwrap_or(0.0)
+}
+
+fn gnss(from_s: f64, to_s: f64, state: RtkState) -> GnssWindow {
+    GnssWindow {
+        from_s,
+        to_s,
+        state,
+    }
+}
 
 impl Scenario {
     /// A built-in scenario by name.
@@ -166,9 +240,131 @@ impl Scenario {
                 s.odom.slips.clear();
                 s.duration_s = Some(t_stop + 5.0);
             }
+            "bumpy-outage" => {
+                // The issue's 60 s without RTK fixed: 30 s float, 25 s none, 5 s float, then
+                // fixed while the float error decays; 15 s of shade inside the no-fix part;
+                // the second headland turn inside it too.
+                s = integrity_base(name);
+                let t = turn_start_s(&s.trajectory, 1) - 38.0;
+                s.gnss.windows = vec![
+                    gnss(t, t + 30.0, RtkState::Float),
+                    gnss(t + 30.0, t + 55.0, RtkState::NoFix),
+                    gnss(t + 55.0, t + 60.0, RtkState::Float),
+                ];
+                s.flow.windows = vec![FlowWindow::new(t + 33.0, t + 48.0, FlowWindowKind::Shade)];
+            }
+            "false-fix" => {
+                // A wrong integer fix right after reacquisition (20 s without a fix, then
+                // 4 s = 20 epochs of "fixed" 20–40 cm off), and one after a short float spell
+                // in the middle of a row.
+                s = integrity_base(name);
+                let t = turn_start_s(&s.trajectory, 0) - 10.0;
+                s.gnss.windows = vec![
+                    gnss(t, t + 20.0, RtkState::NoFix),
+                    gnss(t + 110.0, t + 115.0, RtkState::Float),
+                ];
+                s.gnss.false_fixes = vec![
+                    FalseFixWindow {
+                        from_s: t + 20.0,
+                        to_s: t + 24.0,
+                        offset_m: [0.3, 0.0],
+                    },
+                    FalseFixWindow {
+                        from_s: t + 115.0,
+                        to_s: t + 118.0,
+                        offset_m: [0.0, 0.3],
+                    },
+                ];
+            }
+            "frozen-flow" => {
+                // The flow sensor reads zero motion while the robot drives: 20 s with RTK
+                // fixed (mid-row), then 10 s inside a 30 s outage across a turn.
+                s = integrity_base(name);
+                let t = turn_start_s(&s.trajectory, 1);
+                s.flow.windows = vec![
+                    FlowWindow::new(30.0, 50.0, FlowWindowKind::Frozen),
+                    FlowWindow::new(t - 5.0, t + 5.0, FlowWindowKind::Frozen),
+                ];
+                s.gnss.windows = vec![gnss(t - 15.0, t + 15.0, RtkState::NoFix)];
+            }
+            "mud" => {
+                // A wet headland: the wheel spins (30–45 % slip) for 20 s inside a 30 s
+                // outage across the first turn, and slips 25 % for 15 s with RTK fixed.
+                s = integrity_base(name);
+                let t = turn_start_s(&s.trajectory, 0);
+                s.gnss.windows = vec![gnss(t - 15.0, t + 15.0, RtkState::NoFix)];
+                s.odom.slips = vec![
+                    SlipWindow {
+                        from_s: t - 10.0,
+                        to_s: t,
+                        slip_ratio: 0.30,
+                    },
+                    SlipWindow {
+                        from_s: t,
+                        to_s: t + 10.0,
+                        slip_ratio: 0.45,
+                    },
+                    SlipWindow {
+                        from_s: t + 80.0,
+                        to_s: t + 95.0,
+                        slip_ratio: 0.25,
+                    },
+                ];
+            }
             _ => return None,
         }
         Some(s)
+    }
+
+    /// This scenario as run with `seed`: every range of [`VariationSpec`] drawn (stream
+    /// `VARIATION`, in a fixed order whatever is set, so adding a range does not move the
+    /// others) and applied; `vary` is then empty, so resolving again changes nothing.
+    pub fn for_seed(&self, seed: u64) -> Self {
+        let mut s = self.clone();
+        let v = std::mem::take(&mut s.vary);
+        let mut rng = Rng::stream(seed, rng::streams::VARIATION);
+        let mut draw = |r: Option<[f64; 2]>| {
+            let u = rng.uniform();
+            let sign = if rng.uniform() < 0.5 { -1.0 } else { 1.0 };
+            let dir = rng.range(0.0, 2.0 * core::f64::consts::PI);
+            r.map(|[lo, hi]| (lo + (hi - lo) * u, sign, dir))
+        };
+        if let Some((shift, _, _)) = draw(v.event_shift_s) {
+            for w in &mut s.gnss.windows {
+                w.from_s += shift;
+                w.to_s += shift;
+            }
+            for w in &mut s.gnss.false_fixes {
+                w.from_s += shift;
+                w.to_s += shift;
+            }
+            for w in &mut s.flow.windows {
+                w.from_s += shift;
+                w.to_s += shift;
+            }
+            for w in &mut s.odom.slips {
+                w.from_s += shift;
+                w.to_s += shift;
+            }
+        }
+        if let Some((k, _, _)) = draw(v.flow_scale) {
+            s.flow.scale_true = k;
+        }
+        if let Some((b, sign, _)) = draw(v.gyro_bias_z_rps) {
+            s.flow.gyro_bias_rps[2] = sign * b;
+        }
+        if let Some((ms, sign, _)) = draw(v.gnss_latency_error_ms) {
+            s.gnss.latency_ms = (s.gnss.latency_ms + sign * ms).max(0.0);
+        }
+        if let Some((sigma, _, _)) = draw(v.float_sigma_m) {
+            s.gnss.float_sigma_m = sigma;
+        }
+        for w in &mut s.gnss.false_fixes {
+            if let Some((m, _, dir)) = draw(v.false_fix_offset_m) {
+                w.offset_m = [m * libm::cos(dir), m * libm::sin(dir)];
+            }
+        }
+        s
     }
 
     /// Loads `spec`: a built-in name, or a path to a TOML file.
@@ -270,6 +466,57 @@ impl Scenario {
         for (i, w) in self.flow.windows.iter().enumerate() {
             if !(w.from_s.is_finite() && w.to_s.is_finite() && w.to_s > w.from_s) {
                 return bad(&format!("flow.window[{i}].to_s"), "must be after from_s");
+            }
+        }
+        let within = |v: f64, lo: f64, hi: f64| v.is_finite() && v >= lo && v <= hi;
+        if !within(self.gnss.fix_decay_s, 0.0, 600.0) {
+            return bad("gnss.fix_decay_s", "must be within 0..600 s");
+        }
+        for (i, w) in self.gnss.false_fixes.iter().enumerate() {
+            if !(w.from_s.is_finite() && w.to_s.is_finite() && w.to_s > w.from_s) {
+                return bad(&format!("gnss.false_fix[{i}].to_s"), "must be after from_s");
+            }
+            if !w.offset_m.iter().all(|v| within(*v, -100.0, 100.0)) {
+                return bad(
+                    &format!("gnss.false_fix[{i}].offset_m"),
+                    "must be two finite numbers within ±100 m",
+                );
+            }
+        }
+        if self.flow.shade_quality == 0 {
+            return bad("flow.shade_quality", "must be within 1..=255");
+        }
+        if !within(self.flow.shade_noise_factor, 0.0, 100.0) {
+            return bad("flow.shade_noise_factor", "must be within 0..100");
+        }
+        if !within(self.flow.shade_invalid_fraction, 0.0, 1.0) {
+            return bad("flow.shade_invalid_fraction", "must be within 0..1");
+        }
+        if !within(self.ground.tilt_sigma_deg, 0.0, 15.0) {
+            return bad("ground.tilt_sigma_deg", "must be within 0..15°");
+        }
+        let [lo, hi] = self.ground.bump_wavelength_m;
+        if !(within(lo, 0.01, 1000.0) && within(hi, lo, 1000.0)) {
+            return bad(
+                "ground.bump_wavelength_m",
+                "must be [shortest, longest] with 0.01 <= shortest <= longest <= 1000 m",
+            );
+        }
+        for ((key, range), (lo, hi, what)) in self.vary.ranges().into_iter().zip([
+            (-3600.0, 3600.0, "within ±3600 s"),
+            (0.5, 1.5, "within 0.5..1.5"),
+            (0.0, 0.5, "within 0..0.5 rad/s"),
+            (0.0, 500.0, "within 0..500 ms"),
+            (1e-4, 10.0, "within 0.0001..10 m"),
+            (0.0, 100.0, "within 0..100 m"),
+        ]) {
+            if let Some([a, b]) = range
+                && !(within(a, lo, hi) && within(b, a, hi))
+            {
+                return bad(
+                    key,
+                    &format!("must be [low, high] with low <= high, {what}"),
+                );
             }
         }
         if ![1370, 1090, 820, 660, 440, 390, 330, 230].contains(&self.mag.gain_lsb_per_gauss) {
@@ -402,6 +649,194 @@ mod tests {
             e.to_string().contains("built-in scenarios are: demo"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn integrity_scenarios_have_their_events() {
+        for name in INTEGRITY {
+            let s = Scenario::builtin(name).unwrap();
+            assert!(BUILTIN.contains(&name));
+            assert_eq!(s.ground.tilt_sigma_deg, 1.5, "{name}");
+            assert!(!s.vary.is_empty(), "{name}");
+            let tr = s.trajectory();
+            assert!(s.duration_s() > 250.0 && s.duration_s() < 300.0, "{name}");
+            // Every event happens while the robot drives.
+            for (from, to) in s
+                .gnss
+                .windows
+                .iter()
+                .map(|w| (w.from_s, w.to_s))
+                .chain(s.flow.windows.iter().map(|w| (w.from_s, w.to_s)))
+                .chain(s.odom.slips.iter().map(|w| (w.from_s, w.to_s)))
+            {
+                assert!(
+                    from > 6.0 + 6.0 && to < tr.end_time_s() - 6.0,
+                    "{name}: {from}..{to}"
+                );
+            }
+        }
+        let b = Scenario::builtin("bumpy-outage").unwrap();
+        let w = &b.gnss.windows;
+        assert_eq!(
+            w.iter()
+                .map(|w| (w.to_s - w.from_s, w.state))
+                .collect::<Vec<_>>(),
+            vec![
+                (30.0, RtkState::Float),
+                (25.0, RtkState::NoFix),
+                (5.0, RtkState::Float)
+            ]
+        );
+        assert_eq!(w[0].to_s, w[1].from_s);
+        assert_eq!(w[1].to_s, w[2].from_s);
+        let shade = b.flow.windows[0];
+        assert_eq!(shade.kind, FlowWindowKind::Shade);
+        assert!(shade.from_s >= w[1].from_s && shade.to_s <= w[1].to_s);
+        assert_eq!(shade.to_s - shade.from_s, 15.0);
+        let tr = b.trajectory();
+        assert!(
+            (0..250).any(|i| matches!(
+                tr.state_at(w[1].from_s + 0.1 * i as f64).kind,
+                SegmentKind::Turn(_)
+            )),
+            "a headland turn inside the no-fix part"
+        );
+        let f = Scenario::builtin("false-fix").unwrap();
+        assert_eq!(
+            f.gnss.false_fixes[0].from_s, f.gnss.windows[0].to_s,
+            "right after reacquisition"
+        );
+        assert!(!f.gnss.truly_fixed_at(f.gnss.false_fixes[0].from_s + 1.0));
+        assert_eq!(
+            f.gnss.state_at(f.gnss.false_fixes[0].from_s + 1.0),
+            RtkState::Fixed
+        );
+    }
+
+    #[test]
+    fn for_seed_draws_the_variation_within_its_ranges() {
+        let base = Scenario::builtin("false-fix").unwrap();
+        let mut scales = Vec::new();
+        for seed in 1..=40 {
+            let s = base.for_seed(seed);
+            assert!(s.vary.is_empty());
+            assert_eq!(s.for_seed(seed + 1), s, "resolving twice changes nothing");
+            assert_eq!(base.for_seed(seed), s, "deterministic");
+            let k = s.flow.scale_true;
+            assert!((0.98..=1.02).contains(&k), "{k}");
+            scales.push(k);
+            let b = s.flow.gyro_bias_rps[2].abs();
+            assert!((0.003..=0.005).contains(&b), "{b}");
+            let dl = (s.gnss.latency_ms - base.gnss.latency_ms).abs();
+            assert!((10.0..=20.0).contains(&dl), "{dl}");
+            assert!((0.10..=0.30).contains(&s.gnss.float_sigma_m));
+            for w in &s.gnss.false_fixes {
+                let m = w.offset_m[0].hypot(w.offset_m[1]);
+                assert!((0.20..=0.40).contains(&m), "{m}");
+            }
+            let shift = s.gnss.windows[0].from_s - base.gnss.windows[0].from_s;
+            assert!(shift.abs() <= 6.0);
+            assert!(
+                (s.gnss.false_fixes[0].from_s - base.gnss.false_fixes[0].from_s - shift).abs()
+                    < 1e-9,
+                "every event moves together"
+            );
+            s.validate("<seeded>", None).unwrap();
+        }
+        // Both signs of the bias and the latency error, and a spread of scales.
+        let signs = |f: &dyn Fn(&Scenario) -> f64| {
+            let v: Vec<f64> = (1..=40).map(|k| f(&base.for_seed(k))).collect();
+            v.iter().any(|x| *x > 0.0) && v.iter().any(|x| *x < 0.0)
+        };
+        assert!(signs(&|s| s.flow.gyro_bias_rps[2]));
+        assert!(signs(&|s| s.gnss.latency_ms - 100.0));
+        let (lo, hi) = scales
+            .iter()
+            .fold((2.0f64, 0.0f64), |(a, b), &k| (a.min(k), b.max(k)));
+        assert!(lo < 0.99 && hi > 1.01, "{lo} {hi}");
+        // Without a [vary] table a scenario is the same for every seed.
+        let demo = Scenario::default();
+        assert_eq!(demo.for_seed(5), demo);
+    }
+
+    #[test]
+    fn new_keys_are_validated_with_their_line() {
+        for (text, line, field) in [
+            (
+                "[ground]\ntilt_sigma_deg = nan\n",
+                2,
+                "ground.tilt_sigma_deg",
+            ),
+            (
+                "[ground]\nbump_wavelength_m = [4.0, 1.0]\n",
+                2,
+                "ground.bump_wavelength_m",
+            ),
+            ("[gnss]\nfix_decay_s = -1\n", 2, "gnss.fix_decay_s"),
+            (
+                "[[gnss.false_fix]]\nfrom_s = 5\nto_s = 4\noffset_m = [0.3, 0]\n",
+                3,
+                "gnss.false_fix[0].to_s",
+            ),
+            (
+                "[[gnss.false_fix]]\nfrom_s = 5\nto_s = 6\noffset_m = [inf, 0]\n",
+                4,
+                "gnss.false_fix[0].offset_m",
+            ),
+            ("[flow]\nshade_quality = 0\n", 2, "flow.shade_quality"),
+            (
+                "[flow]\nshade_noise_factor = -2\n",
+                2,
+                "flow.shade_noise_factor",
+            ),
+            (
+                "[flow]\nshade_invalid_fraction = 1.5\n",
+                2,
+                "flow.shade_invalid_fraction",
+            ),
+            (
+                "\n[vary]\nflow_scale = [1.02, 0.98]\n",
+                3,
+                "vary.flow_scale",
+            ),
+            (
+                "[vary]\ngyro_bias_z_rps = [0.0, nan]\n",
+                2,
+                "vary.gyro_bias_z_rps",
+            ),
+            (
+                "[vary]\ngnss_latency_error_ms = [10, 900]\n",
+                2,
+                "vary.gnss_latency_error_ms",
+            ),
+            (
+                "[vary]\nfloat_sigma_m = [0, 0.3]\n",
+                2,
+                "vary.float_sigma_m",
+            ),
+            (
+                "[vary]\nfalse_fix_offset_m = [-1, 0.3]\n",
+                2,
+                "vary.false_fix_offset_m",
+            ),
+            (
+                "[vary]\nevent_shift_s = [-1e9, 0]\n",
+                2,
+                "vary.event_shift_s",
+            ),
+        ] {
+            let e = Scenario::from_toml("s.toml", text).unwrap_err();
+            assert_eq!(e.line, Some(line), "{text}: {e}");
+            assert_eq!(e.field.as_deref(), Some(field), "{text}: {e}");
+        }
+        let e = Scenario::from_toml("s.toml", "[vary]\nflow_scales = [1, 1]\n").unwrap_err();
+        assert!(e.message.contains("unknown field"), "{e}");
+        let e = Scenario::from_toml(
+            "s.toml",
+            "[[flow.window]]\nfrom_s = 1\nto_s = 2\nkind = \"frozen\"\n",
+        )
+        .map(|s| s.flow.windows[0].kind);
+        assert_eq!(e, Ok(FlowWindowKind::Frozen));
     }
 
     #[test]

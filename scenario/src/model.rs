@@ -98,6 +98,17 @@ pub struct GnssWindow {
     pub state: RtkState,
 }
 
+/// A wrong integer ambiguity: during the window the receiver reports RTK *fixed* (flags,
+/// hAcc as for a true fix) while its solution is off by `offset_m` (ENU, m), whatever the
+/// window's state would be. Real receivers do it, most often right after reacquisition.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FalseFixWindow {
+    pub from_s: f64,
+    pub to_s: f64,
+    pub offset_m: [f64; 2],
+}
+
 /// u-blox NEO-M8P rover.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -115,6 +126,12 @@ pub struct GnssModel {
     pub default_state: RtkState,
     #[serde(rename = "window")]
     pub windows: Vec<GnssWindow>,
+    #[serde(rename = "false_fix")]
+    pub false_fixes: Vec<FalseFixWindow>,
+    /// When the receiver goes from float to fixed, the float solution's error does not vanish
+    /// at once: the first fixed epochs still carry it, decaying with this time constant (s;
+    /// 0 = gone at the first fixed epoch).
+    pub fix_decay_s: f64,
     /// Real horizontal error per axis (1σ) and its correlation time, per state.
     pub fixed_sigma_m: f64,
     pub fixed_tau_s: f64,
@@ -162,6 +179,8 @@ impl Default for GnssModel {
                     state: RtkState::NoFix,
                 },
             ],
+            false_fixes: Vec::new(),
+            fix_decay_s: 0.0,
             fixed_sigma_m: 0.007,
             fixed_tau_s: 2.0,
             float_sigma_m: 0.10,
@@ -191,6 +210,20 @@ impl GnssModel {
             .find(|w| t_s >= w.from_s && t_s < w.to_s)
             .map_or(self.default_state, |w| w.state)
     }
+
+    /// The offset of a false fix at `t_s`, if one is active (the last matching window wins).
+    pub fn false_fix_at(&self, t_s: f64) -> Option<[f64; 2]> {
+        self.false_fixes
+            .iter()
+            .rev()
+            .find(|w| t_s >= w.from_s && t_s < w.to_s)
+            .map(|w| w.offset_m)
+    }
+
+    /// Whether the receiver is really RTK fixed at `t_s`: it says so, and it is not a false fix.
+    pub fn truly_fixed_at(&self, t_s: f64) -> bool {
+        self.state_at(t_s) == RtkState::Fixed && self.false_fix_at(t_s).is_none()
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
@@ -200,6 +233,12 @@ pub enum FlowWindowKind {
     Dropout,
     /// Low light / no texture: quality drops and noise rises.
     BadLight,
+    /// Shade (a hedge, a tunnel's edge): like `bad_light`, milder (`shade_*`).
+    Shade,
+    /// A frozen image (stuck camera buffer, a lens caked with mud): the block matcher finds
+    /// no displacement with good quality, so the sensor reads zero motion while the robot
+    /// drives. Gyro and sonar keep working.
+    Frozen,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
@@ -248,6 +287,10 @@ pub struct FlowModel {
     pub bad_light_noise_factor: f64,
     /// Fraction of frames in a `bad_light` window whose block matching fails (quality 0).
     pub bad_light_invalid_fraction: f64,
+    /// Mean per-frame quality, pixel-noise multiplier and failed-frame fraction in `shade`.
+    pub shade_quality: u8,
+    pub shade_noise_factor: f64,
+    pub shade_invalid_fraction: f64,
     /// Gyro die temperature reported in the integral frame (°C).
     pub gyro_temperature_c: f64,
     /// Probability that a bus transaction is not acknowledged (firmware busy, EMI).
@@ -281,15 +324,20 @@ impl Default for FlowModel {
             bad_light_quality: 40,
             bad_light_noise_factor: 4.0,
             bad_light_invalid_fraction: 0.25,
+            shade_quality: 60,
+            shade_noise_factor: 2.0,
+            shade_invalid_fraction: 0.05,
             gyro_temperature_c: 32.0,
             i2c_nack_probability: 0.0,
             i2c_corrupt_probability: 0.0,
-            windows: vec![FlowWindow {
-                from_s: 25.0,
-                to_s: 26.0,
-                kind: FlowWindowKind::Dropout,
-            }],
+            windows: vec![FlowWindow::new(25.0, 26.0, FlowWindowKind::Dropout)],
         }
+    }
+}
+
+impl FlowWindow {
+    pub fn new(from_s: f64, to_s: f64, kind: FlowWindowKind) -> Self {
+        Self { from_s, to_s, kind }
     }
 }
 
@@ -433,5 +481,66 @@ pub struct TruthModel {
 impl Default for TruthModel {
     fn default() -> Self {
         Self { rate_hz: 250.0 }
+    }
+}
+
+/// Uneven ground: the body's roll and pitch as a function of the distance driven (a bump
+/// profile, so the tilt is the same wherever the robot stands and stays put while it stands).
+/// Every sensor sees the same tilt: the magnetometer's field is rotated by it (a level-assumed
+/// heading carries ≈ tilt·tan(inclination) of error), the sonar measures the slant range,
+/// and the flow sensor and its gyro both see the roll and pitch rates.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GroundModel {
+    /// RMS roll and RMS pitch (deg, each); 0 = level ground.
+    pub tilt_sigma_deg: f64,
+    /// Shortest and longest wavelength of the bumps (m of travel).
+    pub bump_wavelength_m: [f64; 2],
+}
+
+impl Default for GroundModel {
+    fn default() -> Self {
+        Self {
+            tilt_sigma_deg: 0.0,
+            bump_wavelength_m: [0.8, 4.0],
+        }
+    }
+}
+
+/// Per-seed variation of a scenario: each range present is drawn (uniformly) once per seed,
+/// so a scenario is judged on a family of runs, not tuned to one. See [`crate::Scenario::for_seed`].
+#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct VariationSpec {
+    /// Every GNSS, false-fix, flow and slip window moves by the same shift (s).
+    pub event_shift_s: Option<[f64; 2]>,
+    /// `flow.scale_true` (lens focal-length and sonar-height error).
+    pub flow_scale: Option<[f64; 2]>,
+    /// Magnitude of the gyro's z bias (rad/s), sign drawn too.
+    pub gyro_bias_z_rps: Option<[f64; 2]>,
+    /// How far the receiver's true latency is from the configured one (ms), sign drawn too:
+    /// `gnss.latency_ms` += ±U.
+    pub gnss_latency_error_ms: Option<[f64; 2]>,
+    /// `gnss.float_sigma_m`: how far the float solution wanders.
+    pub float_sigma_m: Option<[f64; 2]>,
+    /// Magnitude of every false fix's offset (m); its direction is drawn too.
+    pub false_fix_offset_m: Option<[f64; 2]>,
+}
+
+impl VariationSpec {
+    /// The ranges by key, for validation.
+    pub fn ranges(&self) -> [(&'static str, Option<[f64; 2]>); 6] {
+        [
+            ("vary.event_shift_s", self.event_shift_s),
+            ("vary.flow_scale", self.flow_scale),
+            ("vary.gyro_bias_z_rps", self.gyro_bias_z_rps),
+            ("vary.gnss_latency_error_ms", self.gnss_latency_error_ms),
+            ("vary.float_sigma_m", self.float_sigma_m),
+            ("vary.false_fix_offset_m", self.false_fix_offset_m),
+        ]
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.ranges().iter().all(|(_, r)| r.is_none())
     }
 }

@@ -27,6 +27,10 @@ pub mod streams {
     pub const ODOM: u64 = 4;
     pub const MAG_CALIBRATION: u64 = 5;
     pub const TRUTH: u64 = 6;
+    /// Per-seed scenario variation ([`crate::Scenario::for_seed`]).
+    pub const VARIATION: u64 = 7;
+    /// The bump profile of uneven ground ([`crate::ground::GroundTilt`]).
+    pub const GROUND: u64 = 8;
 }
 
 impl Rng {

@@ -15,6 +15,23 @@ use super::record::{Recording, record, replay_steps};
 /// The default scenarios: the study's straight line, the field, the stress test.
 pub const DEFAULT_SCENARIOS: [&str; 3] = ["thesis-straight", "field", "stress"];
 
+/// The scenarios of a `--suite`: `default`, `integrity` (data the filter was not tuned on,
+/// issue 11), `all`.
+pub fn suite(name: &str) -> Result<Vec<&'static str>, String> {
+    match name {
+        "default" => Ok(DEFAULT_SCENARIOS.to_vec()),
+        "integrity" => Ok(agriloc_scenario::INTEGRITY.to_vec()),
+        "all" => Ok(DEFAULT_SCENARIOS
+            .iter()
+            .chain(agriloc_scenario::INTEGRITY.iter())
+            .copied()
+            .collect()),
+        _ => Err(format!(
+            "--suite {name:?}: the suites are default, integrity and all"
+        )),
+    }
+}
+
 /// The filter configuration for a scenario: `base` with the robot's mounting and the site's
 /// declination taken from the scenario (they are facts about the robot and the field, which a
 /// real deployment configures the same way).
@@ -75,6 +92,9 @@ fn run_fusion(rec: &Recording, cfg: &FusionConfig, trace: Option<&Path>) -> Resu
             y_m: o.y_m,
             heading_rad: Some(o.heading_rad),
             nees,
+            // The pose's protection level, once `Output` carries one (issue 11): set it here
+            // and `metrics::is_misleading` counts poses beyond it too.
+            hpl_m: None,
             valid: o.is_valid(),
         });
         if let Some(w) = &mut csv {
@@ -221,6 +241,7 @@ fn run_baseline(rec: &Recording, kind: ThesisFilter, row: &RowLine) -> Value {
                     y_m: row.start[1] + s * dir_y,
                     heading_rad: None,
                     nees: (k.p[(0, 0)] > 0.0).then(|| (e * e / k.p[(0, 0)], 1)),
+                    hpl_m: None,
                     valid: true,
                 });
             }
@@ -308,7 +329,7 @@ fn cell(v: Option<f64>, scale: f64, prec: usize) -> String {
 /// The human-readable table.
 pub fn print_table(rows: &[Value]) {
     println!(
-        "{:<16} {:<13} {:>7} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>7} {:>6} {:>7} {:>7}  rejected g/f/m/w",
+        "{:<16} {:<13} {:>7} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>7} {:>6} {:>8} {:>6} {:>7} {:>7}  rejected g/f/m/w",
         "scenario",
         "filter",
         "dist m",
@@ -316,10 +337,13 @@ pub fn print_table(rows: &[Value]) {
         "fixed cm",
         "max cm",
         "outage",
+        "out max",
         "jump",
         "step",
         "hdg °",
         "NEES",
+        "mislead",
+        "PL cm",
         "dist %",
         "XTE cm"
     );
@@ -335,7 +359,7 @@ pub fn print_table(rows: &[Value]) {
             },
         );
         println!(
-            "{:<16} {:<13} {:>7} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>7} {:>6} {:>7} {:>7}  {}",
+            "{:<16} {:<13} {:>7} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>7} {:>6} {:>8} {:>6} {:>7} {:>7}  {}",
             r.get("scenario").and_then(Value::as_str).unwrap_or(""),
             r.get("filter").and_then(Value::as_str).unwrap_or(""),
             cell(num(r, "distance_m"), 1.0, 1),
@@ -343,31 +367,43 @@ pub fn print_table(rows: &[Value]) {
             cell(num(r, "ate_rmse_fixed_m"), 100.0, 2),
             cell(num(r, "max_err_m"), 100.0, 2),
             cell(num(r, "outage_end_err_m"), 100.0, 2),
+            cell(num(r, "outage_max_err_m"), 100.0, 2),
             cell(num(r, "jump_on_reacquire_m"), 100.0, 2),
             cell(num(r, "max_step_jump_m"), 100.0, 2),
             cell(num(r, "heading_rmse_deg"), 1.0, 3),
             cell(num(r, "nees_in_band"), 100.0, 1),
+            cell(num(r, "misleading_poses"), 1.0, 0),
+            cell(num(r, "hpl_fixed_mean_m"), 100.0, 1),
             cell(num(r, "distance_err_pct"), 1.0, 3),
             cell(num(r, "xte_rms_m"), 100.0, 2),
             rej,
         );
     }
     println!(
-        "(ATE = RMSE of all valid steps; fixed = while RTK fixed ≥ 3 s; outage = error at the end of the \
-         first no-fix window; jump = max |e(t) − e(t_end)| of the error \
-         vector over the 2 s after a window without RTK fixed ends (the correction on \
-         reacquisition), worst window; step = largest step-to-step change of the error within 5 s \
-         after such a window; NEES = % of steps inside the 95 % χ² band; dist % = straight \
-         runs only; all in cm unless marked)"
+        "(ATE = RMSE of all valid steps; fixed = while truly RTK fixed ≥ 3 s; outage / out max = \
+         error at the end of / largest within the first stretch without RTK fixed that has a \
+         no-fix part (adjacent float, no-fix and false-fix windows are one stretch); jump = max \
+         |e(t) − e(t_end)| of the error vector over the 7 s after a stretch ends (the correction \
+         on reacquisition), worst stretch; step = largest change of the error between \
+         consecutive poses within those 7 s; NEES = % of steps inside the 95 % χ² band; \
+         mislead = poses flagged valid outside their 99.9 % ellipse (or beyond their protection \
+         level); PL = mean protection level while fixed (– until the pose carries one); dist % \
+         = straight runs only; all in cm unless marked)"
     );
 }
 
 /// Metrics summarised over seeds, and whether larger is worse.
-const SUMMARISED: [(&str, bool); 13] = [
+const SUMMARISED: [(&str, bool); 19] = [
     ("ate_rmse_m", true),
     ("ate_rmse_fixed_m", true),
     ("max_err_m", true),
     ("outage_end_err_m", true),
+    ("outage_max_err_m", true),
+    ("misleading_poses", true),
+    ("misleading_10cm_poses", true),
+    ("max_err_sigma", true),
+    ("hpl_fixed_mean_m", true),
+    ("hpl_fixed_max_m", true),
     ("outage30_end_err_m", true),
     ("jump_on_reacquire_m", true),
     ("outage30_jump_m", true),
@@ -463,17 +499,20 @@ pub fn summarise(rows: &[Value]) -> Vec<Value> {
 /// The summary table: mean (worst) per metric.
 pub fn print_summary(rows: &[Value]) {
     println!(
-        "{:<16} {:<13} {:>15} {:>15} {:>15} {:>15} {:>13} {:>15} {:>15} {:>15}",
+        "{:<16} {:<13} {:>13} {:>13} {:>15} {:>15} {:>15} {:>13} {:>11} {:>15} {:>15} {:>11} {:>13}",
         "scenario",
         "filter",
         "ATE cm",
         "fixed cm",
         "outage cm",
+        "out max cm",
         "jump cm",
+        "step cm",
         "hdg °",
         "NEES %",
-        "dist %",
-        "DR dist %"
+        "mislead",
+        "PL cm",
+        "dist %"
     );
     let pair = |r: &Value, k: &str, scale: f64, prec: usize| match (
         num(r, k),
@@ -484,17 +523,20 @@ pub fn print_summary(rows: &[Value]) {
     };
     for r in rows {
         println!(
-            "{:<16} {:<13} {:>15} {:>15} {:>15} {:>15} {:>13} {:>15} {:>15} {:>15}",
+            "{:<16} {:<13} {:>13} {:>13} {:>15} {:>15} {:>15} {:>13} {:>11} {:>15} {:>15} {:>11} {:>13}",
             r.get("scenario").and_then(Value::as_str).unwrap_or(""),
             r.get("filter").and_then(Value::as_str).unwrap_or(""),
-            pair(r, "ate_rmse_m", 100.0, 2),
-            pair(r, "ate_rmse_fixed_m", 100.0, 2),
-            pair(r, "outage_end_err_m", 100.0, 2),
-            pair(r, "jump_on_reacquire_m", 100.0, 2),
-            pair(r, "heading_rmse_deg", 1.0, 2),
+            pair(r, "ate_rmse_m", 100.0, 1),
+            pair(r, "ate_rmse_fixed_m", 100.0, 1),
+            pair(r, "outage_end_err_m", 100.0, 1),
+            pair(r, "outage_max_err_m", 100.0, 1),
+            pair(r, "jump_on_reacquire_m", 100.0, 1),
+            pair(r, "max_step_jump_m", 100.0, 2),
+            pair(r, "heading_rmse_deg", 1.0, 1),
             pair(r, "nees_in_band", 100.0, 1),
+            pair(r, "misleading_poses", 1.0, 0),
+            pair(r, "hpl_fixed_mean_m", 100.0, 1),
             pair(r, "distance_err_pct", 1.0, 3),
-            pair(r, "dr_distance_err_pct", 1.0, 3),
         );
     }
 }
@@ -569,6 +611,33 @@ pub fn print_targets(rows: &[Value]) {
             100.0,
         );
         line("heading RMSE", r, "heading_rmse_deg", 1.0, true, "°", 1.0);
+        line(
+            "misleading poses",
+            r,
+            "misleading_poses",
+            0.0,
+            true,
+            "",
+            1.0,
+        );
+        line(
+            "change between poses on reacquisition",
+            r,
+            "max_step_jump_m",
+            0.01,
+            true,
+            "cm",
+            100.0,
+        );
+        line(
+            "protection level while fixed",
+            r,
+            "hpl_fixed_mean_m",
+            0.10,
+            true,
+            "cm",
+            100.0,
+        );
         line(
             "distance error, fused (straight run)",
             r,

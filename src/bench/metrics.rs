@@ -1,21 +1,38 @@
 //! Error metrics against the simulator's ground truth (fusion.md §7).
 
 use agriloc_producer_runtime::SimContext;
-use agriloc_scenario::{RtkState, SegmentKind, Trajectory, wrap_pi};
+use agriloc_scenario::{GnssModel, RtkState, SegmentKind, Trajectory, wrap_pi};
 use serde_json::{Value, json};
 
 /// 95 % two-sided χ² bands (2.5 % and 97.5 % quantiles) for 1 and 2 degrees of freedom.
 pub const NEES_BAND_1: (f64, f64) = (0.000_982, 5.024);
 pub const NEES_BAND_2: (f64, f64) = (0.050_6, 7.378);
+/// 99.9 % χ² quantiles for 1 and 2 degrees of freedom: outside this ellipse is misleading.
+pub const NEES_999_1: f64 = 10.83;
+pub const NEES_999_2: f64 = 13.82;
 
 /// After a window without RTK fixed, the correction the pose undergoes is measured over this
-/// long: the filter holds a new fix 1 s before trusting it, GNSS arrives ~0.1 s late and the
-/// output predictor spreads the correction over τ = 0.25 s, so 2 s covers the whole pull-in.
-const REACQUIRE_CORRECTION_S: f64 = 2.0;
-/// Step-to-step discontinuities are looked for this long after a window ends.
-const REACQUIRE_STEP_WINDOW_S: f64 = 5.0;
+/// long (issue 11: "jump over 7 s after the fix returns"): long enough for a filter that
+/// holds a new fix for several epochs before trusting it and then spreads the correction.
+const REACQUIRE_CORRECTION_S: f64 = 7.0;
+/// Step-to-step discontinuities are looked for over the same span.
+const REACQUIRE_STEP_WINDOW_S: f64 = 7.0;
 /// "While RTK fixed" = fixed for at least this long (the filter's fixed hold is 1 s).
 const FIXED_SETTLED_S: f64 = 3.0;
+
+/// A pose that misleads: flagged valid while the truth lies outside its 99.9 % ellipse, or
+/// beyond its protection level when it publishes one. The one definition every benchmark
+/// row counts by.
+pub fn is_misleading(s: &Sample, err_m: f64) -> bool {
+    if !s.valid {
+        return false;
+    }
+    let outside_ellipse = s
+        .nees
+        .is_some_and(|(nees, dof)| nees > if dof == 1 { NEES_999_1 } else { NEES_999_2 });
+    let beyond_pl = s.hpl_m.is_some_and(|pl| err_m > pl);
+    outside_ellipse || beyond_pl
+}
 
 /// One evaluated output.
 #[derive(Debug, Clone, Copy)]
@@ -27,10 +44,13 @@ pub struct Sample {
     pub heading_rad: Option<f64>,
     /// Normalised estimation error squared and its degrees of freedom.
     pub nees: Option<(f64, usize)>,
+    /// Horizontal protection level (m), for filters that publish one.
+    pub hpl_m: Option<f64>,
     pub valid: bool,
 }
 
-/// A window of the scenario without RTK fixed.
+/// A stretch of the scenario without (true) RTK fixed: adjacent float / no-fix / false-fix
+/// windows merged, since the filter sees one contiguous loss of the fix.
 #[derive(Debug, Clone)]
 struct Window {
     from_s: f64,
@@ -40,9 +60,9 @@ struct Window {
     peak_err_m: f64,
     /// Position error vector at the first valid step at or after the window's end.
     err_at_end: Option<(f64, f64)>,
-    /// max |e(t) − e(t_end)| for t in [t_end, t_end + 2 s]: the correction on reacquisition.
+    /// max |e(t) − e(t_end)| for t in [t_end, t_end + 7 s]: the correction on reacquisition.
     jump_m: f64,
-    /// Largest change of the error between consecutive valid steps within 5 s after the end.
+    /// Largest change of the error between consecutive valid steps within 7 s after the end.
     step_jump_m: f64,
     /// Seconds after the window until the error is below 2 cm again.
     reconverged_after_s: Option<f64>,
@@ -64,6 +84,13 @@ pub struct Evaluator {
     n_nees: u64,
     sum_xte2: f64,
     n_xte: u64,
+    misleading: u64,
+    /// Misleading poses more than 10 cm off (the ones that put a hoe in the crop).
+    misleading_10cm: u64,
+    max_nees_valid: f64,
+    sum_hpl_fixed: f64,
+    max_hpl_fixed: f64,
+    n_hpl_fixed: u64,
     windows: Vec<Window>,
     prev_err: Option<(f64, f64)>,
     /// (time, pose) at motion start, at the stop, and at the end (straight runs).
@@ -74,21 +101,12 @@ pub struct Evaluator {
 
 impl Evaluator {
     pub fn new(ctx: &SimContext) -> Self {
-        let windows = ctx
-            .scenario
-            .gnss
-            .windows
-            .iter()
-            .filter(|w| w.state != RtkState::Fixed)
-            .map(|w| Window {
-                from_s: w.from_s,
-                to_s: w.to_s,
-                state: match w.state {
-                    RtkState::Fixed => "fixed",
-                    RtkState::Float => "float",
-                    RtkState::Gnss3d => "3d",
-                    RtkState::NoFix => "none",
-                },
+        let windows = stretches_without_fix(&ctx.scenario.gnss)
+            .into_iter()
+            .map(|(from_s, to_s, state)| Window {
+                from_s,
+                to_s,
+                state,
                 end_err_m: None,
                 peak_err_m: 0.0,
                 err_at_end: None,
@@ -112,6 +130,12 @@ impl Evaluator {
             n_nees: 0,
             sum_xte2: 0.0,
             n_xte: 0,
+            misleading: 0,
+            misleading_10cm: 0,
+            max_nees_valid: 0.0,
+            sum_hpl_fixed: 0.0,
+            max_hpl_fixed: 0.0,
+            n_hpl_fixed: 0,
             windows,
             prev_err: None,
             start: None,
@@ -122,8 +146,7 @@ impl Evaluator {
 
     fn settled_fixed(&self, t_s: f64) -> bool {
         let g = &self.ctx.scenario.gnss;
-        (0..=(FIXED_SETTLED_S * 10.0) as u32)
-            .all(|k| g.state_at(t_s - 0.1 * f64::from(k)) == RtkState::Fixed)
+        (0..=(FIXED_SETTLED_S * 10.0) as u32).all(|k| g.truly_fixed_at(t_s - 0.1 * f64::from(k)))
     }
 
     pub fn observe(&mut self, s: &Sample) {
@@ -139,9 +162,22 @@ impl Evaluator {
         let e = ex.hypot(ey);
         self.sum_e2 += e * e;
         self.max_err = self.max_err.max(e);
-        if self.settled_fixed(t) {
+        let fixed = self.settled_fixed(t);
+        if fixed {
             self.sum_e2_fixed += e * e;
             self.n_fixed += 1;
+            if let Some(pl) = s.hpl_m {
+                self.sum_hpl_fixed += pl;
+                self.max_hpl_fixed = self.max_hpl_fixed.max(pl);
+                self.n_hpl_fixed += 1;
+            }
+        }
+        if is_misleading(s, e) {
+            self.misleading += 1;
+            self.misleading_10cm += u64::from(e > 0.10);
+        }
+        if let Some((nees, _)) = s.nees {
+            self.max_nees_valid = self.max_nees_valid.max(nees);
         }
         if let Some(h) = s.heading_rad {
             let dh = wrap_pi(h - truth.heading_rad);
@@ -199,6 +235,7 @@ impl Evaluator {
         let rms = |s: f64, n: u64| (n > 0).then(|| (s / n as f64).sqrt());
         let nofix: Vec<&Window> = self.windows.iter().filter(|w| w.state == "none").collect();
         let outage_end = nofix.first().and_then(|w| w.end_err_m);
+        let outage_peak = nofix.first().map(|w| w.peak_err_m);
         let max_of = |f: fn(&Window) -> f64| {
             self.windows
                 .iter()
@@ -226,11 +263,18 @@ impl Evaluator {
             "ate_rmse_fixed_m": rms(self.sum_e2_fixed, self.n_fixed),
             "max_err_m": (self.valid > 0).then_some(self.max_err),
             "outage_end_err_m": outage_end,
+            "outage_max_err_m": outage_peak,
             "jump_on_reacquire_m": jump,
             "max_step_jump_m": step_jump,
             "heading_rmse_deg": rms(self.sum_h2, self.n_h).map(f64::to_degrees),
             "nees_in_band": (self.n_nees > 0).then(|| self.nees_in as f64 / self.n_nees as f64),
             "xte_rms_m": rms(self.sum_xte2, self.n_xte),
+            "misleading_poses": self.misleading,
+            "misleading_10cm_poses": self.misleading_10cm,
+            "misleading_fraction": if self.valid > 0 { self.misleading as f64 / self.valid as f64 } else { 0.0 },
+            "max_err_sigma": (self.valid > 0 && self.n_nees > 0).then(|| self.max_nees_valid.sqrt()),
+            "hpl_fixed_mean_m": (self.n_hpl_fixed > 0).then(|| self.sum_hpl_fixed / self.n_hpl_fixed as f64),
+            "hpl_fixed_max_m": (self.n_hpl_fixed > 0).then_some(self.max_hpl_fixed),
             "distance_err_pct": pct(self.start, self.end),
             "dr_distance_err_pct": pct(self.start, self.stop),
             "outages": self.windows.iter().map(|w| json!({
@@ -244,5 +288,112 @@ impl Evaluator {
                 "reconverged_after_s": w.reconverged_after_s,
             })).collect::<Vec<_>>(),
         })
+    }
+}
+
+/// The stretches of `gnss` without true RTK fixed, as (from, to, worst state): adjacent
+/// windows merged, a false fix counted as not fixed, the state the worst inside ("none" if any
+/// part had no fix or plain 3-D, else "false_fix" if any, else "float").
+fn stretches_without_fix(gnss: &GnssModel) -> Vec<(f64, f64, &'static str)> {
+    let mut edges: Vec<f64> = gnss
+        .windows
+        .iter()
+        .flat_map(|w| [w.from_s, w.to_s])
+        .chain(gnss.false_fixes.iter().flat_map(|w| [w.from_s, w.to_s]))
+        .filter(|t| t.is_finite())
+        .collect();
+    edges.sort_by(f64::total_cmp);
+    edges.dedup();
+    let rank = |t: f64| {
+        if gnss.truly_fixed_at(t) {
+            0
+        } else if gnss.false_fix_at(t).is_some() {
+            2
+        } else {
+            match gnss.state_at(t) {
+                RtkState::Float => 1,
+                _ => 3,
+            }
+        }
+    };
+    let mut out: Vec<(f64, f64, u8)> = Vec::new();
+    for pair in edges.windows(2) {
+        let (a, b) = (pair[0], pair[1]);
+        let r = rank(0.5 * (a + b));
+        if r == 0 {
+            continue;
+        }
+        match out.last_mut() {
+            Some(last) if last.1 == a => {
+                last.1 = b;
+                last.2 = last.2.max(r);
+            }
+            _ => out.push((a, b, r)),
+        }
+    }
+    out.into_iter()
+        .map(|(a, b, r)| {
+            let state = match r {
+                1 => "float",
+                2 => "false_fix",
+                _ => "none",
+            };
+            (a, b, state)
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use agriloc_scenario::{FalseFixWindow, GnssWindow};
+
+    fn w(from_s: f64, to_s: f64, state: RtkState) -> GnssWindow {
+        GnssWindow {
+            from_s,
+            to_s,
+            state,
+        }
+    }
+
+    #[test]
+    fn adjacent_windows_merge_and_a_false_fix_is_not_a_fix() {
+        let mut g = GnssModel::default();
+        g.windows = vec![
+            w(10.0, 40.0, RtkState::Float),
+            w(40.0, 65.0, RtkState::NoFix),
+            w(65.0, 70.0, RtkState::Float),
+            w(100.0, 110.0, RtkState::Float),
+        ];
+        g.false_fixes = vec![FalseFixWindow {
+            from_s: 70.0,
+            to_s: 73.0,
+            offset_m: [0.3, 0.0],
+        }];
+        assert_eq!(
+            stretches_without_fix(&g),
+            vec![(10.0, 73.0, "none"), (100.0, 110.0, "float")]
+        );
+    }
+
+    #[test]
+    fn misleading_is_outside_the_999_ellipse_or_beyond_the_protection_level() {
+        let s = |nees: f64, hpl_m: Option<f64>, valid: bool| Sample {
+            t_ns: 0,
+            x_m: 0.0,
+            y_m: 0.0,
+            heading_rad: None,
+            nees: Some((nees, 2)),
+            hpl_m,
+            valid,
+        };
+        assert!(!is_misleading(&s(13.0, None, true), 0.5));
+        assert!(is_misleading(&s(14.0, None, true), 0.01));
+        assert!(
+            !is_misleading(&s(14.0, None, false), 0.5),
+            "invalid poses never mislead"
+        );
+        assert!(is_misleading(&s(1.0, Some(0.05), true), 0.06));
+        assert!(!is_misleading(&s(1.0, Some(0.05), true), 0.04));
     }
 }

@@ -29,10 +29,16 @@ pub enum Command {
 
 #[derive(Debug, clap::Args)]
 pub struct BenchArgs {
-    /// Scenario: a built-in name (thesis-straight, field, stress, demo) or a TOML file;
-    /// repeatable. Default: thesis-straight, field and stress (accuracy), field (fusion).
+    /// Scenario: a built-in name (thesis-straight, field, stress, demo, bumpy-outage,
+    /// false-fix, frozen-flow, mud) or a TOML file; repeatable. Default: the suite's
+    /// (accuracy), field (fusion).
     #[arg(long)]
     pub scenario: Vec<String>,
+    /// Accuracy: the built-in set to run when no --scenario is given: default
+    /// (thesis-straight, field, stress), integrity (bumpy-outage, false-fix, frozen-flow,
+    /// mud: data the filter was not tuned on) or all.
+    #[arg(long, default_value = "default")]
+    pub suite: String,
     /// One JSON object per line instead of the table.
     #[arg(long)]
     pub json: bool,
@@ -92,7 +98,8 @@ pub fn run(cmd: Command) -> Result<(), String> {
                 return Err("--seeds must be at least 1".into());
             }
             let mut rows = Vec::new();
-            for scn in scenarios(&a.scenario, &accuracy::DEFAULT_SCENARIOS)? {
+            let suite = accuracy::suite(&a.suite)?;
+            for scn in scenarios(&a.scenario, &suite)? {
                 let first = a.seed.unwrap_or(scn.seed);
                 for k in 0..a.seeds {
                     let seed = first.wrapping_add(k);

@@ -12,6 +12,10 @@
 //!   and correlation time (vertical: twice the horizontal sigma). All processes advance every
 //!   epoch, so a state change switches to an already-running process (deterministic, no jump
 //!   artefact of re-seeding).
+//! * From float to fixed the float error decays into the fixed solution (`gnss.fix_decay_s`):
+//!   the first fixed epochs still carry it, reported with the fixed hAcc.
+//! * A false fix (`gnss.false_fix` windows): reported fixed, flags and hAcc as for a true fix,
+//!   with the solution off by the window's offset (a wrong integer ambiguity).
 //! * *Reported* accuracy per state from the model: hAcc 3 mm when fixed is optimistic against a
 //!   7 mm real error, as on the real receiver; vAcc = 2 × hAcc.
 //! * hMSL = height − 47.0 m (constant geoid separation; the geoid is not modelled).
@@ -51,6 +55,10 @@ pub struct SimReceiver {
     rng: Rng,
     /// Error processes [fixed, float, 3-D] × [east, north, up].
     err: [[GaussMarkov; 3]; 3],
+    /// State reported in the previous epoch, and the float error it carried.
+    prev: Option<(RtkState, [f64; 3])>,
+    /// The float error that decays into a new fix, and the fix's first epoch time (s).
+    decaying: Option<([f64; 3], f64)>,
     frame: [u8; 3200],
 }
 
@@ -90,6 +98,8 @@ impl SimReceiver {
             k: 0,
             rng,
             err,
+            prev: None,
+            decaying: None,
             frame: [0; 3200],
         }
     }
@@ -127,7 +137,13 @@ impl SimReceiver {
         self.k += 1;
         let t_ns = self.epoch_time_ns(k);
         let t_s = self.ctx.scenario_time_s(t_ns);
-        let state = self.model.state_at(t_s);
+        let false_fix = self.model.false_fix_at(t_s);
+        // A false fix is reported as fixed whatever the sky allows.
+        let state = if false_fix.is_some() {
+            RtkState::Fixed
+        } else {
+            self.model.state_at(t_s)
+        };
         let dt = self.period_ns as f64 * 1e-9;
         if k > 0 {
             for axes in &mut self.err {
@@ -136,7 +152,28 @@ impl SimReceiver {
                 }
             }
         }
-        let e = self.err[state_index(state)].map(|g| g.value);
+        let mut e = self.err[state_index(state)].map(|g| g.value);
+        let float_now = self.err[state_index(RtkState::Float)].map(|g| g.value);
+        if state == RtkState::Fixed {
+            if let Some((RtkState::Float, float_err)) = self.prev
+                && self.model.fix_decay_s > 0.0
+            {
+                self.decaying = Some((float_err, t_s));
+            }
+            if let Some((b, t_fix)) = self.decaying {
+                let k = (-(t_s - t_fix) / self.model.fix_decay_s).exp();
+                for (ei, bi) in e.iter_mut().zip(b) {
+                    *ei += k * bi;
+                }
+            }
+        } else {
+            self.decaying = None;
+        }
+        if let Some([de, dn]) = false_fix {
+            e[0] += de;
+            e[1] += dn;
+        }
+        self.prev = Some((state, float_now));
         let truth = self.ctx.truth_at_ns(t_ns);
         let lever = self.model.lever_arm_m;
         let p = truth.point_enu(lever);

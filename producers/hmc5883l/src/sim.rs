@@ -75,8 +75,8 @@ pub fn earth_field_ned(model: &MagModel) -> [f64; 3] {
 /// How the simulated sensor moves.
 #[derive(Debug, Clone, PartialEq)]
 pub enum SimMotion {
-    /// Mounted on the scenario's robot: level, heading from the trajectory, near the metal
-    /// objects of `mag.disturbance`.
+    /// Mounted on the scenario's robot: heading from the trajectory, roll and pitch from the
+    /// ground's bumps (`ground`), near the metal objects of `mag.disturbance`.
     Scenario,
     /// Turned freely by hand on the bench, away from metal (a calibration capture): yaw, pitch
     /// and roll each sweep full circles at incommensurate rates, so that the field direction
@@ -150,7 +150,10 @@ impl MagWorld {
             SimMotion::Scenario => {
                 let s = self.ctx.truth_at_ns(t_ns);
                 let yaw = PI / 2.0 - s.heading_rad;
-                (body_to_ned(yaw, 0.0, 0.0), Some([s.x_m, s.y_m]))
+                // Bumpy ground tilts the body (and the field in it): the level-assumed
+                // heading then errs by ≈ tilt·tan(inclination).
+                let ([roll, pitch], _) = self.ctx.tilt_at_ns(t_ns);
+                (body_to_ned(yaw, pitch, roll), Some([s.x_m, s.y_m]))
             }
             SimMotion::FreeRotations {
                 start_ns,

@@ -8,7 +8,10 @@
 //!   [`TruthState::point_velocity_body`]) over the sonar height becomes a pixel displacement
 //!   `θ·f_px`, with Gaussian pixel noise, the true scale error and the ±8.5 px search window;
 //! * per-frame quality from light and rotation blur; `dropout` windows give quality 0,
-//!   `bad_light` windows low quality, more noise and some failed frames;
+//!   `bad_light` and `shade` windows low quality, more noise and some failed frames; `frozen`
+//!   windows zero pixel flow at normal quality (a stuck image: zero motion while driving);
+//! * bumpy ground (`ground`): roll and pitch rates in flow and gyro alike, the sonar's slant
+//!   range;
 //! * the gyro (true yaw rate + bias + noise) sampled once per frame;
 //! * the sonar at its own rate, with noise, and its age;
 //! * the firmware's accumulator exactly: only frames with quality > 0 add flow (`+pixel_flow_y/f`
@@ -91,6 +94,9 @@ struct Params {
     bad_light_quality: f64,
     bad_light_noise_factor: f64,
     bad_light_invalid_fraction: f64,
+    shade_quality: f64,
+    shade_noise_factor: f64,
+    shade_invalid_fraction: f64,
     gyro_temperature_centi_c: i16,
     nack_probability: f64,
     corrupt_probability: f64,
@@ -113,6 +119,9 @@ impl Params {
             bad_light_quality: m.bad_light_quality as f64,
             bad_light_noise_factor: m.bad_light_noise_factor,
             bad_light_invalid_fraction: m.bad_light_invalid_fraction,
+            shade_quality: m.shade_quality as f64,
+            shade_noise_factor: m.shade_noise_factor,
+            shade_invalid_fraction: m.shade_invalid_fraction,
             gyro_temperature_centi_c: centi(m.gyro_temperature_c),
             nack_probability: m.i2c_nack_probability,
             corrupt_probability: m.i2c_corrupt_probability,
@@ -284,7 +293,10 @@ impl<C: Clock> SimPx4Flow<C> {
             if ts > t_ns {
                 break;
             }
-            let h = self.p.height_m + self.rng.normal(self.p.sonar_noise_m);
+            // The sonar looks along the body's down axis: on a tilted body, the slant range.
+            let ([roll, pitch], _) = self.ctx.tilt_at_ns(ts);
+            let slant = self.p.height_m / (libm::cos(roll) * libm::cos(pitch));
+            let h = slant + self.rng.normal(self.p.sonar_noise_m);
             self.sonar_m = Some(h);
             self.sonar_time_ns = ts;
             self.next_sonar += 1;
@@ -300,40 +312,58 @@ impl<C: Clock> SimPx4Flow<C> {
         let truth = self.ctx.truth_at_ns(t_mid);
         let window = self.model.window_at(self.ctx.scenario_time_s(t_mid));
         let f_px = m.focal_length_px;
-        let h = m.height_m;
+        // Bumpy ground: the body rolls and pitches. Its rates add to flow and gyro alike (the
+        // decoder's flow − gyro removes them); the sonar reads the slant range h / cos, and
+        // the ground under the tilted camera moves across it at v·cos² / h.
+        let ([roll, pitch], [roll_rate, pitch_rate]) = self.ctx.tilt_at_ns(t_mid);
+        let tilt_cos = libm::cos(roll) * libm::cos(pitch);
+        let h = m.height_m / tilt_cos;
+        // FRD roll/pitch rates → FLU rates about x (forward) and y (left).
+        let body_rate_flu = [roll_rate, -pitch_rate];
 
         // Translational line-of-sight rate in the board's convention (FLU components):
-        // about x: +v_left/h, about y: −v_fwd/h; scaled by the true scale error. The robot is
-        // planar, so the body's roll/pitch rates (which would add to flow and gyro alike) are 0.
+        // about x: +v_left/h, about y: −v_fwd/h; scaled by the true scale error.
         let v = truth.point_velocity_body(m.position_m);
-        let los_flu = [m.scale_true * v[1] / h, -m.scale_true * v[0] / h];
+        let k = m.scale_true * tilt_cos;
+        let los_flu = [
+            k * v[1] / h + body_rate_flu[0],
+            -k * v[0] / h + body_rate_flu[1],
+        ];
         let los_board = self.mounting.frd_to_board([los_flu[0], -los_flu[1]]);
         // Firmware: flow_x += pixel_flow_y / f, flow_y += −pixel_flow_x / f.
         let noise_px = match window {
             Some(FlowWindowKind::BadLight) => m.flow_noise_px * m.bad_light_noise_factor,
+            Some(FlowWindowKind::Shade) => m.flow_noise_px * m.shade_noise_factor,
             _ => m.flow_noise_px,
         };
-        let pixel_flow_y = los_board[0] * dt_s * f_px + self.rng.normal(noise_px);
-        let pixel_flow_x = -los_board[1] * dt_s * f_px + self.rng.normal(noise_px);
+        let mut pixel_flow_y = los_board[0] * dt_s * f_px + self.rng.normal(noise_px);
+        let mut pixel_flow_x = -los_board[1] * dt_s * f_px + self.rng.normal(noise_px);
+        if window == Some(FlowWindowKind::Frozen) {
+            // Two identical images: the best match is exactly no displacement.
+            (pixel_flow_x, pixel_flow_y) = (0.0, 0.0);
+        }
 
         // Gyro: body rates (FLU) + bias + noise → FRD → board.
         let gyro_flu = [
-            m.gyro_bias_rps[0] + self.rng.normal(m.gyro_noise_rps),
-            m.gyro_bias_rps[1] + self.rng.normal(m.gyro_noise_rps),
+            body_rate_flu[0] + m.gyro_bias_rps[0] + self.rng.normal(m.gyro_noise_rps),
+            body_rate_flu[1] + m.gyro_bias_rps[1] + self.rng.normal(m.gyro_noise_rps),
             truth.yaw_rate_rps + m.gyro_bias_rps[2] + self.rng.normal(m.gyro_noise_rps),
         ];
         let gyro_xy = self.mounting.frd_to_board([gyro_flu[0], -gyro_flu[1]]);
         let gyro_board = [gyro_xy[0], gyro_xy[1], -gyro_flu[2]];
 
         let jitter = self.rng.normal(m.quality_jitter);
-        let fails = self.rng.uniform() < m.bad_light_invalid_fraction;
+        let draw = self.rng.uniform();
+        let nominal = (m.quality_nominal - m.quality_loss_per_rps * truth.yaw_rate_rps.abs()
+            + jitter)
+            .clamp(1.0, 255.0);
         let mut quality = match window {
             Some(FlowWindowKind::Dropout) => 0.0,
-            Some(FlowWindowKind::BadLight) if fails => 0.0,
+            Some(FlowWindowKind::BadLight) if draw < m.bad_light_invalid_fraction => 0.0,
             Some(FlowWindowKind::BadLight) => (m.bad_light_quality + jitter).clamp(1.0, 255.0),
-            None => (m.quality_nominal - m.quality_loss_per_rps * truth.yaw_rate_rps.abs()
-                + jitter)
-                .clamp(1.0, 255.0),
+            Some(FlowWindowKind::Shade) if draw < m.shade_invalid_fraction => 0.0,
+            Some(FlowWindowKind::Shade) => (m.shade_quality + jitter).clamp(1.0, 255.0),
+            Some(FlowWindowKind::Frozen) | None => nominal,
         };
         if pixel_flow_x.abs() > SEARCH_WINDOW_PX || pixel_flow_y.abs() > SEARCH_WINDOW_PX {
             // The block matcher cannot find displacements beyond its search window.

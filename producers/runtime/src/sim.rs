@@ -7,14 +7,17 @@
 use std::cell::Cell;
 use std::rc::Rc;
 
-use agriloc_scenario::{Scenario, Trajectory, TruthState};
+use agriloc_scenario::{GroundTilt, Scenario, Trajectory, TruthState};
 use shm_types::clock::Clock;
 
 /// Scenario, seed and start time of a simulated run.
 #[derive(Debug, Clone)]
 pub struct SimContext {
+    /// The scenario as run with `seed` ([`Scenario::for_seed`]: its per-seed variation drawn).
     pub scenario: Scenario,
     pub trajectory: Trajectory,
+    /// Roll and pitch over the distance driven (level unless `ground.tilt_sigma_deg` > 0).
+    pub ground: GroundTilt,
     /// Seed of every noise stream (overrides the scenario's).
     pub seed: u64,
     /// CLOCK_MONOTONIC time of scenario time 0.
@@ -24,13 +27,27 @@ pub struct SimContext {
 impl SimContext {
     pub fn new(scenario: Scenario, seed: Option<u64>, t0_ns: u64) -> Self {
         let seed = seed.unwrap_or(scenario.seed);
+        // Every process of a run resolves the same scenario with the same seed, so all
+        // sensors (and the evaluation) agree on the drawn parameters.
+        let scenario = scenario.for_seed(seed);
         let trajectory = scenario.trajectory();
+        let ground = GroundTilt::new(&scenario.ground, seed);
         Self {
             scenario,
             trajectory,
+            ground,
             seed,
             t0_ns,
         }
+    }
+
+    /// [roll, pitch] (rad, FRD) and their rates (rad/s) of the body at a CLOCK_MONOTONIC stamp.
+    pub fn tilt_at_ns(&self, t_ns: u64) -> ([f64; 2], [f64; 2]) {
+        let s = self.truth_at_ns(t_ns);
+        (
+            self.ground.tilt_rad(s.distance_m),
+            self.ground.tilt_rate_rps(s.distance_m, s.speed_mps),
+        )
     }
 
     /// Scenario time (s) of a CLOCK_MONOTONIC stamp (negative before `t0`).
