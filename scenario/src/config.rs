@@ -51,6 +51,18 @@ pub fn line_col(text: &str, offset: usize) -> (usize, usize) {
 /// Parses `text` (from `file`) into `T`; syntax and type errors carry line, column and, where
 /// the line shows it, the key.
 pub fn parse_toml<T: DeserializeOwned>(file: &str, text: &str) -> Result<T, ConfigError> {
+    // NaN and infinities are valid TOML but never a valid setting: refused for every key of
+    // every file (scenario, pipeline, fusion, sensor settings) before anything reads them.
+    if let Ok(table) = text.parse::<toml::Table>()
+        && let Some(path) = first_non_finite(&table, "")
+    {
+        return Err(invalid(
+            file,
+            Some(text),
+            &path,
+            "NaN or infinite value: every number must be finite",
+        ));
+    }
     toml::from_str::<T>(text).map_err(|e| {
         let (line, column) = match e.span() {
             Some(span) => {
@@ -155,6 +167,48 @@ pub fn find_key_line(text: &str, path: &str) -> Option<usize> {
     None
 }
 
+/// The dotted path of the first NaN or infinite float anywhere in `table` (inside arrays too:
+/// the path is then the array's key).
+pub fn first_non_finite(table: &toml::Table, prefix: &str) -> Option<String> {
+    fn bad(v: &toml::Value, path: &str) -> Option<String> {
+        match v {
+            toml::Value::Float(f) if !f.is_finite() => Some(path.to_owned()),
+            toml::Value::Table(t) => first_non_finite(t, path),
+            toml::Value::Array(a) => a.iter().enumerate().find_map(|(i, x)| match x {
+                // An array of tables: `a.b[2].c` (what find_key_line understands).
+                toml::Value::Table(t) => first_non_finite(t, &format!("{path}[{i}]")),
+                x => bad(x, path),
+            }),
+            _ => None,
+        }
+    }
+    table.iter().find_map(|(k, v)| {
+        let path = if prefix.is_empty() {
+            k.clone()
+        } else {
+            format!("{prefix}.{k}")
+        };
+        bad(v, &path)
+    })
+}
+
+/// `v` is finite and within `lo..=hi`; else the message states the bounds.
+pub fn check_range(v: f64, lo: f64, hi: f64) -> Result<(), String> {
+    if v.is_finite() && v >= lo && v <= hi {
+        Ok(())
+    } else {
+        Err(format!("{v} is outside {lo}..={hi}"))
+    }
+}
+
+/// Every value of `vs` is finite.
+pub fn check_finite(vs: &[f64]) -> Result<(), String> {
+    match vs.iter().find(|v| !v.is_finite()) {
+        Some(v) => Err(format!("{v}: every number must be finite")),
+        None => Ok(()),
+    }
+}
+
 /// A validation error for `field`, located by searching `text`.
 pub fn invalid(
     file: &str,
@@ -176,6 +230,33 @@ pub fn invalid(
 mod tests {
     use super::*;
     use serde::Deserialize;
+
+    #[test]
+    fn nan_and_inf_are_refused_in_every_key_with_their_line() {
+        #[derive(Debug, Deserialize)]
+        #[allow(dead_code)]
+        struct F {
+            a: Option<toml::Table>,
+            x: Option<f64>,
+        }
+        let e = parse_toml::<F>("f.toml", "x = 1.0\n[a]\nb = 2\nc = [0.0, nan]\n").unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "f.toml:4: a.c: NaN or infinite value: every number must be finite"
+        );
+        let e = parse_toml::<F>("f.toml", "x = -inf\n").unwrap_err();
+        assert_eq!(e.line, Some(1), "{e}");
+        let e = parse_toml::<F>("f.toml", "[[a.w]]\nq = 1\n[[a.w]]\nq = inf\n").unwrap_err();
+        assert_eq!(
+            (e.line, e.field.as_deref()),
+            (Some(4), Some("a.w[1].q")),
+            "{e}"
+        );
+        assert!(parse_toml::<F>("f.toml", "x = 1e300\n").is_ok());
+        assert_eq!(check_range(0.5, 0.0, 1.0), Ok(()));
+        assert!(check_range(f64::NAN, 0.0, 1.0).is_err());
+        assert!(check_range(1.5, 0.0, 1.0).unwrap_err().contains("0..=1"));
+    }
 
     #[derive(Debug, Deserialize)]
     #[serde(deny_unknown_fields)]

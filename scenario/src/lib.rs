@@ -60,6 +60,12 @@ impl Default for Scenario {
 /// Names of the built-in scenarios.
 pub const BUILTIN: [&str; 4] = ["demo", "field", "stress", "thesis-straight"];
 
+/// Size bounds of a scenario, checked before anything is built from it: crop rows, any length
+/// (row, spacing, turn radius), and any duration (scenario length, start wait).
+pub const MAX_ROWS: u32 = 10_000;
+pub const MAX_LENGTH_M: f64 = 10_000.0;
+pub const MAX_DURATION_S: f64 = 1e6;
+
 impl Scenario {
     /// A built-in scenario by name.
     pub fn builtin(name: &str) -> Option<Self> {
@@ -200,6 +206,71 @@ impl Scenario {
     pub fn validate(&self, file: &str, text: Option<&str>) -> Result<(), ConfigError> {
         let bad = |field: &str, msg: &str| Err(config::invalid(file, text, field, msg));
         let positive = |v: f64| v.is_finite() && v > 0.0;
+        // Sizes first: the trajectory is built from them (rows = 4e9 would take > 8 GB).
+        let t = &self.trajectory;
+        if !(1..=MAX_ROWS).contains(&t.rows) {
+            return bad(
+                "trajectory.rows",
+                &format!("{} is outside 1..={MAX_ROWS}", t.rows),
+            );
+        }
+        for (name, v, hi) in [
+            ("trajectory.row_length_m", t.row_length_m, MAX_LENGTH_M),
+            ("trajectory.row_spacing_m", t.row_spacing_m, MAX_LENGTH_M),
+            ("trajectory.turn_radius_m", t.turn_radius_m, MAX_LENGTH_M),
+            ("trajectory.start_wait_s", t.start_wait_s, MAX_DURATION_S),
+        ] {
+            if let Err(m) = config::check_range(v, 0.0, hi) {
+                return bad(name, &m);
+            }
+        }
+        // Values that no other check covers must at least be numbers (NaN in a file is refused
+        // by the parser already; this covers scenarios built in code).
+        for (name, vs) in [
+            ("trajectory.heading_deg", &[t.heading_deg][..]),
+            ("trajectory.start_m", &t.start_m[..]),
+            ("gnss.lever_arm_m", &self.gnss.lever_arm_m[..]),
+            ("gnss.antenna_height_m", &[self.gnss.antenna_height_m][..]),
+            ("flow.position_m", &self.flow.position_m[..]),
+            ("flow.yaw_mount_deg", &[self.flow.yaw_mount_deg][..]),
+            ("flow.gyro_bias_rps", &self.flow.gyro_bias_rps[..]),
+            (
+                "flow.gyro_temperature_c",
+                &[self.flow.gyro_temperature_c][..],
+            ),
+            ("mag.hard_iron_gauss", &self.mag.hard_iron_gauss[..]),
+            ("mag.declination_deg", &[self.mag.declination_deg][..]),
+            ("odom.wheel_lateral_m", &[self.odom.wheel_lateral_m][..]),
+        ] {
+            if let Err(m) = config::check_finite(vs) {
+                return bad(name, &m);
+            }
+        }
+        if let Err(m) = config::check_range(self.mag.inclination_deg, -90.0, 90.0) {
+            return bad("mag.inclination_deg", &m);
+        }
+        for (name, p) in [
+            ("flow.i2c_nack_probability", self.flow.i2c_nack_probability),
+            (
+                "flow.i2c_corrupt_probability",
+                self.flow.i2c_corrupt_probability,
+            ),
+            (
+                "flow.bad_light_invalid_fraction",
+                self.flow.bad_light_invalid_fraction,
+            ),
+            ("mag.nack_probability", self.mag.nack_probability),
+            ("odom.bounce_probability", self.odom.bounce_probability),
+        ] {
+            if let Err(m) = config::check_range(p, 0.0, 1.0) {
+                return bad(name, &format!("a probability: {m}"));
+            }
+        }
+        if let Some(d) = self.duration_s
+            && let Err(m) = config::check_range(d, 0.0, MAX_DURATION_S)
+        {
+            return bad("duration_s", &m);
+        }
         if let Err(e) = Trajectory::new(&self.trajectory) {
             return bad(e.field, &e.message);
         }
@@ -402,6 +473,65 @@ mod tests {
             e.to_string().contains("built-in scenarios are: demo"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn bad_values_are_refused_before_anything_is_built() {
+        let err = |text: &str| Scenario::from_toml("s.toml", text).unwrap_err().to_string();
+        // Sizes (rows = 4e9 took > 8 GB): refused before the trajectory is built.
+        assert_eq!(
+            err("[trajectory]\nrows = 4000000000\n"),
+            "s.toml:2: trajectory.rows: 4000000000 is outside 1..=10000"
+        );
+        assert_eq!(
+            err("[trajectory]\nrow_length_m = 1e9\n"),
+            "s.toml:2: trajectory.row_length_m: 1000000000 is outside 0..=10000"
+        );
+        assert!(err("duration_s = 1e11\n").starts_with("s.toml:1: duration_s: "));
+        // NaN / inf anywhere.
+        for (text, line, key) in [
+            (
+                "[trajectory]\nheading_deg = nan\n",
+                2,
+                "trajectory.heading_deg",
+            ),
+            (
+                "[trajectory]\nstart_m = [0.0, inf]\n",
+                2,
+                "trajectory.start_m",
+            ),
+            (
+                "[flow]\ngyro_bias_rps = [0.0, nan, 0.0]\n",
+                2,
+                "flow.gyro_bias_rps",
+            ),
+            (
+                "[mag]\nhard_iron_gauss = [inf, 0.0, 0.0]\n",
+                2,
+                "mag.hard_iron_gauss",
+            ),
+            ("[mag]\ninclination_deg = nan\n", 2, "mag.inclination_deg"),
+        ] {
+            let e = Scenario::from_toml("s.toml", text).unwrap_err();
+            assert_eq!((e.line, e.field.as_deref()), (Some(line), Some(key)), "{e}");
+        }
+        // Probabilities outside 0..1.
+        for key in [
+            "[flow]\ni2c_nack_probability = 1.5\n",
+            "[flow]\ni2c_corrupt_probability = -0.1\n",
+            "[mag]\nnack_probability = 2\n",
+            "[odom]\nbounce_probability = 1.01\n",
+        ] {
+            let e = err(key);
+            assert!(e.contains(":2: ") && e.contains("a probability"), "{e}");
+        }
+        // Built in code (no text): still refused, without a line.
+        let mut s = Scenario::default();
+        s.mag.inclination_deg = f64::NAN;
+        assert!(s.validate("<built-in>", None).is_err());
+        s = Scenario::default();
+        s.trajectory.heading_deg = f64::INFINITY;
+        assert!(s.validate("<built-in>", None).is_err());
     }
 
     #[test]

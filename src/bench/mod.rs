@@ -7,6 +7,7 @@
 //! core exactly as the process feeds it ([`record::replay`]).
 
 mod accuracy;
+mod faults;
 mod metrics;
 mod record;
 mod sensors;
@@ -25,6 +26,10 @@ pub enum Command {
     Accuracy(BenchArgs),
     /// Cost of the fusion step: time per step, heap allocations per step, offline replay speed.
     Fusion(BenchArgs),
+    /// The fault suite on the running simulated pipeline (kills, hangs, bad samples, floods,
+    /// a second logger, a supervisor kill): detections, recovery, pose outages, misleading
+    /// poses, lost records, replay check.
+    Faults(faults::FaultArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -132,6 +137,7 @@ pub fn run(cmd: Command) -> Result<(), String> {
             }
             Ok(())
         }
+        Command::Faults(a) => faults::run(&a),
         Command::Fusion(a) => {
             let base = load_config(a.fusion_config.as_ref())?;
             for scn in scenarios(&a.scenario, &["field"])? {

@@ -9,6 +9,7 @@
 
 pub mod child;
 pub mod pipeline;
+pub mod watch;
 
 use std::path::PathBuf;
 use std::time::Duration;
@@ -18,7 +19,8 @@ use shm_types::clock::{monotonic_ns, stop_requested};
 use shm_types::{ControlRequest, ControlResponse, Ipc, Namespace, Role, Source, copy_str, str_of};
 
 use child::{Child, Output, describe};
-use pipeline::{PipelineSpec, Restart, SensorSpec};
+use pipeline::{PipelineSpec, Restart, SensorSpec, Watchdog};
+use watch::{Event, EventKind, StreamWatch};
 
 /// `agriloc demo`.
 #[derive(Debug, Clone, clap::Args)]
@@ -47,6 +49,14 @@ pub struct DemoArgs {
     /// No live status view.
     #[arg(long)]
     pub quiet: bool,
+    /// Watchdog: a child whose health report (every 0.5 s) or stream is this many seconds late
+    /// is reported as hung.
+    #[arg(long, default_value_t = pipeline::DEFAULT_WATCHDOG_S)]
+    pub watchdog_s: f64,
+    /// Watchdog: a hung child that has not recovered after this many more seconds is killed and
+    /// restarted.
+    #[arg(long, default_value_t = pipeline::DEFAULT_HANG_GRACE_S)]
+    pub hang_grace_s: f64,
 }
 
 /// `agriloc up CONFIG`.
@@ -93,24 +103,36 @@ pub struct CleanArgs {
 
 const STARTUP_TIMEOUT: Duration = Duration::from_secs(30);
 const STOP_GRACE: Duration = Duration::from_secs(5);
-const RESTART_BACKOFF_NS: u64 = 2_000_000_000;
+/// Backoff before the first restart of a child that died; it doubles for each further failure
+/// within [`QUICK_FAILURE_NS`] of the previous start, up to [`MAX_RESTART_BACKOFF_NS`].
+const RESTART_BACKOFF_NS: u64 = 250_000_000;
+const MAX_RESTART_BACKOFF_NS: u64 = 8_000_000_000;
+const QUICK_FAILURE_NS: u64 = 10_000_000_000;
+/// The files a run writes beside its log (or in the temporary directory without one).
+const RUN_FILES: [&str; 2] = ["fusion.toml", "mag-cal.toml"];
 /// Scenario time 0 is this far after the producers are spawned, so that every sim backend
 /// starts on the same grid.
 const T0_MARGIN_NS: u64 = 1_000_000_000;
 
-/// `--duration` must be a finite, positive number of seconds: NaN or a negative value would
-/// start the pipeline and stop it at once with a success status.
+/// `--duration` must be a finite, positive number of seconds up to
+/// [`pipeline::MAX_DURATION_S`]: NaN or a negative value would start the pipeline and stop it at
+/// once with a success status, and a huge one would wrap the end time.
 fn check_duration(duration_s: Option<f64>) -> Result<(), String> {
     match duration_s {
-        Some(d) if !(d.is_finite() && d > 0.0) => Err(format!(
-            "--duration {d}: must be a finite number of seconds > 0 (omit it to run until Ctrl-C)"
-        )),
-        _ => Ok(()),
+        Some(d) => pipeline::check_duration_s(d).map_err(|m| format!("--duration {d}: {m}")),
+        None => Ok(()),
     }
 }
 
 pub fn demo(args: &DemoArgs) -> Result<(), String> {
     check_duration(args.duration)?;
+    let watchdog = Watchdog {
+        timeout_s: args.watchdog_s,
+        grace_s: args.hang_grace_s,
+    };
+    watchdog
+        .check()
+        .map_err(|(key, m)| format!("--{}: {m}", key.replace('_', "-")))?;
     let ns = Namespace::resolve(args.ns.as_deref())?;
     let log = if args.no_log {
         None
@@ -118,6 +140,7 @@ pub fn demo(args: &DemoArgs) -> Result<(), String> {
         Some(args.log.clone().unwrap_or_else(|| default_log(&ns)))
     };
     let mut spec = PipelineSpec::demo(ns, &args.scenario, args.seed, args.duration, log);
+    spec.watchdog = watchdog;
     // Fail fast on a bad scenario, before any process starts; leave out the sensors it disables
     // (thesis-straight has no wheel odometer, as in the study).
     let scenario = agriloc_scenario::Scenario::load(&spec.scenario).map_err(|e| e.to_string())?;
@@ -137,6 +160,8 @@ pub fn up(args: &UpArgs) -> Result<(), String> {
     if args.duration.is_some() {
         spec.duration_s = args.duration;
     }
+    // Devices and files last, still before any process starts.
+    pipeline::check_devices(&spec).map_err(|e| e.to_string())?;
     Supervisor::new(spec, args.json, args.quiet)?.run()
 }
 
@@ -158,6 +183,7 @@ pub fn swap(args: &SwapArgs) -> Result<(), String> {
     // Validate here too, so a typo is reported before the running producer is touched.
     let table =
         agriloc_producer_runtime::settings::parse_pairs(&settings).map_err(|e| e.to_string())?;
+    crate::sensors::check_devices(sensor, &table).map_err(|e| e.to_string())?;
     crate::sensors::validate_settings(sensor, table).map_err(|e| e.to_string())?;
     let ns = Namespace::resolve(args.ns.as_deref())?;
     let ipc = Ipc::open(&ns, Role::Supervisor).map_err(|e| e.to_string())?;
@@ -225,6 +251,35 @@ struct Managed {
     /// When to restart after an unexpected exit.
     restart_at_ns: Option<u64>,
     last_exit: Option<String>,
+    /// When the current process was spawned.
+    started_ns: u64,
+    /// Failures in a row, each within [`QUICK_FAILURE_NS`] of its start (sets the backoff).
+    quick_failures: u32,
+    /// Since when and why the watchdog considers it hung.
+    hung: Option<(u64, String)>,
+    /// The watchdog killed it (its exit is not a crash of its own).
+    killed_by_watchdog: bool,
+    /// A replay that played its file to the end (exit 0) and was not restarted.
+    finished: bool,
+}
+
+impl Managed {
+    fn new(role: Role, child: Child, args: Vec<String>, output: Output) -> Self {
+        Self {
+            role,
+            child,
+            args,
+            output,
+            restarts: 0,
+            restart_at_ns: None,
+            last_exit: None,
+            started_ns: monotonic_ns(),
+            quick_failures: 0,
+            hung: None,
+            killed_by_watchdog: false,
+            finished: false,
+        }
+    }
 }
 
 struct Supervisor {
@@ -240,7 +295,11 @@ struct Supervisor {
     swaps: u64,
     children: Vec<Managed>,
     t0_ns: u64,
-    events: Vec<String>,
+    events: Vec<Event>,
+    /// Every data stream, read for the watchdog and the summary's time gaps.
+    streams: StreamWatch,
+    /// Children the watchdog found hung (role, pid, what), for the summary.
+    hangs: Vec<serde_json::Value>,
     /// The effective `[fusion]` table (pipeline file + simulated site), as given to fusion and
     /// recorded in the log.
     fusion_config_file: PathBuf,
@@ -268,6 +327,7 @@ impl Supervisor {
             e => e.to_string(),
         })?;
         let watch = HealthBoard::new(&ipc)?;
+        let streams = StreamWatch::new(&ipc).map_err(|e| e.to_string())?;
         let health = shm_types::HealthReporter::new(&ipc, shm_types::Backend::Derived)
             .map_err(|e| e.to_string())?;
         Ok(Self {
@@ -283,6 +343,8 @@ impl Supervisor {
             children: Vec::new(),
             t0_ns: 0,
             events: Vec::new(),
+            streams,
+            hangs: Vec::new(),
             fusion_config_file: PathBuf::new(),
             fusion_config_text: String::new(),
         })
@@ -319,16 +381,17 @@ impl Supervisor {
     fn spawn(&mut self, role: Role, args: Vec<String>, output: Output) -> Result<(), String> {
         let child = Child::spawn(&self.exe, role.name(), &args, output)
             .map_err(|e| format!("cannot start {role}: {e}"))?;
-        self.children.push(Managed {
-            role,
-            child,
-            args,
-            output,
-            restarts: 0,
-            restart_at_ns: None,
-            last_exit: None,
-        });
+        self.children.push(Managed::new(role, child, args, output));
         Ok(())
+    }
+
+    fn event(&mut self, role: Option<Role>, kind: EventKind, text: String) {
+        self.events.push(Event {
+            t_ns: monotonic_ns(),
+            role,
+            kind,
+            text,
+        });
     }
 
     /// Waits until every listed role reported health from its current process.
@@ -336,6 +399,7 @@ impl Supervisor {
         let deadline = monotonic_ns() + STARTUP_TIMEOUT.as_nanos() as u64;
         loop {
             self.watch.poll();
+            self.streams.poll(monotonic_ns());
             let mut pending = Vec::new();
             for m in self.children.iter_mut().filter(|m| roles.contains(&m.role)) {
                 if let Some(st) = m.child.poll_exit() {
@@ -379,8 +443,26 @@ impl Supervisor {
             Err(e) => Err(e),
         };
         self.shutdown();
+        self.remove_temp_files();
         self.report(outcome.as_ref().err())?;
         outcome
+    }
+
+    /// Without a log, the run's files (fusion configuration, magnetometer calibration) live in
+    /// the temporary directory: removed once every child is gone. With a log they stay beside
+    /// it, as part of the record.
+    fn remove_temp_files(&mut self) {
+        if self.spec.log.is_some() {
+            return;
+        }
+        for suffix in RUN_FILES {
+            let path = self.run_file(suffix);
+            if path.exists()
+                && let Err(e) = std::fs::remove_file(&path)
+            {
+                eprintln!("[supervisor] cannot remove {}: {e}", path.display());
+            }
+        }
     }
 
     fn start(&mut self) -> Result<(), String> {
@@ -504,7 +586,8 @@ impl Supervisor {
         Ok(())
     }
 
-    /// A file of this run: next to the log, else in the temporary directory.
+    /// A file of this run: next to the log, else in the temporary directory (see
+    /// [`RUN_FILES`]).
     fn run_file(&self, suffix: &str) -> PathBuf {
         match &self.spec.log {
             Some(log) => log.with_extension(suffix),
@@ -555,8 +638,11 @@ impl Supervisor {
             report.check.heading_err_after_deg,
             path.display()
         );
-        self.events
-            .push(format!("mag calibration {}", path.display()));
+        self.event(
+            Some(Role::Mag),
+            EventKind::Info,
+            format!("mag calibration {}", path.display()),
+        );
         self.spec.sensors[i]
             .settings
             .push(format!("calibration={}", path.display()));
@@ -564,7 +650,11 @@ impl Supervisor {
     }
 
     fn supervise(&mut self, server: &shm_types::ControlServer) -> Result<(), String> {
-        let end_ns = self.spec.duration_s.map(|d| self.t0_ns + (d * 1e9) as u64);
+        // Bounded by validation (MAX_DURATION_S); saturating all the same.
+        let end_ns = self
+            .spec
+            .duration_s
+            .map(|d| self.t0_ns.saturating_add((d * 1e9) as u64));
         loop {
             if stop_requested() {
                 eprintln!("[supervisor] stop requested");
@@ -575,7 +665,9 @@ impl Supervisor {
                 return Ok(());
             }
             self.watch.poll();
+            self.streams.poll(now);
             self.check_children(now);
+            self.check_hangs(now);
             if self.health.is_due(now) {
                 self.fill_health();
                 self.health.publish_now(now);
@@ -606,9 +698,15 @@ impl Supervisor {
         self.health.set_counter("waiting_restart", waiting as i64);
         self.health.set_counter("swaps", self.swaps as i64);
         if let Some(e) = self.events.last() {
-            self.health.set_message(e);
+            self.health.set_message(&e.text);
         }
-        self.health.set_state(if waiting > 0 {
+        let hung = self.children.iter().filter(|m| m.hung.is_some()).count();
+        self.health.set_counter("hung", hung as i64);
+        self.health
+            .set_counter("hangs_detected", self.hangs.len() as i64);
+        let finished = self.children.iter().filter(|m| m.finished).count();
+        self.health.set_counter("replays_finished", finished as i64);
+        self.health.set_state(if waiting > 0 || hung > 0 {
             shm_types::Health::STATE_DEGRADED
         } else {
             shm_types::Health::STATE_RUNNING
@@ -698,7 +796,7 @@ impl Supervisor {
                 self.spec.sensors.sort_by_key(|s| s.sensor);
                 let msg = format!("{} now runs backend {backend} (pid {pid})", sensor.name());
                 eprintln!("[supervisor] swap: {msg}");
-                self.events.push(msg.clone());
+                self.event(Some(role), EventKind::Swap, msg.clone());
                 self.swaps += 1;
                 Ok((pid, msg))
             }
@@ -723,6 +821,7 @@ impl Supervisor {
 
     fn check_children(&mut self, now: u64) {
         let restart = self.spec.restart == Restart::OnFailure;
+        let mut exited = false;
         for i in 0..self.children.len() {
             let m = &mut self.children[i];
             if let Some(at) = m.restart_at_ns {
@@ -732,6 +831,9 @@ impl Supervisor {
                             m.child = c;
                             m.restarts += 1;
                             m.restart_at_ns = None;
+                            m.started_ns = now;
+                            m.hung = None;
+                            m.killed_by_watchdog = false;
                             let msg = format!(
                                 "restarted {} (pid {}, restart #{})",
                                 m.role,
@@ -739,42 +841,176 @@ impl Supervisor {
                                 m.restarts
                             );
                             eprintln!("[supervisor] {msg}");
-                            self.events.push(msg);
+                            let role = m.role;
+                            self.event(Some(role), EventKind::Restart, msg);
                         }
                         Err(e) => {
-                            m.restart_at_ns = Some(now + RESTART_BACKOFF_NS);
+                            m.restart_at_ns = Some(now + MAX_RESTART_BACKOFF_NS);
                             eprintln!("[supervisor] cannot restart {}: {e}", m.role);
                         }
                     }
                 }
                 continue;
             }
+            if m.finished {
+                continue;
+            }
             if let Some(st) = m.child.poll_exit() {
-                let what = format!(
+                exited = true;
+                let mut what = format!(
                     "{} (pid {}) exited: {}; {}",
                     m.role,
                     m.child.pid(),
                     describe(st),
                     m.child.last_line()
                 );
+                if m.killed_by_watchdog {
+                    what = format!("{} (pid {}) killed by the watchdog", m.role, m.child.pid());
+                }
                 m.last_exit = Some(describe(st));
-                // A replay that played its file to the end exits 0: that is not a failure.
-                if restart && !st.success() {
-                    m.restart_at_ns = Some(now + RESTART_BACKOFF_NS);
+                let role = m.role;
+                let is_replay = self
+                    .spec
+                    .sensors
+                    .iter()
+                    .any(|s| Role::of_sensor(s.sensor) == Some(role) && s.backend == "replay");
+                let failed = !st.success() || m.killed_by_watchdog;
+                if restart && (failed || (is_replay && self.spec.loop_replays)) {
+                    m.quick_failures = if now.saturating_sub(m.started_ns) < QUICK_FAILURE_NS {
+                        m.quick_failures + 1
+                    } else {
+                        1
+                    };
+                    let backoff = RESTART_BACKOFF_NS
+                        .saturating_mul(1 << m.quick_failures.saturating_sub(1).min(10))
+                        .min(MAX_RESTART_BACKOFF_NS);
+                    m.restart_at_ns = Some(now + backoff);
+                    if !failed {
+                        what = format!("{role} replay reached the end of its file; looping");
+                    }
                     eprintln!(
-                        "[supervisor] {what}; restarting in {} s",
-                        RESTART_BACKOFF_NS / 1_000_000_000
+                        "[supervisor] {what}; restarting in {:.2} s",
+                        backoff as f64 * 1e-9
                     );
+                } else if is_replay && st.success() {
+                    // A replay that played its file to the end: not a failure, not restarted.
+                    m.finished = true;
+                    what = format!(
+                        "{role} replay finished: end of file (exit 0), not restarted (loop_replays = true loops it)"
+                    );
+                    eprintln!("[supervisor] {what}");
                 } else {
                     eprintln!("[supervisor] {what}");
                 }
-                self.events.push(what);
+                self.event(Some(role), EventKind::Exit, what);
+            }
+        }
+        if exited {
+            // Free a dead child's shared memory here, off every data path (fusion no longer
+            // does it in its loop).
+            self._ipc.cleanup_dead_nodes();
+        }
+    }
+
+    /// The watchdog: a running child whose health report is more than one period plus the
+    /// timeout late, or whose stream (producers, truth: their samples; fusion: the pose) is
+    /// silent for longer than the timeout plus three of its periods, is reported as hung; if it
+    /// has not recovered after the grace time, it is killed (and restarted by
+    /// [`Self::check_children`] like any failed child).
+    fn check_hangs(&mut self, now: u64) {
+        let timeout_ns = (self.spec.watchdog.timeout_s * 1e9) as u64;
+        let grace_ns = (self.spec.watchdog.grace_s * 1e9) as u64;
+        let health_limit = shm_types::health::HEALTH_PERIOD_NS + timeout_ns;
+        let mut found = Vec::new();
+        for (i, m) in self.children.iter().enumerate() {
+            if m.restart_at_ns.is_some() || m.finished || m.killed_by_watchdog {
+                continue;
+            }
+            let pid = m.child.pid();
+            let health_at = self
+                .watch
+                .get(m.role)
+                .filter(|e| e.report.pid == pid && !e.is_final())
+                .map(|e| e.t_recv_ns);
+            // Until its first report it is starting (bounded by STARTUP_TIMEOUT).
+            let since = health_at.unwrap_or(m.started_ns);
+            let limit = if health_at.is_some() {
+                health_limit
+            } else {
+                STARTUP_TIMEOUT.as_nanos() as u64
+            };
+            let mut why = None;
+            if now.saturating_sub(since) > limit {
+                why = Some(format!(
+                    "no health report for {:.2} s",
+                    now.saturating_sub(since) as f64 * 1e-9
+                ));
+            } else if let Some(g) = self.streams.stream_of(m.role)
+                && !g.event_driven
+                && g.last_pid == pid
+                && let Some(p) = g.period_ns()
+                && now.saturating_sub(g.last_recv_ns) > timeout_ns + 3 * p
+            {
+                why = Some(format!(
+                    "{} silent for {:.2} s",
+                    g.name,
+                    now.saturating_sub(g.last_recv_ns) as f64 * 1e-9
+                ));
+            }
+            found.push((i, why));
+        }
+        for (i, why) in found {
+            let m = &mut self.children[i];
+            let role = m.role;
+            let pid = m.child.pid();
+            match (why, m.hung.clone()) {
+                (Some(why), None) => {
+                    m.hung = Some((now, why.clone()));
+                    let msg = format!(
+                        "watchdog: {role} (pid {pid}) hung: {why}; killed in {:.1} s unless it recovers",
+                        grace_ns as f64 * 1e-9
+                    );
+                    eprintln!("[supervisor] {msg}");
+                    self.hangs.push(serde_json::json!({
+                        "role": role.name(),
+                        "pid": pid,
+                        "what": why,
+                        "at_s": now.saturating_sub(self.t0_ns) as f64 * 1e-9,
+                    }));
+                    self.event(Some(role), EventKind::Hang, msg);
+                }
+                (Some(_), Some((t, why))) if now.saturating_sub(t) >= grace_ns => {
+                    m.killed_by_watchdog = true;
+                    m.child.signal(libc::SIGKILL);
+                    let msg = format!(
+                        "watchdog: {role} (pid {pid}) still hung after {:.1} s ({why}): killed",
+                        now.saturating_sub(t) as f64 * 1e-9
+                    );
+                    eprintln!("[supervisor] {msg}");
+                    self.event(Some(role), EventKind::Hang, msg);
+                }
+                (None, Some((t, _))) => {
+                    m.hung = None;
+                    let msg = format!(
+                        "watchdog: {role} (pid {pid}) recovered after {:.2} s",
+                        now.saturating_sub(t) as f64 * 1e-9
+                    );
+                    eprintln!("[supervisor] {msg}");
+                    self.event(Some(role), EventKind::Recovered, msg);
+                }
+                _ => {}
             }
         }
     }
 
     /// Producers and truth first, then fusion, then guidance and status, the logger last.
     fn shutdown(&mut self) {
+        // The pipeline's own life ends here: a pose outage still open now is one; the silence
+        // of the orderly stop that follows is not.
+        let now = monotonic_ns();
+        self.streams.poll(now);
+        let threshold = self.streams.outage_threshold_ns();
+        self.streams.pose_outages.close(now, threshold);
         let order: [&[Role]; 4] = [
             &[Role::Gnss, Role::Flow, Role::Mag, Role::Odom, Role::Truth],
             &[Role::Fusion],
@@ -812,6 +1048,7 @@ impl Supervisor {
                         "pid": m.child.pid(),
                         "restarts": m.restarts,
                         "exit": m.last_exit,
+                        "finished": m.finished,
                     }),
                 )
             })
@@ -834,8 +1071,63 @@ impl Supervisor {
                     .into(),
             );
             obj.insert("children".into(), children.into());
-            obj.insert("events".into(), self.events.clone().into());
+            let events: Vec<String> = self.events.iter().map(|e| e.text.clone()).collect();
+            obj.insert("events".into(), events.into());
             obj.insert("error".into(), error.cloned().into());
+            // Time gaps beside the sequence gaps, as the supervisor saw each stream.
+            if let Some(services) = obj.get_mut("services").and_then(|v| v.as_object_mut()) {
+                for g in &self.streams.streams {
+                    if g.seq.samples == 0 {
+                        continue;
+                    }
+                    let entry = services
+                        .entry(g.name.to_owned())
+                        .or_insert_with(|| serde_json::json!({}));
+                    if let Some(e) = entry.as_object_mut() {
+                        let j = g.json();
+                        e.insert("max_gap_ms".into(), j["max_gap_ms"].clone());
+                        e.insert("time_gaps".into(), j["time_gaps"].clone());
+                        e.insert("period_ms".into(), j["period_ms"].clone());
+                        e.entry("samples").or_insert(j["samples"].clone());
+                        e.entry("gaps").or_insert(j["seq_gaps"].clone());
+                    }
+                }
+            }
+            let threshold = self.streams.outage_threshold_ns();
+            let t0 = self.t0_ns;
+            let outages: Vec<serde_json::Value> = self
+                .streams
+                .pose_outages
+                .outages
+                .iter()
+                .map(|o| {
+                    serde_json::json!({
+                        "at_s": (o.from_ns as i128 - t0 as i128) as f64 * 1e-9,
+                        "ms": o.ms(),
+                        "ended": o.closed,
+                        "cause": watch::outage_cause(o, &self.events),
+                    })
+                })
+                .collect();
+            obj.insert(
+                "pose_outages".into(),
+                serde_json::json!({
+                    "count": outages.len() as u64 + self.streams.pose_outages.more,
+                    "longest_ms": self.streams.pose_outages.longest_ns as f64 * 1e-6,
+                    "threshold_ms": threshold as f64 * 1e-6,
+                    "list": outages,
+                }),
+            );
+            obj.insert("hangs".into(), self.hangs.clone().into());
+            // A run in which a child hung is not complete, even if every process (the
+            // restarted one included) sent its final report.
+            if !self.hangs.is_empty() {
+                obj.insert("complete".into(), false.into());
+                obj.insert(
+                    "incomplete".into(),
+                    format!("{} hang(s) detected by the watchdog", self.hangs.len()).into(),
+                );
+            }
         }
         let text = summary_text(&summary);
         if self.json {

@@ -4,8 +4,11 @@
 //! [pipeline]
 //! scenario = "demo"          # world for sim backends and the crop rows guidance follows
 //! seed = 1
-//! duration_s = 60            # omit to run until Ctrl-C
+//! duration_s = 60            # omit to run until Ctrl-C (at most 1e8 s)
 //! log = "runs/bench.mcap"    # omit for no log
+//! watchdog_s = 1.0           # a child this late with its health or stream is hung
+//! hang_grace_s = 2.0         # ...and is killed and restarted if still hung this much later
+//! loop_replays = false       # restart a replay that reached the end of its file
 //!
 //! [sensors.gnss]             # one table per sensor that runs; omit a table to leave it out
 //! backend = "hw"
@@ -44,6 +47,71 @@ pub enum Restart {
     Never,
 }
 
+/// Longest `duration_s` / `--duration` accepted (about 3 years): the end time
+/// (CLOCK_MONOTONIC ns, u64) can then never overflow.
+pub const MAX_DURATION_S: f64 = 1e8;
+pub const DEFAULT_WATCHDOG_S: f64 = 1.0;
+pub const DEFAULT_HANG_GRACE_S: f64 = 2.0;
+/// Bounds of the watchdog settings (s).
+pub const WATCHDOG_RANGE_S: (f64, f64) = (0.05, 3600.0);
+pub const HANG_GRACE_RANGE_S: (f64, f64) = (0.0, 3600.0);
+
+/// A duration in seconds: finite, > 0, at most [`MAX_DURATION_S`].
+pub fn check_duration_s(d: f64) -> Result<(), String> {
+    if d.is_finite() && d > 0.0 && d <= MAX_DURATION_S {
+        Ok(())
+    } else {
+        Err(format!(
+            "must be a finite number of seconds > 0 and <= {MAX_DURATION_S:e} (omit it to run until Ctrl-C)"
+        ))
+    }
+}
+
+/// The supervisor's watchdog: see [`DEFAULT_WATCHDOG_S`], [`DEFAULT_HANG_GRACE_S`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Watchdog {
+    /// Lateness (s) of a health report beyond its 0.5 s period, or silence of a stream beyond
+    /// three of its periods, after which a child is hung.
+    pub timeout_s: f64,
+    /// Time (s) a hung child gets to recover before it is killed and restarted.
+    pub grace_s: f64,
+}
+
+impl Default for Watchdog {
+    fn default() -> Self {
+        Self {
+            timeout_s: DEFAULT_WATCHDOG_S,
+            grace_s: DEFAULT_HANG_GRACE_S,
+        }
+    }
+}
+
+impl Watchdog {
+    /// Range checks; the error names the key (`watchdog_s`, `hang_grace_s`).
+    pub fn check(&self) -> Result<(), (&'static str, String)> {
+        let within = |v: f64, (lo, hi): (f64, f64)| v.is_finite() && v >= lo && v <= hi;
+        if !within(self.timeout_s, WATCHDOG_RANGE_S) {
+            return Err((
+                "watchdog_s",
+                format!(
+                    "{} is not a number of seconds in {}..={}",
+                    self.timeout_s, WATCHDOG_RANGE_S.0, WATCHDOG_RANGE_S.1
+                ),
+            ));
+        }
+        if !within(self.grace_s, HANG_GRACE_RANGE_S) {
+            return Err((
+                "hang_grace_s",
+                format!(
+                    "{} is not a number of seconds in {}..={}",
+                    self.grace_s, HANG_GRACE_RANGE_S.0, HANG_GRACE_RANGE_S.1
+                ),
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// A whole pipeline.
 #[derive(Debug, Clone)]
 pub struct PipelineSpec {
@@ -58,6 +126,9 @@ pub struct PipelineSpec {
     pub sensors: Vec<SensorSpec>,
     /// The pipeline file, passed to fusion and producers (`--config`) so each reads its table.
     pub config_file: Option<PathBuf>,
+    pub watchdog: Watchdog,
+    /// Restart a replay producer that played its file to the end (else it stays finished).
+    pub loop_replays: bool,
 }
 
 impl PipelineSpec {
@@ -96,6 +167,8 @@ impl PipelineSpec {
                 })
                 .collect(),
             config_file: None,
+            watchdog: Watchdog::default(),
+            loop_replays: false,
         }
     }
 }
@@ -124,6 +197,9 @@ struct PipelineSection {
     status: bool,
     guidance: bool,
     restart: Restart,
+    watchdog_s: f64,
+    hang_grace_s: f64,
+    loop_replays: bool,
 }
 
 impl Default for PipelineSection {
@@ -137,6 +213,9 @@ impl Default for PipelineSection {
             status: true,
             guidance: true,
             restart: Restart::OnFailure,
+            watchdog_s: DEFAULT_WATCHDOG_S,
+            hang_grace_s: DEFAULT_HANG_GRACE_S,
+            loop_replays: false,
         }
     }
 }
@@ -165,16 +244,16 @@ fn parse(
     let p = doc.pipeline;
     let ns = Namespace::resolve(ns_override.or(p.namespace.as_deref()))
         .map_err(|m| invalid(file, Some(text), "pipeline.namespace", m))?;
-    if let Some(d) = p.duration_s
-        && !(d.is_finite() && d > 0.0)
-    {
-        return Err(invalid(
-            file,
-            Some(text),
-            "pipeline.duration_s",
-            "must be > 0 (omit it to run until Ctrl-C)",
-        ));
+    if let Some(d) = p.duration_s {
+        check_duration_s(d).map_err(|m| invalid(file, Some(text), "pipeline.duration_s", m))?;
     }
+    let watchdog = Watchdog {
+        timeout_s: p.watchdog_s,
+        grace_s: p.hang_grace_s,
+    };
+    watchdog
+        .check()
+        .map_err(|(key, m)| invalid(file, Some(text), &format!("pipeline.{key}"), m))?;
     // The scenario must load (sim backends and guidance need it); relative paths are relative
     // to the pipeline file.
     let scenario = resolve_relative(path, &p.scenario);
@@ -259,7 +338,44 @@ fn parse(
         restart: p.restart,
         sensors,
         config_file: Some(path.to_path_buf()),
+        watchdog,
+        loop_replays: p.loop_replays,
     })
+}
+
+/// Refuses, with file and line, a device or file a `[sensors.*]` table names that does not
+/// exist: run by `agriloc up` before any process starts (not by [`load`], so a pipeline file for
+/// the robot still parses on a bench machine).
+pub fn check_devices(spec: &PipelineSpec) -> Result<(), ConfigError> {
+    let Some(path) = &spec.config_file else {
+        return Ok(());
+    };
+    let file = path.display().to_string();
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(()); // load() read it a moment ago; the producer will report it
+    };
+    let doc: toml::Table = agriloc_scenario::parse_toml(&file, &text)?;
+    let Some(toml::Value::Table(sensors)) = doc.get("sensors") else {
+        return Ok(());
+    };
+    for (name, table) in sensors {
+        let (Some(sensor), toml::Value::Table(table)) = (Source::parse_sensor(name), table) else {
+            continue;
+        };
+        let mut table = table.clone();
+        // Relative files are relative to the pipeline file, as the producer reads them.
+        if let Some(toml::Value::String(f)) = table.get_mut("file") {
+            *f = resolve_relative(path, f);
+        }
+        crate::sensors::check_devices(sensor, &table).map_err(|mut e| {
+            let key = format!("sensors.{name}.{}", e.field.clone().unwrap_or_default());
+            e.file = file.clone();
+            e.line = find_key_line(&text, &key);
+            e.field = Some(key);
+            e
+        })?;
+    }
+    Ok(())
 }
 
 /// Checks a `[fusion]` table with the core's own configuration type and its range checks.
@@ -335,8 +451,25 @@ mod tests {
         let e = p("[pipeline]\nduration_s = -1\n[sensors.gnss]\nbackend = \"sim\"\n").unwrap_err();
         assert_eq!(
             e.to_string(),
-            "pipe.toml:2: pipeline.duration_s: must be > 0 (omit it to run until Ctrl-C)"
+            "pipe.toml:2: pipeline.duration_s: must be a finite number of seconds > 0 and <= 1e8 (omit it to run until Ctrl-C)"
         );
+        // 1e11 s would wrap the u64 end time.
+        let e =
+            p("[pipeline]\nduration_s = 1e11\n[sensors.gnss]\nbackend = \"sim\"\n").unwrap_err();
+        assert_eq!(e.line, Some(2), "{e}");
+        let e = p("[pipeline]\nseed = 1\nwatchdog_s = nan\n[sensors.gnss]\nbackend = \"sim\"\n")
+            .unwrap_err();
+        assert_eq!(
+            (e.line, e.field.as_deref()),
+            (Some(3), Some("pipeline.watchdog_s")),
+            "{e}"
+        );
+        let e =
+            p("[pipeline]\nhang_grace_s = -1\n[sensors.gnss]\nbackend = \"sim\"\n").unwrap_err();
+        assert_eq!(e.line, Some(2), "{e}");
+        let s = p("[pipeline]\nwatchdog_s = 0.5\nloop_replays = true\n[sensors.gnss]\nbackend = \"sim\"\n").unwrap();
+        assert_eq!(s.watchdog.timeout_s, 0.5);
+        assert!(s.loop_replays);
         let e = p("[pipeline]\nscenario = \"nowhere.toml\"\n[sensors.gnss]\nbackend = \"sim\"\n")
             .unwrap_err();
         assert_eq!(e.line, Some(2), "{e}");
@@ -348,6 +481,21 @@ mod tests {
         );
         let e = p("[pipeline]\n").unwrap_err();
         assert!(e.message.contains("no sensor"), "{e}");
+        // Ranges of the sensors' own settings, at their line.
+        let e = p("[sensors.flow]\nbackend = \"sim\"\nrate_hz = -5\n").unwrap_err();
+        assert_eq!(
+            (e.line, e.field.as_deref()),
+            (Some(3), Some("sensors.flow.rate_hz")),
+            "{e}"
+        );
+        let e = p("[sensors.mag]\nbackend = \"sim\"\nrate_hz = 1000\n").unwrap_err();
+        assert_eq!(e.line, Some(3), "{e}");
+        let e = p("[sensors.gnss]\nbackend = \"sim\"\nreceiver_latency_ms = -1\n").unwrap_err();
+        assert_eq!(e.line, Some(3), "{e}");
+        let e = p("[sensors.odom]\nbackend = \"sim\"\nmagnets_per_turn = 0\n").unwrap_err();
+        assert_eq!(e.line, Some(3), "{e}");
+        let e = p("[sensors.gnss]\nbackend = \"sim\"\n[fusion]\nhorizon_ms = nan\n").unwrap_err();
+        assert_eq!(e.line, Some(4), "{e}");
         let e = p("[sensors.gnss]\nbackend = \"sim\"\n[fusion]\nhorizon_ms = 200\n[fusion.mag]\ndeclination = 3\n").unwrap_err();
         assert_eq!(e.line, Some(6), "{e}");
         assert!(e.to_string().contains("declination"), "{e}");

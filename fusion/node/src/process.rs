@@ -189,9 +189,10 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
         mag.drain_events(|ev| on_link(ev, &mut hops[2]));
         odom.drain_events(|ev| on_link(ev, &mut hops[3]));
         if link_change {
-            // A producer went away or came back: free a crashed one's resources at once and
-            // connect to a new one immediately.
-            ipc.cleanup_dead_nodes();
+            // A producer went away or came back: connect to a new one immediately. A crashed
+            // one's resources are freed by the supervisor (which reaps it) and by its successor's
+            // node creation, not here: scanning every node of the machine in this loop stalled
+            // the pose stream for tens of ms per producer restart.
             flow.update_connections();
             gnss.update_connections();
             mag.update_connections();

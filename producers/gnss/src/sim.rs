@@ -109,6 +109,20 @@ impl SimReceiver {
         self.epoch_time_ns(self.k) + self.latency_ns
     }
 
+    /// Produces and drops every epoch whose bytes were available before `now_ns` (a restart):
+    /// the noise processes advance exactly as in an uninterrupted run, so the next epoch is the
+    /// one the receiver would have sent anyway. Returns how many epochs were skipped.
+    pub fn skip_until(&mut self, now_ns: u64) -> u64 {
+        let mut scratch = Vec::with_capacity(4096);
+        let mut skipped = 0;
+        while self.next_available_ns() < now_ns {
+            scratch.clear();
+            self.produce(&mut scratch);
+            skipped += 1;
+        }
+        skipped
+    }
+
     /// Epochs produced so far.
     pub fn epochs(&self) -> u64 {
         self.k
@@ -331,6 +345,32 @@ mod tests {
     fn sim_epoch_is_2024_05_14() {
         assert_eq!(days_from_civil(2024, 5, 14), 19_857);
         assert_eq!(SIM_EPOCH_UNIX_MS % 86_400_000, 6 * 3_600_000);
+    }
+
+    #[test]
+    fn a_restarted_receiver_resumes_with_the_epoch_it_would_have_sent() {
+        let ctx = SimContext::new(Scenario::default(), Some(7), 1_000_000_000);
+        let mut uninterrupted = SimReceiver::new(&ctx);
+        let mut restarted = SimReceiver::new(&ctx);
+        // Restarted 30.05 s into the run: the epochs available before then are stale.
+        let now = 1_000_000_000 + 30_050_000_000;
+        let skipped = restarted.skip_until(now);
+        assert!(restarted.next_available_ns() >= now);
+        assert!(restarted.next_available_ns() < now + restarted.period_ns);
+        let mut expected = Vec::new();
+        for _ in 0..skipped {
+            expected.clear();
+            uninterrupted.produce(&mut expected);
+        }
+        assert!(skipped >= 149, "{skipped}");
+        let (mut a, mut b) = (Vec::new(), Vec::new());
+        assert_eq!(uninterrupted.produce(&mut a), restarted.produce(&mut b));
+        assert_eq!(
+            a, b,
+            "the resumed epoch is bit-identical to the uninterrupted one"
+        );
+        // Before t0 nothing is skipped.
+        assert_eq!(SimReceiver::new(&ctx).skip_until(500_000_000), 0);
     }
 
     #[test]

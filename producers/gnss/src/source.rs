@@ -130,6 +130,8 @@ pub struct SimSource {
     capture: Option<CaptureFile>,
     capture_errors: u64,
     enabled: bool,
+    /// Epochs passed over because the producer (re)started after them.
+    skipped_epochs: u64,
 }
 
 impl SimSource {
@@ -141,6 +143,7 @@ impl SimSource {
             capture,
             capture_errors: 0,
             enabled: ctx.scenario.gnss.enabled,
+            skipped_epochs: 0,
         }
     }
 
@@ -187,9 +190,14 @@ impl SensorSource for SimSource {
         Ok(())
     }
 
+    fn resume_at(&mut self, now_ns: u64) {
+        self.skipped_epochs += self.rx.skip_until(now_ns);
+    }
+
     fn report(&self, h: &mut Health) {
         self.decoder.report(h);
         h.set_counter("sim_epochs", self.rx.epochs() as i64);
+        h.set_counter("sim_resumed_epochs", self.skipped_epochs as i64);
         report_capture(&self.capture, self.capture_errors, h);
         h.set_message(&self.decoder.status_line());
     }

@@ -220,6 +220,7 @@ pub fn run_producer<S: SensorSource>(
     let mut sum = RunSummary::default();
     let mut errors = PollErrors::default();
     let mut last_health_ns = 0u64;
+    source.resume_at(monotonic_ns());
     let result = loop {
         if stop_requested() {
             break Ok(());
@@ -234,6 +235,37 @@ pub fn run_producer<S: SensorSource>(
         if let Some(due) = source.next_due_ns() {
             if stop_at_ns.is_some_and(|s| due > s) {
                 break Ok(());
+            }
+            // Sleep at most one health period at a time: a source due far ahead (a capture
+            // whose time jumps forward) keeps reporting, and says why it is silent.
+            let now = monotonic_ns();
+            if due > now.saturating_add(HEALTH_PERIOD_NS) {
+                if !sleep_until_ns(now + HEALTH_PERIOD_NS) {
+                    break Ok(());
+                }
+                let now = monotonic_ns();
+                if due > now.saturating_add(FAR_AHEAD_NS) {
+                    errors.record(
+                        now,
+                        format!(
+                            "next sample due in {:.3e} s: the source's time jumped ahead",
+                            (due - now) as f64 * 1e-9
+                        ),
+                    );
+                }
+                if now.saturating_sub(last_health_ns) >= HEALTH_PERIOD_NS {
+                    fill_health(
+                        health.report(),
+                        source,
+                        &sum,
+                        &meas_to_pub,
+                        &mut errors,
+                        now,
+                    );
+                    health.publish_now(now);
+                    last_health_ns = now;
+                }
+                continue;
             }
             if !sleep_until_ns(due) {
                 break Ok(());
@@ -290,6 +322,9 @@ pub fn run_producer<S: SensorSource>(
     health.publish_final();
     result.map(|()| sum)
 }
+
+/// A source due further ahead than this is reported as stalled (DEGRADED, with the wait).
+const FAR_AHEAD_NS: u64 = 10_000_000_000;
 
 /// How long a finished replay keeps its publisher alive before exiting.
 const REPLAY_LINGER_NS: u64 = 500_000_000;
@@ -485,6 +520,66 @@ mod tests {
             );
             assert_ne!(*state, Health::STATE_STARTING, "{reports:?}");
         }
+    }
+
+    /// A source whose next sample is due 1e18 ns ahead (a capture jumping forward) keeps
+    /// reporting health, DEGRADED with the wait in its message, instead of going silent.
+    #[test]
+    fn a_source_due_far_ahead_keeps_reporting_and_says_so() {
+        use std::sync::Arc;
+        use std::sync::atomic::{AtomicBool, Ordering};
+        struct FarAhead(u64, Arc<AtomicBool>);
+        impl SensorSource for FarAhead {
+            type Sample = shm_types::GroundTruth;
+            fn next_due_ns(&self) -> Option<u64> {
+                Some(self.0)
+            }
+            fn finished(&self) -> bool {
+                self.1.load(Ordering::Relaxed)
+            }
+            fn poll(
+                &mut self,
+                _now_ns: u64,
+                _emit: &mut dyn FnMut(Self::Sample),
+            ) -> Result<(), crate::SourceError> {
+                Ok(())
+            }
+            fn report(&self, _health: &mut Health) {}
+        }
+        let ns = shm_types::Namespace::new(&format!("t-rt-far-{}", std::process::id())).unwrap();
+        let ipc = Ipc::open(&ns, Role::Status).unwrap();
+        let sub = ipc
+            .subscriber(&shm_types::service::health(Role::Truth), 16)
+            .unwrap();
+        let done = Arc::new(AtomicBool::new(false));
+        let finish = done.clone();
+        let producer = std::thread::spawn(move || {
+            let ipc = Ipc::open(&ns, Role::Truth).unwrap();
+            let mut src = FarAhead(monotonic_ns() + 1_000_000_000_000_000_000, finish);
+            run_producer(
+                &ipc,
+                &shm_types::service::TRUTH,
+                Backend::Replay,
+                &mut src,
+                None,
+            )
+        });
+        let mut degraded = Vec::new();
+        let deadline = monotonic_ns() + 30_000_000_000;
+        while degraded.is_empty() && monotonic_ns() < deadline {
+            while let Some(h) = sub.receive().unwrap() {
+                if h.state == Health::STATE_DEGRADED {
+                    degraded.push(h.message().to_owned());
+                }
+            }
+            sleep_until_ns(monotonic_ns() + 10_000_000);
+        }
+        done.store(true, Ordering::Relaxed);
+        producer.join().unwrap().unwrap();
+        assert!(
+            degraded.iter().any(|m| m.contains("jumped ahead")),
+            "{degraded:?}"
+        );
     }
 
     #[test]

@@ -39,6 +39,11 @@ pub trait SensorSource {
     fn finished(&self) -> bool {
         false
     }
+
+    /// Called once, before the first poll, with the current time. A simulated source started
+    /// after scenario time 0 (a restart) continues at `now_ns` as if it had never stopped —
+    /// same grid, same noise — instead of emitting every sample since t0 as a stale burst.
+    fn resume_at(&mut self, _now_ns: u64) {}
 }
 
 /// A failed poll.

@@ -62,6 +62,12 @@ impl SensorSource for TruthSource {
         Ok(())
     }
 
+    fn resume_at(&mut self, now_ns: u64) {
+        // The first grid point at or after now; truth has no noise state to advance.
+        let since = now_ns.saturating_sub(self.ctx.t0_ns);
+        self.k = self.k.max(since.div_ceil(self.period_ns));
+    }
+
     fn report(&self, health: &mut Health) {
         health.set_counter("step", self.k as i64);
         health.set_counter("rate_hz", self.ctx.scenario.truth.rate_hz as i64);
@@ -106,5 +112,22 @@ mod tests {
         assert_eq!(got[2].header.t_meas_ns, 1_008_000_000);
         assert_eq!(got[0].segment, 2, "standing still at the start");
         assert_eq!(src.next_due_ns(), Some(1_012_000_000));
+    }
+
+    #[test]
+    fn a_restarted_truth_resumes_at_now_without_a_burst() {
+        let ctx = SimContext::new(Scenario::default(), None, 1_000_000_000);
+        let mut src = TruthSource::new(ctx);
+        // Restarted 30 s into the run, between two grid points.
+        let now = 31_000_000_000 + 1_000_000;
+        src.resume_at(now);
+        let mut got = Vec::new();
+        src.poll(now, &mut |g| got.push(g)).unwrap();
+        assert!(got.is_empty(), "{} stale samples", got.len());
+        assert_eq!(src.next_due_ns(), Some(31_004_000_000));
+        // Before t0 (the first start) nothing is skipped.
+        let mut first = TruthSource::new(SimContext::new(Scenario::default(), None, 1_000_000_000));
+        first.resume_at(500_000_000);
+        assert_eq!(first.next_due_ns(), Some(1_000_000_000));
     }
 }
