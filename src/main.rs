@@ -96,7 +96,36 @@ enum ProducerRole {
     Truth(ProducerArgs),
 }
 
+/// iceoryx2's default logger prints the `Debug` form of the object a message comes from: a
+/// few kilobytes (a service builder with the whole configuration) per dead-node clean-up. Every
+/// agriloc process logs iceoryx2's messages as one line each instead.
+struct OneLineLog;
+
+impl iceoryx2_log::Log for OneLineLog {
+    fn log(
+        &self,
+        level: iceoryx2_log::LogLevel,
+        _origin: core::fmt::Arguments,
+        message: core::fmt::Arguments,
+    ) {
+        use iceoryx2_log::LogLevel as L;
+        let tag = match level {
+            L::Trace => "trace",
+            L::Debug => "debug",
+            L::Info => "info",
+            L::Warn => "warning",
+            L::Error => "error",
+            L::Fatal => "fatal",
+        };
+        eprintln!("iceoryx2 {tag}: {message}");
+    }
+}
+
+static ONE_LINE_LOG: OneLineLog = OneLineLog;
+
 fn main() -> ExitCode {
+    // Before anything can log through iceoryx2 (the logger can be set only once).
+    iceoryx2_log::set_logger(&ONE_LINE_LOG);
     let cli = Cli::parse();
     if matches!(
         cli.command,
