@@ -7,6 +7,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod bench;
+mod layout;
 mod replay;
 mod sensors;
 mod supervisor;
@@ -74,6 +75,12 @@ enum Command {
         #[command(subcommand)]
         cmd: bench::Command,
     },
+    /// Byte layout of a shared-memory type and its service's QoS, for clients in other
+    /// languages: JSON (default) or a generated Python ctypes module / C header.
+    Layout(layout::LayoutArgs),
+    /// One process of a `bench latency` baseline (started by the benchmark).
+    #[command(hide = true)]
+    BenchNode(bench::latency::NodeArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -90,6 +97,38 @@ enum ProducerRole {
     Truth(ProducerArgs),
 }
 
+/// The role name whose tuning variables apply to this command, if it is a pipeline process.
+fn tuned_role(c: &Command) -> Option<&'static str> {
+    Some(match c {
+        Command::Producer { sensor } => match sensor {
+            ProducerRole::Gnss(_) => "gnss",
+            ProducerRole::Flow(_) => "flow",
+            ProducerRole::Mag(_) => "mag",
+            ProducerRole::Odom(_) => "odom",
+            ProducerRole::Truth(_) => "truth",
+        },
+        Command::Fusion(_) => "fusion",
+        Command::Guidance(_) => "guidance",
+        Command::Logger(_) => "logger",
+        Command::Status(_) => "status",
+        Command::BenchNode(n) => match n.kind.as_str() {
+            "source" => "flow",
+            "relay" => "fusion",
+            _ => "guidance",
+        },
+        _ => return None,
+    })
+}
+
+fn apply_tuning(role: &str) -> Result<(), shm_types::tuning::TuningError> {
+    let t = shm_types::tuning::Tuning::from_env(role)?;
+    if !t.is_empty() {
+        t.apply()?;
+        eprintln!("agriloc {role}: tuning applied: {}", t.describe());
+    }
+    Ok(())
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     if matches!(
@@ -103,6 +142,14 @@ fn main() -> ExitCode {
         unsafe {
             libc::signal(libc::SIGPIPE, libc::SIG_DFL);
         }
+    }
+    // Real-time tuning a pipeline process was asked for (AGRILOC_CPU_<ROLE>, AGRILOC_RT_PRIO,
+    // AGRILOC_MLOCKALL), applied before any thread exists; refused knobs stop it with the reason.
+    if let Some(role) = tuned_role(&cli.command)
+        && let Err(e) = apply_tuning(role)
+    {
+        eprintln!("agriloc {role}: {e}");
+        return ExitCode::FAILURE;
     }
     let result = match cli.command {
         Command::Demo(a) => supervisor::demo(&a),
@@ -124,6 +171,8 @@ fn main() -> ExitCode {
         Command::Mag { cmd } => agriloc_hmc5883l::cli::run(cmd),
         Command::Replay(a) => replay::run(&a),
         Command::Bench { cmd } => bench::run(cmd),
+        Command::Layout(a) => layout::run(&a),
+        Command::BenchNode(a) => bench::latency::node(&a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

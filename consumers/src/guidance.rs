@@ -12,6 +12,14 @@
 //! staleness); every wake-up drains the listener and then every queued pose, so nothing waits
 //! for a tick. Heap allocations during that work are counted (`loop_allocations`, target 0).
 //!
+//! **Two ways to wait** ([`WaitMode`], `AGRILOC_GUIDANCE_WAIT=event|busy-poll`): event-driven
+//! (the default: sleeps in epoll until fusion's notification, ~tens of µs of wake-up), or
+//! busy-poll (spins on the subscriber's queue: a few µs, at the price of a whole core; pin it
+//! with `AGRILOC_CPU_GUIDANCE`, see `shm_types::tuning`).
+//!
+//! **Transport latency.** Guidance also reads the flow stream's stamps (without waking on it)
+//! to measure, per pose, *flow sample published → pose in guidance's hands* ([`TransportProbe`]).
+//!
 //! **Robust.** When fusion stops or restarts, guidance keeps running: it reports the pose as
 //! stale (health DEGRADED), cleans up a crashed publisher's resources, and the subscriber connects
 //! to the new publisher on its own (a new pid counts as a new publisher, not as a gap).
@@ -24,9 +32,10 @@ use shm_types::clock::{TimerFd, monotonic_ns};
 use shm_types::health::HEALTH_PERIOD_NS;
 use shm_types::latency::LatencyHistogram;
 use shm_types::poller::Poller;
-use shm_types::service::POSE;
+use shm_types::service::{FLOW, POSE};
 use shm_types::{
-    Backend, FusedPose, FusionStatus, Health, HealthReporter, Ipc, LinkEvent, Role, Subscriber,
+    Backend, FlowSample, FusedPose, FusionStatus, Health, HealthReporter, Ipc, LinkEvent, Role,
+    Subscriber,
 };
 
 use crate::RunControl;
@@ -41,18 +50,175 @@ const TOKEN_TIMER: u64 = 1;
 /// A pose older than this (by receive time) makes guidance report DEGRADED.
 pub const POSE_STALE_NS: u64 = 1_000_000_000;
 
+/// One 250 Hz cycle (ns): a pose that reaches guidance later than this after its flow sample
+/// was published arrives after the next cycle began (counted `late_cycles`).
+pub const CYCLE_NS: u64 = 4_000_000;
+
+/// Environment variable that selects [`WaitMode`] (`event` or `busy-poll`).
+pub const WAIT_ENV: &str = "AGRILOC_GUIDANCE_WAIT";
+
+/// How a reader waits for the next sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum WaitMode {
+    /// Sleep in epoll on the listener; fusion's notification wakes it.
+    #[default]
+    Event,
+    /// Spin on the subscriber's queue (no syscall, no wake-up), using a whole core.
+    BusyPoll,
+}
+
+impl WaitMode {
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "event" => Some(Self::Event),
+            "busy-poll" | "busy_poll" | "busy" => Some(Self::BusyPoll),
+            _ => None,
+        }
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Event => "event",
+            Self::BusyPoll => "busy-poll",
+        }
+    }
+    /// From [`WAIT_ENV`] (default event-driven); a value that is neither is an error.
+    pub fn from_env() -> Result<Self, String> {
+        match std::env::var(WAIT_ENV) {
+            Ok(v) if !v.is_empty() => Self::parse(&v)
+                .ok_or_else(|| format!("{WAIT_ENV}={v:?}: expected event or busy-poll")),
+            _ => Ok(Self::Event),
+        }
+    }
+}
+
 /// Guidance parameters.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GuidanceConfig {
     /// Distance before a row's end at which the headland is announced (m).
     pub headland_lookahead_m: f64,
+    pub wait: WaitMode,
 }
 
 impl Default for GuidanceConfig {
     fn default() -> Self {
         Self {
             headland_lookahead_m: 2.0,
+            wait: WaitMode::Event,
         }
+    }
+}
+
+/// Flow stamps kept to find a pose's trigger sample: 256 ms at 250 Hz.
+const FLOW_STAMPS: usize = 64;
+
+/// Measures *transport*: a flow sample published → the pose it triggered in the reader's hands.
+/// The pose carries its trigger's measurement time, not its publish time, so the probe reads
+/// the flow stream's stamps (it subscribes without a wake-up: the flow is drained only when a
+/// pose needs it, after that pose was stamped) and matches them by measurement time.
+/// Allocation-free after creation.
+pub struct TransportProbe {
+    flow: Subscriber<FlowSample>,
+    /// (t_meas_ns, t_pub_ns) of the newest flow samples, a ring.
+    stamps: [(u64, u64); FLOW_STAMPS],
+    next: usize,
+    pub transport: LatencyHistogram,
+    /// Poses whose flow sample was not found (the probe's queue overflowed).
+    pub unmatched: u64,
+    /// Poses with a transport above one cycle ([`CYCLE_NS`]).
+    pub late_cycles: u64,
+    /// Heap allocations inside the probe's flow receives (connecting to a new flow
+    /// publisher), kept apart from the reader's own loop.
+    pub allocations: u64,
+}
+
+impl TransportProbe {
+    pub fn new(ipc: &Ipc) -> Result<Self, String> {
+        let flow = ipc
+            .subscriber(&FLOW, POSE_BUFFER)
+            .map_err(|e| e.to_string())?;
+        Ok(Self {
+            flow,
+            stamps: [(0, 0); FLOW_STAMPS],
+            next: 0,
+            // `flow.pub_to_recv` from guidance is `flow.pub_to_guidance` in the run summary.
+            transport: LatencyHistogram::new("flow.pub_to_recv"),
+            unmatched: 0,
+            late_cycles: 0,
+            allocations: 0,
+        })
+    }
+
+    fn lookup(&self, t_meas_ns: u64) -> Option<u64> {
+        self.stamps
+            .iter()
+            .find(|s| s.0 == t_meas_ns && s.1 != 0)
+            .map(|s| s.1)
+    }
+
+    fn absorb(&mut self) {
+        let a = allocations();
+        self.flow.drain_events(|_| {});
+        while let Ok(Some(s)) = self.flow.receive() {
+            self.stamps[self.next] = (s.header.t_meas_ns, s.header.t_pub_ns);
+            self.next = (self.next + 1) % FLOW_STAMPS;
+        }
+        self.allocations += allocations() - a;
+    }
+
+    /// Records the transport of a pose triggered by the flow sample measured at
+    /// `t_trigger_meas_ns` and received at `t_recv_ns`.
+    pub fn observe(&mut self, t_trigger_meas_ns: u64, t_recv_ns: u64) {
+        if t_trigger_meas_ns == 0 {
+            return; // a timer-tick pose has no flow sample
+        }
+        let t_pub = match self.lookup(t_trigger_meas_ns) {
+            Some(t) => Some(t),
+            None => {
+                self.absorb();
+                self.lookup(t_trigger_meas_ns)
+            }
+        };
+        match t_pub {
+            Some(t_pub) => {
+                self.transport.record_between(t_pub, t_recv_ns);
+                if t_recv_ns.saturating_sub(t_pub) > CYCLE_NS {
+                    self.late_cycles += 1;
+                }
+            }
+            None => self.unmatched += 1,
+        }
+    }
+
+    pub fn update_connections(&self) {
+        self.flow.update_connections();
+    }
+
+    pub fn report(&self, health: &mut Health) {
+        health.set_latency(self.transport.stats());
+        health.set_counter("transport_unmatched", self.unmatched as i64);
+        health.set_counter("late_cycles", self.late_cycles as i64);
+        health.set_counter("probe_allocations", self.allocations as i64);
+    }
+}
+
+/// Waits for the next sample of `sub` by spinning on its queue, until a sample is queued, the
+/// monotonic clock reaches `deadline_ns`, or a stop is requested. Returns true on a sample.
+pub fn busy_wait<T: shm_types::Message>(
+    sub: &Subscriber<T>,
+    deadline_ns: u64,
+    ctl: &RunControl,
+) -> bool {
+    let mut k = 0u32;
+    loop {
+        if sub.has_samples() {
+            return true;
+        }
+        k = k.wrapping_add(1);
+        // The clock and the stop flags every 64 spins (a few µs): cheap, yet prompt.
+        if k % 64 == 0 && (monotonic_ns() >= deadline_ns || ctl.should_stop()) {
+            return false;
+        }
+        core::hint::spin_loop();
     }
 }
 
@@ -236,6 +402,7 @@ impl Guidance {
         health.set_counter("headland_ahead", ahead);
         health.set_latency(self.pub_to_recv.stats());
         health.set_latency(self.end_to_end.stats());
+        health.set_counter("busy_poll", (self.config.wait == WaitMode::BusyPoll) as i64);
         health.set_service(self.stats.service_stats(now_ns));
     }
 }
@@ -259,11 +426,11 @@ pub fn run(args: &super::ConsumerArgs) -> Result<(), String> {
     let scenario = Scenario::load(&args.scenario).map_err(|e| e.to_string())?;
     let ipc = Ipc::open(&ns, Role::Guidance).map_err(|e| e.to_string())?;
     let ctl = RunControl::with_duration(args.duration);
-    let guidance = Guidance::new(
-        scenario.trajectory(),
-        GuidanceConfig::default(),
-        monotonic_ns(),
-    );
+    let config = GuidanceConfig {
+        wait: WaitMode::from_env()?,
+        ..GuidanceConfig::default()
+    };
+    let guidance = Guidance::new(scenario.trajectory(), config, monotonic_ns());
     run_loop(&ipc, guidance, &ctl, |_, _| {}).map(|_| ())
 }
 
@@ -278,6 +445,9 @@ pub fn run_loop(
     let sub: Subscriber<FusedPose> = ipc
         .subscriber(&POSE, POSE_BUFFER)
         .map_err(|e| e.to_string())?;
+    let mut probe = TransportProbe::new(ipc)?;
+    let busy = guidance.config.wait == WaitMode::BusyPoll;
+    let mut next_tick_ns = monotonic_ns() + 100_000_000;
     let mut health = HealthReporter::new(ipc, Backend::Derived).map_err(|e| e.to_string())?;
     health.set_message("waiting for fusion/pose");
     let timer = TimerFd::periodic(Duration::from_millis(100))
@@ -298,19 +468,32 @@ pub fn run_loop(
     while !ctl.should_stop() {
         // Returns on a pose, the timer, or a signal (then `should_stop` sees it).
         let mut tick = false;
-        for token in poller.wait(250) {
-            tick |= token == TOKEN_TIMER;
+        if busy {
+            if !busy_wait(&sub, next_tick_ns, ctl) && monotonic_ns() >= next_tick_ns {
+                tick = true;
+                next_tick_ns = monotonic_ns() + 100_000_000;
+            }
+        } else {
+            for token in poller.wait(250) {
+                tick |= token == TOKEN_TIMER;
+            }
+            if tick {
+                timer.consume();
+            }
         }
         if tick {
-            timer.consume();
             // Connection upkeep (which allocates when a publisher appeared) outside the
             // measured window below.
             sub.update_connections();
+            probe.update_connections();
         }
         let allocs_before = allocations();
+        let probe_allocs_before = probe.allocations;
         let publishers_before = guidance.stats.seq.publishers_seen;
         let mut link_event = false;
-        // Drain on every wake-up: the listener (else it stays readable), then every queued pose.
+        // Every queued pose first (each stamped as it is taken), then the listener (else it
+        // stays readable).
+        drain_poses(&sub, &mut guidance, &mut probe, &mut observe);
         sub.drain_events(|ev| match ev {
             LinkEvent::PublisherDead | LinkEvent::PublisherDown => {
                 publisher_dead |= ev == LinkEvent::PublisherDead;
@@ -323,8 +506,8 @@ pub fn run_loop(
             }
             _ => {}
         });
-        drain_poses(&sub, &mut guidance, &mut observe);
-        let allocs = allocations() - allocs_before;
+        let allocs =
+            (allocations() - allocs_before).saturating_sub(probe.allocations - probe_allocs_before);
         // Connecting to a new publisher maps its segment inside iceoryx2, which allocates; that
         // is counted apart from the steady state, whose target is zero.
         if link_event || guidance.stats.seq.publishers_seen != publishers_before {
@@ -351,14 +534,14 @@ pub fn run_loop(
         if stale != stale_reported || now.saturating_sub(last_health_ns) >= HEALTH_PERIOD_NS {
             stale_reported = stale;
             last_health_ns = now;
-            fill_health(&mut health, &mut guidance, stale, now);
+            fill_health(&mut health, &mut guidance, &probe, stale, now);
             health.publish_now(now);
         }
     }
     // Poses already queued are still processed before the final report.
-    drain_poses(&sub, &mut guidance, &mut observe);
+    drain_poses(&sub, &mut guidance, &mut probe, &mut observe);
     let now = monotonic_ns();
-    fill_health(&mut health, &mut guidance, false, now);
+    fill_health(&mut health, &mut guidance, &probe, false, now);
     health.publish_final();
     Ok(guidance)
 }
@@ -366,6 +549,7 @@ pub fn run_loop(
 fn drain_poses(
     sub: &Subscriber<FusedPose>,
     guidance: &mut Guidance,
+    probe: &mut TransportProbe,
     observe: &mut impl FnMut(&FusedPose, &GuidanceOutput),
 ) {
     // `pose` points into the shared-memory segment the sample borrows; no copy is made, and
@@ -374,13 +558,21 @@ fn drain_poses(
     let mut errors = 0;
     crate::receive_all(sub, &mut errors, |pose, t_recv| {
         let out = guidance.on_pose(pose, t_recv);
+        probe.observe(pose.t_trigger_meas_ns, t_recv);
         observe(pose, &out);
     });
     guidance.receive_errors += errors;
 }
 
-fn fill_health(health: &mut HealthReporter, g: &mut Guidance, stale: bool, now: u64) {
+fn fill_health(
+    health: &mut HealthReporter,
+    g: &mut Guidance,
+    probe: &TransportProbe,
+    stale: bool,
+    now: u64,
+) {
     g.report(health.report(), now);
+    probe.report(health.report());
     let msg_state = if g.stats.seq.samples == 0 {
         (Health::STATE_DEGRADED, "waiting for fusion/pose".to_owned())
     } else if stale {

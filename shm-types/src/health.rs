@@ -81,6 +81,10 @@ impl HealthReporter {
             self.report.state = Health::STATE_RUNNING;
         }
         self.report.uptime_ns = now_ns.saturating_sub(self.start_ns);
+        // CPU time and peak RSS of the process, for `agriloc bench latency` (one syscall).
+        let (cpu_ns, maxrss_kb) = crate::tuning::rusage_self();
+        self.report.set_counter("cpu_us", (cpu_ns / 1000) as i64);
+        self.report.set_counter("maxrss_kb", maxrss_kb as i64);
         self.report.header.t_meas_ns = now_ns;
         if self.publisher.publish(&self.report).is_err() {
             // Reported in the next report that gets through.

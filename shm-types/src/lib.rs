@@ -22,6 +22,7 @@ pub mod names;
 pub mod poller;
 pub mod service;
 pub mod stream;
+pub mod tuning;
 
 pub use health::HealthReporter;
 pub use msg::*;

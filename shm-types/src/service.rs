@@ -41,6 +41,11 @@ pub const EV_PUBLISHER_UP: usize = 2;
 pub const EV_PUBLISHER_DOWN: usize = 3;
 pub const EV_PUBLISHER_DEAD: usize = 4;
 
+/// Companion event services: notifiers, listeners beyond the stream's subscribers, highest id.
+pub const EVENT_MAX_NOTIFIERS: usize = 4;
+pub const EVENT_EXTRA_LISTENERS: usize = 4;
+pub const EVENT_ID_MAX: usize = 8;
+
 /// Attempts (20 ms apart) to open a service that another process is creating right now.
 const OPEN_RETRIES: u32 = 100;
 
@@ -588,10 +593,10 @@ impl Ipc {
             self.node
                 .service_builder(&name)
                 .event()
-                .max_notifiers(4)
-                .max_listeners(q.max_subscribers + 4)
+                .max_notifiers(EVENT_MAX_NOTIFIERS)
+                .max_listeners(q.max_subscribers + EVENT_EXTRA_LISTENERS)
                 .max_nodes(q.max_nodes)
-                .event_id_max_value(8)
+                .event_id_max_value(EVENT_ID_MAX)
                 .notifier_created_event(EventId::new(EV_PUBLISHER_UP))
                 .notifier_dropped_event(EventId::new(EV_PUBLISHER_DOWN))
                 .notifier_dead_event(EventId::new(EV_PUBLISHER_DEAD))
@@ -855,6 +860,11 @@ impl<T: Message> Subscriber<T> {
             service: self.service.clone(),
             detail: format!("receive: {e:?}"),
         })
+    }
+
+    /// Whether a sample is queued (for a busy-polling reader: no syscall, no wake-up).
+    pub fn has_samples(&self) -> bool {
+        self.subscriber.has_samples().unwrap_or(false)
     }
 
     /// The listener to attach to a WaitSet.

@@ -7,7 +7,9 @@
 //! core exactly as the process feeds it ([`record::replay`]).
 
 mod accuracy;
+pub mod latency;
 mod metrics;
+mod peers;
 mod record;
 mod sensors;
 mod speed;
@@ -25,6 +27,8 @@ pub enum Command {
     Accuracy(BenchArgs),
     /// Cost of the fusion step: time per step, heap allocations per step, offline replay speed.
     Fusion(BenchArgs),
+    /// Pose latency of the live pipeline beside raw iceoryx2 and a no-work chain, same run.
+    Latency(latency::LatencyArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -132,6 +136,7 @@ pub fn run(cmd: Command) -> Result<(), String> {
             }
             Ok(())
         }
+        Command::Latency(a) => latency::run(&a),
         Command::Fusion(a) => {
             let base = load_config(a.fusion_config.as_ref())?;
             for scn in scenarios(&a.scenario, &["field"])? {

@@ -2,6 +2,7 @@
 
 use std::path::PathBuf;
 
+use shm_types::alloc::allocations;
 use shm_types::clock::{monotonic_ns, sleep_until_ns, stop_requested};
 use shm_types::health::HEALTH_PERIOD_NS;
 use shm_types::latency::LatencyHistogram;
@@ -202,6 +203,10 @@ pub struct RunSummary {
     pub publish_errors: u64,
     /// Polls that started more than 2 ms after they were due (scheduling hiccups).
     pub late_polls: u64,
+    pub polls: u64,
+    /// Heap allocations in the polls (the producer's own work), and inside iceoryx2's publish.
+    pub loop_allocations: u64,
+    pub ipc_allocations: u64,
 }
 
 /// Runs `source` until SIGINT/SIGTERM, `stop_at_ns`, the end of a replay, or a fatal error:
@@ -245,16 +250,25 @@ pub fn run_producer<S: SensorSource>(
             break Ok(());
         }
         let now = monotonic_ns();
-        let polled = source.poll(
-            now,
-            &mut |sample: S::Sample| match publisher.publish(&sample) {
+        // Heap allocations of the poll (driver, decoder, sim model) apart from iceoryx2's own
+        // in `publish` (one `Rc` per loan, eclipse-iceoryx/iceoryx2#101); the target is zero.
+        let allocs_before = allocations();
+        let mut ipc_allocs = 0;
+        let polled = source.poll(now, &mut |sample: S::Sample| {
+            let a = allocations();
+            let sent = publisher.publish(&sample);
+            ipc_allocs += allocations() - a;
+            match sent {
                 Ok(sent) => {
                     meas_to_pub.record_between(sample.header().t_meas_ns, sent.t_pub_ns);
                     sum.published += 1;
                 }
                 Err(_) => sum.publish_errors += 1,
-            },
-        );
+            }
+        });
+        sum.polls += 1;
+        sum.ipc_allocations += ipc_allocs;
+        sum.loop_allocations += (allocations() - allocs_before).saturating_sub(ipc_allocs);
         if let Err(e) = polled {
             sum.poll_errors += 1;
             if e.fatal {
@@ -336,6 +350,9 @@ fn fill_health<S: SensorSource>(
     health.set_counter("poll_errors", sum.poll_errors as i64);
     health.set_counter("publish_errors", sum.publish_errors as i64);
     health.set_counter("late_polls", sum.late_polls as i64);
+    health.set_counter("polls", sum.polls as i64);
+    health.set_counter("loop_allocations", sum.loop_allocations as i64);
+    health.set_counter("ipc_allocations", sum.ipc_allocations as i64);
     health.set_latency(meas_to_pub.stats());
     if errors.failing(now_ns) {
         health.state = Health::STATE_DEGRADED;
