@@ -84,6 +84,27 @@ fn constants(type_name: &str) -> Vec<(&'static str, &'static str, u64)> {
         ),
         (g, "MODE_TIMER_TICK", FusionStatus::MODE_TIMER_TICK as u64),
         (g, "MODE_AT_REST", FusionStatus::MODE_AT_REST as u64),
+        (g, "INTEGRITY_OK", FusionStatus::INTEGRITY_OK as u64),
+        (
+            g,
+            "INTEGRITY_RTK_TRUSTED",
+            FusionStatus::INTEGRITY_RTK_TRUSTED as u64,
+        ),
+        (
+            g,
+            "INTEGRITY_GNSS_DEGRADED",
+            FusionStatus::INTEGRITY_GNSS_DEGRADED as u64,
+        ),
+        (
+            g,
+            "INTEGRITY_GNSS_DISAGREES",
+            FusionStatus::INTEGRITY_GNSS_DISAGREES as u64,
+        ),
+        (
+            g,
+            "INTEGRITY_CONFLICT",
+            FusionStatus::INTEGRITY_CONFLICT as u64,
+        ),
         (g, "SOURCE_ABSENT", FusionStatus::SOURCE_ABSENT as u64),
         (g, "SOURCE_OK", FusionStatus::SOURCE_OK as u64),
         (g, "SOURCE_LOST", FusionStatus::SOURCE_LOST as u64),

@@ -10,7 +10,7 @@
 
 use std::path::PathBuf;
 
-use agriloc_consumers::logfile::{LoggedSample, read_log_recover};
+use agriloc_consumers::logfile::{LoggedSample, read_run};
 use agriloc_fusion::FusionConfig;
 use agriloc_fusion_node::runner::{FusionRunner, Trigger};
 use shm_types::{FlowSample, FusedPose, FusionStatus, GnssFix, MagSample, WheelOdom};
@@ -66,7 +66,7 @@ pub struct ReplayReport {
 /// trigger's receive time (which are stamps of the live run, not outputs of the filter).
 fn differences(live: &FusedPose, replayed: &FusedPose) -> Option<String> {
     let f = |a: f64, b: f64| a.to_bits() == b.to_bits();
-    let checks: [(&str, bool); 12] = [
+    let checks: [(&str, bool); 14] = [
         (
             "t_meas_ns",
             live.header.t_meas_ns == replayed.header.t_meas_ns,
@@ -91,6 +91,11 @@ fn differences(live: &FusedPose, replayed: &FusedPose) -> Option<String> {
             live.t_last_abs_fix_ns == replayed.t_last_abs_fix_ns,
         ),
         ("status", live.status == replayed.status),
+        ("hpl_m", f(live.hpl_m, replayed.hpl_m)),
+        (
+            "integrity_risk",
+            f(live.integrity_risk, replayed.integrity_risk),
+        ),
     ];
     let bad: Vec<&str> = checks
         .iter()
@@ -236,10 +241,14 @@ fn load_config(
 }
 
 pub fn run(args: &ReplayArgs) -> Result<(), String> {
-    let (log, warning) = read_log_recover(&args.log)?;
-    if let Some(w) = warning {
-        eprintln!("agriloc replay: {w}");
+    // Every segment of the run (one per logger generation), each up to its last closed chunk.
+    let run = read_run(&args.log)?;
+    for g in &run.segments {
+        if let Some(w) = &g.damage {
+            eprintln!("agriloc replay: {}: {w}", g.path.display());
+        }
     }
+    let log = run.log;
     let meta = log.metadata(agriloc_consumers::logfile::METADATA_RUN);
     let (config, origin) = load_config(args, meta)?;
     let r = replay(&log.records, config)?;

@@ -81,10 +81,12 @@ class Pose:
 
     @property
     def valid(self) -> bool:
-        """Fusion flags the pose usable for guidance (and its numbers are finite)."""
+        """Fusion vouches for the pose: MODE_OUTPUT_VALID and INTEGRITY_OK (its error is within
+        hpl_m except with probability integrity_risk), and its numbers are finite."""
         r = self.raw
         finite = all(v == v and abs(v) != float("inf") for v in (r.x_m, r.y_m, r.heading_rad))
-        return bool(r.status.flags & self._flags.MODE_OUTPUT_VALID) and finite
+        need = self._flags.MODE_OUTPUT_VALID | self._flags.INTEGRITY_OK
+        return (int(r.status.flags) & need) == need and finite
 
     @property
     def dead_reckoning(self) -> bool:

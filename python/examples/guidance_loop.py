@@ -52,7 +52,7 @@ def main() -> int:
             print(
                 f"seq {pose.header.seq} x {pose.x_m:8.3f} y {pose.y_m:8.3f} "
                 f"heading {math.degrees(pose.heading_rad):7.2f} deg sigma {sigma * 100:.1f} cm "
-                f"age {pose.age_s * 1e3:.2f} ms",
+                f"PL {pose.hpl_m * 100:.1f} cm age {pose.age_s * 1e3:.2f} ms",
                 file=sys.stderr,
             )
     increasing = all(b > a_ for a_, b in zip(seqs, seqs[1:]))

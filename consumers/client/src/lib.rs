@@ -79,10 +79,11 @@ pub struct PoseView<'a> {
 }
 
 impl PoseView<'_> {
-    /// Fusion flags the pose usable for guidance (initialised, covariance healthy, aiding
-    /// within its timeouts). Steer only on a valid pose.
+    /// Fusion vouches for the pose: flagged valid (initialised, covariance healthy, aiding
+    /// within its timeouts) *and* `INTEGRITY_OK` (its error is within [`Self::hpl_m`] except with
+    /// probability `pose.integrity_risk`). Steer only on a valid pose.
     pub fn is_valid(&self) -> bool {
-        self.pose.status.flags & FusionStatus::MODE_OUTPUT_VALID != 0
+        self.pose.integrity_ok()
             && self.pose.x_m.is_finite()
             && self.pose.y_m.is_finite()
             && self.pose.heading_rad.is_finite()
@@ -91,9 +92,14 @@ impl PoseView<'_> {
     pub fn is_dead_reckoning(&self) -> bool {
         self.pose.status.flags & FusionStatus::MODE_DEAD_RECKONING != 0
     }
-    /// All of fusion's status and integrity flags (`FusionStatus::CONTRIB_*`, `MODE_*`).
+    /// All of fusion's status and integrity flags (`FusionStatus::CONTRIB_*`, `MODE_*`,
+    /// `INTEGRITY_*`).
     pub fn flags(&self) -> u32 {
         self.pose.status.flags
+    }
+    /// Horizontal protection level (m), meaningful on a valid pose.
+    pub fn hpl_m(&self) -> f64 {
+        self.pose.hpl_m
     }
     /// 1-σ horizontal position uncertainty (m).
     pub fn sigma_xy_m(&self) -> f64 {

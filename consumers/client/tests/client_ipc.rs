@@ -21,7 +21,7 @@ fn pose(x: f64, valid: bool, age_ns: u64) -> FusedPose {
     p.x_m = x;
     p.header.t_meas_ns = monotonic_ns() - age_ns;
     if valid {
-        p.status.flags = FusionStatus::MODE_OUTPUT_VALID;
+        p.status.flags = FusionStatus::MODE_OUTPUT_VALID | FusionStatus::INTEGRITY_OK;
     }
     p
 }
@@ -78,6 +78,18 @@ fn latest_wait_and_staleness_against_a_live_publisher() {
             .wait_pose(Duration::from_millis(20))
             .unwrap()
             .is_none()
+    );
+
+    // Valid but without INTEGRITY_OK: fusion cannot vouch for it, so not valid.
+    let mut p = pose(3.0, true, 1_000_000);
+    p.status.flags = FusionStatus::MODE_OUTPUT_VALID;
+    publisher.publish(&p).unwrap();
+    assert!(
+        !client
+            .wait_pose(Duration::from_secs(10))
+            .unwrap()
+            .unwrap()
+            .is_valid()
     );
 
     // An invalid, old pose: flagged, and stale against a tight bound.
