@@ -252,6 +252,7 @@ fn source_state_name(s: u8) -> &'static str {
         FusionStatus::SOURCE_OK => "ok",
         FusionStatus::SOURCE_LOST => "LOST",
         FusionStatus::SOURCE_REJECTING => "REJECTING",
+        FusionStatus::SOURCE_ISOLATED => "ISOLATED",
         _ => "?",
     }
 }
@@ -378,6 +379,14 @@ pub fn render(view: &StatusView, now: u64, out: &mut String) {
                     st.invalid[i],
                     st.late[i]
                 );
+            }
+            // Late inputs are never fused: say why, with fusion's own words (how late, the
+            // horizon, the remedy), from its health report.
+            if st.late.iter().any(|&n| n > 0)
+                && let Some(f) = view.board.state.get(Role::Fusion)
+                && !f.report.message().is_empty()
+            {
+                let _ = writeln!(out, "  not fused: {}", f.report.message());
             }
             let _ = writeln!(
                 out,
