@@ -7,11 +7,8 @@
 //! core exactly as the process feeds it ([`record::replay`]).
 
 mod accuracy;
-<<<<<<< HEAD
 mod faults;
-=======
 pub mod latency;
->>>>>>> latency
 mod metrics;
 mod peers;
 mod record;
@@ -31,15 +28,12 @@ pub enum Command {
     Accuracy(BenchArgs),
     /// Cost of the fusion step: time per step, heap allocations per step, offline replay speed.
     Fusion(BenchArgs),
-<<<<<<< HEAD
     /// The fault suite on the running simulated pipeline (kills, hangs, bad samples, floods,
     /// a second logger, a supervisor kill): detections, recovery, pose outages, misleading
     /// poses, lost records, replay check.
     Faults(faults::FaultArgs),
-=======
     /// Pose latency of the live pipeline beside raw iceoryx2 and a no-work chain, same run.
     Latency(latency::LatencyArgs),
->>>>>>> latency
 }
 
 #[derive(Debug, clap::Args)]
@@ -154,11 +148,8 @@ pub fn run(cmd: Command) -> Result<(), String> {
             }
             Ok(())
         }
-<<<<<<< HEAD
         Command::Faults(a) => faults::run(&a),
-=======
         Command::Latency(a) => latency::run(&a),
->>>>>>> latency
         Command::Fusion(a) => {
             let base = load_config(a.fusion_config.as_ref())?;
             for scn in scenarios(&a.scenario, &["field"])? {
