@@ -393,7 +393,8 @@ pub fn print_table(rows: &[Value]) {
 }
 
 /// Metrics summarised over seeds, and whether larger is worse.
-const SUMMARISED: [(&str, bool); 19] = [
+const SUMMARISED: [(&str, bool); 20] = [
+    ("heading_rmse_turn_deg", true),
     ("ate_rmse_m", true),
     ("ate_rmse_fixed_m", true),
     ("max_err_m", true),

@@ -80,6 +80,9 @@ pub struct Evaluator {
     max_err: f64,
     sum_h2: f64,
     n_h: u64,
+    /// The same in headland turns only (where the gyro's truncation shows).
+    sum_h2_turn: f64,
+    n_h_turn: u64,
     nees_in: u64,
     n_nees: u64,
     sum_xte2: f64,
@@ -126,6 +129,8 @@ impl Evaluator {
             max_err: 0.0,
             sum_h2: 0.0,
             n_h: 0,
+            sum_h2_turn: 0.0,
+            n_h_turn: 0,
             nees_in: 0,
             n_nees: 0,
             sum_xte2: 0.0,
@@ -183,6 +188,10 @@ impl Evaluator {
             let dh = wrap_pi(h - truth.heading_rad);
             self.sum_h2 += dh * dh;
             self.n_h += 1;
+            if matches!(truth.kind, SegmentKind::Turn(_)) {
+                self.sum_h2_turn += dh * dh;
+                self.n_h_turn += 1;
+            }
         }
         if let Some((nees, dof)) = s.nees {
             let (lo, hi) = if dof == 1 { NEES_BAND_1 } else { NEES_BAND_2 };
@@ -267,6 +276,7 @@ impl Evaluator {
             "jump_on_reacquire_m": jump,
             "max_step_jump_m": step_jump,
             "heading_rmse_deg": rms(self.sum_h2, self.n_h).map(f64::to_degrees),
+            "heading_rmse_turn_deg": rms(self.sum_h2_turn, self.n_h_turn).map(f64::to_degrees),
             "nees_in_band": (self.n_nees > 0).then(|| self.nees_in as f64 / self.n_nees as f64),
             "xte_rms_m": rms(self.sum_xte2, self.n_xte),
             "misleading_poses": self.misleading,

@@ -285,10 +285,15 @@ pub struct FlowConfig {
     /// is for a vibrating airframe; the PX4Flow's L3GD20 on a ground robot shows ≈ 0.003.
     pub gyro_noise_rps: f64,
     /// Resolution of the integral frame's gyro integral (rad): the PX4Flow sends rad × 1e4 as
-    /// an integer. Its rounding adds noise of quantum/(T·√12), and a rate below half a quantum
-    /// per window reads exactly 0: the gyro bias then vanishes from the reading (a straight
-    /// row shows 0, not the bias), so a zero reading is a measurement of the yaw rate alone.
+    /// an integer, truncated toward zero. A reading is taken at the middle of its count (noise
+    /// quantum/(T·√12)); a rate below one quantum per window reads exactly 0 (noise
+    /// 2·quantum/(T·√12)): the gyro bias then vanishes from the reading (a straight row shows
+    /// 0, not the bias), so a zero reading is a measurement of the yaw rate alone.
     pub gyro_quantum_rad: f64,
+    /// The readings are truncated toward zero (the PX4Flow firmware's float → int16): taken at
+    /// the middle of their count. `false`: rounded (a capture from the old simulator), taken as
+    /// they are, noise quantum/(T·√12), zero below half a quantum.
+    pub gyro_truncated: bool,
     /// The gyro drives the yaw rate, as PX4's IMU drives its prediction (never gated): a
     /// turn entry is a yaw-rate step far beyond any statistical gate on the slowly varying
     /// yaw-rate state. So this gate only refuses physically impossible jumps.
@@ -315,6 +320,7 @@ impl Default for FlowConfig {
             gyro_decimation: 2,
             gyro_noise_rps: 0.003,
             gyro_quantum_rad: 1e-4,
+            gyro_truncated: true,
             gyro_gate_sd: 100.0,
             max_yaw_rate_rps: 4.3,
         }

@@ -14,9 +14,11 @@
 //!   range;
 //! * the gyro (true yaw rate + bias + noise) sampled once per frame;
 //! * the sonar at its own rate, with noise, and its age;
-//! * the firmware's accumulator exactly: only frames with quality > 0 add flow (`+pixel_flow_y/f`
-//!   about x, `−pixel_flow_x/f` about y), gyro (`rate × Δt`), their Δt (µs) and their quality;
-//!   the integral frame carries the sums rounded to rad × 1e4, the mean quality, the frame count;
+//! * the firmware's accumulator exactly (i2c.c `update_TX_buffer`): `float` sums in mrad; only
+//!   frames with quality > 0 add flow (`+pixel_flow_y/f` about x, `−pixel_flow_x/f` about y),
+//!   gyro (`rate × Δt`), their Δt (µs) and their quality; the integral frame carries the sums
+//!   × 10 converted to int16 **toward zero** (C's float → int), the mean quality, the frame
+//!   count — so every read loses its sub-1e-4 rad remainder;
 //! * the I2C slave: a written byte sets the transmit index (0x00 → `i2c_frame` then the integral
 //!   frame, 0x16 → integral frame), a read streams from it, and once the index passes byte 26 of
 //!   the integral frame the accumulators reset **at the next flow frame** (a 25-byte read does
@@ -43,9 +45,11 @@ const BUS_FAULT_STREAM: u64 = streams::FLOW ^ 0x4255_535f_4641_554c;
 pub const SONAR_MIN_M: f64 = 0.12;
 pub const SONAR_MAX_M: f64 = 3.5;
 
-/// The firmware scales `i2c_frame` gyro rates by this factor for its ±2000 °/s range (index 2).
-const GYRO_RANGE_INDEX: u8 = 2;
-const GYRO_SCALING_2000DPS: f64 = 70.0;
+/// The firmware's default gyro range is ±250 °/s (settings.c `GYRO_SENS_DPS` 250, index 0);
+/// `i2c_frame` carries the rates times `getGyroScalingFactor()`, declared `int` in gyro.c
+/// and so 8 (8.75 mdps/digit truncated): one unit is 1/8 rad/s.
+const GYRO_RANGE_INDEX: u8 = 0;
+const GYRO_SCALING_FACTOR: i32 = 8;
 
 /// After a pause this long (s of device time without a transaction) the device is considered
 /// power-cycled instead of simulating every frame in between.
@@ -62,12 +66,13 @@ pub struct SimStats {
     pub power_cycles: u64,
 }
 
-/// The firmware's accumulator (`update_TX_buffer`'s statics).
+/// The firmware's accumulator (`update_TX_buffer`'s statics): `float`s in mrad, as on the
+/// STM32 (single precision matters: at 1e-4 rad per count, f32 keeps ~7 digits of mrad).
 #[derive(Debug, Clone, Copy, Default)]
 struct Accumulator {
-    flow_x_rad: f64,
-    flow_y_rad: f64,
-    gyro_rad: [f64; 3],
+    flow_x_mrad: f32,
+    flow_y_mrad: f32,
+    gyro_mrad: [f32; 3],
     timespan_us: u32,
     frames: u16,
     quality_sum: u16,
@@ -385,13 +390,16 @@ impl<C: Clock> SimPx4Flow<C> {
         let now_us = (t_ns - self.boot_ns) / 1000;
         let deltatime_us = now_us.saturating_sub(self.lasttime_us);
         if quality > 0 {
-            let dt = deltatime_us as f64 * 1e-6;
             let a = &mut self.acc;
-            a.timespan_us = a.timespan_us.saturating_add(deltatime_us as u32);
-            a.flow_x_rad += pixel_flow_y / f_px;
-            a.flow_y_rad += -pixel_flow_x / f_px;
-            for (acc, rate) in a.gyro_rad.iter_mut().zip(gyro_board) {
-                *acc += rate * dt;
+            let deltatime = deltatime_us as u32;
+            a.timespan_us = a.timespan_us.wrapping_add(deltatime);
+            // i2c.c: accumulated_flow_x += pixel_flow_y * 1000.0f / focal_length_px * 1.0f;
+            // accumulated_gyro_x += gyro_x_rate * deltatime * 0.001f;  (all float)
+            let f32_px = focal_length_px_f32(f_px);
+            a.flow_x_mrad += (pixel_flow_y as f32) * 1000.0f32 / f32_px * 1.0f32;
+            a.flow_y_mrad += (pixel_flow_x as f32) * 1000.0f32 / f32_px * -1.0f32;
+            for (acc, rate) in a.gyro_mrad.iter_mut().zip(gyro_board) {
+                *acc += (rate as f32) * (deltatime as f32) * 0.001f32;
             }
             a.frames = a.frames.wrapping_add(1);
             a.quality_sum = a.quality_sum.wrapping_add(quality as u16);
@@ -409,38 +417,42 @@ impl<C: Clock> SimPx4Flow<C> {
         let a = &self.acc;
         let integral = IntegralFrame {
             frame_count_since_last_readout: a.frames,
-            pixel_flow_x_integral: q_e4(a.flow_x_rad),
-            pixel_flow_y_integral: q_e4(a.flow_y_rad),
-            gyro_x_rate_integral: q_e4(a.gyro_rad[0]),
-            gyro_y_rate_integral: q_e4(a.gyro_rad[1]),
-            gyro_z_rate_integral: q_e4(a.gyro_rad[2]),
+            // i2c.c: f_integral.x = accumulated_x * 10.0f; — float → int16, toward zero.
+            pixel_flow_x_integral: to_i16(a.flow_x_mrad * 10.0f32),
+            pixel_flow_y_integral: to_i16(a.flow_y_mrad * 10.0f32),
+            gyro_x_rate_integral: to_i16(a.gyro_mrad[0] * 10.0f32),
+            gyro_y_rate_integral: to_i16(a.gyro_mrad[1] * 10.0f32),
+            gyro_z_rate_integral: to_i16(a.gyro_mrad[2] * 10.0f32),
             integration_timespan_us: a.timespan_us,
             sonar_timestamp_us: sonar_age_us,
-            ground_distance_mm: sonar_valid.map_or(0, |h| (h * 1000.0).round() as u16),
+            ground_distance_mm: sonar_valid.map_or(0, |h| to_u16(h as f32 * 1000.0f32)),
             gyro_temperature_centi_c: m.gyro_temperature_centi_c,
             // The firmware's u16 mean, truncated to the u8 field.
             quality: a.quality_sum.checked_div(a.frames).unwrap_or(0) as u8,
         };
         let vel = |i: usize| {
             if a.vel_frames > 0 {
-                sat_i16(a.vel_sum_mps[i] / a.vel_frames as f64 * 1000.0)
+                to_i16((a.vel_sum_mps[i] / a.vel_frames as f64) as f32 * 1000.0f32)
             } else {
                 0
             }
         };
+        // i2c.c fills i2c_frame with the same float → int16 conversions (toward zero); the
+        // gyro rates times `getGyroScalingFactor()`, which returns an int: 8.75 → 8.
+        let scale = GYRO_SCALING_FACTOR as f32;
         self.last_frame = Frame {
             frame_count: self.frame_count_total,
-            pixel_flow_x_sum: sat_i16(pixel_flow_x * 10.0),
-            pixel_flow_y_sum: sat_i16(pixel_flow_y * 10.0),
+            pixel_flow_x_sum: to_i16(pixel_flow_x as f32 * 10.0f32),
+            pixel_flow_y_sum: to_i16(pixel_flow_y as f32 * 10.0f32),
             flow_comp_m_x: vel(0),
             flow_comp_m_y: vel(1),
             qual: quality as i16,
-            gyro_x_rate: sat_i16(gyro_board[0] * GYRO_SCALING_2000DPS),
-            gyro_y_rate: sat_i16(gyro_board[1] * GYRO_SCALING_2000DPS),
-            gyro_z_rate: sat_i16(gyro_board[2] * GYRO_SCALING_2000DPS),
+            gyro_x_rate: to_i16(gyro_board[0] as f32 * scale),
+            gyro_y_rate: to_i16(gyro_board[1] as f32 * scale),
+            gyro_z_rate: to_i16(gyro_board[2] as f32 * scale),
             gyro_range: GYRO_RANGE_INDEX,
             sonar_timestamp_ms: (sonar_age_us / 1000).min(255) as u8,
-            ground_distance_mm: sonar_valid.map_or(-1, |h| sat_i16(h * 1000.0)),
+            ground_distance_mm: sonar_valid.map_or(-1, |h| to_i16(h as f32 * 1000.0f32)),
         };
         // Transfers are atomic here, so the buffer swap always happens.
         self.published_frame = self.last_frame.to_bytes();
@@ -479,16 +491,25 @@ impl<C: Clock> SimPx4Flow<C> {
 }
 
 fn centi(c: f64) -> i16 {
-    sat_i16(c * 100.0)
+    to_i16(c as f32 * 100.0f32)
 }
 
-/// Round half up like the firmware's `floor(x + 0.5)`, saturated to i16.
-fn sat_i16(x: f64) -> i16 {
-    libm::floor(x + 0.5).clamp(i16::MIN as f64, i16::MAX as f64) as i16
+/// C's float → int16 conversion as the firmware's compiled code does it: `vcvt.s32.f32`
+/// truncates toward zero (saturating to i32), then `strh` keeps the low 16 bits (out of
+/// range wraps; C leaves it undefined). The remainder of every read's integral is lost with
+/// the reset that follows.
+fn to_i16(x: f32) -> i16 {
+    (x as i32) as i16
 }
 
-fn q_e4(rad: f64) -> i16 {
-    sat_i16(rad * 1e4)
+fn to_u16(x: f32) -> u16 {
+    (x as u32) as u16
+}
+
+/// main.c / i2c.c: `focal_length_px = PARAM_FOCAL_LENGTH_MM / (4.0f * 6.0f) * 1000.0f`, a
+/// float; the model gives it in pixels.
+fn focal_length_px_f32(f_px: f64) -> f32 {
+    f_px as f32
 }
 
 impl<C: Clock> ErrorType for SimPx4Flow<C> {
@@ -572,6 +593,11 @@ mod tests {
 
     /// Reads the simulated device through the real driver at 250 Hz over [from_s, to_s).
     fn run(ctx: &SimContext, from_s: f64, to_s: f64) -> Vec<FlowSample> {
+        run_every(ctx, from_s, to_s, 4_000_000)
+    }
+
+    /// The same, one read every `period_ns`.
+    fn run_every(ctx: &SimContext, from_s: f64, to_s: f64, period_ns: u64) -> Vec<FlowSample> {
         let clock = VirtualClock::new(ctx.monotonic_ns(from_s));
         let dev = SimPx4Flow::new(ctx, clock.clone(), 0x42).unwrap();
         let mut drv = Px4Flow::new(dev, Config::default()).unwrap();
@@ -585,7 +611,7 @@ mod tests {
             let f = IntegralFrame::from_bytes(&raw);
             check.check(&raw, &f).unwrap();
             out.push(dec.decode(&f, t));
-            t += 4_000_000;
+            t += period_ns;
         }
         out
     }
@@ -629,19 +655,22 @@ mod tests {
             let samples = run(&ctx, 6.0, 12.0);
             let (mean, sd, n) = velocity_error(&ctx, &samples);
             assert!(n > 1400, "{n} usable samples of {}", samples.len());
+            // Forward, the truncation loses half a count per read (≈ 4 mm/s at 250 Hz).
+            let loss = truncation_loss_mps(&samples);
+            eprintln!("yaw {yaw}: bias {mean:?} predicted loss {loss}");
             assert!(
-                mean[0].abs() < 0.005 && mean[1].abs() < 0.005,
-                "yaw {yaw}: bias {mean:?}"
+                (mean[0] + loss).abs() < 0.002 && mean[1].abs() < 0.002,
+                "yaw {yaw}: bias {mean:?}, predicted loss {loss}"
             );
             // 0.15 px per frame over 1–2 frames of 2.5 ms at f = 667 px, h = 0.3 m, plus the
             // 1e-4 rad quantisation: ≈ 0.02–0.03 m/s per 4 ms sample.
             assert!(sd[0] > 0.005 && sd[0] < 0.05, "yaw {yaw}: sd {sd:?}");
             let v = mean_of(&samples, |s| s.velocity_body_mps[0]);
-            assert!((v - 0.8).abs() < 0.005, "{v}");
+            assert!((v - (0.8 - loss)).abs() < 0.002, "{v}");
             // The first sonar reading comes up to 50 ms after power-on.
             assert!(samples[0].has(FlowSample::FLAG_SONAR_INVALID));
             // Straight, the gyro sees only its 0.004 rad/s bias: 1e-5 rad per 2.5 ms frame,
-            // a tenth of the integral frame's 1e-4 rad step, so every read rounds it to 0.
+            // a tenth of the integral frame's 1e-4 rad step, so every read truncates it to 0.
             // (Real firmware behaviour: at 250 Hz reads rates below ~0.02 rad/s vanish.)
             for s in &samples {
                 let steps = s.gyro_integral_rad[2] * 1e4;
@@ -649,6 +678,56 @@ mod tests {
             }
             let w = mean_of(&samples, |s| s.yaw_rate_rps);
             assert!(w.abs() < 0.002, "{w}");
+        }
+    }
+
+    /// The mean velocity lost to the truncation of the flow integrals: half a count (0.5e-4
+    /// rad) per read, × h / T (toward zero; the samples carry T and h).
+    fn truncation_loss_mps(samples: &[FlowSample]) -> f64 {
+        mean_of(samples, |s| {
+            0.5e-4 * s.ground_distance_m / (s.integration_us as f64 * 1e-6)
+        })
+    }
+
+    #[test]
+    fn the_integrals_are_converted_toward_zero_like_the_firmware() {
+        assert_eq!(to_i16(1.99), 1);
+        assert_eq!(to_i16(0.99), 0);
+        assert_eq!(to_i16(-0.99), 0);
+        assert_eq!(to_i16(-1.99), -1);
+        // Out of range the compiled firmware keeps the low 16 bits of the int32.
+        assert_eq!(to_i16(40_000.0), (40_000i32 - 65_536) as i16);
+        assert_eq!(to_u16(-3.0), 0);
+        assert_eq!(to_u16(299.9), 299);
+    }
+
+    #[test]
+    fn a_slow_yaw_reads_zero_on_every_read_at_250_hz_and_nothing_carries_over() {
+        // 0.5°/s seen by the gyro only (a straight row, noise off so only the conversion
+        // shows): ≤ 2 frames × 2.5 ms × 0.0087 rad/s = 0.44 counts per read.
+        let rate = 0.5f64.to_radians();
+        let ctx = ctx_with(|s| {
+            s.flow.gyro_bias_rps = [0.0, 0.0, rate];
+            s.flow.gyro_noise_rps = 0.0;
+        });
+        let samples = run(&ctx, 6.0, 12.0);
+        assert!(samples.len() > 1400, "{}", samples.len());
+        let total_s: f64 = samples.iter().map(|s| s.integration_us as f64 * 1e-6).sum();
+        // 5 s of it would be 0.044 rad = 436 counts if the remainders carried over.
+        assert!(rate * total_s / 1e-4 > 400.0, "{total_s}");
+        for s in &samples {
+            assert_eq!(s.gyro_integral_rad[2], 0.0, "{s:?}");
+        }
+        // Read every 20 ms, the same rate is 1.75 counts per read: 1 count survives.
+        let ctx = ctx_with(|s| {
+            s.flow.gyro_bias_rps = [0.0, 0.0, rate];
+            s.flow.gyro_noise_rps = 0.0;
+            s.flow.read_rate_hz = 50.0;
+        });
+        let slow = run_every(&ctx, 6.0, 12.0, 20_000_000);
+        for s in slow.iter().skip(1) {
+            assert_eq!(s.integration_us, 20_000, "{s:?}");
+            assert!((s.gyro_integral_rad[2] - 1e-4).abs() < 1e-12, "{s:?}");
         }
     }
 
@@ -682,11 +761,10 @@ mod tests {
                 b + s.integration_us as f64 * 1e-6,
             )
         });
-        assert!(
-            (dth / dt - (0.5 / 1.5 + 0.004)).abs() < 0.005,
-            "{}",
-            dth / dt
-        );
+        // The firmware truncates every read's integral toward zero: at 250 Hz reads of
+        // ~1.6 frames that loses about half a count (5e-5 rad) per 4 ms, 0.0125 rad/s.
+        let loss = 0.5 / 1.5 + 0.004 - dth / dt;
+        assert!(loss > 0.008 && loss < 0.017, "{loss}");
         // Rotation blur lowers the quality: 180 − 60 × 0.33 ≈ 160.
         let q = samples.iter().map(|s| s.quality as f64).sum::<f64>() / samples.len() as f64;
         assert!((q - 160.0).abs() < 5.0, "{q}");
@@ -697,7 +775,12 @@ mod tests {
         let ctx = ctx_with(|s| s.flow.scale_true = 1.05);
         let samples = run(&ctx, 6.0, 10.0);
         let v = mean_of(&samples, |s| s.velocity_body_mps[0]);
-        assert!((v - 0.84).abs() < 0.005, "{v}");
+        let loss = truncation_loss_mps(&samples);
+        eprintln!("scale: {v} loss {loss}");
+        assert!(
+            (v - (0.84 - loss)).abs() < 0.002,
+            "{v}, predicted loss {loss}"
+        );
     }
 
     #[test]
@@ -810,7 +893,7 @@ mod tests {
         clock.advance(20_000_000);
         let both = read_raw(&mut dev, 0x00, 50);
         let f = Frame::parse(&both[..22]).unwrap();
-        assert_eq!(f.gyro_range, 2);
+        assert_eq!(f.gyro_range, 0, "the firmware's default ±250 °/s");
         assert!((f.ground_distance_mm - 300).abs() < 10, "{f:?}");
         // The firmware's own velocity (mm/s, board axes; board x is forward at yaw 0).
         assert!(

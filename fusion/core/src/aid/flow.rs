@@ -10,7 +10,12 @@
 //! * Gate: 3 SD per axis on the prior; if either axis fails, both are rejected (PX4). Axes are
 //!   fused sequentially, Y re-evaluated after X.
 //! * Gyro: `h = ω + b_g` (or `h = ω` for a reading of zero counts, see
-//!   `FlowConfig::gyro_quantum_rad`), two samples per update, effectively ungated.
+//!   `FlowConfig::gyro_quantum_rad`), two samples per update, effectively ungated. The
+//!   firmware truncates each read's integral toward zero (i2c.c `update_TX_buffer`, C float
+//!   → int16), so a reading of c ≠ 0 counts means |integral| ∈ [|c|, |c|+1) counts: it is
+//!   taken at the middle of that interval ([`gyro_rate`]), which removes the ~0.0125 rad/s
+//!   pull toward zero a 250 Hz read cadence otherwise gives (7° per 180° headland turn,
+//!   `cargo run --release -p agriloc-px4flow --example yaw_rate`).
 //! * Without GNSS speed information the scale and the position are consider states in the
 //!   velocity update (see `fuse_flow`).
 
@@ -51,6 +56,24 @@ const MAX_WINDOW_S: f64 = 0.2;
 /// errors add up as √frames, the rate divides by the window, so σ ∝ 1/√window.
 fn window_noise_factor(cfg: &FlowConfig, window_s: f64) -> f64 {
     libm::sqrt(cfg.nominal_interval_s / window_s)
+}
+
+/// The yaw rate a gyro reading stands for, whether it read zero counts, and the width of the
+/// interval the true integral lies in (rad). The firmware's truncation leaves the true
+/// integral anywhere in [c, c + 1) counts for c > 0 (mirrored for c < 0): its middle is
+/// c + ½·sign(c). Zero counts cover (−1, 1): the rate is taken as 0.
+pub fn gyro_rate(cfg: &FlowConfig, m: &FlowMeas) -> (f64, bool, f64) {
+    let q = cfg.gyro_quantum_rad;
+    let t = m.integration_s;
+    if !(q > 0.0 && t > 0.0) {
+        return (m.yaw_rate_rps, m.yaw_rate_rps == 0.0, q);
+    }
+    let counts = libm::round(m.yaw_rate_rps * t / q);
+    match (counts == 0.0, cfg.gyro_truncated) {
+        (true, true) => (0.0, true, 2.0 * q),
+        (false, true) => ((counts + 0.5 * counts.signum()) * q / t, false, q),
+        (zero, false) => (m.yaw_rate_rps, zero, q),
+    }
 }
 
 /// Per-sample gyro checks (the gyro integrates even in bad light, but not in a stale frame).
@@ -158,11 +181,13 @@ impl FlowAid {
             Ok(()) => {
                 let t = m.integration_s;
                 let white = self.cfg.gyro_noise_rps * window_noise_factor(&self.cfg, t);
-                let quant = self.cfg.gyro_quantum_rad / (t * libm::sqrt(12.0));
+                // Truncation leaves the integral uniform over one count ([c, c+1)) or, for a
+                // zero reading, over two ((−1, 1)).
+                let (rate, zero, width) = gyro_rate(&self.cfg, m);
+                let quant = width / (t * libm::sqrt(12.0));
                 // Zero counts: the bias is below the resolution and absent from the reading.
-                let zero = (m.yaw_rate_rps * t).abs() < 0.5 * self.cfg.gyro_quantum_rad;
                 self.gyro_acc.add(
-                    [m.yaw_rate_rps, if zero { 0.0 } else { 1.0 }],
+                    [rate, if zero { 0.0 } else { 1.0 }],
                     white * white + quant * quant,
                     t,
                     t_ns,
@@ -276,10 +301,9 @@ pub fn sample_motion(
 ) -> (Option<f64>, Option<f64>) {
     let w = check_gyro(cfg, m).ok().map(|()| {
         // A zero reading carries no bias (see `FlowConfig::gyro_quantum_rad`).
-        if (m.yaw_rate_rps * m.integration_s).abs() < 0.5 * cfg.gyro_quantum_rad {
-            0.0
-        } else {
-            m.yaw_rate_rps - b_g
+        match gyro_rate(cfg, m) {
+            (_, true, _) => 0.0,
+            (rate, false, _) => rate - b_g,
         }
     });
     let v = check_flow(cfg, m).ok().map(|_| {
@@ -364,14 +388,17 @@ mod tests {
 
     #[test]
     fn rotation_about_an_offset_sensor_is_modelled_not_rejected() {
-        // Turning on the spot at 0.5 rad/s: the sensor 0.25 m ahead moves left at 0.125 m/s.
+        // Turning on the spot: the gyro reads 19 counts per 4 ms (0.475 rad/s), which stands
+        // for 19.5 (0.4875 rad/s, the truncation's middle); the sensor 0.25 m ahead moves
+        // left at 0.4875 × 0.25 m/s.
         let cfg = FlowConfig::default();
         let mut a = FlowAid::new(&cfg);
-        let mut e = ekf(0.0, 0.5);
+        let w = 19.5e-4 / 0.004;
+        let mut e = ekf(0.0, w);
         for i in 0..cfg.decimation {
             a.process(
                 &mut e,
-                &sample([0.0, 0.125], 0.5, 200),
+                &sample([0.0, 0.25 * w], 19e-4 / 0.004, 200),
                 i64::from(i) * 4_000_000,
                 true,
             );
@@ -412,17 +439,28 @@ mod tests {
         let mut e = ekf(0.0, 0.0);
         e.p[(W, W)] = 1e-8; // yaw rate known to be zero
         e.p[(BG, BG)] = 4e-4;
-        // Turning at 0.3 rad/s (known from elsewhere), the gyro reads 0.304: whole counts.
+        // Turning at 0.3 rad/s (known from elsewhere; a real turn wobbles by up to ±0.04
+        // rad/s around it, spreading the integrals' fractions over the count) with a 0.004 rad/s bias, read in the 2.5 / 5 ms windows of 250 Hz reads:
+        // the firmware truncates each integral toward zero (0.304 × 5 ms = 15.2 counts → 15).
+        // Read at the middle of their count the bias comes out; taken as they are the
+        // readings lose half a count per window (0.013 rad/s) and it would come out negative.
         e.x[W] = 0.3;
+        let mut raw_sum = 0.0;
         for i in 0..500 {
-            a.process(
-                &mut e,
-                &sample([0.0, 0.075], 0.3040, 200),
-                i * 4_000_000,
-                true,
-            );
+            let t = if i % 5 < 3 { 0.005 } else { 0.0025 };
+            // An equidistributed (golden-ratio Weyl) sequence, deterministic.
+            let u = (i as f64 * 0.618_033_988_749_894_9) % 1.0;
+            let wobble = 0.04 * (2.0 * u - 1.0);
+            let c = libm::trunc((0.304 + wobble) * t / 1e-4);
+            let mut m = sample([0.0, 0.075], c * 1e-4 / t, 200);
+            m.integration_s = t;
+            raw_sum += m.yaw_rate_rps - 0.3 - wobble;
+            // The wobble is known too: the filter's yaw rate follows it.
+            e.x[W] = 0.3 + wobble;
+            a.process(&mut e, &m, i * 4_000_000, true);
         }
-        assert!((e.x[BG] - 0.004).abs() < 5e-4, "{}", e.x[BG]);
+        assert!(raw_sum / 500.0 < -0.005, "{}", raw_sum / 500.0);
+        assert!((e.x[BG] - 0.004).abs() < 1e-3, "{}", e.x[BG]);
         // Straight, the bias is below one count per window: the gyro reads 0 and the bias
         // estimate stays, the yaw rate goes to 0.
         let b = e.x[BG];
@@ -435,13 +473,38 @@ mod tests {
     }
 
     #[test]
+    fn truncated_readings_are_taken_at_the_middle_of_their_count() {
+        let cfg = FlowConfig::default();
+        let at = |c: f64| {
+            let mut m = sample([0.0; 2], c * 1e-4 / 0.004, 200);
+            m.integration_s = 0.004;
+            gyro_rate(&cfg, &m)
+        };
+        assert_eq!(at(0.0), (0.0, true, 2e-4));
+        let (w, zero, width) = at(12.0);
+        assert!(!zero && (w - 12.5e-4 / 0.004).abs() < 1e-12, "{w}");
+        assert_eq!(width, 1e-4);
+        let (w, _, _) = at(-3.0);
+        assert!((w + 3.5e-4 / 0.004).abs() < 1e-12, "{w}");
+        // A rounding source: taken as it is.
+        let cfg = FlowConfig {
+            gyro_truncated: false,
+            ..cfg
+        };
+        let mut m = sample([0.0; 2], 12e-4 / 0.004, 200);
+        m.integration_s = 0.004;
+        assert_eq!(gyro_rate(&cfg, &m), (12e-4 / 0.004, false, 1e-4));
+    }
+
+    #[test]
     fn sample_motion_undoes_scale_bias_and_lever_arm() {
         let cfg = FlowConfig {
             position_m: [0.25, 0.1],
             ..FlowConfig::default()
         };
-        let m = sample([0.5 * 1.02 - 0.0, 0.0], 0.2 + 0.01, 200);
-        let (v, w) = sample_motion(&cfg, &m, 1.02, 0.01);
+        // 8 counts per 4 ms stand for 8.5 (0.2125 rad/s, the truncation's middle).
+        let m = sample([0.5 * 1.02 - 0.0, 0.0], 8e-4 / 0.004, 200);
+        let (v, w) = sample_motion(&cfg, &m, 1.02, 0.0125);
         assert!((w.unwrap() - 0.2).abs() < 1e-12);
         assert!((v.unwrap() - (0.5 + 0.2 * 0.1)).abs() < 1e-12);
     }

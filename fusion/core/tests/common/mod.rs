@@ -132,14 +132,19 @@ fn flow(scn: &Scenario, tr: &Trajectory, dur: f64, out: &mut Vec<Timed>) {
                 let q = f64::from(f.bad_light_quality) + rng.normal(f.quality_jitter);
                 (q.clamp(1.0, 255.0) as u8, f.bad_light_noise_factor, false)
             }
-            None => {
+            Some(FlowWindowKind::Shade) => {
+                let q = f64::from(f.shade_quality) + rng.normal(f.quality_jitter);
+                (q.clamp(1.0, 255.0) as u8, f.shade_noise_factor, false)
+            }
+            Some(FlowWindowKind::Frozen) | None => {
                 let q =
                     f64::from(f.quality_nominal) - f.quality_loss_per_rps * s.yaw_rate_rps.abs();
                 (q.clamp(1.0, 255.0) as u8, 1.0, false)
             }
         };
         let vb = s.point_velocity_body(f.position_m);
-        let vel = if stale {
+        // A frozen image reads zero motion with good quality (gyro and sonar keep working).
+        let vel = if stale || window == Some(FlowWindowKind::Frozen) {
             [0.0, 0.0]
         } else {
             [
@@ -147,9 +152,10 @@ fn flow(scn: &Scenario, tr: &Trajectory, dur: f64, out: &mut Vec<Timed>) {
                 vb[1] * f.scale_true + rng.normal(los_noise * noise_mult) * h,
             ]
         };
-        // The integral frame carries rad × 1e4 as an integer, like the device.
+        // The integral frame carries rad × 1e4 as an integer truncated toward zero, like the
+        // device (i2c.c, float → int16).
         let gyro_rate = s.yaw_rate_rps + f.gyro_bias_rps[2] + rng.normal(f.gyro_noise_rps);
-        let gyro = libm::round(gyro_rate * period * 1e4) / 1e4 / period;
+        let gyro = libm::trunc(gyro_rate * period * 1e4) / 1e4 / period;
         out.push(Timed {
             t_arrival_ns: ns(t_read) + 300_000,
             m: Measurement {
