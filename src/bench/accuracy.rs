@@ -176,10 +176,20 @@ fn run_fusion(rec: &Recording, cfg: &FusionConfig, trace: Option<&Path>) -> Resu
         reasons.insert(name.into(), Value::Object(m));
     }
     obj.insert("aid_sources".into(), Value::Object(reasons));
-    if let Some((x, _, _)) = fusion.delayed_state() {
+    if let Some((x, p, _)) = fusion.delayed_state() {
+        // The gyro z bias against the simulator's (FLU, counter-clockwise positive, as the
+        // state): how far off the end estimate is in its own σ says whether it is honest.
+        let bias_true = rec.ctx.scenario.flow.gyro_bias_rps[2];
+        let bias_sd = p[(5, 5)].max(0.0).sqrt();
+        obj.insert(
+            "gyro_bias_err_sigma".into(),
+            json!((bias_sd > 0.0).then(|| (x[5] - bias_true) / bias_sd)),
+        );
         obj.insert(
             "final_estimates".into(),
             json!({
+                "gyro_bias_true_rps": bias_true,
+                "gyro_bias_sigma_rps": bias_sd,
                 "gyro_bias_rps": x[5],
                 "flow_scale": x[6],
                 "wheel_scale": x[7],

@@ -59,6 +59,12 @@ pub struct BenchArgs {
     /// robot's mounting and the site's declination always come from the scenario).
     #[arg(long)]
     pub fusion_config: Option<PathBuf>,
+    /// Read the simulated PX4Flow's integral frame at this rate (Hz) instead of the
+    /// scenario's `flow.read_rate_hz` (250). Each read's gyro integral loses its sub-1e-4 rad
+    /// remainder, so at 250 Hz yaw rates below ~1°/s read 0; at 25 Hz they survive down to
+    /// 0.2°/s. Give the filter matching decimations (config/fusion/flow-25hz.toml).
+    #[arg(long, value_name = "HZ")]
+    pub flow_read_hz: Option<f64>,
 }
 
 #[derive(Deserialize, Default)]
@@ -99,7 +105,19 @@ pub fn run(cmd: Command) -> Result<(), String> {
             }
             let mut rows = Vec::new();
             let suite = accuracy::suite(&a.suite)?;
-            for scn in scenarios(&a.scenario, &suite)? {
+            for mut scn in scenarios(&a.scenario, &suite)? {
+                if let Some(hz) = a.flow_read_hz {
+                    // Windows beyond 0.2 s are not fused; faster than frames, reads are stale.
+                    if !(5.0..=scn.flow.frame_rate_hz).contains(&hz) {
+                        return Err(format!(
+                            "--flow-read-hz {hz}: must be within 5..={} Hz (the flow frame rate)",
+                            scn.flow.frame_rate_hz
+                        ));
+                    }
+                    scn.flow.read_rate_hz = hz;
+                    scn.validate("--flow-read-hz", None)
+                        .map_err(|e| e.to_string())?;
+                }
                 let first = a.seed.unwrap_or(scn.seed);
                 for k in 0..a.seeds {
                     let seed = first.wrapping_add(k);
