@@ -2,7 +2,9 @@
 //! firmware's float → int16 truncation (i2c.c `update_TX_buffer`). The simulated device is
 //! read through the real driver on a virtual clock over the demo's four rows and three
 //! headland turns; the heading a reader would integrate from the gyro alone is compared with
-//! the truth per turn and per row. Gyro bias 0 (so only the conversion shows) and 0.004 rad/s.
+//! the truth per turn and per row. Gyro bias 0 (so only the conversion shows) and 0.004 rad/s
+//! (not subtracted: at ≤ 50 Hz the bias becomes visible in the readings, which is what lets the
+//! filter estimate it). First, the recovered / true rate for constant slow rates.
 //!
 //! `cargo run --release -p agriloc-px4flow --example yaw_rate`
 

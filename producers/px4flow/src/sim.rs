@@ -729,6 +729,18 @@ mod tests {
             assert_eq!(s.integration_us, 20_000, "{s:?}");
             assert!((s.gyro_integral_rad[2] - 1e-4).abs() < 1e-12, "{s:?}");
         }
+        // At 25 Hz, 3.5 counts per read: 3 survive, and the decoder takes the 40 ms windows
+        // as normal (no flags once the sonar is up, ≤ 50 ms after power-on).
+        let ctx = ctx_with(|s| {
+            s.flow.gyro_bias_rps = [0.0, 0.0, rate];
+            s.flow.gyro_noise_rps = 0.0;
+            s.flow.read_rate_hz = 25.0;
+        });
+        let slow = run_every(&ctx, 6.0, 12.0, 40_000_000);
+        for s in slow.iter().skip(3) {
+            assert_eq!((s.integration_us, s.flags), (40_000, 0), "{s:?}");
+            assert!((s.gyro_integral_rad[2] - 3e-4).abs() < 1e-12, "{s:?}");
+        }
     }
 
     #[test]
