@@ -650,6 +650,14 @@ fn ratio(a: f64, b: f64) -> Value {
     if b > 0.0 { json!(a / b) } else { Value::Null }
 }
 
+/// `{p50, p99}` of the dora chain's latency over `ours` (null without `--peers`).
+fn dora_ratios(peers: &Value, ours: &Pct) -> Value {
+    match Pct::from_json(&peers["dora"]) {
+        Some(d) => json!({"p50": ratio(d.p50, ours.p50), "p99": ratio(d.p99, ours.p99)}),
+        None => Value::Null,
+    }
+}
+
 pub fn run(a: &LatencyArgs) -> Result<(), String> {
     if !(a.duration.is_finite() && a.duration > 0.0) {
         return Err(format!("--duration {}: must be > 0 seconds", a.duration));
@@ -658,9 +666,12 @@ pub fn run(a: &LatencyArgs) -> Result<(), String> {
     if !(base_s.is_finite() && base_s > 0.0) {
         return Err(format!("--baseline-duration {base_s}: must be > 0 seconds"));
     }
-    if a.peers {
-        crate::bench::peers::check()?;
-    }
+    // Built (and the CLI checked) before anything runs, so a missing dora fails in seconds.
+    let peer = if a.peers {
+        Some(crate::bench::peers::prepare().map_err(|e| e.to_string())?)
+    } else {
+        None
+    };
     let env = tuning_env(a)?;
     let prefix = match &a.ns {
         Some(n) => n.clone(),
@@ -679,10 +690,9 @@ pub fn run(a: &LatencyArgs) -> Result<(), String> {
         .map_err(|e| format!("chain baseline: {e}"))?;
     let (summary, sup) = run_pipeline(&format!("{prefix}p"), a.duration, &env)
         .map_err(|e| format!("pipeline: {e}"))?;
-    let peers = if a.peers {
-        crate::bench::peers::run(base_s)?
-    } else {
-        Value::Null
+    let peers = match &peer {
+        Some(p) => crate::bench::peers::run(p, base_s).map_err(|e| e.to_string())?,
+        None => Value::Null,
     };
     let load_after = load_avg();
 
@@ -720,6 +730,9 @@ pub fn run(a: &LatencyArgs) -> Result<(), String> {
         "ratio_p99_vs_chain": ratio(transport.p99, chain.transport.p99),
         "ratio_p50_vs_chain": ratio(transport.p50, chain.transport.p50),
         "ratio_p99_vs_raw": ratio(transport.p99, raw.transport.p99),
+        // How far ahead of the peer: its latency over ours (> 1 means we are faster).
+        "ratio_dora_vs_transport": dora_ratios(&peers, &transport),
+        "ratio_dora_vs_chain": dora_ratios(&peers, &chain.transport),
         "peers": peers,
         "missed_cycles": missed,
         "transport_unmatched": unmatched,
@@ -778,6 +791,20 @@ fn print_table(out: &Value, raw: &Baseline, chain: &Baseline, transport: Pct, e2
         out["ratio_p50_vs_chain"].as_f64().unwrap_or(f64::NAN),
         out["ratio_p99_vs_raw"].as_f64().unwrap_or(f64::NAN),
     );
+    if let Some(r) = out["ratio_dora_vs_transport"].as_object() {
+        eprintln!(
+            "dora-rs chain / transport: p99 {:.1}×, p50 {:.1}× (goal ≥ 10×); dora / chain baseline: p99 {:.1}×, p50 {:.1}×; dora missed {}",
+            r["p99"].as_f64().unwrap_or(f64::NAN),
+            r["p50"].as_f64().unwrap_or(f64::NAN),
+            out["ratio_dora_vs_chain"]["p99"]
+                .as_f64()
+                .unwrap_or(f64::NAN),
+            out["ratio_dora_vs_chain"]["p50"]
+                .as_f64()
+                .unwrap_or(f64::NAN),
+            out["peers"]["dora"]["missed_cycles"],
+        );
+    }
     eprintln!(
         "cycles {} (250 Hz): missed {}, late (> 4 ms) {}, flow polls > 2 ms late {}; chain: missed {}, late {}",
         out["cycles"],
@@ -792,10 +819,15 @@ fn print_table(out: &Value, raw: &Baseline, chain: &Baseline, transport: Pct, e2
         "process", "cpu s", "rss MB", "allocs/cycle", "iceoryx2/cycle"
     );
     let procs = out["processes"].as_object().cloned().unwrap_or_default();
+    let dora = out["peers"]["dora"]["processes"]
+        .as_object()
+        .cloned()
+        .unwrap_or_default();
     for (name, p) in procs
         .iter()
         .chain(raw.processes.iter())
         .chain(chain.processes.iter())
+        .chain(dora.iter())
     {
         let f = |k: &str| {
             p[k].as_f64()
