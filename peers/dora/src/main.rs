@@ -100,7 +100,7 @@ fn parse_args() -> Result<Args, PeerError> {
 }
 
 fn monotonic_ns() -> u64 {
-    let mut ts = libc_timespec::default();
+    let mut ts = Timespec::default();
     // SAFETY: valid pointer to a timespec; CLOCK_MONOTONIC always exists on Linux.
     unsafe { clock_gettime(CLOCK_MONOTONIC, &mut ts) };
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
@@ -108,7 +108,7 @@ fn monotonic_ns() -> u64 {
 
 /// Sleeps until `t_ns` on CLOCK_MONOTONIC (absolute, so the grid does not drift).
 fn sleep_until_ns(t_ns: u64) {
-    let ts = libc_timespec {
+    let ts = Timespec {
         tv_sec: (t_ns / 1_000_000_000) as i64,
         tv_nsec: (t_ns % 1_000_000_000) as i64,
     };
@@ -126,7 +126,7 @@ fn sleep_until_ns(t_ns: u64) {
 // The two libc calls needed, declared here rather than adding a crate to the peer's build.
 #[repr(C)]
 #[derive(Default)]
-struct libc_timespec {
+struct Timespec {
     tv_sec: i64,
     tv_nsec: i64,
 }
@@ -141,13 +141,8 @@ struct Rusage {
     rest: [i64; 13],
 }
 unsafe extern "C" {
-    fn clock_gettime(clk: i32, ts: *mut libc_timespec) -> i32;
-    fn clock_nanosleep(
-        clk: i32,
-        flags: i32,
-        req: *const libc_timespec,
-        rem: *mut libc_timespec,
-    ) -> i32;
+    fn clock_gettime(clk: i32, ts: *mut Timespec) -> i32;
+    fn clock_nanosleep(clk: i32, flags: i32, req: *const Timespec, rem: *mut Timespec) -> i32;
     fn getrusage(who: i32, usage: *mut Rusage) -> i32;
 }
 
@@ -164,7 +159,10 @@ fn usage() -> (f64, f64) {
         return (f64::NAN, f64::NAN);
     }
     let tv = |t: [i64; 2]| t[0] as f64 + t[1] as f64 * 1e-6;
-    (tv(ru.ru_utime) + tv(ru.ru_stime), ru.ru_maxrss as f64 / 1024.0)
+    (
+        tv(ru.ru_utime) + tv(ru.ru_stime),
+        ru.ru_maxrss as f64 / 1024.0,
+    )
 }
 
 fn read_stamp(data: &[u8]) -> Result<(u64, u64), PeerError> {
@@ -188,8 +186,7 @@ fn write_stamp(out: &mut [u8], t_pub_ns: u64, seq: u64) {
 }
 
 fn input_bytes(data: &dora_node_api::DoraArray) -> Result<&[u8], PeerError> {
-    <&[u8]>::try_from(data)
-        .map_err(|e| PeerError::Payload(format!("not a UInt8 array ({e})")))
+    <&[u8]>::try_from(data).map_err(|e| PeerError::Payload(format!("not a UInt8 array ({e})")))
 }
 
 fn write_result(args: &Args, body: String) -> Result<(), PeerError> {
