@@ -11,6 +11,8 @@
 //! * [`sim`] — the simulated receiver: ground truth → the UBX bytes the M8P sends;
 //! * [`paced`] — a plain log re-timed as a UART delivers it (optionally without NAV-EOE), and
 //!   the epoch-closing delay measured on it;
+//! * [`ntrip`] — the NTRIP client (1.0/2.0, source table, GGA, CRC-checked RTCM3 to the
+//!   receiver, reconnect with backoff), a thread of the hw backend;
 //! * [`capture`] — raw-byte capture with host time stamps, and replay input;
 //! * [`configure`] — `agriloc gnss configure rover|base`, every step acknowledged;
 //! * [`source`] — the hw / sim / replay `SensorSource`s;
@@ -24,6 +26,7 @@ pub mod epoch;
 pub mod framer;
 pub mod geodesy;
 pub mod nav;
+pub mod ntrip;
 pub mod paced;
 pub mod serial;
 pub mod sim;
@@ -107,6 +110,8 @@ pub struct GnssSettings {
     /// Capture or UBX stream for the `replay` backend.
     pub file: Option<PathBuf>,
     pub speed: SpeedSetting,
+    /// RTK corrections from an NTRIP caster, written to the receiver (`hw` backend).
+    pub ntrip: Option<ntrip::NtripSettings>,
 }
 
 impl Default for GnssSettings {
@@ -126,6 +131,7 @@ impl Default for GnssSettings {
             capture: None,
             file: None,
             speed: SpeedSetting::Real,
+            ntrip: None,
         }
     }
 }
@@ -174,6 +180,15 @@ impl GnssSettings {
         }
         if let Some(b) = self.base {
             geodetic(b, "base")?;
+        }
+        if let Some(n) = &self.ntrip {
+            n.validate()?;
+            if self.backend != BackendSetting::Hw {
+                return Err(
+                    "gnss setting ntrip: corrections go to a real receiver: needs backend=hw"
+                        .into(),
+                );
+            }
         }
         match self.backend {
             BackendSetting::Hw if self.device.is_none() => {
@@ -266,6 +281,35 @@ pub fn sim_source(
     Ok(SimSource::new(ctx, decoder, settings.capture_file("sim")?))
 }
 
+/// Starts the NTRIP thread: its frames go to the producer's own port through a queue, or to
+/// `corrections_device` directly.
+fn start_ntrip(n: &ntrip::NtripSettings, baud: u32) -> Result<source::NtripLink, String> {
+    use std::sync::Arc;
+    // A password file that cannot be read is a configuration error: said at start, not retried.
+    n.credentials().map_err(|e| e.to_string())?;
+    let shared = Arc::new(ntrip::NtripShared::default());
+    let (queue, sink): (_, Box<dyn ntrip::CorrectionSink>) = match &n.corrections_device {
+        Some(dev) => (
+            None,
+            Box::new(ntrip::PortSink::open(
+                dev,
+                n.corrections_baud.unwrap_or(baud),
+            )?),
+        ),
+        None => {
+            let q = Arc::new(ntrip::CorrectionQueue::default());
+            (Some(q.clone()), Box::new(q))
+        }
+    };
+    let thread = ntrip::spawn(n.clone(), shared.clone(), sink)
+        .map_err(|e| format!("cannot start the ntrip thread: {e}"))?;
+    Ok(source::NtripLink {
+        shared,
+        queue,
+        thread: Some(thread),
+    })
+}
+
 /// The `agriloc producer gnss` role.
 pub fn run(args: &ProducerArgs) -> Result<(), String> {
     let settings: GnssSettings = args.settings("gnss").map_err(|e| e.to_string())?;
@@ -290,6 +334,9 @@ pub fn run(args: &ProducerArgs) -> Result<(), String> {
                 settings.decoder(None)?,
                 settings.capture_file("hw")?,
             );
+            if let Some(n) = &settings.ntrip {
+                src.set_ntrip(start_ntrip(n, settings.baud)?);
+            }
             publish(args, Role::Gnss, spec, Backend::Hw, &mut src)
         }
         BackendSetting::Replay => {

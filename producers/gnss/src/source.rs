@@ -38,6 +38,25 @@ fn report_capture(capture: &Option<CaptureFile>, errors: u64, h: &mut Health) {
     }
 }
 
+/// The NTRIP client thread as the hw backend sees it.
+pub struct NtripLink {
+    pub shared: std::sync::Arc<crate::ntrip::NtripShared>,
+    /// Frames for the producer's own port (None: the thread writes a port of its own).
+    pub queue: Option<std::sync::Arc<crate::ntrip::CorrectionQueue>>,
+    pub thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Drop for NtripLink {
+    fn drop(&mut self) {
+        self.shared
+            .stop
+            .store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
 /// The hardware backend over any [`ByteLink`] (a [`crate::serial::SerialLink`] in production).
 pub struct HwSource<L: ByteLink> {
     link: L,
@@ -47,9 +66,36 @@ pub struct HwSource<L: ByteLink> {
     capture_errors: u64,
     buf: Box<[u8; 4096]>,
     lost: Option<String>,
+    ntrip: Option<NtripLink>,
+    /// Correction bytes written to the receiver, and failed writes.
+    corr_written: u64,
+    corr_write_errors: u64,
 }
 
 impl<L: ByteLink> HwSource<L> {
+    /// Corrections from an NTRIP client go to this receiver; its counters join the health.
+    pub fn set_ntrip(&mut self, n: NtripLink) {
+        self.ntrip = Some(n);
+    }
+
+    /// Writes queued corrections (whole frames, in order) to the receiver.
+    fn write_corrections(&mut self) {
+        let Some(q) = self.ntrip.as_ref().and_then(|n| n.queue.as_ref()) else {
+            return;
+        };
+        let mut tmp = [0u8; 1024];
+        loop {
+            let n = q.pop(&mut tmp);
+            if n == 0 {
+                return;
+            }
+            match self.link.write_all(&tmp[..n]) {
+                Ok(()) => self.corr_written += n as u64,
+                Err(_) => self.corr_write_errors += 1,
+            }
+        }
+    }
+
     pub fn new(
         link: L,
         link_stats: fn(&L) -> LinkStats,
@@ -64,6 +110,9 @@ impl<L: ByteLink> HwSource<L> {
             capture_errors: 0,
             buf: Box::new([0; 4096]),
             lost: None,
+            ntrip: None,
+            corr_written: 0,
+            corr_write_errors: 0,
         }
     }
 }
@@ -82,8 +131,17 @@ impl<L: ByteLink> SensorSource for HwSource<L> {
         });
         self.link
             .limit_read_wait(std::time::Duration::from_nanos(wait_ns.min(1_000_000_000)));
+        self.write_corrections();
         let out = self.link.read_chunk(&mut self.buf[..]);
         let t = monotonic_ns();
+        let shared = self.ntrip.as_ref().map(|n| &*n.shared);
+        let mut emit = |f: GnssFix| {
+            if let Some(s) = &shared {
+                s.set_fix(&f);
+            }
+            emit(f)
+        };
+        let emit: &mut dyn FnMut(GnssFix) = &mut emit;
         match out {
             ReadOutcome::Data(n) => {
                 self.lost = None;
@@ -115,7 +173,15 @@ impl<L: ByteLink> SensorSource for HwSource<L> {
         h.set_counter("disconnects", s.disconnects as i64);
         h.set_counter("read_errors", s.read_errors as i64);
         report_capture(&self.capture, self.capture_errors, h);
+        let mut ntrip_down = false;
+        if let Some(n) = &self.ntrip {
+            ntrip_down = n.shared.report(monotonic_ns(), h);
+            h.set_counter("ntrip_written_bytes", self.corr_written as i64);
+            h.set_counter("ntrip_write_errors", self.corr_write_errors as i64);
+        }
         match &self.lost {
+            // The NTRIP error is the message while it lasts (RTK needs the corrections).
+            None if ntrip_down => {}
             Some(m) => {
                 // Only the read that lost the device fails; the polls while it is reopened are
                 // idle. Without this the producer loop reports RUNNING again 5 s after the
