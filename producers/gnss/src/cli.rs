@@ -48,10 +48,96 @@ pub enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// NTRIP caster tools: its source table, or a mountpoint's corrections (CRC-checked) for a
+    /// while, with the client's counters.
+    Ntrip {
+        #[command(subcommand)]
+        action: NtripAction,
+    },
+    /// Write a base's RTCM3 stream (1005 every 10 s + GPS MSM7 1077 each second, exact CRCs)
+    /// to a new file, e.g. for `str2str -in file://FILE -out ntripc://...`.
+    Rtcm3Sample {
+        out: PathBuf,
+        #[arg(long, default_value_t = 60)]
+        seconds: u32,
+        #[arg(long, default_value_t = 42)]
+        station_id: u16,
+    },
     /// Configure a NEO-M8P over its serial or USB port (every step waits for ACK-ACK).
     Configure {
         #[command(subcommand)]
         target: ConfigureTarget,
+    },
+}
+
+#[derive(Debug, clap::Args)]
+pub struct CasterArgs {
+    /// Caster host name or address.
+    #[arg(long)]
+    pub caster: String,
+    #[arg(long, default_value_t = 2101)]
+    pub port: u16,
+    #[arg(long)]
+    pub user: Option<String>,
+    /// File whose first line is the password.
+    #[arg(long)]
+    pub password_file: Option<PathBuf>,
+    /// NTRIP version of the request (1: ICY, 2: HTTP/1.1 chunked).
+    #[arg(long, default_value_t = 2)]
+    pub ntrip_version: u8,
+    /// Give up on a silent caster after this many seconds.
+    #[arg(long, default_value_t = 10.0)]
+    pub timeout_s: f64,
+}
+
+impl CasterArgs {
+    fn settings(
+        &self,
+        mountpoint: &str,
+        gga_interval_s: f64,
+    ) -> Result<crate::ntrip::NtripSettings, String> {
+        let s = crate::ntrip::NtripSettings {
+            caster: self.caster.clone(),
+            port: self.port,
+            mountpoint: mountpoint.to_owned(),
+            user: self.user.clone(),
+            password_file: self.password_file.clone(),
+            gga_interval_s,
+            version: self.ntrip_version,
+            timeout_s: self.timeout_s,
+            corrections_device: None,
+            corrections_baud: None,
+        };
+        s.validate()?;
+        Ok(s)
+    }
+}
+
+#[derive(Debug, clap::Subcommand)]
+pub enum NtripAction {
+    /// Print the caster's source table (one line per mountpoint).
+    Sourcetable {
+        #[command(flatten)]
+        caster: CasterArgs,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Receive a mountpoint for --seconds (reconnecting as the producer does), write the
+    /// CRC-checked RTCM3 frames to --out (a new file) and print the counters as JSON.
+    Stream {
+        #[command(flatten)]
+        caster: CasterArgs,
+        #[arg(long)]
+        mountpoint: String,
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Send this position as GGA (lat_deg,lon_deg,height_m), as a VRS caster needs.
+        #[arg(long, value_delimiter = ',', num_args = 3)]
+        gga: Option<Vec<f64>>,
+        #[arg(long, default_value_t = 10.0)]
+        gga_interval_s: f64,
     },
 }
 
@@ -131,6 +217,12 @@ pub fn run(cmd: Command) -> Result<(), String> {
     match cmd {
         Command::Decode { file, json } => decode(&file, json),
         Command::Configure { target } => configure(target),
+        Command::Ntrip { action } => ntrip(action),
+        Command::Rtcm3Sample {
+            out,
+            seconds,
+            station_id,
+        } => rtcm3_sample(&out, seconds, station_id),
         Command::Pace {
             file,
             strip_eoe,
@@ -151,6 +243,163 @@ pub fn run(cmd: Command) -> Result<(), String> {
             out.as_deref(),
             json,
         ),
+    }
+}
+
+fn rtcm3_sample(out: &std::path::Path, seconds: u32, station_id: u16) -> Result<(), String> {
+    let base = crate::geodesy::geodetic_to_ecef(Geodetic::new(48.8566, 2.3522, 80.0));
+    let mut data = Vec::new();
+    for s in 0..seconds {
+        data.extend(crate::rtcm3::base_epoch(
+            station_id,
+            base,
+            345_600_000 + s * 1000,
+            10,
+        ));
+    }
+    let mut f = std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(out)
+        .map_err(|e| format!("{}: {e} (never overwritten)", out.display()))?;
+    f.write_all(&data)
+        .map_err(|e| format!("{}: {e}", out.display()))?;
+    println!(
+        "{}: {} bytes, {seconds} s of RTCM3 1005/1077",
+        out.display(),
+        data.len()
+    );
+    Ok(())
+}
+
+/// Writes checked frames to a file.
+struct FileSink(Option<std::io::BufWriter<std::fs::File>>, u64);
+
+impl crate::ntrip::CorrectionSink for FileSink {
+    fn send_frame(&mut self, frame: &[u8]) -> bool {
+        self.1 += frame.len() as u64;
+        match &mut self.0 {
+            Some(w) => w.write_all(frame).is_ok(),
+            None => true,
+        }
+    }
+}
+
+fn ntrip(action: NtripAction) -> Result<(), String> {
+    match action {
+        NtripAction::Sourcetable { caster, json } => {
+            // A mountpoint is not needed for the table; any valid name passes validation.
+            let s = caster.settings("sourcetable", 0.0)?;
+            let table = crate::ntrip::fetch_sourcetable(&s).map_err(|e| e.to_string())?;
+            if json {
+                let rows: Vec<_> = table
+                    .iter()
+                    .map(|e| {
+                        json!({"mountpoint": e.mountpoint, "identifier": e.identifier,
+                               "format": e.format, "format_details": e.format_details,
+                               "nmea_required": e.nmea_required})
+                    })
+                    .collect();
+                println!(
+                    "{}",
+                    json!({ "caster": format!("{}:{}", s.caster, s.port), "streams": rows })
+                );
+            } else {
+                for e in &table {
+                    println!(
+                        "{}\t{}\t{}\t{}{}",
+                        e.mountpoint,
+                        e.identifier,
+                        e.format,
+                        e.format_details,
+                        if e.nmea_required { "\t(needs GGA)" } else { "" }
+                    );
+                }
+                eprintln!("{}:{}: {} mountpoints", s.caster, s.port, table.len());
+            }
+            Ok(())
+        }
+        NtripAction::Stream {
+            caster,
+            mountpoint,
+            seconds,
+            out,
+            gga,
+            gga_interval_s,
+        } => {
+            if !(seconds.is_finite() && seconds > 0.0) {
+                return Err("--seconds: must be > 0".into());
+            }
+            let s = caster.settings(
+                &mountpoint,
+                if gga.is_some() { gga_interval_s } else { 0.0 },
+            )?;
+            s.credentials().map_err(|e| e.to_string())?;
+            let file = match &out {
+                Some(p) => Some(std::io::BufWriter::new(
+                    std::fs::OpenOptions::new()
+                        .write(true)
+                        .create_new(true)
+                        .open(p)
+                        .map_err(|e| format!("{}: {e} (never overwritten)", p.display()))?,
+                )),
+                None => None,
+            };
+            let shared = std::sync::Arc::new(crate::ntrip::NtripShared::default());
+            if let Some([lat, lon, h]) = gga.as_deref() {
+                let g = Geodetic::new(*lat, *lon, *h);
+                if !g.is_valid() {
+                    return Err("--gga: lat_deg,lon_deg,height_m out of range".into());
+                }
+                *shared.fix.lock().map_err(|_| "ntrip: poisoned lock")? =
+                    Some(crate::ntrip::GgaFix {
+                        itow_ms: 0,
+                        lat_deg: *lat,
+                        lon_deg: *lon,
+                        hmsl_m: *h,
+                        height_m: *h,
+                        quality: 1,
+                        num_sv: 10,
+                        hdop: 1.0,
+                    });
+            }
+            let sh = shared.clone();
+            let th = std::thread::spawn(move || {
+                let mut sink = FileSink(file, 0);
+                crate::ntrip::run_client(&s, &sh, &mut sink);
+                sink
+            });
+            let end = std::time::Instant::now() + Duration::from_secs_f64(seconds);
+            while std::time::Instant::now() < end {
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            shared
+                .stop
+                .store(true, std::sync::atomic::Ordering::Relaxed);
+            let sink = th.join().map_err(|_| "ntrip thread failed")?;
+            if let Some(mut w) = sink.0 {
+                w.flush().map_err(|e| format!("--out: {e}"))?;
+            }
+            let st = shared.snapshot();
+            println!(
+                "{}",
+                json!({
+                    "connects": st.connects,
+                    "connect_failures": st.connect_failures,
+                    "disconnects": st.disconnects,
+                    "auth_failures": st.auth_failures,
+                    "bytes_in": st.bytes_in,
+                    "frames_ok": st.frames_ok,
+                    "frames_bad_crc": st.frames_bad_crc,
+                    "junk_bytes": st.junk_bytes,
+                    "gga_sent": st.gga_sent,
+                    "bytes_written": sink.1,
+                    "last_msg_type": st.last_msg_type,
+                    "last_error": st.last_error,
+                })
+            );
+            Ok(())
+        }
     }
 }
 

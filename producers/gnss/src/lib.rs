@@ -13,6 +13,7 @@
 //!   the epoch-closing delay measured on it;
 //! * [`ntrip`] — the NTRIP client (1.0/2.0, source table, GGA, CRC-checked RTCM3 to the
 //!   receiver, reconnect with backoff), a thread of the hw backend;
+//! * [`rtcm3`] — RTCM3 1005 / 1077 messages built bit by bit (test casters, examples);
 //! * [`capture`] — raw-byte capture with host time stamps, and replay input;
 //! * [`configure`] — `agriloc gnss configure rover|base`, every step acknowledged;
 //! * [`source`] — the hw / sim / replay `SensorSource`s;
@@ -28,6 +29,7 @@ pub mod geodesy;
 pub mod nav;
 pub mod ntrip;
 pub mod paced;
+pub mod rtcm3;
 pub mod serial;
 pub mod sim;
 pub mod source;

@@ -321,11 +321,147 @@ fn put_gga(out: &mut Vec<u8>, ms_of_day: i64, pvt: &NavPvt, lat_e9: i64, lon_e9:
     out.extend_from_slice(format!("*{sum:02X}\r\n").as_bytes());
 }
 
+/// A simulated base in survey-in mode (`agriloc gnss configure base` on the real one): once a
+/// second it sends NAV-SVIN with the running mean of its position, whose error and reported
+/// accuracy shrink as 1/√duration; once the survey is valid (at least `min_dur_s` and the
+/// accuracy below `acc_limit_m`) it stops surveying and sends RTCM3 1005 + 1077 each second.
+#[derive(Debug, Clone)]
+pub struct SimBase {
+    ecef_m: [f64; 3],
+    /// 1-s position noise (m, 1σ per axis): the mean's error is this / √dur.
+    sigma_1s_m: f64,
+    min_dur_s: u32,
+    acc_limit_m: f64,
+    /// Seconds surveyed so far.
+    dur_s: u32,
+    rng: Rng,
+    sum_err_m: [f64; 3],
+    station_id: u16,
+}
+
+impl SimBase {
+    /// A base at `position`; `seed` drives its noise.
+    pub fn new(position: Geodetic, min_dur_s: u32, acc_limit_m: f64, seed: u64) -> Self {
+        Self {
+            ecef_m: crate::geodesy::geodetic_to_ecef(position),
+            sigma_1s_m: 1.5,
+            min_dur_s,
+            acc_limit_m,
+            dur_s: 0,
+            rng: Rng::stream(seed, streams::GNSS ^ 0x5B),
+            sum_err_m: [0.0; 3],
+            station_id: 42,
+        }
+    }
+
+    /// The survey is done (the receiver switched to fixed mode with the mean).
+    pub fn valid(&self) -> bool {
+        self.dur_s >= self.min_dur_s && self.mean_acc_m() <= self.acc_limit_m
+    }
+
+    /// Reported 3-D accuracy of the mean (m).
+    pub fn mean_acc_m(&self) -> f64 {
+        if self.dur_s == 0 {
+            return 100.0;
+        }
+        self.sigma_1s_m * 3f64.sqrt() / f64::from(self.dur_s).sqrt()
+    }
+
+    /// The bytes of the next second (iTOW `itow_ms`): NAV-SVIN, and RTCM3 once valid.
+    pub fn produce(&mut self, itow_ms: u32, out: &mut Vec<u8>) {
+        let surveying = !self.valid();
+        if surveying {
+            self.dur_s += 1;
+            for e in &mut self.sum_err_m {
+                *e += self.rng.normal(self.sigma_1s_m);
+            }
+        }
+        let n = f64::from(self.dur_s.max(1));
+        let mean: [f64; 3] = core::array::from_fn(|i| self.ecef_m[i] + self.sum_err_m[i] / n);
+        let mut p = [0u8; 40];
+        p[4..8].copy_from_slice(&itow_ms.to_le_bytes());
+        p[8..12].copy_from_slice(&self.dur_s.to_le_bytes());
+        for (i, m) in mean.iter().enumerate() {
+            let tenth_mm = (m * 1e4).round() as i64;
+            let cm = tenth_mm.div_euclid(100) as i32;
+            let hp = tenth_mm.rem_euclid(100);
+            // HP part in -99..99 with the same sign as the sum: a rest above 49 rounds up.
+            let (cm, hp) = if hp > 49 {
+                (cm + 1, hp - 100)
+            } else {
+                (cm, hp)
+            };
+            p[12 + 4 * i..16 + 4 * i].copy_from_slice(&cm.to_le_bytes());
+            p[24 + i] = hp as i8 as u8;
+        }
+        let acc = (self.mean_acc_m() * 1e4).round().min(u32::MAX as f64) as u32;
+        p[28..32].copy_from_slice(&acc.to_le_bytes());
+        p[32..36].copy_from_slice(&self.dur_s.to_le_bytes());
+        p[36] = u8::from(self.valid());
+        p[37] = u8::from(!self.valid());
+        let mut frame = [0u8; 48];
+        if let Some(len) = write_ubx(&mut frame, nav::CLASS_NAV, nav::ID_NAV_SVIN, &p) {
+            out.extend_from_slice(&frame[..len]);
+        }
+        if self.valid() {
+            out.extend(crate::rtcm3::base_epoch(self.station_id, mean, itow_ms, 10));
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::nav::days_from_civil;
     use agriloc_scenario::Scenario;
+
+    #[test]
+    fn a_surveying_base_reports_nav_svin_until_valid_then_sends_rtcm3() {
+        use crate::framer::{Frame, Framer, FramerEvent};
+        let pos = Geodetic::new(45.0, 4.0, 200.0);
+        let mut base = SimBase::new(pos, 60, 0.3, 3);
+        let mut fr = Framer::new();
+        let mut svins = Vec::new();
+        let mut rtcm_after = Vec::new();
+        for s in 0..120u32 {
+            let mut out = Vec::new();
+            base.produce(100_000_000 + s * 1000, &mut out);
+            fr.push(0, &out, &mut |ev, _| match ev {
+                FramerEvent::Frame(Frame::Ubx(u)) => {
+                    if let Ok(nav::UbxMessage::NavSvin(sv)) = nav::decode(u.class, u.id, u.payload)
+                    {
+                        svins.push(sv);
+                    }
+                }
+                FramerEvent::Frame(Frame::Rtcm3(r)) => rtcm_after.push((s, r.msg_type)),
+                _ => {}
+            });
+        }
+        assert_eq!(svins.len(), 120);
+        assert_eq!(fr.stats().ubx_bad_checksum + fr.stats().rtcm3_bad_crc, 0);
+        // 1.5 m·√3/√dur ≤ 0.3 m from 75 s on.
+        let first_valid = svins.iter().position(|s| s.valid).unwrap();
+        assert_eq!(svins[first_valid].dur_s, 75);
+        assert!(svins[..first_valid].iter().all(|s| s.active && !s.valid));
+        assert!(
+            svins[first_valid..]
+                .iter()
+                .all(|s| !s.active && s.dur_s == 75)
+        );
+        assert!((svins[first_valid].mean_acc_m() - 0.3).abs() < 0.001);
+        // The mean is within a few σ of the antenna.
+        let truth = crate::geodesy::geodetic_to_ecef(pos);
+        let m = svins[first_valid].mean_ecef_m();
+        let err = (0..3)
+            .map(|i| (m[i] - truth[i]).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        assert!(err < 1.0, "{err} m");
+        // RTCM3 only once valid, 1005 among it.
+        assert!(rtcm_after.iter().all(|&(s, _)| s as usize >= first_valid));
+        assert!(rtcm_after.iter().any(|&(_, t)| t == 1005));
+        assert!(rtcm_after.iter().any(|&(_, t)| t == 1077));
+    }
 
     #[test]
     fn sim_epoch_is_2024_05_14() {
