@@ -7,6 +7,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod bench;
+mod gnss_delay;
 mod logcmd;
 mod replay;
 mod sensors;
@@ -58,10 +59,10 @@ enum Command {
     Status(agriloc_consumers::ConsumerArgs),
 
     // ---- tools ----
-    /// GNSS receiver tools (decode, configure).
+    /// GNSS receiver tools (decode, pace, ntrip, configure, delay).
     Gnss {
         #[command(subcommand)]
-        cmd: agriloc_gnss::cli::Command,
+        cmd: GnssCmd,
     },
     /// Magnetometer tools (calibrate, check, self-test).
     Mag {
@@ -80,6 +81,15 @@ enum Command {
         #[command(subcommand)]
         cmd: bench::Command,
     },
+}
+
+#[derive(Debug, Subcommand)]
+enum GnssCmd {
+    /// Estimate the GNSS measurement delay left after receiver_latency_ms from a logged run
+    /// (GNSS speed against the wheel or flow speed), with its uncertainty.
+    Delay(gnss_delay::DelayArgs),
+    #[command(flatten)]
+    Receiver(agriloc_gnss::cli::Command),
 }
 
 #[derive(Debug, Subcommand)]
@@ -130,7 +140,12 @@ fn main() -> ExitCode {
         Command::Guidance(a) => agriloc_consumers::guidance::run(&a),
         Command::Logger(a) => agriloc_consumers::logger::run(&a),
         Command::Status(a) => agriloc_consumers::status::run(&a),
-        Command::Gnss { cmd } => agriloc_gnss::cli::run(cmd),
+        Command::Gnss {
+            cmd: GnssCmd::Delay(a),
+        } => gnss_delay::run(&a),
+        Command::Gnss {
+            cmd: GnssCmd::Receiver(cmd),
+        } => agriloc_gnss::cli::run(cmd),
         Command::Mag { cmd } => agriloc_hmc5883l::cli::run(cmd),
         Command::Replay(a) => replay::run(&a),
         Command::Log { cmd } => logcmd::run(&cmd),
