@@ -26,6 +26,9 @@ pub enum Reference {
     Auto,
     Wheel,
     Flow,
+    /// The simulator's ground-truth speed (`sim/truth`, simulated runs only): the GNSS stamps'
+    /// own offset, to check the method and the other references against.
+    Truth,
 }
 
 #[derive(Debug, Clone, clap::Args)]
@@ -38,6 +41,11 @@ pub struct DelayArgs {
     /// Search delays within ±this (ms).
     #[arg(long, default_value_t = 400.0)]
     pub max_ms: f64,
+    /// The GNSS antenna's offset from the reference point, forward,left (m): in a turn the
+    /// antenna moves faster than the axle (yaw rate × lever arm), which, uncorrected, biases
+    /// the delay by tens of ms on tight headland turns. The yaw rate is the fused pose's.
+    #[arg(long, value_delimiter = ',', default_values_t = [0.0, 0.0])]
+    pub lever_arm: Vec<f64>,
     /// Print a JSON object.
     #[arg(long)]
     pub json: bool,
@@ -315,13 +323,51 @@ pub fn estimate(
     })
 }
 
-/// (GNSS speeds, wheel speeds, flow speeds) from a log, times in seconds.
-#[allow(clippy::type_complexity)]
-pub fn speeds_of_log(
-    log: &std::path::Path,
-) -> Result<(Vec<(f64, f64)>, Vec<(f64, f64)>, Vec<(f64, f64)>), String> {
+/// Speeds (time s, m/s) of a log per source.
+#[derive(Debug, Default)]
+pub struct LogSpeeds {
+    pub gnss: Vec<(f64, f64)>,
+    pub wheel: Vec<(f64, f64)>,
+    pub flow: Vec<(f64, f64)>,
+    pub truth: Vec<(f64, f64)>,
+    /// Yaw rate of the fused poses (rad/s).
+    pub yaw_rate: Vec<(f64, f64)>,
+}
+
+/// The reference point's speed carried to the antenna at `lever` = (forward, left): the
+/// antenna's velocity is (v − ω·left, ω·forward) in the body frame. ω is interpolated from
+/// `yaw_rate` (time-sorted); a sample without a yaw rate nearby is dropped.
+pub fn to_antenna(
+    reference: &[(f64, f64)],
+    yaw_rate: &[(f64, f64)],
+    lever: [f64; 2],
+) -> Vec<(f64, f64)> {
+    if lever == [0.0, 0.0] {
+        return reference.to_vec();
+    }
+    reference
+        .iter()
+        .filter_map(|&(t, v)| {
+            let i = yaw_rate.partition_point(|s| s.0 < t);
+            let (a, b) = (yaw_rate.get(i.checked_sub(1)?)?, yaw_rate.get(i)?);
+            if b.0 - a.0 > MAX_GAP_S {
+                return None;
+            }
+            let w = if b.0 > a.0 {
+                (t - a.0) / (b.0 - a.0)
+            } else {
+                0.0
+            };
+            let omega = a.1 + w * (b.1 - a.1);
+            Some((t, (v - omega * lever[1]).hypot(omega * lever[0])))
+        })
+        .collect()
+}
+
+pub fn speeds_of_log(log: &std::path::Path) -> Result<LogSpeeds, String> {
     let run = read_run(log)?;
-    let (mut gnss, mut wheel, mut flow) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut gnss, mut wheel, mut flow, mut truth, mut yaw_rate) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for rec in &run.log.records {
         match rec.typed() {
             Some(LoggedSample::Gnss(f)) => {
@@ -343,22 +389,48 @@ pub fn speeds_of_log(
                     flow.push((s.header.t_meas_ns as f64 * 1e-9, v[0].hypot(v[1])));
                 }
             }
+            Some(LoggedSample::Pose(p)) => {
+                yaw_rate.push((p.header.t_meas_ns as f64 * 1e-9, p.yaw_rate_rps));
+            }
+            Some(LoggedSample::Truth(t)) => {
+                truth.push((t.header.t_meas_ns as f64 * 1e-9, t.speed_mps.abs()));
+            }
             _ => {}
         }
     }
     gnss.sort_by(|a, b| a.0.total_cmp(&b.0));
-    Ok((gnss, wheel, flow))
+    yaw_rate.sort_by(|a, b| a.0.total_cmp(&b.0));
+    Ok(LogSpeeds {
+        gnss,
+        wheel,
+        flow,
+        truth,
+        yaw_rate,
+    })
 }
 
 pub fn run(a: &DelayArgs) -> Result<(), String> {
-    let (gnss, wheel, flow) = speeds_of_log(&a.log)?;
+    let sp = speeds_of_log(&a.log)?;
     let (name, reference) = match a.reference {
-        Reference::Wheel => ("wheel", &wheel),
-        Reference::Flow => ("flow", &flow),
-        Reference::Auto if wheel.len() >= 50 => ("wheel", &wheel),
-        Reference::Auto => ("flow", &flow),
+        Reference::Wheel => ("wheel", &sp.wheel),
+        Reference::Flow => ("flow", &sp.flow),
+        Reference::Truth => ("ground-truth", &sp.truth),
+        Reference::Auto if sp.wheel.len() >= 50 => ("wheel", &sp.wheel),
+        Reference::Auto => ("flow", &sp.flow),
     };
-    let e = estimate(&gnss, reference, a.max_ms).map_err(|e| {
+    let lever = match a.lever_arm[..] {
+        [f, l] if f.is_finite() && l.is_finite() && f.abs() <= 5.0 && l.abs() <= 5.0 => [f, l],
+        _ => return Err("--lever-arm: forward,left in metres, each within ±5".into()),
+    };
+    if lever != [0.0, 0.0] && sp.yaw_rate.len() < 50 {
+        return Err(format!(
+            "{}: --lever-arm needs the fused poses' yaw rate, and the log has {} poses",
+            a.log.display(),
+            sp.yaw_rate.len()
+        ));
+    }
+    let reference = to_antenna(reference, &sp.yaw_rate, lever);
+    let e = estimate(&sp.gnss, &reference, a.max_ms).map_err(|e| {
         format!(
             "{}: gnss delay against the {name} speed: {e}",
             a.log.display()
@@ -370,6 +442,7 @@ pub fn run(a: &DelayArgs) -> Result<(), String> {
             serde_json::json!({
                 "log": a.log.display().to_string(),
                 "reference": name,
+                "lever_arm_m": lever,
                 "delay_ms": e.delay_ms,
                 "sigma_ms": e.sigma_ms,
                 "scale": e.scale,

@@ -1162,10 +1162,13 @@ pub fn run_client(s: &NtripSettings, shared: &NtripShared, sink: &mut dyn Correc
             .and_then(|c| run_session(s, c.as_ref(), shared, sink));
         let was_connected = shared.snapshot().connected;
         let got_data = shared.snapshot().frames_ok > frames_before;
+        let stopped = result.is_ok();
         shared.with_stats(|st| {
             st.connected = false;
             st.bytes_per_s = 0.0;
-            if was_connected {
+            if stopped {
+                // A requested stop is neither a disconnect nor a failure.
+            } else if was_connected {
                 st.disconnects += 1;
             } else {
                 st.connect_failures += 1;
