@@ -1346,6 +1346,27 @@ mod tests {
         assert!(q.is_empty());
     }
 
+    proptest::proptest! {
+        /// Whatever a caster (or something that is not one) sends, parsing returns a value or
+        /// an error; nothing panics, and a chunked body never yields more than was sent.
+        #[test]
+        fn arbitrary_answers_never_panic(data in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..600), split in 1usize..64) {
+            let _ = parse_head(&data);
+            let mut with_status = b"HTTP/1.1 200 OK\r\n".to_vec();
+            with_status.extend_from_slice(&data);
+            let _ = parse_head(&with_status);
+            let mut d = ChunkedDecoder::default();
+            let mut out = Vec::new();
+            for piece in data.chunks(split) {
+                if d.feed(piece, &mut out).is_err() {
+                    break;
+                }
+            }
+            proptest::prop_assert!(out.len() <= data.len());
+            let _ = parse_sourcetable(&String::from_utf8_lossy(&data));
+        }
+    }
+
     #[test]
     fn settings_are_checked() {
         let ok = NtripSettings {
