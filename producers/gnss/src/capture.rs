@@ -11,14 +11,18 @@
 //!   the host CLOCK_MONOTONIC time taken when the read returned;
 //! * blank lines and further `#` lines are comments.
 //!
-//! Replay input is either such a capture, or a plain byte stream: a u-center `.ubx` file, or a
-//! gpsd test log with its leading `#` comment block. A plain stream has no host times, so it is
-//! cut at frame boundaries and each piece is timed by the iTOW of the NAV message it ends with
-//! (recorded spacing = receiver epoch spacing).
+//! Replay input is either such a capture (read by the shared `agriloc-capture v1` parser:
+//! header keys, a cut-off last line skipped and counted), or a plain byte stream: a u-center
+//! `.ubx` file, or a gpsd test log with its leading `#` comment block. A plain stream has no host
+//! times, so it is cut at frame boundaries and each piece is timed by the iTOW of the NAV message
+//! it ends with, relative to the first (recorded spacing = receiver epoch spacing); the replay
+//! then delivers each epoch the receiver latency after its measurement time.
 
 use std::fmt::Write as _;
 use std::io::{BufWriter, Write};
 use std::path::Path;
+
+use agriloc_producer_runtime::capture::{CaptureError, CaptureEvent, CaptureHeader, parse_capture};
 
 use crate::decoder::skip_comment_header;
 use crate::framer::{Frame, Framer, FramerEvent};
@@ -96,10 +100,11 @@ impl Drop for CaptureFile {
     }
 }
 
-/// One piece of a replay: bytes and their time relative to the first piece.
+/// One piece of a replay: bytes and their time — the host CLOCK_MONOTONIC time of the read in
+/// a capture, the iTOW-derived time since the first epoch in a plain stream.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ReplayRecord {
-    pub t_rel_ns: u64,
+    pub t_ns: u64,
     pub bytes: Vec<u8>,
 }
 
@@ -110,54 +115,55 @@ pub enum ReplayKind {
     RawStream,
 }
 
-/// Loads a replay file (capture or plain stream).
-pub fn load_replay(path: &Path) -> Result<(ReplayKind, Vec<ReplayRecord>), String> {
-    let name = path.display().to_string();
-    let data = std::fs::read(path).map_err(|e| format!("replay {name}: {e}"))?;
-    if data.starts_with(CAPTURE_MAGIC.as_bytes()) {
-        let text =
-            std::str::from_utf8(&data).map_err(|_| format!("{name}: capture is not UTF-8 text"))?;
-        Ok((ReplayKind::Capture, parse_capture(&name, text)?))
-    } else {
-        Ok((
-            ReplayKind::RawStream,
-            split_raw_stream(skip_comment_header(&data)),
-        ))
-    }
+/// A loaded replay file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReplayFile {
+    pub kind: ReplayKind,
+    /// A capture's header (none for a plain stream).
+    pub header: Option<CaptureHeader>,
+    pub records: Vec<ReplayRecord>,
+    /// A capture's cut-off last line (power loss): skipped.
+    pub truncated_lines: u64,
+    /// Capture lines that were not bytes (skipped).
+    pub bad_records: u64,
 }
 
-/// Parses capture text; errors name `file:line`.
-pub fn parse_capture(file: &str, text: &str) -> Result<Vec<ReplayRecord>, String> {
-    let mut out = Vec::new();
-    let mut t_first = None;
-    let mut t_prev = 0u64;
-    for (i, line) in text.lines().enumerate().skip(1) {
-        let l = line.trim();
-        if l.is_empty() || l.starts_with('#') {
-            continue;
+/// Loads a replay file (capture or plain stream).
+pub fn load_replay(path: &Path) -> Result<ReplayFile, CaptureError> {
+    let name = path.display().to_string();
+    let data = std::fs::read(path).map_err(|e| CaptureError::Io {
+        file: name.clone(),
+        message: format!("cannot read: {e}"),
+    })?;
+    if data.starts_with(CAPTURE_MAGIC.as_bytes()) {
+        let cap = parse_capture(&name, &data)?;
+        let mut records = Vec::with_capacity(cap.records.len());
+        let mut bad = 0;
+        for r in cap.records {
+            match r.event {
+                CaptureEvent::Bytes(bytes) => records.push(ReplayRecord {
+                    t_ns: r.t_ns,
+                    bytes,
+                }),
+                _ => bad += 1,
+            }
         }
-        let n = i + 1;
-        let (t, hex) = l
-            .split_once(' ')
-            .ok_or_else(|| format!("{file}:{n}: expected `<t_ns> <hex bytes>`"))?;
-        let t: u64 = t
-            .parse()
-            .map_err(|_| format!("{file}:{n}: timestamp {t:?} is not an integer number of ns"))?;
-        let bytes = agriloc_producer_runtime::capture::decode_hex(hex.trim())
-            .map_err(|m| format!("{file}:{n}: {m}"))?;
-        if t < t_prev {
-            return Err(format!(
-                "{file}:{n}: timestamp goes backwards ({t} < {t_prev})"
-            ));
-        }
-        t_prev = t;
-        let t0 = *t_first.get_or_insert(t);
-        out.push(ReplayRecord {
-            t_rel_ns: t - t0,
-            bytes,
-        });
+        Ok(ReplayFile {
+            kind: ReplayKind::Capture,
+            header: Some(cap.header),
+            records,
+            truncated_lines: cap.truncated_lines,
+            bad_records: bad,
+        })
+    } else {
+        Ok(ReplayFile {
+            kind: ReplayKind::RawStream,
+            header: None,
+            records: split_raw_stream(skip_comment_header(&data)),
+            truncated_lines: 0,
+            bad_records: 0,
+        })
     }
-    Ok(out)
 }
 
 /// Cuts a plain stream after each frame; a piece's time is the iTOW of the last NAV message
@@ -195,7 +201,7 @@ pub fn split_raw_stream(data: &[u8]) -> Vec<ReplayRecord> {
         }
         if end > start && end <= data.len() {
             out.push(ReplayRecord {
-                t_rel_ns: t_rel,
+                t_ns: t_rel,
                 bytes: data[start..end].to_vec(),
             });
             start = end;
@@ -203,7 +209,7 @@ pub fn split_raw_stream(data: &[u8]) -> Vec<ReplayRecord> {
     }
     if start < data.len() {
         out.push(ReplayRecord {
-            t_rel_ns: t_rel,
+            t_ns: t_rel,
             bytes: data[start..].to_vec(),
         });
     }
@@ -229,26 +235,33 @@ mod tests {
             text,
             "# agriloc-capture v1 gnss backend=hw baud=115200\n1000 b56200\n2500 ffffffffff\n"
         );
-        let (kind, recs) = load_replay(&dir).unwrap();
-        assert_eq!(kind, ReplayKind::Capture);
+        let f = load_replay(&dir).unwrap();
+        assert_eq!(f.kind, ReplayKind::Capture);
         assert_eq!(
-            recs,
+            f.header.unwrap().keys.get("baud").map(String::as_str),
+            Some("115200")
+        );
+        assert_eq!(
+            f.records,
             vec![
                 ReplayRecord {
-                    t_rel_ns: 0,
+                    t_ns: 1000,
                     bytes: vec![0xB5, 0x62, 0x00]
                 },
                 ReplayRecord {
-                    t_rel_ns: 1500,
+                    t_ns: 2500,
                     bytes: vec![0xff; 5]
                 },
             ]
         );
+        // Power lost mid-line: the cut line is skipped and counted.
+        std::fs::write(&dir, format!("{text}3000 b56")).unwrap();
+        let f = load_replay(&dir).unwrap();
+        assert_eq!((f.records.len(), f.truncated_lines), (2, 1));
+        std::fs::write(&dir, "# agriloc-capture v1 gnss\n5 0g\n").unwrap();
+        let e = load_replay(&dir).unwrap_err().to_string();
+        assert!(e.contains(":2:") && e.contains("hex"), "{e}");
         std::fs::remove_file(&dir).unwrap();
-        let e = parse_capture("c", "# agriloc-capture v1 gnss\n5 00\n4 00\n").unwrap_err();
-        assert!(e.starts_with("c:3: timestamp goes backwards"), "{e}");
-        let e = parse_capture("c", "# agriloc-capture v1 gnss\n5 0g\n").unwrap_err();
-        assert!(e.contains("c:2:") && e.contains("hex"), "{e}");
     }
 
     #[test]
@@ -257,15 +270,16 @@ mod tests {
             env!("CARGO_MANIFEST_DIR"),
             "/../../../shared/data/ubx/gpsd/ublox-neo-m8p.log"
         );
-        let (kind, recs) = load_replay(Path::new(path)).unwrap();
-        assert_eq!(kind, ReplayKind::RawStream);
+        let f = load_replay(Path::new(path)).unwrap();
+        assert_eq!(f.kind, ReplayKind::RawStream);
+        let recs = f.records;
         let data = std::fs::read(path).unwrap();
         let body = skip_comment_header(&data);
         let joined: Vec<u8> = recs.iter().flat_map(|r| r.bytes.iter().copied()).collect();
         assert_eq!(joined, body, "every byte is replayed, in order");
-        assert!(recs.windows(2).all(|w| w[0].t_rel_ns <= w[1].t_rel_ns));
+        assert!(recs.windows(2).all(|w| w[0].t_ns <= w[1].t_ns));
         assert_eq!(
-            recs.last().unwrap().t_rel_ns,
+            recs.last().unwrap().t_ns,
             58 * 250_000_000,
             "59 epochs at 4 Hz"
         );

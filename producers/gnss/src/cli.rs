@@ -163,8 +163,8 @@ pub fn decode(file: &std::path::Path, as_json: bool) -> Result<(), String> {
     let data = std::fs::read(file).map_err(|e| format!("{name}: {e}"))?;
     // A capture is replayed with its read times; a plain stream is fed at once.
     let pieces: Vec<(u64, Vec<u8>)> = if data.starts_with(CAPTURE_MAGIC.as_bytes()) {
-        let (_, recs) = capture::load_replay(file)?;
-        recs.into_iter().map(|r| (r.t_rel_ns, r.bytes)).collect()
+        let recs = capture::load_replay(file)?.records;
+        recs.into_iter().map(|r| (r.t_ns, r.bytes)).collect()
     } else {
         vec![(0, skip_comment_header(&data).to_vec())]
     };

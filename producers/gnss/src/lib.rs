@@ -30,10 +30,13 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use serde::Deserialize;
+use shm_types::clock::monotonic_ns;
 use shm_types::{Backend, GnssFix, Role};
 
+use agriloc_producer_runtime::capture::{CaptureError, KEY_T0};
 use agriloc_producer_runtime::producer::publish;
-use agriloc_producer_runtime::{ProducerArgs, SensorSource, SimContext};
+use agriloc_producer_runtime::replay_clock::live_t0_ns;
+use agriloc_producer_runtime::{ProducerArgs, ReplayClock, SensorSource, SimContext};
 
 use crate::capture::CaptureFile;
 use crate::decoder::GnssDecoder;
@@ -94,6 +97,9 @@ pub struct GnssSettings {
     /// Capture or UBX stream for the `replay` backend.
     pub file: Option<PathBuf>,
     pub speed: SpeedSetting,
+    /// Replay: map the recorded times onto the live clock through the pipeline's t0 (default);
+    /// `false` keeps a capture's recorded times (a plain stream has none: refused).
+    pub restamp: bool,
 }
 
 impl Default for GnssSettings {
@@ -111,6 +117,7 @@ impl Default for GnssSettings {
             capture: None,
             file: None,
             speed: SpeedSetting::Real,
+            restamp: true,
         }
     }
 }
@@ -204,16 +211,32 @@ impl GnssSettings {
         ))
     }
 
-    fn capture_file(&self, backend: &str) -> Result<Option<CaptureFile>, String> {
+    /// The capture of this run: its header carries the pipeline's t0 (what a replay aligns on)
+    /// and the base position the decoder was given (so a replay puts the fixes in the same
+    /// frame, bit for bit).
+    fn capture_file(
+        &self,
+        backend: &str,
+        t0_ns: u64,
+        base: Option<[f64; 3]>,
+    ) -> Result<Option<CaptureFile>, String> {
         let Some(path) = &self.capture else {
             return Ok(None);
         };
         let mut keys = vec![
             ("backend", backend.to_owned()),
             ("baud", self.baud.to_string()),
+            (KEY_T0, t0_ns.to_string()),
+            (
+                "receiver_latency_ms",
+                format!("{:?}", self.receiver_latency_ms),
+            ),
         ];
         if let Some(d) = &self.device {
             keys.push(("device", d.clone()));
+        }
+        if let Some([lat, lon, h]) = self.base.or(base) {
+            keys.push(("base", format!("{lat:?},{lon:?},{h:?}")));
         }
         CaptureFile::create(path, &keys).map(Some)
     }
@@ -229,7 +252,74 @@ pub fn sim_source(
     settings.validate()?;
     let d = ctx.scenario.datum;
     let decoder = settings.decoder(Some(Geodetic::new(d.lat_deg, d.lon_deg, d.height_m)))?;
-    Ok(SimSource::new(ctx, decoder, settings.capture_file("sim")?))
+    let capture =
+        settings.capture_file("sim", ctx.t0_ns, Some([d.lat_deg, d.lon_deg, d.height_m]))?;
+    Ok(SimSource::new(ctx, decoder, capture))
+}
+
+/// A capture or plain stream on the shared replay clock: a capture's recorded t0 (`t0_ns`) plays
+/// at `pipeline_t0_ns` (standalone: shortly after the parse); a plain stream has no host times,
+/// so its first epoch is taken as measured at that t0 and every epoch is delivered the receiver
+/// latency after its iTOW. The base position comes from the capture header unless set.
+pub fn replay_source(
+    settings: &GnssSettings,
+    pipeline_t0_ns: Option<u64>,
+) -> Result<ReplaySource, String> {
+    settings.validate()?;
+    let path = settings.file.clone().unwrap_or_default();
+    let file = capture::load_replay(&path)?;
+    let name = path.display().to_string();
+    let Some(first) = file.records.first().map(|r| r.t_ns) else {
+        return Err(CaptureError::Empty { file: name }.into());
+    };
+    let live_t0 = live_t0_ns(pipeline_t0_ns);
+    let (clock, base) = match &file.header {
+        Some(h) => {
+            let (t0, in_header) = h.recorded_t0(Some(first))?;
+            let base = match h.get::<String>("base")? {
+                Some(b) => Some(parse_base(&b).ok_or_else(|| CaptureError::Invalid {
+                    file: name.clone(),
+                    key: "base".into(),
+                    message: format!("{b} is not lat_deg,lon_deg,height_m"),
+                })?),
+                None => None,
+            };
+            (
+                ReplayClock::new(t0, in_header, live_t0, settings.restamp),
+                base,
+            )
+        }
+        None if !settings.restamp => {
+            return Err(format!(
+                "{name}: restamp=false needs the host times of an agriloc capture; a plain stream has none"
+            ));
+        }
+        None => {
+            let latency_ns = settings.epoch_config().receiver_latency_ns;
+            (ReplayClock::new(0, false, live_t0 + latency_ns, true), None)
+        }
+    };
+    let speed = match settings.speed {
+        SpeedSetting::Real => Speed::Real,
+        SpeedSetting::Max => Speed::Max,
+    };
+    let base = base.map(|[lat, lon, h]| Geodetic::new(lat, lon, h));
+    Ok(ReplaySource::new(
+        file,
+        clock,
+        speed,
+        settings.decoder(base)?,
+    ))
+}
+
+/// `lat,lon,h` (a capture header's `base`).
+fn parse_base(s: &str) -> Option<[f64; 3]> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|x| x.trim().parse().ok())
+        .collect::<Option<_>>()?;
+    let b: [f64; 3] = v.try_into().ok()?;
+    geodetic(b, "base").ok().map(|_| b)
 }
 
 /// The `agriloc producer gnss` role.
@@ -250,25 +340,17 @@ pub fn run(args: &ProducerArgs) -> Result<(), String> {
                 settings.baud,
                 Duration::from_millis(settings.read_timeout_ms),
             )?;
+            let t0 = args.t0_ns.unwrap_or_else(monotonic_ns);
             let mut src = HwSource::new(
                 link,
                 |l| *l.stats(),
                 settings.decoder(None)?,
-                settings.capture_file("hw")?,
+                settings.capture_file("hw", t0, None)?,
             );
             publish(args, Role::Gnss, spec, Backend::Hw, &mut src)
         }
         BackendSetting::Replay => {
-            let file = settings.file.clone().unwrap_or_default();
-            let (kind, records) = capture::load_replay(&file)?;
-            if records.is_empty() {
-                return Err(format!("replay {}: no data", file.display()));
-            }
-            let speed = match settings.speed {
-                SpeedSetting::Real => Speed::Real,
-                SpeedSetting::Max => Speed::Max,
-            };
-            let mut src = ReplaySource::new(kind, records, speed, settings.decoder(None)?);
+            let mut src = replay_source(&settings, args.t0_ns)?;
             publish(args, Role::Gnss, spec, Backend::Replay, &mut src)
         }
     }

@@ -5,15 +5,16 @@
 //!   returns: the receiver is the clock's only reference, so this is the one place time is read);
 //! * [`SimSource`]: the simulated receiver (time-driven: polled when the next epoch's bytes are
 //!   due; all time comes from the `now_ns` it is given);
-//! * [`ReplaySource`]: a capture or plain UBX stream, re-stamped onto the live clock keeping the
-//!   recorded spacing: `t = t_rec − t_first_rec + t_start` (time-driven, told `now_ns`).
+//! * [`ReplaySource`]: a capture or plain UBX stream on the shared replay clock
+//!   (`agriloc_producer_runtime::replay_clock`: the recording's t0 at the pipeline's, keeping the
+//!   recorded spacing; time-driven, told `now_ns`).
 
 use shm_types::clock::monotonic_ns;
 use shm_types::{GnssFix, Health};
 
-use agriloc_producer_runtime::{SensorSource, SimContext, SourceError};
+use agriloc_producer_runtime::{Due, ReplayClock, SensorSource, SimContext, SourceError};
 
-use crate::capture::{CaptureFile, ReplayKind, ReplayRecord};
+use crate::capture::{CaptureFile, ReplayFile, ReplayKind, ReplayRecord};
 use crate::decoder::GnssDecoder;
 use crate::epoch::Epoch;
 use crate::serial::{ByteLink, LinkStats, ReadOutcome};
@@ -207,32 +208,38 @@ pub enum Speed {
 /// Pieces fed per poll at `speed=max`, so health keeps being reported.
 const MAX_SPEED_BATCH: usize = 32;
 
-/// Plays a capture or a plain stream.
+/// Plays a capture or a plain stream on the shared replay clock.
 pub struct ReplaySource {
     records: Vec<ReplayRecord>,
     kind: ReplayKind,
     next: usize,
     speed: Speed,
-    start_ns: Option<u64>,
+    clock: ReplayClock,
     last_poll_ns: u64,
+    last_t_rec: Option<u64>,
+    /// Pieces whose time went backwards (an edited capture): skipped.
+    out_of_order: u64,
+    truncated_lines: u64,
+    bad_records: u64,
     decoder: GnssDecoder,
     done: bool,
 }
 
 impl ReplaySource {
-    pub fn new(
-        kind: ReplayKind,
-        records: Vec<ReplayRecord>,
-        speed: Speed,
-        decoder: GnssDecoder,
-    ) -> Self {
+    /// `clock` maps the file's times onto the live clock (for a plain stream: the first epoch
+    /// measured at the live t0, delivered the receiver latency later).
+    pub fn new(file: ReplayFile, clock: ReplayClock, speed: Speed, decoder: GnssDecoder) -> Self {
         Self {
-            records,
-            kind,
+            records: file.records,
+            kind: file.kind,
             next: 0,
             speed,
-            start_ns: None,
+            clock,
             last_poll_ns: 0,
+            last_t_rec: None,
+            out_of_order: 0,
+            truncated_lines: file.truncated_lines,
+            bad_records: file.bad_records,
             decoder,
             done: false,
         }
@@ -247,35 +254,44 @@ impl SensorSource for ReplaySource {
     type Sample = GnssFix;
 
     fn next_due_ns(&self) -> Option<u64> {
-        let Some(start) = self.start_ns else {
-            return Some(0);
-        };
         match (self.speed, self.records.get(self.next)) {
             (Speed::Max, _) | (_, None) => Some(self.last_poll_ns),
             (Speed::Real, Some(r)) => {
-                let due = start.saturating_add(r.t_rel_ns);
+                let due = self.clock.live_ns(r.t_ns);
                 Some(self.decoder.deadline_ns().map_or(due, |d| d.min(due)))
             }
         }
     }
 
     fn poll(&mut self, now_ns: u64, emit: &mut dyn FnMut(GnssFix)) -> Result<(), SourceError> {
-        let start = *self.start_ns.get_or_insert(now_ns);
         self.last_poll_ns = now_ns;
         let mut fed = 0;
         while let Some(r) = self.records.get(self.next) {
-            // A capture's times are input: a far-future stamp must not wrap.
-            let t = start.saturating_add(r.t_rel_ns);
-            let batch_full = self.speed == Speed::Max && fed == MAX_SPEED_BATCH;
-            if (self.speed == Speed::Real && t > now_ns) || batch_full {
-                break;
+            let t = match self.speed {
+                Speed::Max if fed == MAX_SPEED_BATCH => break,
+                // As fast as possible; the stamps still keep the recorded spacing.
+                Speed::Max => self.clock.live_ns(r.t_ns),
+                Speed::Real => match self.clock.due(r.t_ns, now_ns) {
+                    Due::Later => break,
+                    Due::Skip => {
+                        self.next += 1;
+                        continue;
+                    }
+                    Due::Now(t) => t,
+                },
+            };
+            self.next += 1;
+            if self.last_t_rec.is_some_and(|last| r.t_ns < last) {
+                self.out_of_order += 1;
+                continue;
             }
+            self.last_t_rec = Some(r.t_ns);
             self.decoder.poll(t, &mut emit_fix(emit));
             self.decoder
                 .feed(t, &r.bytes, &mut emit_fix(emit), &mut |_| {});
-            self.next += 1;
             fed += 1;
         }
+        self.clock.polled();
         if self.next >= self.records.len() && !self.done {
             self.decoder.flush(&mut emit_fix(emit));
             self.done = true;
@@ -293,6 +309,10 @@ impl SensorSource for ReplaySource {
             "replay_is_capture",
             (self.kind == ReplayKind::Capture) as i64,
         );
+        h.set_counter("replay_out_of_order", self.out_of_order as i64);
+        h.set_counter("replay_bad_records", self.bad_records as i64);
+        h.set_counter("replay_truncated_lines", self.truncated_lines as i64);
+        self.clock.report(h);
         h.set_message(&self.decoder.status_line());
     }
 
@@ -502,15 +522,23 @@ mod tests {
     fn a_far_future_capture_time_does_not_wrap() {
         let records = vec![
             ReplayRecord {
-                t_rel_ns: 0,
+                t_ns: 0,
                 bytes: vec![0x00],
             },
             ReplayRecord {
-                t_rel_ns: u64::MAX - 10,
+                t_ns: u64::MAX - 10,
                 bytes: vec![0x00],
             },
         ];
-        let mut src = ReplaySource::new(ReplayKind::Capture, records, Speed::Real, decoder());
+        let file = ReplayFile {
+            kind: ReplayKind::Capture,
+            header: None,
+            records,
+            truncated_lines: 0,
+            bad_records: 0,
+        };
+        let clock = ReplayClock::new(0, true, 1_000_000, true);
+        let mut src = ReplaySource::new(file, clock, Speed::Real, decoder());
         src.poll(1_000_000, &mut |_| {}).unwrap();
         assert_eq!(src.next_due_ns(), Some(u64::MAX));
         src.poll(2_000_000, &mut |_| {}).unwrap();

@@ -183,6 +183,7 @@ mod tests {
                 })
                 .collect(),
             bad_records: 0,
+            truncated_lines: 0,
         }
     }
 

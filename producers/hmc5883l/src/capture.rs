@@ -15,7 +15,7 @@
 use std::path::Path;
 
 use agriloc_producer_runtime::capture::{
-    CaptureEvent, CaptureHeader, CaptureSensor, CaptureWriter, read_capture,
+    CaptureError, CaptureEvent, CaptureHeader, CaptureSensor, CaptureWriter, KEY_T0, read_capture,
 };
 use agriloc_producer_runtime::{SimContext, VirtualClock};
 
@@ -40,6 +40,8 @@ pub struct MagCapture {
     pub records: Vec<MagRecord>,
     /// Lines that were not 6-byte reads (skipped and counted).
     pub bad_records: usize,
+    /// A last line cut off by power loss (skipped and counted).
+    pub truncated_lines: u64,
 }
 
 impl MagCapture {
@@ -86,31 +88,21 @@ pub fn header(config: &Config, address: u8, backend: &str) -> CaptureHeader {
 }
 
 /// Reads and checks an HMC5883L capture.
-pub fn read_mag_capture(path: &Path) -> Result<MagCapture, String> {
-    let (header, recs) = read_capture(path).map_err(|e| e.to_string())?;
-    let file = path.display();
-    if header.sensor != CaptureSensor::Hmc5883l {
-        return Err(format!(
-            "{file}: a {} capture, not hmc5883l",
-            header.sensor.name()
-        ));
-    }
-    let gain = header
-        .get::<u32>("gain_lsb_per_gauss")
-        .map_err(|e| format!("{file}: {e}"))?
-        .ok_or_else(|| {
-            format!(
-                "{file}: the header lacks gain_lsb_per_gauss=..., needed to interpret the bytes"
-            )
-        })?;
+pub fn read_mag_capture(path: &Path) -> Result<MagCapture, CaptureError> {
+    let cap = read_capture(path)?;
+    let header = cap.header;
+    header.expect_sensor(CaptureSensor::Hmc5883l)?;
+    let gain: u32 = header.require("gain_lsb_per_gauss", "to interpret the bytes")?;
     if Gain::from_lsb_per_gauss(gain).is_none() {
-        return Err(format!(
-            "{file}: gain_lsb_per_gauss={gain} is not an HMC5883L gain (1370 1090 820 660 440 390 330 230)"
-        ));
+        return Err(CaptureError::Invalid {
+            file: header.file.clone(),
+            key: "gain_lsb_per_gauss".into(),
+            message: format!("{gain} is not an HMC5883L gain (1370 1090 820 660 440 390 330 230)"),
+        });
     }
-    let mut records = Vec::with_capacity(recs.len());
+    let mut records = Vec::with_capacity(cap.records.len());
     let mut bad = 0;
-    for r in recs {
+    for r in cap.records {
         match r.event {
             CaptureEvent::Bytes(b) if b.len() == 6 => {
                 let mut bytes = [0u8; 6];
@@ -129,6 +121,7 @@ pub fn read_mag_capture(path: &Path) -> Result<MagCapture, String> {
         gain_lsb_per_gauss: gain,
         records,
         bad_records: bad,
+        truncated_lines: cap.truncated_lines,
     })
 }
 
@@ -247,6 +240,7 @@ pub fn simulate_capture(
     }
     let sc = &ctx.scenario;
     let header = header(&config, driver.address(), "sim")
+        .with(KEY_T0, ctx.t0_ns)
         .with("axis_remap", remap_list(&remap))
         .with("kind", kind.name())
         .with(
@@ -260,6 +254,7 @@ pub fn simulate_capture(
         gain_lsb_per_gauss: config.gain.lsb_per_gauss(),
         records,
         bad_records: 0,
+        truncated_lines: 0,
     })
 }
 
@@ -328,10 +323,15 @@ mod tests {
             "# agriloc-capture v1 hmc5883l rate_hz=75\n1 000000000000\n",
         )
         .unwrap();
-        let e = read_mag_capture(&p).unwrap_err();
-        assert!(e.contains("gain_lsb_per_gauss"), "{e}");
+        let e = read_mag_capture(&p).unwrap_err().to_string();
+        assert!(e.contains("lacks gain_lsb_per_gauss="), "{e}");
         std::fs::write(&p, "# agriloc-capture v1 odometer\n1 rising\n").unwrap();
-        assert!(read_mag_capture(&p).unwrap_err().contains("not hmc5883l"));
+        assert!(
+            read_mag_capture(&p)
+                .unwrap_err()
+                .to_string()
+                .contains("not hmc5883l")
+        );
         std::fs::write(
             &p,
             "# agriloc-capture v1 hmc5883l gain_lsb_per_gauss=1090\n1 000000000000\n2 0000\n3 rising\n",

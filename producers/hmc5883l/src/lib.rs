@@ -50,8 +50,9 @@ pub mod source;
 
 use std::path::{Path, PathBuf};
 
-use agriloc_producer_runtime::capture::CaptureWriter;
-use agriloc_producer_runtime::{ProducerArgs, SensorSource, SimContext, VirtualClock};
+use agriloc_producer_runtime::capture::{CaptureError, CaptureWriter, KEY_T0};
+use agriloc_producer_runtime::replay_clock::live_t0_ns;
+use agriloc_producer_runtime::{ProducerArgs, ReplayClock, SensorSource, SimContext, VirtualClock};
 use agriloc_scenario::MagModel;
 use serde::{Deserialize, Serialize};
 use shm_types::clock::{MonotonicClock, monotonic_ns};
@@ -281,8 +282,10 @@ fn open_capture(
     backend: &str,
     declination_deg: f64,
     remap: &AxisRemap,
+    t0_ns: u64,
 ) -> Result<CaptureWriter, String> {
     let h = capture::header(config, address, backend)
+        .with(KEY_T0, t0_ns)
         .with("declination_deg", declination_deg)
         .with("axis_remap", capture::remap_list(remap));
     CaptureWriter::create(path, &h)
@@ -330,6 +333,7 @@ fn run_hw(args: &ProducerArgs, settings: &MagSettings) -> Result<(), String> {
             "hw",
             r.declination_deg,
             &r.remap,
+            args.t0_ns.unwrap_or_else(monotonic_ns),
         )?);
     }
     publish(args, Backend::Hw, &mut src)
@@ -365,6 +369,7 @@ fn run_sim(args: &ProducerArgs, settings: &MagSettings) -> Result<(), String> {
                 "sim",
                 r.declination_deg,
                 &r.remap,
+                ctx.t0_ns,
             )?)
             .with_reference(world);
     }
@@ -372,15 +377,18 @@ fn run_sim(args: &ProducerArgs, settings: &MagSettings) -> Result<(), String> {
 }
 
 fn run_replay(args: &ProducerArgs, settings: &MagSettings) -> Result<(), String> {
-    let src = replay_source(settings, monotonic_ns() + 100_000_000)?;
-    let mut src = src;
+    let mut src = replay_source(settings, args.t0_ns)?;
     publish(args, Backend::Replay, &mut src)
 }
 
-/// The replay backend's source (the gain comes from the capture). With `restamp` (default) the
-/// first read plays at `start_ns`, the rest keep the recorded spacing; without, every read
-/// plays at its recorded time.
-pub fn replay_source(settings: &MagSettings, start_ns: u64) -> Result<ReplayMagSource, String> {
+/// The replay backend's source (the gain comes from the capture), on the shared replay clock:
+/// with `restamp` (default) the recording's t0 plays at `pipeline_t0_ns` (standalone: shortly
+/// after the parse), keeping the recorded spacing; without, every read plays at its recorded
+/// time.
+pub fn replay_source(
+    settings: &MagSettings,
+    pipeline_t0_ns: Option<u64>,
+) -> Result<ReplayMagSource, String> {
     let file = settings
         .file
         .as_ref()
@@ -388,18 +396,23 @@ pub fn replay_source(settings: &MagSettings, start_ns: u64) -> Result<ReplayMagS
     let r = settings.resolve(None)?;
     let cap = read_mag_capture(file)?;
     if cap.records.is_empty() {
-        return Err(format!("{}: the capture holds no reads", file.display()));
+        return Err(CaptureError::Empty {
+            file: file.display().to_string(),
+        }
+        .into());
     }
     let decoder = r.decoder(cap.gain_lsb_per_gauss);
-    let start_ns = if settings.restamp {
-        start_ns
-    } else {
-        cap.records[0].t_ns
-    };
+    let (t0_rec, in_header) = cap.header.recorded_t0(Some(cap.records[0].t_ns))?;
+    let clock = ReplayClock::new(
+        t0_rec,
+        in_header,
+        live_t0_ns(pipeline_t0_ns),
+        settings.restamp,
+    );
     Ok(ReplayMagSource::new(
         cap,
         decoder,
-        start_ns,
+        clock,
         &file.display().to_string(),
     ))
 }

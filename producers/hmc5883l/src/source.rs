@@ -4,7 +4,7 @@
 
 use agriloc_producer_runtime::capture::CaptureWriter;
 use agriloc_producer_runtime::producer::stamped;
-use agriloc_producer_runtime::{SensorSource, SourceError, VirtualClock};
+use agriloc_producer_runtime::{Due, ReplayClock, SensorSource, SourceError, VirtualClock};
 use embedded_hal::i2c::I2c;
 use shm_types::{Health, MagSample};
 
@@ -268,21 +268,21 @@ impl SensorSource for VirtualSimSource {
     }
 }
 
-/// Plays a capture through the decoder, re-stamped onto the live clock:
-/// `t_meas_live = t_rec − t_first_rec + start_ns`, keeping the recorded spacing.
+/// Plays a capture through the decoder on the shared replay clock (the recording's t0 at the
+/// pipeline's), keeping the recorded spacing.
 pub struct ReplayMagSource {
     records: Vec<MagRecord>,
     next: usize,
-    offset_ns: i128,
+    clock: ReplayClock,
     decoder: MagDecoder,
     counters: MagCounters,
+    truncated_lines: u64,
     last_t_rec: Option<u64>,
     status: String,
 }
 
 impl ReplayMagSource {
-    pub fn new(capture: MagCapture, decoder: MagDecoder, start_ns: u64, file: &str) -> Self {
-        let first = capture.records.first().map_or(0, |r| r.t_ns);
+    pub fn new(capture: MagCapture, decoder: MagDecoder, clock: ReplayClock, file: &str) -> Self {
         let counters = MagCounters {
             bad_records: capture.bad_records as u64,
             ..MagCounters::default()
@@ -291,15 +291,12 @@ impl ReplayMagSource {
             status: format!("replay {file}: {} reads", capture.records.len()),
             records: capture.records,
             next: 0,
-            offset_ns: start_ns as i128 - first as i128,
+            clock,
             decoder,
             counters,
+            truncated_lines: capture.truncated_lines,
             last_t_rec: None,
         }
-    }
-
-    fn live_ns(&self, t_rec: u64) -> u64 {
-        (t_rec as i128 + self.offset_ns).clamp(0, u64::MAX as i128) as u64
     }
 
     pub fn counters(&self) -> MagCounters {
@@ -314,16 +311,20 @@ impl SensorSource for ReplayMagSource {
         Some(
             self.records
                 .get(self.next)
-                .map_or(u64::MAX, |r| self.live_ns(r.t_ns)),
+                .map_or(u64::MAX, |r| self.clock.live_ns(r.t_ns)),
         )
     }
 
     fn poll(&mut self, now_ns: u64, emit: &mut dyn FnMut(MagSample)) -> Result<(), SourceError> {
         while let Some(r) = self.records.get(self.next) {
-            let t = self.live_ns(r.t_ns);
-            if t > now_ns {
-                break;
-            }
+            let t = match self.clock.due(r.t_ns, now_ns) {
+                Due::Later => break,
+                Due::Skip => {
+                    self.next += 1;
+                    continue;
+                }
+                Due::Now(t) => t,
+            };
             self.next += 1;
             // A capture whose time goes backwards (edited, concatenated) must not make
             // t_meas go backwards downstream: skip and count.
@@ -344,12 +345,15 @@ impl SensorSource for ReplayMagSource {
                 Err(_) => self.counters.decode_errors += 1,
             }
         }
+        self.clock.polled();
         Ok(())
     }
 
     fn report(&self, health: &mut Health) {
         report_counters(&self.counters, health);
         health.set_counter("replay_remaining", (self.records.len() - self.next) as i64);
+        health.set_counter("replay_truncated_lines", self.truncated_lines as i64);
+        self.clock.report(health);
         if health.message().is_empty() {
             health.set_message(&self.status);
         }

@@ -174,7 +174,7 @@ fn capture_then_replay_gives_identical_samples() {
         file: Some(cap.clone()),
         ..MagSettings::default()
     };
-    let mut replay = replay_source(&settings, ctx.t0_ns).unwrap();
+    let mut replay = replay_source(&settings, Some(ctx.t0_ns)).unwrap();
     let replayed = drive(&mut replay, u64::MAX);
     assert!(replay.finished());
     assert_eq!(live_samples.len(), replayed.len());
@@ -188,7 +188,7 @@ fn capture_then_replay_gives_identical_samples() {
 
     // Re-stamped (the default) onto a later live clock: same spacing, every time shifted.
     let later = ctx.t0_ns + 3_600_000_000_000;
-    let mut replay = replay_source(&settings, later).unwrap();
+    let mut replay = replay_source(&settings, Some(later)).unwrap();
     let shifted = drive(&mut replay, u64::MAX);
     assert_eq!(shifted.len(), live_samples.len());
     for (a, b) in live_samples.iter().zip(&shifted) {
@@ -200,7 +200,7 @@ fn capture_then_replay_gives_identical_samples() {
         restamp: false,
         ..settings.clone()
     };
-    let mut replay = replay_source(&kept, later).unwrap();
+    let mut replay = replay_source(&kept, Some(later)).unwrap();
     let recorded = drive(&mut replay, u64::MAX);
     assert_eq!(recorded.len(), live_samples.len());
     for ((a, b), r) in live_samples.iter().zip(&recorded).zip(&c.records) {
@@ -316,7 +316,7 @@ fn settings_errors_name_the_key() {
         let e = s.resolve(None).unwrap_err();
         assert!(e.contains(key), "{pair}: {e}");
     }
-    let e = replay_source(&MagSettings::default(), 0).err().unwrap();
+    let e = replay_source(&MagSettings::default(), None).err().unwrap();
     assert!(e.contains("file="), "{e}");
     // The sim defaults come from the scenario.
     let r = MagSettings::default()
@@ -544,7 +544,7 @@ fn replay_skips_corrupt_and_out_of_order_lines_and_counts_them() {
         file: Some(file),
         ..MagSettings::default()
     };
-    let mut src = replay_source(&settings, 10_000).unwrap();
+    let mut src = replay_source(&settings, Some(10_000)).unwrap();
     let got = drive(&mut src, u64::MAX);
     let c = src.counters();
     assert_eq!(got.len(), 3, "1000, 3000 (overflow, flagged) and 5000");

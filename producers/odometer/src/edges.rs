@@ -8,6 +8,8 @@ use std::time::Duration;
 
 use serde::Deserialize;
 
+use agriloc_producer_runtime::{Due, ReplayClock};
+
 /// Which transition an event reports (after the line's active-low setting).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum EdgeKind {
@@ -319,15 +321,20 @@ impl EdgeEventSource for GpioCdevEdges {
 // Scripted events (replay, tests)
 // ---------------------------------------------------------------------------------------------
 
-/// A time-driven source of given events. Times are shifted by an offset fixed when the line is
-/// requested: with `restamp`, so that the recorded start (`origin`, else the first event) falls
-/// on the first poll; otherwise 0 (the recorded times).
-#[derive(Debug, Clone, Default)]
+/// A time-driven source of given events, on a [`ReplayClock`]: by default at their own
+/// timestamps; a replay gives it the shared clock (the recording's t0 at the pipeline's).
+#[derive(Debug, Clone)]
 pub struct ScriptedEdges {
     events: VecDeque<EdgeEvent>,
+    /// When the recording requested the line (recorded clock).
     origin_ns: Option<u64>,
-    restamp: bool,
-    shift_ns: Option<i128>,
+    clock: ReplayClock,
+    /// Sequence number of the last event skipped before the replay joined: later ones are
+    /// numbered from it, so skipped edges are not counted as missed ones.
+    seq_base: u32,
+    requested: bool,
+    /// A replay (its clock goes into health).
+    replay: bool,
 }
 
 impl ScriptedEdges {
@@ -336,8 +343,10 @@ impl ScriptedEdges {
         Self {
             events: events.into_iter().collect(),
             origin_ns: None,
-            restamp: false,
-            shift_ns: None,
+            clock: ReplayClock::new(0, false, 0, false),
+            seq_base: 0,
+            requested: false,
+            replay: false,
         }
     }
 
@@ -362,10 +371,15 @@ impl ScriptedEdges {
         self
     }
 
-    /// Shift the events onto the clock of the first poll.
-    pub fn restamped(mut self) -> Self {
-        self.restamp = true;
+    /// Plays the events on `clock`.
+    pub fn with_clock(mut self, clock: ReplayClock) -> Self {
+        self.clock = clock;
+        self.replay = true;
         self
+    }
+
+    pub fn clock(&self) -> &ReplayClock {
+        &self.clock
     }
 
     pub fn remaining(&self) -> usize {
@@ -376,51 +390,55 @@ impl ScriptedEdges {
         self.origin_ns
             .or_else(|| self.events.front().map(|e| e.timestamp_ns))
     }
-
-    fn shifted(&self, t: u64) -> u64 {
-        (t as i128 + self.shift_ns.unwrap_or(0)).clamp(0, u64::MAX as i128) as u64
-    }
 }
 
 impl EdgeEventSource for ScriptedEdges {
     fn next_due_ns(&self) -> Option<u64> {
-        Some(match self.shift_ns {
-            None if self.restamp => 0,
-            None => self.origin().unwrap_or(u64::MAX),
-            Some(_) => self
-                .events
-                .front()
-                .map_or(u64::MAX, |e| self.shifted(e.timestamp_ns)),
-        })
+        let t = if self.requested {
+            self.events.front().map(|e| e.timestamp_ns)
+        } else {
+            self.origin()
+        };
+        Some(t.map_or(u64::MAX, |t| self.clock.live_ns(t)))
     }
 
     fn request(&mut self, now_ns: u64) -> u64 {
-        if self.shift_ns.is_none() {
-            let origin = self.origin().unwrap_or(now_ns);
-            self.shift_ns = Some(if self.restamp {
-                now_ns as i128 - origin as i128
-            } else {
-                0
-            });
-        }
-        self.origin().map_or(now_ns, |o| self.shifted(o))
+        self.requested = true;
+        self.origin().map_or(now_ns, |o| self.clock.live_ns(o))
     }
 
     fn next_edge(&mut self, now_ns: u64, _timeout_ns: u64) -> Result<Option<EdgeEvent>, EdgeError> {
-        self.request(now_ns);
-        match self.events.front() {
-            Some(e) if self.shifted(e.timestamp_ns) <= now_ns => {
-                let mut e = *e;
-                e.timestamp_ns = self.shifted(e.timestamp_ns);
-                self.events.pop_front();
-                Ok(Some(e))
+        self.requested = true;
+        while let Some(e) = self.events.front() {
+            match self.clock.due(e.timestamp_ns, now_ns) {
+                Due::Later => break,
+                Due::Skip => {
+                    self.seq_base = e.line_seqno;
+                    self.events.pop_front();
+                }
+                Due::Now(t) => {
+                    let mut e = *e;
+                    e.timestamp_ns = t;
+                    e.line_seqno = e.line_seqno.wrapping_sub(self.seq_base);
+                    e.seqno = e.seqno.wrapping_sub(self.seq_base);
+                    self.events.pop_front();
+                    return Ok(Some(e));
+                }
             }
-            _ => Ok(None),
         }
+        // Caught up with the clock: from here on nothing is skipped.
+        self.clock.polled();
+        Ok(None)
     }
 
     fn finished(&self) -> bool {
         self.events.is_empty()
+    }
+
+    fn report(&self, health: &mut shm_types::Health) {
+        if self.replay {
+            self.clock.report(health);
+        }
     }
 }
 
@@ -429,7 +447,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn scripted_events_come_at_their_time_or_restamped() {
+    fn scripted_events_come_at_their_time_or_on_the_replay_clock() {
         let mut s = ScriptedEdges::from_edges([(100, EdgeKind::Rising), (250, EdgeKind::Falling)]);
         assert_eq!(s.next_due_ns(), Some(100));
         assert_eq!(s.next_edge(99, 0), Ok(None));
@@ -442,21 +460,22 @@ mod tests {
         assert_eq!(s.next_edge(300, 0).unwrap().unwrap().line_seqno, 2);
         assert!(s.finished());
 
+        // The recording's t0 (40) at the live t0 (10 000).
         let mut r = ScriptedEdges::from_edges([(100, EdgeKind::Rising), (250, EdgeKind::Falling)])
-            .restamped();
-        assert_eq!(r.next_due_ns(), Some(0));
-        assert_eq!(
-            r.next_edge(10_000, 0).unwrap().unwrap().timestamp_ns,
-            10_000
-        );
-        assert_eq!(r.next_due_ns(), Some(10_150));
-
-        // With the recorded start 40 ns before the first edge.
-        let mut o = ScriptedEdges::from_edges([(100, EdgeKind::Rising)])
             .with_origin(60)
-            .restamped();
-        assert_eq!(o.request(1_000), 1_000);
-        assert_eq!(o.next_due_ns(), Some(1_040));
+            .with_clock(ReplayClock::new(40, true, 10_000, true));
+        assert_eq!(
+            r.next_due_ns(),
+            Some(10_020),
+            "first poll at the recorded start"
+        );
+        assert_eq!(r.request(10_020), 10_020);
+        assert_eq!(r.next_due_ns(), Some(10_060));
+        assert_eq!(
+            r.next_edge(10_060, 0).unwrap().unwrap().timestamp_ns,
+            10_060
+        );
+        assert_eq!(r.next_due_ns(), Some(10_210));
         let mut p = ScriptedEdges::from_edges([(100, EdgeKind::Rising)]).with_origin(60);
         assert_eq!(
             p.next_due_ns(),
@@ -464,6 +483,14 @@ mod tests {
             "first poll at the recorded start"
         );
         assert_eq!(p.request(5_000), 60);
+
+        // Joined 1 s late: the old edges are skipped, the rest numbered on from them.
+        let ms = 1_000_000;
+        let mut j = ScriptedEdges::from_edges((0..20).map(|k| (k * 100 * ms, EdgeKind::Rising)))
+            .with_clock(ReplayClock::new(0, true, 0, true));
+        let e = j.next_edge(1_050 * ms, 0).unwrap().unwrap();
+        assert_eq!((e.timestamp_ns, e.line_seqno), (900 * ms, 1));
+        assert_eq!(j.clock().skipped_before_start(), 9);
     }
 
     #[test]

@@ -19,9 +19,11 @@ use std::path::PathBuf;
 
 use serde::Deserialize;
 
-use agriloc_producer_runtime::capture::{CaptureHeader, CaptureSensor};
+use agriloc_producer_runtime::capture::{CaptureError, CaptureHeader, CaptureSensor, KEY_T0};
 use agriloc_producer_runtime::producer::publish;
+use agriloc_producer_runtime::replay_clock::live_t0_ns;
 use agriloc_producer_runtime::{ProducerArgs, SimContext};
+use shm_types::clock::monotonic_ns;
 use shm_types::{Backend, Role};
 
 use crate::counter::{CounterConfig, EdgeCounter};
@@ -225,11 +227,12 @@ impl OdomSettings {
         r: &Resolved,
         backend: &str,
         line: &str,
+        t0_ns: u64,
     ) -> Result<OdomSource<E>, String> {
         match &self.capture {
             None => Ok(src),
             Some(path) => {
-                let c = EdgeCapture::create(path, r.header(backend, line))
+                let c = EdgeCapture::create(path, r.header(backend, line).with(KEY_T0, t0_ns))
                     .map_err(|e| format!("cannot create capture {}: {e}", path.display()))?;
                 Ok(src.with_capture(c))
             }
@@ -262,11 +265,12 @@ pub fn sim_source(
         },
     )?;
     let src = OdomSource::new(hall, r.counter(), Backend::Sim, debounce, "sim Hall sensor");
-    settings.attach_capture(src, &r, "sim", "sim")
+    settings.attach_capture(src, &r, "sim", "sim", ctx.t0_ns)
 }
 
 /// The Hall sensor on a real GPIO line; a one-line error if the chip or line is absent.
-pub fn hw_source(settings: &OdomSettings) -> Result<OdomSource<GpioCdevEdges>, String> {
+/// `t0_ns` is the pipeline's scenario time 0, recorded in a capture's header.
+pub fn hw_source(settings: &OdomSettings, t0_ns: u64) -> Result<OdomSource<GpioCdevEdges>, String> {
     let line = settings
         .line
         .clone()
@@ -292,22 +296,28 @@ pub fn hw_source(settings: &OdomSettings) -> Result<OdomSource<GpioCdevEdges>, S
         r.kernel_debounce_us,
         describe.clone(),
     );
-    settings.attach_capture(src, &r, "hw", &describe)
+    settings.attach_capture(src, &r, "hw", &describe, t0_ns)
 }
 
-/// A capture played through the same counter.
-pub fn replay_source(settings: &OdomSettings) -> Result<OdomSource<ScriptedEdges>, String> {
+/// A capture played through the same counter, on the shared replay clock (the recording's t0
+/// at `pipeline_t0_ns`). The header must say which edges it holds (`edges=`): counting a
+/// rising-only capture as both edges would halve the distance.
+pub fn replay_source(
+    settings: &OdomSettings,
+    pipeline_t0_ns: Option<u64>,
+) -> Result<OdomSource<ScriptedEdges>, String> {
     let path = settings
         .file
         .as_ref()
         .ok_or("backend=replay needs file=<capture>")?;
     let cap = load_capture(path)?;
     let h = &cap.header;
-    let recorded = match h.keys.get("edges") {
-        Some(v) => EdgeMode::parse(v)
-            .ok_or_else(|| format!("capture header: edges={v} is not rising or both"))?,
-        None => EdgeMode::default(),
-    };
+    let edges: String = h.require("edges", "to count the distance (rising | both)")?;
+    let recorded = EdgeMode::parse(&edges).ok_or_else(|| CaptureError::Invalid {
+        file: h.file.clone(),
+        key: "edges".into(),
+        message: format!("{edges} is not rising or both"),
+    })?;
     if let Some(e) = settings.edges
         && e != recorded
     {
@@ -329,7 +339,8 @@ pub fn replay_source(settings: &OdomSettings) -> Result<OdomSource<ScriptedEdges
         recorded,
         kernel_debounce_us,
     )?;
-    let edges = scripted_from(&cap, settings.restamp)?;
+    let edges = scripted_from(&cap, settings.restamp, live_t0_ns(pipeline_t0_ns))?;
+    let t0_live = edges.clock().t0_live_ns();
     let describe = format!("replay {}", path.display());
     let src = OdomSource::new(
         edges,
@@ -338,8 +349,8 @@ pub fn replay_source(settings: &OdomSettings) -> Result<OdomSource<ScriptedEdges
         kernel_debounce_us,
         describe.clone(),
     )
-    .with_bad_records(cap.bad_records);
-    settings.attach_capture(src, &r, "replay", &describe)
+    .with_bad_records(cap.bad_records, cap.truncated_lines);
+    settings.attach_capture(src, &r, "replay", &describe, t0_live)
 }
 
 /// The `agriloc producer odom` role.
@@ -349,7 +360,8 @@ pub fn run(args: &ProducerArgs) -> Result<(), String> {
     let err = |e: String| format!("odometer: {e}");
     match settings.backend {
         BackendKind::Hw => {
-            let mut src = hw_source(&settings).map_err(err)?;
+            let t0 = args.t0_ns.unwrap_or_else(monotonic_ns);
+            let mut src = hw_source(&settings, t0).map_err(err)?;
             publish(args, Role::Odom, spec, Backend::Hw, &mut src)
         }
         BackendKind::Sim => {
@@ -358,7 +370,7 @@ pub fn run(args: &ProducerArgs) -> Result<(), String> {
             publish(args, Role::Odom, spec, Backend::Sim, &mut src)
         }
         BackendKind::Replay => {
-            let mut src = replay_source(&settings).map_err(err)?;
+            let mut src = replay_source(&settings, args.t0_ns).map_err(err)?;
             publish(args, Role::Odom, spec, Backend::Replay, &mut src)
         }
     }
@@ -440,22 +452,28 @@ mod tests {
         let e = settings::from_pairs::<OdomSettings>(&["magnets=8".into()]).unwrap_err();
         assert_eq!(e.field.as_deref(), Some("magnets"));
 
-        let Err(e) = hw_source(&OdomSettings {
-            backend: BackendKind::Hw,
-            ..OdomSettings::default()
-        }) else {
+        let Err(e) = hw_source(
+            &OdomSettings {
+                backend: BackendKind::Hw,
+                ..OdomSettings::default()
+            },
+            0,
+        ) else {
             panic!()
         };
         assert!(e.contains("needs line="), "{e}");
-        let Err(e) = hw_source(&OdomSettings {
-            line: Some(LineSelector::Offset(17)),
-            ..OdomSettings::default()
-        }) else {
+        let Err(e) = hw_source(
+            &OdomSettings {
+                line: Some(LineSelector::Offset(17)),
+                ..OdomSettings::default()
+            },
+            0,
+        ) else {
             panic!()
         };
         assert!(e.contains("magnets_per_turn is required"), "{e}");
         // This machine has no GPIO chip: a one-line error naming it.
-        let Err(e) = hw_source(&s) else {
+        let Err(e) = hw_source(&s, 0) else {
             panic!("a GPIO chip answered")
         };
         assert!(
@@ -626,14 +644,17 @@ mod tests {
         }
 
         for restamp in [false, true] {
-            let mut r = replay_source(&OdomSettings {
-                backend: BackendKind::Replay,
-                file: Some(path.clone()),
-                restamp,
-                ..OdomSettings::default()
-            })
-            .unwrap();
             let shift: u64 = if restamp { 1_000_000_000_000 } else { 0 };
+            let mut r = replay_source(
+                &OdomSettings {
+                    backend: BackendKind::Replay,
+                    file: Some(path.clone()),
+                    restamp,
+                    ..OdomSettings::default()
+                },
+                Some(T0 + shift),
+            )
+            .unwrap();
             let played = drive(&mut r, T0 + 123 + shift, c.monotonic_ns(25.0) + shift);
             assert_eq!(played.len(), live.len(), "restamp {restamp}");
             for (a, b) in live.iter().zip(&played) {
@@ -703,12 +724,15 @@ mod tests {
         // 150 → 250, 350; 450 → 550, 650, 750, 850. (The script ends with its last event.)
         assert_eq!(hb, 2 + 4);
 
-        let mut rs = replay_source(&OdomSettings {
-            backend: BackendKind::Replay,
-            file: Some(path.clone()),
-            restamp: false,
-            ..OdomSettings::default()
-        })
+        let mut rs = replay_source(
+            &OdomSettings {
+                backend: BackendKind::Replay,
+                file: Some(path.clone()),
+                restamp: false,
+                ..OdomSettings::default()
+            },
+            None,
+        )
         .unwrap();
         let played = drive(&mut rs, T0, T0 + 2_000 * MS);
         assert_eq!(played.len(), live.len());
@@ -717,6 +741,39 @@ mod tests {
             b.header.backend = Backend::Hw as u8;
             assert_eq!(*a, b);
         }
+        let _ = std::fs::remove_file(&path);
+    }
+
+    #[test]
+    fn a_capture_that_does_not_say_which_edges_it_holds_is_refused_naming_the_key() {
+        let path = temp("noedges");
+        std::fs::write(
+            &path,
+            "# agriloc-capture v1 odometer magnets_per_turn=4 wheel_circumference_m=1\n5 rising\n9 rising\n",
+        )
+        .unwrap();
+        let s = OdomSettings {
+            backend: BackendKind::Replay,
+            file: Some(path.clone()),
+            ..OdomSettings::default()
+        };
+        let Err(e) = replay_source(&s, None) else {
+            panic!("a capture without edges= was counted")
+        };
+        assert!(
+            e.contains("lacks edges=..., needed to count the distance"),
+            "{e}"
+        );
+        // With the key, and a power-cut last line: played, the cut line counted.
+        std::fs::write(
+            &path,
+            "# agriloc-capture v1 odometer edges=rising magnets_per_turn=4 wheel_circumference_m=1\n5 rising\n9 ris",
+        )
+        .unwrap();
+        let src = replay_source(&s, None).unwrap();
+        let mut h = <shm_types::Health as shm_types::Message>::zeroed();
+        src.report(&mut h);
+        assert_eq!(h.counter("replay_truncated_lines"), Some(1));
         let _ = std::fs::remove_file(&path);
     }
 }

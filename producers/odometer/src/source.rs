@@ -9,14 +9,12 @@
 //! kernel applied), `sw_debounce_us`, `heartbeat_ms`, `t_start_ns` (when the line was
 //! requested), plus informative `backend` and `line`.
 
-use std::io::Write;
 use std::path::Path;
-use std::sync::{Arc, Mutex};
 
 use agriloc_producer_runtime::capture::{
-    CaptureEvent, CaptureHeader, CaptureSensor, CaptureWriter, parse_capture,
+    CaptureError, CaptureEvent, CaptureHeader, CaptureSensor, CaptureWriter, read_capture,
 };
-use agriloc_producer_runtime::{SensorSource, SourceError};
+use agriloc_producer_runtime::{ReplayClock, SensorSource, SourceError};
 use shm_types::{Backend, Health, WheelOdom};
 
 use crate::counter::EdgeCounter;
@@ -32,38 +30,19 @@ const MAX_EVENTS_PER_POLL: usize = 256;
 /// After this many failed waits in a row the line is considered gone.
 const MAX_CONSECUTIVE_ERRORS: u32 = 50;
 
-/// A file shared between the capture writer and the comment lines written around it.
-struct SharedFile(Arc<Mutex<std::fs::File>>);
-
-impl Write for SharedFile {
-    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
-        self.0
-            .lock()
-            .map_err(|_| std::io::Error::other("capture file lock poisoned"))?
-            .write(buf)
-    }
-    fn flush(&mut self) -> std::io::Result<()> {
-        self.0
-            .lock()
-            .map_err(|_| std::io::Error::other("capture file lock poisoned"))?
-            .flush()
-    }
-}
-
-/// Writes an odometer capture: edges through the shared [`CaptureWriter`], gap comments
-/// directly (after flushing it, so the order is kept). The file is created at once (a bad path
-/// fails at start-up); the header is written when the line is requested, with its start time.
+/// Writes an odometer capture: edges and gap lines through the shared [`CaptureWriter`]. The
+/// file is created at once (a bad path fails at start-up); the header is written when the line
+/// is requested, with its start time.
 pub struct EdgeCapture {
-    file: Arc<Mutex<std::fs::File>>,
+    file: Option<std::fs::File>,
     header: CaptureHeader,
     writer: Option<CaptureWriter>,
 }
 
 impl EdgeCapture {
     pub fn create(path: &Path, header: CaptureHeader) -> std::io::Result<Self> {
-        let file = Arc::new(Mutex::new(std::fs::File::create(path)?));
         Ok(Self {
-            file,
+            file: Some(std::fs::File::create(path)?),
             header,
             writer: None,
         })
@@ -71,12 +50,9 @@ impl EdgeCapture {
 
     /// Writes the header with the time the line was requested.
     pub fn begin(&mut self, t_start_ns: u64) -> std::io::Result<()> {
-        if self.writer.is_none() {
+        if let Some(file) = self.file.take() {
             let header = self.header.clone().with("t_start_ns", t_start_ns);
-            self.writer = Some(CaptureWriter::new(
-                Box::new(SharedFile(self.file.clone())),
-                &header,
-            )?);
+            self.writer = Some(CaptureWriter::new(Box::new(file), &header)?);
         }
         Ok(())
     }
@@ -92,12 +68,7 @@ impl EdgeCapture {
     }
 
     pub fn missed(&mut self, n: u32) -> std::io::Result<()> {
-        self.writer()?.flush()?;
-        let mut f = self
-            .file
-            .lock()
-            .map_err(|_| std::io::Error::other("capture file lock poisoned"))?;
-        writeln!(f, "# missed {n}")
+        self.writer()?.missed(n)
     }
 
     pub fn flush(&mut self) -> std::io::Result<()> {
@@ -115,42 +86,18 @@ pub struct LoadedCapture {
     pub events: Vec<EdgeEvent>,
     /// Lines that were not an edge (skipped).
     pub bad_records: u64,
+    /// A last line cut off by power loss (skipped).
+    pub truncated_lines: u64,
 }
 
-/// Reads an odometer capture.
-pub fn load_capture(path: &Path) -> Result<LoadedCapture, String> {
-    let name = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|e| format!("{name}: cannot read: {e}"))?;
-    let (header, records) = parse_capture(&name, text.as_bytes()).map_err(|e| e.to_string())?;
-    if header.sensor != CaptureSensor::Odometer {
-        return Err(format!(
-            "{name}: a {} capture, not odometer",
-            header.sensor.name()
-        ));
-    }
-    // `# missed n` comments, by the index of the record they precede (same line rules as
-    // parse_capture: the first line is the header, blank and `#` lines are not records).
-    let mut missed_before = vec![0u32; records.len() + 1];
-    let mut idx = 0usize;
-    for line in text.lines().skip(1) {
-        let l = line.trim();
-        if let Some(n) = l.strip_prefix("# missed ") {
-            let n: u32 = n
-                .trim()
-                .parse()
-                .map_err(|_| format!("{name}: bad gap comment {l:?}"))?;
-            if let Some(m) = missed_before.get_mut(idx) {
-                *m = m.saturating_add(n);
-            }
-        } else if !l.is_empty() && !l.starts_with('#') {
-            idx += 1;
-        }
-    }
-    let mut events = Vec::with_capacity(records.len());
+/// Reads an odometer capture; `# missed <n>` lines advance the sequence numbers.
+pub fn load_capture(path: &Path) -> Result<LoadedCapture, CaptureError> {
+    let cap = read_capture(path)?;
+    cap.header.expect_sensor(CaptureSensor::Odometer)?;
+    let mut events = Vec::with_capacity(cap.records.len());
     let mut seq = 0u32;
     let mut bad = 0;
-    for (i, r) in records.iter().enumerate() {
-        seq = seq.wrapping_add(missed_before[i]);
+    for r in &cap.records {
         match r.event {
             CaptureEvent::Edge { rising } => {
                 seq = seq.wrapping_add(1);
@@ -165,13 +112,15 @@ pub fn load_capture(path: &Path) -> Result<LoadedCapture, String> {
                     seqno: seq,
                 });
             }
+            CaptureEvent::Missed(n) => seq = seq.wrapping_add(n),
             CaptureEvent::Bytes(_) => bad += 1,
         }
     }
     Ok(LoadedCapture {
-        header,
+        header: cap.header,
         events,
         bad_records: bad,
+        truncated_lines: cap.truncated_lines,
     })
 }
 
@@ -197,6 +146,7 @@ pub struct OdomSource<E: EdgeEventSource> {
     describe: String,
     kernel_debounce_us: u32,
     bad_records: u64,
+    truncated_lines: u64,
 }
 
 impl<E: EdgeEventSource> OdomSource<E> {
@@ -219,6 +169,7 @@ impl<E: EdgeEventSource> OdomSource<E> {
             describe: describe.into(),
             kernel_debounce_us,
             bad_records: 0,
+            truncated_lines: 0,
         }
     }
 
@@ -227,8 +178,10 @@ impl<E: EdgeEventSource> OdomSource<E> {
         self
     }
 
-    pub fn with_bad_records(mut self, n: u64) -> Self {
+    /// What a replay's load skipped: lines that were not edges, a cut-off last line.
+    pub fn with_bad_records(mut self, n: u64, truncated_lines: u64) -> Self {
         self.bad_records = n;
+        self.truncated_lines = truncated_lines;
         self
     }
 
@@ -375,6 +328,7 @@ impl<E: EdgeEventSource> SensorSource for OdomSource<E> {
             ("capture_lines", self.counters.capture_lines as i64),
             ("capture_errors", self.counters.capture_errors as i64),
             ("replay_bad_records", self.bad_records as i64),
+            ("replay_truncated_lines", self.truncated_lines as i64),
             ("kernel_debounce_us", self.kernel_debounce_us as i64),
             (
                 "sw_debounce_us",
@@ -411,11 +365,20 @@ impl<E: EdgeEventSource> SensorSource for OdomSource<E> {
     }
 }
 
-/// The replay's edge source from a loaded capture.
-pub fn scripted_from(cap: &LoadedCapture, restamp: bool) -> Result<ScriptedEdges, String> {
-    let mut s = ScriptedEdges::new(cap.events.iter().copied());
-    if let Some(t) = cap.header.get::<u64>("t_start_ns")? {
+/// The replay's edge source from a loaded capture, on the shared replay clock (the recording's
+/// t0 at `live_t0_ns`; with `restamp = false` at the recorded times).
+pub fn scripted_from(
+    cap: &LoadedCapture,
+    restamp: bool,
+    live_t0_ns: u64,
+) -> Result<ScriptedEdges, CaptureError> {
+    let origin = cap.header.get::<u64>("t_start_ns")?;
+    let first = origin.or_else(|| cap.events.first().map(|e| e.timestamp_ns));
+    let (t0_rec, in_header) = cap.header.recorded_t0(first)?;
+    let mut s = ScriptedEdges::new(cap.events.iter().copied())
+        .with_clock(ReplayClock::new(t0_rec, in_header, live_t0_ns, restamp));
+    if let Some(t) = origin {
         s = s.with_origin(t);
     }
-    Ok(if restamp { s.restamped() } else { s })
+    Ok(s)
 }

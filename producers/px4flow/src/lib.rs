@@ -27,10 +27,10 @@ use std::path::PathBuf;
 
 use serde::Deserialize;
 
-use agriloc_producer_runtime::capture::{CaptureHeader, CaptureSensor, CaptureWriter};
+use agriloc_producer_runtime::capture::{CaptureHeader, CaptureSensor, CaptureWriter, KEY_T0};
 use agriloc_producer_runtime::producer::publish;
 use agriloc_producer_runtime::{ProducerArgs, SimContext};
-use shm_types::clock::{Clock, MonotonicClock};
+use shm_types::clock::{Clock, MonotonicClock, monotonic_ns};
 use shm_types::{Backend, Role};
 
 use crate::driver::{Config, Px4Flow};
@@ -235,8 +235,9 @@ impl FlowSettings {
         (decoder, FrameCheck::new(r.focal_length_px))
     }
 
-    fn capture_header(&self, r: &Resolved, backend: BackendKind) -> CaptureHeader {
+    fn capture_header(&self, r: &Resolved, backend: BackendKind, t0_ns: u64) -> CaptureHeader {
         CaptureHeader::new(CaptureSensor::Px4flow)
+            .with(KEY_T0, t0_ns)
             .with("backend", format!("{backend:?}").to_lowercase())
             .with("address", format!("{:#04x}", self.address))
             .with("register", "0x16")
@@ -254,11 +255,12 @@ impl FlowSettings {
         src: FlowSource<In>,
         r: &Resolved,
         backend: BackendKind,
+        t0_ns: u64,
     ) -> Result<FlowSource<In>, String> {
         match &self.capture {
             None => Ok(src),
             Some(path) => {
-                let w = CaptureWriter::create(path, &self.capture_header(r, backend))
+                let w = CaptureWriter::create(path, &self.capture_header(r, backend, t0_ns))
                     .map_err(|e| format!("cannot create capture {}: {e}", path.display()))?;
                 Ok(src.with_capture(w))
             }
@@ -302,12 +304,13 @@ pub fn sim_source<C: Clock>(
     );
     let (decoder, check) = FlowSettings::decoder(&r);
     let src = FlowSource::new(input, decoder, check, Backend::Sim, describe);
-    settings.attach_capture(src, &r, BackendKind::Sim)
+    settings.attach_capture(src, &r, BackendKind::Sim, ctx.t0_ns)
 }
 
 /// The PX4Flow on a real bus. Probes it with one read (which also discards the window
 /// accumulated since power-on); fails with a one-line error if the bus or device is absent.
-pub fn hw_source(settings: &FlowSettings) -> Result<BusFlowSource<I2cdev>, String> {
+/// `t0_ns` is the pipeline's scenario time 0, recorded in a capture's header.
+pub fn hw_source(settings: &FlowSettings, t0_ns: u64) -> Result<BusFlowSource<I2cdev>, String> {
     let r = settings.resolve(FlowSettings::hw_defaults())?;
     let path = hw::bus_path(&settings.bus).display().to_string();
     let bus = hw::open_bus(&settings.bus)?;
@@ -327,17 +330,22 @@ pub fn hw_source(settings: &FlowSettings) -> Result<BusFlowSource<I2cdev>, Strin
     let input = I2cInput::new(driver, Pacer::new(period_ns, None), describe.clone());
     let (decoder, check) = FlowSettings::decoder(&r);
     let src = FlowSource::new(input, decoder, check, Backend::Hw, describe);
-    settings.attach_capture(src, &r, BackendKind::Hw)
+    settings.attach_capture(src, &r, BackendKind::Hw, t0_ns)
 }
 
-/// A capture played through the same checks and decoder. Header values interpret the bytes
-/// unless the settings give them explicitly.
-pub fn replay_source(settings: &FlowSettings) -> Result<FlowSource<ReplayInput>, String> {
+/// A capture played through the same checks and decoder, on the shared replay clock (the
+/// recording's t0 at `pipeline_t0_ns`). Header values interpret the bytes unless the settings
+/// give them explicitly.
+pub fn replay_source(
+    settings: &FlowSettings,
+    pipeline_t0_ns: Option<u64>,
+) -> Result<FlowSource<ReplayInput>, String> {
     let path = settings
         .file
         .as_ref()
         .ok_or("backend=replay needs file=<capture>")?;
-    let (input, header) = ReplayInput::load(path, settings.restamp)?;
+    let (input, header) = ReplayInput::load(path, settings.restamp, pipeline_t0_ns)?;
+    let live_t0 = input.clock().t0_live_ns();
     let hw = FlowSettings::hw_defaults();
     let get = |k: &str, d: f64| header.get::<f64>(k).map(|v| v.unwrap_or(d));
     let r = settings.resolve(Resolved {
@@ -354,7 +362,7 @@ pub fn replay_source(settings: &FlowSettings) -> Result<FlowSource<ReplayInput>,
     let (decoder, check) = FlowSettings::decoder(&r);
     let describe = format!("px4flow replay {}", path.display());
     let src = FlowSource::new(input, decoder, check, Backend::Replay, describe);
-    settings.attach_capture(src, &r, BackendKind::Replay)
+    settings.attach_capture(src, &r, BackendKind::Replay, live_t0)
 }
 
 /// The `agriloc producer flow` role.
@@ -364,7 +372,8 @@ pub fn run(args: &ProducerArgs) -> Result<(), String> {
     let err = |e: String| format!("px4flow: {e}");
     match settings.backend {
         BackendKind::Hw => {
-            let mut src = hw_source(&settings).map_err(err)?;
+            let t0 = args.t0_ns.unwrap_or_else(monotonic_ns);
+            let mut src = hw_source(&settings, t0).map_err(err)?;
             publish(args, Role::Flow, spec, Backend::Hw, &mut src)
         }
         BackendKind::Sim => {
@@ -373,7 +382,7 @@ pub fn run(args: &ProducerArgs) -> Result<(), String> {
             publish(args, Role::Flow, spec, Backend::Sim, &mut src)
         }
         BackendKind::Replay => {
-            let mut src = replay_source(&settings).map_err(err)?;
+            let mut src = replay_source(&settings, args.t0_ns).map_err(err)?;
             publish(args, Role::Flow, spec, Backend::Replay, &mut src)
         }
     }
@@ -475,7 +484,7 @@ mod tests {
             bus: "/dev/i2c-77".into(),
             ..FlowSettings::default()
         };
-        let Err(e) = hw_source(&s) else {
+        let Err(e) = hw_source(&s, 0) else {
             panic!("opened a bus that does not exist")
         };
         assert!(e.contains("/dev/i2c-77 does not exist"), "{e}");
@@ -533,7 +542,7 @@ mod tests {
             restamp: false,
             ..FlowSettings::default()
         };
-        let mut rsrc = replay_source(&replay).unwrap();
+        let mut rsrc = replay_source(&replay, None).unwrap();
         let clock = VirtualClock::new(0);
         let played = drive(&mut rsrc, &clock, u64::MAX);
         assert!(rsrc.finished());
@@ -545,13 +554,16 @@ mod tests {
             assert_eq!(*a, b);
         }
         // Re-stamped onto a later clock: same spacing, shifted times.
-        let mut rsrc = replay_source(&FlowSettings {
-            restamp: true,
-            ..replay
-        })
+        let start = 900_000_000_000;
+        let mut rsrc = replay_source(
+            &FlowSettings {
+                restamp: true,
+                ..replay
+            },
+            Some(start),
+        )
         .unwrap();
         let mut shifted = Vec::new();
-        let start = 900_000_000_000;
         rsrc.poll(start, &mut |s| shifted.push(s)).unwrap();
         let rest = drive(&mut rsrc, &VirtualClock::new(0), u64::MAX);
         shifted.extend(rest);
@@ -608,7 +620,7 @@ mod tests {
             file: Some(path.clone()),
             ..FlowSettings::default()
         };
-        let src = replay_source(&s).unwrap();
+        let src = replay_source(&s, None).unwrap();
         assert_eq!(src.input().bad_records, 2);
         assert_eq!(
             src.decoder_config().read_period_us,
@@ -616,7 +628,9 @@ mod tests {
             "rate from the header"
         );
         std::fs::write(&path, "# agriloc-capture v1 odometer\n1 rising\n").unwrap();
-        let Err(e) = replay_source(&s) else { panic!() };
+        let Err(e) = replay_source(&s, None) else {
+            panic!()
+        };
         assert!(e.contains("odometer capture"), "{e}");
         let _ = std::fs::remove_file(&path);
     }

@@ -10,10 +10,11 @@ use std::path::Path;
 use embedded_hal::i2c::I2c;
 
 use agriloc_producer_runtime::SensorSource;
-use agriloc_producer_runtime::SourceError;
 use agriloc_producer_runtime::capture::{
-    CaptureEvent, CaptureHeader, CaptureSensor, CaptureWriter, read_capture,
+    CaptureError, CaptureEvent, CaptureHeader, CaptureSensor, CaptureWriter, read_capture,
 };
+use agriloc_producer_runtime::replay_clock::live_t0_ns;
+use agriloc_producer_runtime::{Due, ReplayClock, SourceError};
 use shm_types::{Backend, FlowSample, Health};
 
 use crate::driver::Px4Flow;
@@ -160,15 +161,15 @@ impl<I2C: I2c> FrameInput for I2cInput<I2C> {
     }
 }
 
-/// Frames played back from an `agriloc-capture v1` file.
+/// Frames played back from an `agriloc-capture v1` file, on the shared replay clock.
 pub struct ReplayInput {
     records: Vec<(u64, RawFrame)>,
     next: usize,
-    /// Added to recorded times (set at the first poll).
-    shift_ns: Option<i128>,
-    restamp: bool,
+    clock: ReplayClock,
     /// Lines that were not a 28-byte integral frame (skipped).
     pub bad_records: u64,
+    /// A last line cut off by power loss (skipped).
+    pub truncated_lines: u64,
     /// Lines whose time went backwards (an edited or concatenated capture): skipped, so that
     /// `t_meas` never goes backwards downstream.
     pub out_of_order: u64,
@@ -176,19 +177,19 @@ pub struct ReplayInput {
 }
 
 impl ReplayInput {
-    /// Loads a capture; returns it with its header.
-    pub fn load(path: &Path, restamp: bool) -> Result<(Self, CaptureHeader), String> {
-        let (header, records) = read_capture(path).map_err(|e| e.to_string())?;
-        if header.sensor != CaptureSensor::Px4flow {
-            return Err(format!(
-                "{}: a {} capture, not px4flow",
-                path.display(),
-                header.sensor.name()
-            ));
-        }
-        let mut frames = Vec::with_capacity(records.len());
+    /// Loads a capture (parsed before `t0`); returns it with its header. The recording's t0
+    /// plays at `live_t0_ns` (the pipeline's, else shortly after the parse), or with
+    /// `restamp = false` every frame at its recorded time.
+    pub fn load(
+        path: &Path,
+        restamp: bool,
+        pipeline_t0_ns: Option<u64>,
+    ) -> Result<(Self, CaptureHeader), CaptureError> {
+        let cap = read_capture(path)?;
+        cap.header.expect_sensor(CaptureSensor::Px4flow)?;
+        let mut frames = Vec::with_capacity(cap.records.len());
         let mut bad = 0;
-        for r in records {
+        for r in cap.records {
             match r.event {
                 CaptureEvent::Bytes(b) if b.len() == INTEGRAL_FRAME_SIZE => {
                     let mut raw = [0u8; INTEGRAL_FRAME_SIZE];
@@ -198,33 +199,39 @@ impl ReplayInput {
                 _ => bad += 1,
             }
         }
-        Ok((Self::from_records(frames, restamp, bad), header))
+        let (t0_rec, in_header) = cap.header.recorded_t0(frames.first().map(|f| f.0))?;
+        let clock = ReplayClock::new(t0_rec, in_header, live_t0_ns(pipeline_t0_ns), restamp);
+        let mut input = Self::from_records(frames, clock, bad);
+        input.truncated_lines = cap.truncated_lines;
+        Ok((input, cap.header))
     }
 
-    pub fn from_records(records: Vec<(u64, RawFrame)>, restamp: bool, bad_records: u64) -> Self {
+    pub fn from_records(
+        records: Vec<(u64, RawFrame)>,
+        clock: ReplayClock,
+        bad_records: u64,
+    ) -> Self {
         Self {
             records,
             next: 0,
-            shift_ns: None,
-            restamp,
+            clock,
             bad_records,
+            truncated_lines: 0,
             out_of_order: 0,
             last_t_rec: None,
         }
     }
 
-    fn due_of(&self, i: usize) -> u64 {
-        let t = self.records.get(i).map_or(u64::MAX, |r| r.0);
-        match self.shift_ns {
-            Some(s) => (t as i128 + s).clamp(0, u64::MAX as i128) as u64,
-            None => 0,
-        }
+    pub fn clock(&self) -> &ReplayClock {
+        &self.clock
     }
 }
 
 impl FrameInput for ReplayInput {
     fn next_due_ns(&self) -> u64 {
-        self.due_of(self.next)
+        self.records
+            .get(self.next)
+            .map_or(u64::MAX, |r| self.clock.live_ns(r.0))
     }
 
     fn read(
@@ -232,19 +239,15 @@ impl FrameInput for ReplayInput {
         now_ns: u64,
         frame: &mut dyn FnMut(u64, &RawFrame),
     ) -> Result<(), SourceError> {
-        if self.shift_ns.is_none() {
-            let first = self.records.first().map_or(now_ns, |r| r.0);
-            // Re-stamp onto the live clock keeping the recorded spacing, or keep the recorded
-            // times (offline analysis).
-            self.shift_ns = Some(if self.restamp {
-                now_ns as i128 - first as i128
-            } else {
-                0
-            });
-        }
-        while self.next < self.records.len() && self.due_of(self.next) <= now_ns {
-            let t = self.due_of(self.next);
-            let (t_rec, raw) = self.records[self.next];
+        while let Some(&(t_rec, raw)) = self.records.get(self.next) {
+            let t = match self.clock.due(t_rec, now_ns) {
+                Due::Later => break,
+                Due::Skip => {
+                    self.next += 1;
+                    continue;
+                }
+                Due::Now(t) => t,
+            };
             self.next += 1;
             if self.last_t_rec.is_some_and(|last| t_rec < last) {
                 self.out_of_order += 1;
@@ -253,6 +256,7 @@ impl FrameInput for ReplayInput {
             self.last_t_rec = Some(t_rec);
             frame(t, &raw);
         }
+        self.clock.polled();
         Ok(())
     }
 
@@ -262,7 +266,9 @@ impl FrameInput for ReplayInput {
             (self.records.len() - self.next) as i64,
         );
         health.set_counter("replay_bad_records", self.bad_records as i64);
+        health.set_counter("replay_truncated_lines", self.truncated_lines as i64);
         health.set_counter("replay_out_of_order", self.out_of_order as i64);
+        self.clock.report(health);
     }
 
     fn finished(&self) -> bool {
@@ -496,7 +502,7 @@ mod tests {
             sonar_max_age_us: 500_000,
         });
         FlowSource::new(
-            ReplayInput::from_records(records, false, 0),
+            ReplayInput::from_records(records, ReplayClock::new(0, true, 0, false), 0),
             decoder,
             FrameCheck::new(666.7),
             Backend::Replay,

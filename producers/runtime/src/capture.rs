@@ -21,15 +21,16 @@
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
-use std::io::{BufRead, BufReader, BufWriter, Write};
+use std::io::{BufWriter, Write};
 use std::path::Path;
 
-/// Sensors that use this format.
+/// Sensors that use this format (the GNSS capture holds serial reads in the same line shape).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum CaptureSensor {
     Px4flow,
     Hmc5883l,
     Odometer,
+    Gnss,
 }
 
 impl CaptureSensor {
@@ -38,6 +39,7 @@ impl CaptureSensor {
             Self::Px4flow => "px4flow",
             Self::Hmc5883l => "hmc5883l",
             Self::Odometer => "odometer",
+            Self::Gnss => "gnss",
         }
     }
     pub fn parse(s: &str) -> Option<Self> {
@@ -45,17 +47,30 @@ impl CaptureSensor {
             "px4flow" => Some(Self::Px4flow),
             "hmc5883l" => Some(Self::Hmc5883l),
             "odometer" => Some(Self::Odometer),
+            "gnss" => Some(Self::Gnss),
             _ => None,
         }
     }
 }
 
-/// The header line.
-#[derive(Debug, Clone, PartialEq)]
+/// The header key of the recording pipeline's scenario time 0 (CLOCK_MONOTONIC ns): what every
+/// replay maps onto the live pipeline's t0 ([`crate::replay_clock`]).
+pub const KEY_T0: &str = "t0_ns";
+
+/// The header line (equal when sensor and keys are: the file it came from is not part of it).
+#[derive(Debug, Clone)]
 pub struct CaptureHeader {
     pub sensor: CaptureSensor,
     /// `key=value` settings, sorted by key (deterministic output).
     pub keys: BTreeMap<String, String>,
+    /// The file it was read from (empty for a header being written); names it in errors.
+    pub file: String,
+}
+
+impl PartialEq for CaptureHeader {
+    fn eq(&self, other: &Self) -> bool {
+        self.sensor == other.sensor && self.keys == other.keys
+    }
 }
 
 impl CaptureHeader {
@@ -63,6 +78,7 @@ impl CaptureHeader {
         Self {
             sensor,
             keys: BTreeMap::new(),
+            file: String::new(),
         }
     }
     pub fn with(mut self, key: &str, value: impl ToString) -> Self {
@@ -70,14 +86,47 @@ impl CaptureHeader {
         self
     }
     /// A header value parsed as `T`; the error names the key.
-    pub fn get<T: core::str::FromStr>(&self, key: &str) -> Result<Option<T>, String> {
+    pub fn get<T: core::str::FromStr>(&self, key: &str) -> Result<Option<T>, CaptureError> {
         match self.keys.get(key) {
             None => Ok(None),
-            Some(v) => v
-                .parse::<T>()
-                .map(Some)
-                .map_err(|_| format!("capture header: {key}={v} is not a valid value")),
+            Some(v) => v.parse::<T>().map(Some).map_err(|_| CaptureError::BadKey {
+                file: self.file.clone(),
+                key: key.to_owned(),
+                value: v.clone(),
+            }),
         }
+    }
+    /// A value the replay cannot do without: its absence is an error naming the key and why.
+    pub fn require<T: core::str::FromStr>(
+        &self,
+        key: &'static str,
+        needed_for: &'static str,
+    ) -> Result<T, CaptureError> {
+        self.get(key)?.ok_or_else(|| CaptureError::MissingKey {
+            file: self.file.clone(),
+            key,
+            needed_for,
+        })
+    }
+    /// Refuses a capture of another sensor.
+    pub fn expect_sensor(&self, sensor: CaptureSensor) -> Result<(), CaptureError> {
+        if self.sensor == sensor {
+            Ok(())
+        } else {
+            Err(CaptureError::WrongSensor {
+                file: self.file.clone(),
+                expected: sensor.name(),
+                found: self.sensor.name(),
+            })
+        }
+    }
+    /// The recording's t0 (`t0_ns`) and `true`, or — a capture written before captures carried
+    /// it — the first record's time and `false`.
+    pub fn recorded_t0(&self, first_record_ns: Option<u64>) -> Result<(u64, bool), CaptureError> {
+        Ok(match self.get::<u64>(KEY_T0)? {
+            Some(t0) => (t0, true),
+            None => (first_record_ns.unwrap_or(0), false),
+        })
     }
 }
 
@@ -88,6 +137,8 @@ pub enum CaptureEvent {
     Bytes(Vec<u8>),
     /// A GPIO edge.
     Edge { rising: bool },
+    /// `# missed <n>`: the kernel dropped `n` edges before the next event (odometer).
+    Missed(u32),
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -98,21 +149,108 @@ pub struct CaptureRecord {
     pub reference: Option<f64>,
 }
 
-/// A capture could not be read; `line` is 1-based.
+/// A whole capture file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Capture {
+    pub header: CaptureHeader,
+    pub records: Vec<CaptureRecord>,
+    /// A last line without its newline (the writer was cut off: power loss): skipped, counted.
+    pub truncated_lines: u64,
+}
+
+/// A capture could not be read or does not hold what its replay needs.
 #[derive(Debug, Clone, PartialEq, Eq)]
-pub struct CaptureError {
-    pub file: String,
-    pub line: usize,
-    pub message: String,
+pub enum CaptureError {
+    /// The file cannot be read.
+    Io { file: String, message: String },
+    /// Line `line` (1-based) breaks the format.
+    Line {
+        file: String,
+        line: usize,
+        message: String,
+    },
+    /// A capture of another sensor.
+    WrongSensor {
+        file: String,
+        expected: &'static str,
+        found: &'static str,
+    },
+    /// The header lacks a key the replay needs.
+    MissingKey {
+        file: String,
+        key: &'static str,
+        needed_for: &'static str,
+    },
+    /// A header value that does not parse.
+    BadKey {
+        file: String,
+        key: String,
+        value: String,
+    },
+    /// A header value that parses but is not allowed.
+    Invalid {
+        file: String,
+        key: String,
+        message: String,
+    },
+    /// Nothing to play.
+    Empty { file: String },
+}
+
+impl CaptureError {
+    /// The line of a [`CaptureError::Line`], else 0.
+    pub fn line(&self) -> usize {
+        match self {
+            Self::Line { line, .. } => *line,
+            _ => 0,
+        }
+    }
 }
 
 impl core::fmt::Display for CaptureError {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
-        write!(f, "{}:{}: {}", self.file, self.line, self.message)
+        match self {
+            Self::Io { file, message } => write!(f, "{file}: {message}"),
+            Self::Line {
+                file,
+                line,
+                message,
+            } => write!(f, "{file}:{line}: {message}"),
+            Self::WrongSensor {
+                file,
+                expected,
+                found,
+            } => write!(f, "{file}: a {found} capture, not {expected}"),
+            Self::MissingKey {
+                file,
+                key,
+                needed_for,
+            } => write!(
+                f,
+                "{file}: the capture header lacks {key}=..., needed {needed_for}; add it to the first line"
+            ),
+            Self::BadKey { file, key, value } => {
+                write!(
+                    f,
+                    "{file}: capture header: {key}={value} is not a valid value"
+                )
+            }
+            Self::Invalid { file, key, message } => {
+                write!(f, "{file}: capture header: {key}: {message}")
+            }
+            Self::Empty { file } => write!(f, "{file}: the capture holds no records"),
+        }
     }
 }
 
 impl std::error::Error for CaptureError {}
+
+/// For the producers' one-line start-up errors.
+impl From<CaptureError> for String {
+    fn from(e: CaptureError) -> Self {
+        e.to_string()
+    }
+}
 
 /// Writes a capture. Lines are buffered; [`CaptureWriter::flush`] (or drop) writes them out.
 pub struct CaptureWriter {
@@ -165,6 +303,11 @@ impl CaptureWriter {
         self.finish(reference)
     }
 
+    /// `# missed <n>` before the next event.
+    pub fn missed(&mut self, n: u32) -> std::io::Result<()> {
+        writeln!(self.out, "{MISSED_PREFIX}{n}")
+    }
+
     fn finish(&mut self, reference: Option<f64>) -> std::io::Result<()> {
         if let Some(r) = reference {
             let _ = write!(self.line, " {r}");
@@ -178,32 +321,45 @@ impl CaptureWriter {
     }
 }
 
+const MISSED_PREFIX: &str = "# missed ";
+
 /// Reads a whole capture file.
-pub fn read_capture(path: &Path) -> Result<(CaptureHeader, Vec<CaptureRecord>), CaptureError> {
+pub fn read_capture(path: &Path) -> Result<Capture, CaptureError> {
     let file = path.display().to_string();
-    let f = std::fs::File::open(path).map_err(|e| CaptureError {
+    let data = std::fs::read(path).map_err(|e| CaptureError::Io {
         file: file.clone(),
-        line: 0,
-        message: format!("cannot open: {e}"),
+        message: format!("cannot read: {e}"),
     })?;
-    parse_capture(&file, BufReader::new(f))
+    parse_capture(&file, &data)
 }
 
-/// Parses a capture from any reader (`file` names it in errors).
-pub fn parse_capture(
-    file: &str,
-    input: impl BufRead,
-) -> Result<(CaptureHeader, Vec<CaptureRecord>), CaptureError> {
-    let err = |line: usize, message: String| CaptureError {
+/// Parses a capture (`file` names it in errors). A last line without its newline was cut off
+/// while being written (power loss): it is skipped and counted, not an error.
+pub fn parse_capture(file: &str, data: &[u8]) -> Result<Capture, CaptureError> {
+    let err = |line: usize, message: String| CaptureError::Line {
         file: file.to_owned(),
         line,
         message,
     };
     let mut header: Option<CaptureHeader> = None;
     let mut records = Vec::new();
-    for (i, line) in input.lines().enumerate() {
-        let n = i + 1;
-        let line = line.map_err(|e| err(n, format!("read error: {e}")))?;
+    let mut truncated_lines = 0;
+    let mut lines = data.split(|b| *b == b'\n').peekable();
+    let mut n = 0;
+    while let Some(raw) = lines.next() {
+        n += 1;
+        let last = lines.peek().is_none();
+        if last && raw.is_empty() {
+            break; // the newline that ends the file
+        }
+        let cut = last && header.is_some();
+        let Ok(line) = core::str::from_utf8(raw) else {
+            if cut {
+                truncated_lines += 1;
+                continue;
+            }
+            return Err(err(n, "not UTF-8 text".into()));
+        };
         let l = line.trim();
         if header.is_none() {
             let rest = l
@@ -215,11 +371,12 @@ pub fn parse_capture(
                 err(
                     n,
                     format!(
-                        "unknown sensor {sensor_name:?} (expected px4flow, hmc5883l or odometer)"
+                        "unknown sensor {sensor_name:?} (expected px4flow, hmc5883l, odometer or gnss)"
                     ),
                 )
             })?;
             let mut h = CaptureHeader::new(sensor);
+            h.file = file.to_owned();
             for kv in parts {
                 let (k, v) = kv
                     .split_once('=')
@@ -229,40 +386,69 @@ pub fn parse_capture(
             header = Some(h);
             continue;
         }
+        if cut {
+            truncated_lines += 1;
+            continue;
+        }
+        if let Some(count) = l.strip_prefix(MISSED_PREFIX.trim_end()) {
+            let count: u32 = count.trim().parse().map_err(|_| {
+                err(
+                    n,
+                    format!("bad gap comment {l:?} (expected `# missed <n>`)"),
+                )
+            })?;
+            records.push(CaptureRecord {
+                t_ns: records.last().map_or(0, |r: &CaptureRecord| r.t_ns),
+                event: CaptureEvent::Missed(count),
+                reference: None,
+            });
+            continue;
+        }
         if l.is_empty() || l.starts_with('#') {
             continue;
         }
-        let mut parts = l.split_whitespace();
-        let t = parts.next().unwrap_or("");
-        let t_ns: u64 = t
-            .parse()
-            .map_err(|_| err(n, format!("timestamp {t:?} is not an integer number of ns")))?;
-        let payload = parts
-            .next()
-            .ok_or_else(|| err(n, "missing bytes or edge after the timestamp".into()))?;
-        let event = match payload {
-            "rising" => CaptureEvent::Edge { rising: true },
-            "falling" => CaptureEvent::Edge { rising: false },
-            hex => CaptureEvent::Bytes(decode_hex(hex).map_err(|m| err(n, m))?),
-        };
-        let reference =
-            match parts.next() {
-                None => None,
-                Some(r) => Some(r.parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(
-                    || err(n, format!("reference value {r:?} is not a finite number")),
-                )?),
-            };
-        if let Some(extra) = parts.next() {
-            return Err(err(n, format!("unexpected field {extra:?}")));
-        }
-        records.push(CaptureRecord {
-            t_ns,
-            event,
-            reference,
-        });
+        records.push(parse_record(l).map_err(|m| err(n, m))?);
     }
     let header = header.ok_or_else(|| err(1, "empty file: no capture header".into()))?;
-    Ok((header, records))
+    Ok(Capture {
+        header,
+        records,
+        truncated_lines,
+    })
+}
+
+/// `<t_ns> <hex>|rising|falling [reference]`.
+fn parse_record(l: &str) -> Result<CaptureRecord, String> {
+    let mut parts = l.split_whitespace();
+    let t = parts.next().unwrap_or("");
+    let t_ns: u64 = t
+        .parse()
+        .map_err(|_| format!("timestamp {t:?} is not an integer number of ns"))?;
+    let payload = parts
+        .next()
+        .ok_or("missing bytes or edge after the timestamp")?;
+    let event = match payload {
+        "rising" => CaptureEvent::Edge { rising: true },
+        "falling" => CaptureEvent::Edge { rising: false },
+        hex => CaptureEvent::Bytes(decode_hex(hex)?),
+    };
+    let reference = match parts.next() {
+        None => None,
+        Some(r) => Some(
+            r.parse::<f64>()
+                .ok()
+                .filter(|v| v.is_finite())
+                .ok_or_else(|| format!("reference value {r:?} is not a finite number"))?,
+        ),
+    };
+    if let Some(extra) = parts.next() {
+        return Err(format!("unexpected field {extra:?}"));
+    }
+    Ok(CaptureRecord {
+        t_ns,
+        event,
+        reference,
+    })
 }
 
 /// Lowercase or uppercase hex without separators.
@@ -329,8 +515,12 @@ mod tests {
             text,
             "# agriloc-capture v1 hmc5883l gain_lsb_per_gauss=1090\n100 00f0ff9c0102 40\n200 abababababab\n"
         );
-        let (h2, recs) = parse_capture("x", text.as_bytes()).unwrap();
-        assert_eq!(h2, h);
+        let c = parse_capture("x", text.as_bytes()).unwrap();
+        let (h2, recs) = (c.header, c.records);
+        assert_eq!(
+            (h2.sensor, &h2.keys, h2.file.as_str()),
+            (h.sensor, &h.keys, "x")
+        );
         assert_eq!(h2.get::<u32>("gain_lsb_per_gauss").unwrap(), Some(1090));
         assert_eq!(recs.len(), 2);
         assert_eq!(
@@ -344,7 +534,8 @@ mod tests {
     #[test]
     fn edges_parse() {
         let text = "# agriloc-capture v1 odometer magnets_per_turn=4 wheel_circumference_m=1.25\n# a comment\n\n5 rising\n9 falling 1.5\n";
-        let (h, r) = parse_capture("o", text.as_bytes()).unwrap();
+        let c = parse_capture("o", text.as_bytes()).unwrap();
+        let (h, r) = (c.header, c.records);
         assert_eq!(h.sensor, CaptureSensor::Odometer);
         assert_eq!(h.get::<f64>("wheel_circumference_m").unwrap(), Some(1.25));
         assert_eq!(
@@ -362,24 +553,28 @@ mod tests {
     fn bad_lines_are_located() {
         let e =
             parse_capture("c.txt", "# agriloc-capture v1 px4flow\n1 abc\n".as_bytes()).unwrap_err();
-        assert_eq!((e.line, e.file.as_str()), (2, "c.txt"));
-        assert!(e.message.contains("odd number"), "{e}");
+        assert_eq!(e.line(), 2);
+        assert!(
+            e.to_string()
+                .starts_with("c.txt:2: hex field has an odd number"),
+            "{e}"
+        );
         let e =
             parse_capture("c.txt", "# agriloc-capture v1 px4flow\nx 00\n".as_bytes()).unwrap_err();
         assert!(e.to_string().starts_with("c.txt:2: timestamp"), "{e}");
         let e = parse_capture("c.txt", "hello\n".as_bytes()).unwrap_err();
-        assert_eq!(e.line, 1);
+        assert_eq!(e.line(), 1);
         let e = parse_capture("c.txt", "# agriloc-capture v1 lidar\n".as_bytes()).unwrap_err();
-        assert!(e.message.contains("unknown sensor"), "{e}");
+        assert!(e.to_string().contains("unknown sensor"), "{e}");
         let e = parse_capture(
             "c.txt",
             "# agriloc-capture v1 px4flow\n1 00 nan\n".as_bytes(),
         )
         .unwrap_err();
-        assert!(e.message.contains("finite"), "{e}");
+        assert!(e.to_string().contains("finite"), "{e}");
         let e =
             parse_capture("c.txt", "# agriloc-capture v1 px4flow\n1 zz\n".as_bytes()).unwrap_err();
-        assert!(e.message.contains("not a hex byte"), "{e}");
+        assert!(e.to_string().contains("not a hex byte"), "{e}");
     }
 
     #[test]
@@ -390,13 +585,77 @@ mod tests {
             "# agriloc-capture v1 px4flow\n1 a\u{e9}0\n".as_bytes(),
         )
         .unwrap_err();
-        assert_eq!(e.line, 2);
-        assert!(e.message.contains("not a hex byte"), "{e}");
+        assert_eq!(e.line(), 2);
+        assert!(e.to_string().contains("not a hex byte"), "{e}");
         assert!(decode_hex("\u{e9}\u{e9}").is_err());
         assert_eq!(decode_hex("00fFa5"), Ok(vec![0x00, 0xff, 0xa5]));
         assert!(
             decode_hex("+1").is_err(),
             "from_str_radix would accept a sign"
         );
+    }
+
+    #[test]
+    fn a_cut_off_last_line_is_skipped_and_counted() {
+        // Power lost while the writer was in the middle of a line.
+        let c = parse_capture(
+            "c",
+            "# agriloc-capture v1 odometer edges=both\n5 rising\n# missed 2\n9 falling\n12 ris"
+                .as_bytes(),
+        )
+        .unwrap();
+        assert_eq!(c.truncated_lines, 1);
+        let events: Vec<_> = c.records.iter().map(|r| r.event.clone()).collect();
+        assert_eq!(
+            events,
+            [
+                CaptureEvent::Edge { rising: true },
+                CaptureEvent::Missed(2),
+                CaptureEvent::Edge { rising: false }
+            ]
+        );
+        // Even a cut that still parses is not trusted (a shortened reference or byte string).
+        let c =
+            parse_capture("c", "# agriloc-capture v1 px4flow\n5 00ff\n6 00".as_bytes()).unwrap();
+        assert_eq!((c.records.len(), c.truncated_lines), (1, 1));
+        // A complete file has none; a bad line inside the file is still an error.
+        let c = parse_capture("c", "# agriloc-capture v1 px4flow\n5 00ff\n".as_bytes()).unwrap();
+        assert_eq!((c.records.len(), c.truncated_lines), (1, 0));
+        let e =
+            parse_capture("c", "# agriloc-capture v1 px4flow\n5 0\n6 00".as_bytes()).unwrap_err();
+        assert_eq!(e.line(), 2);
+        let e = parse_capture(
+            "c",
+            "# agriloc-capture v1 odometer\n# missed x\n".as_bytes(),
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("bad gap comment"), "{e}");
+    }
+
+    #[test]
+    fn a_missing_header_key_is_named() {
+        let c = parse_capture(
+            "o.cap",
+            "# agriloc-capture v1 odometer t0_ns=77\n".as_bytes(),
+        )
+        .unwrap();
+        let e = c
+            .header
+            .require::<String>("edges", "to count the distance")
+            .unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "o.cap: the capture header lacks edges=..., needed to count the distance; add it to the first line"
+        );
+        assert_eq!(c.header.recorded_t0(Some(5)), Ok((77, true)));
+        let old = parse_capture("o.cap", "# agriloc-capture v1 odometer\n".as_bytes()).unwrap();
+        assert_eq!(old.header.recorded_t0(Some(5)), Ok((5, false)));
+        assert!(matches!(
+            old.header.expect_sensor(CaptureSensor::Px4flow),
+            Err(CaptureError::WrongSensor {
+                found: "odometer",
+                ..
+            })
+        ));
     }
 }
