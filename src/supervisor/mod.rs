@@ -9,6 +9,7 @@
 
 pub mod child;
 pub mod pipeline;
+pub mod record;
 
 use std::path::PathBuf;
 use std::time::Duration;
@@ -52,8 +53,19 @@ pub struct DemoArgs {
 /// `agriloc up CONFIG`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct UpArgs {
-    /// Pipeline file (see config/pipelines/).
-    pub config: PathBuf,
+    /// Pipeline file (see config/pipelines/); optional with --replay.
+    #[arg(required_unless_present = "replay")]
+    pub config: Option<PathBuf>,
+    /// Record the run into DIR (new): every producer's capture, the MCAP log and a manifest.
+    #[arg(long, value_name = "DIR", conflicts_with = "replay")]
+    pub record: Option<PathBuf>,
+    /// Play back a recording made with --record: every recorded sensor the pipeline file does
+    /// not run itself, aligned through the shared t0.
+    #[arg(long, value_name = "DIR")]
+    pub replay: Option<PathBuf>,
+    /// MCAP log of this run (overrides the file's `log`; a replay's default: runs/<ns>-<time>.mcap).
+    #[arg(long)]
+    pub log: Option<PathBuf>,
     /// Stop after this many seconds (overrides the file's duration_s).
     #[arg(long)]
     pub duration: Option<f64>,
@@ -133,11 +145,37 @@ pub fn demo(args: &DemoArgs) -> Result<(), String> {
 
 pub fn up(args: &UpArgs) -> Result<(), String> {
     check_duration(args.duration)?;
-    let mut spec = pipeline::load(&args.config, args.ns.as_deref()).map_err(|e| e.to_string())?;
+    let mut spec = match &args.config {
+        Some(c) => pipeline::load(c, args.ns.as_deref()).map_err(|e| e.to_string())?,
+        None => {
+            let dir = args
+                .replay
+                .as_deref()
+                .ok_or("agriloc up needs FILE or --replay DIR")?;
+            let m = record::load_manifest(dir)?;
+            let ns = Namespace::resolve(args.ns.as_deref())?;
+            let log = Some(args.log.clone().unwrap_or_else(|| default_log(&ns)));
+            record::replay_spec(&m, ns, log)
+        }
+    };
+    if let Some(dir) = args.replay.clone().or(spec.replay.clone())
+        && args.config.is_some()
+    {
+        record::add_replays(&mut spec, &record::load_manifest(&dir)?);
+    }
+    if let Some(log) = &args.log {
+        spec.log = Some(log.clone());
+    }
     if args.duration.is_some() {
         spec.duration_s = args.duration;
     }
-    Supervisor::new(spec, args.json, args.quiet)?.run()
+    let recording = match &args.record {
+        Some(dir) => Some(record::Recording::begin(dir, &mut spec)?),
+        None => None,
+    };
+    let mut sup = Supervisor::new(spec, args.json, args.quiet)?;
+    sup.recording = recording;
+    sup.run()
 }
 
 pub fn swap(args: &SwapArgs) -> Result<(), String> {
@@ -245,6 +283,8 @@ struct Supervisor {
     /// recorded in the log.
     fusion_config_file: PathBuf,
     fusion_config_text: String,
+    /// `up --record DIR`: told t0 and the end.
+    recording: Option<record::Recording>,
 }
 
 impl Supervisor {
@@ -285,6 +325,7 @@ impl Supervisor {
             events: Vec::new(),
             fusion_config_file: PathBuf::new(),
             fusion_config_text: String::new(),
+            recording: None,
         })
     }
 
@@ -379,6 +420,9 @@ impl Supervisor {
             Err(e) => Err(e),
         };
         self.shutdown();
+        if let Some(r) = &self.recording {
+            r.finish(monotonic_ns());
+        }
         self.report(outcome.as_ref().err())?;
         outcome
     }
@@ -448,6 +492,9 @@ impl Supervisor {
 
         self.calibrate_sim_mag()?;
         self.t0_ns = monotonic_ns() + T0_MARGIN_NS;
+        if let Some(r) = &mut self.recording {
+            r.started(self.t0_ns, &self.spec)?;
+        }
         if self.spec.simulated() {
             let mut a = vec!["producer".into(), "truth".into()];
             a.extend(self.sim_args());

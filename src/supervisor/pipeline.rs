@@ -58,6 +58,9 @@ pub struct PipelineSpec {
     pub sensors: Vec<SensorSpec>,
     /// The pipeline file, passed to fusion and producers (`--config`) so each reads its table.
     pub config_file: Option<PathBuf>,
+    /// `[pipeline] replay = "DIR"`: a recording whose sensors run as replays unless a
+    /// `[sensors.<x>]` table runs them otherwise.
+    pub replay: Option<PathBuf>,
 }
 
 impl PipelineSpec {
@@ -96,6 +99,7 @@ impl PipelineSpec {
                 })
                 .collect(),
             config_file: None,
+            replay: None,
         }
     }
 }
@@ -124,6 +128,7 @@ struct PipelineSection {
     status: bool,
     guidance: bool,
     restart: Restart,
+    replay: Option<String>,
 }
 
 impl Default for PipelineSection {
@@ -137,6 +142,7 @@ impl Default for PipelineSection {
             status: true,
             guidance: true,
             restart: Restart::OnFailure,
+            replay: None,
         }
     }
 }
@@ -236,7 +242,7 @@ fn parse(
     if let Some(fusion) = &doc.fusion {
         validate_fusion(file, text, fusion.clone())?;
     }
-    if sensors.is_empty() {
+    if sensors.is_empty() && p.replay.is_none() {
         return Err(ConfigError {
             file: file.to_owned(),
             line: None,
@@ -259,6 +265,10 @@ fn parse(
         restart: p.restart,
         sensors,
         config_file: Some(path.to_path_buf()),
+        replay: p
+            .replay
+            .filter(|r| !r.is_empty())
+            .map(|r| PathBuf::from(resolve_relative(path, &r))),
     })
 }
 
