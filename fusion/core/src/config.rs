@@ -19,6 +19,8 @@ pub struct FusionConfig {
     pub step_us: u32,
     /// Delayed-fusion horizon (ms): the filter state lives at `t_now − horizon`. Must exceed
     /// the largest input latency (GNSS ≈ 100–120 ms) plus jitter; PX4 `EKF2_DELAY_MAX` = 200 ms.
+    /// `agriloc up` sets it from the configured sources' worst delay when the file does not
+    /// ([`FusionConfig::horizon_ms_for_delay`]), and records it with the run's configuration.
     pub horizon_ms: u32,
     /// Inputs stamped more than this after the newest step time are refused as "from the
     /// future" (a clock fault); they would otherwise sit in the buffer forever.
@@ -27,6 +29,11 @@ pub struct FusionConfig {
     /// filter makes, so the published pose never jumps by a whole correction (PX4
     /// `EKF2_TAU_POS` = 0.25 s). 0 applies corrections at once.
     pub output_tau_s: f64,
+    /// The output predictor moves the published pose towards the filter's by at most this
+    /// speed (m/s) while it spreads a correction: 1 m/s is 4 mm between 250 Hz poses, so even
+    /// a position reset after a long outage reaches the pose without a step. The offset still
+    /// owed is in the published covariance and the protection level.
+    pub output_max_correction_mps: f64,
     /// The flow and wheel scales are estimated only while GNSS speed information (an RTK-fixed
     /// position or a GNSS velocity) was fused within this time. Without it only their product
     /// with the speed is observable, and a first-order EKF would drift them; they are then
@@ -42,6 +49,31 @@ pub struct FusionConfig {
     pub mag: MagConfig,
     pub wheel: WheelConfig,
     pub status: StatusConfig,
+    pub integrity: IntegrityConfig,
+    pub consistency: ConsistencyConfig,
+}
+
+/// Bounds of a horizon chosen from the sources' delays: never below PX4's 200 ms (the default),
+/// never above 1 s (the output predictor then extrapolates too far on flow alone).
+pub const AUTO_HORIZON_MIN_MS: u32 = 200;
+pub const AUTO_HORIZON_MAX_MS: u32 = 1000;
+/// Margin over the worst delay: the IPC hop, the fusion loop's wake-up (one 4 ms step) and
+/// scheduling jitter on a loaded computer.
+pub const AUTO_HORIZON_MARGIN_MS: f64 = 20.0;
+
+impl FusionConfig {
+    /// The horizon that covers a source whose samples reach fusion at most `worst_delay_ms`
+    /// after their measurement time: the delay plus [`AUTO_HORIZON_MARGIN_MS`], rounded up to
+    /// 10 ms, within [`AUTO_HORIZON_MIN_MS`, `AUTO_HORIZON_MAX_MS`]. A pure function of the
+    /// configuration (never adapted at run time), so a replay with the recorded configuration
+    /// stays bit-identical.
+    pub fn horizon_ms_for_delay(worst_delay_ms: f64) -> u32 {
+        if !worst_delay_ms.is_finite() {
+            return AUTO_HORIZON_MAX_MS;
+        }
+        let ms = ((worst_delay_ms.max(0.0) + AUTO_HORIZON_MARGIN_MS) / 10.0).ceil() * 10.0;
+        (ms.min(f64::from(AUTO_HORIZON_MAX_MS)) as u32).max(AUTO_HORIZON_MIN_MS)
+    }
 }
 
 impl Default for FusionConfig {
@@ -51,6 +83,7 @@ impl Default for FusionConfig {
             horizon_ms: 200,
             max_future_ms: 1000,
             output_tau_s: 0.25,
+            output_max_correction_mps: 1.0,
             scale_estimation_window_s: 2.0,
             scale_estimation_min_speed_mps: 0.1,
             init: InitConfig::default(),
@@ -60,6 +93,8 @@ impl Default for FusionConfig {
             mag: MagConfig::default(),
             wheel: WheelConfig::default(),
             status: StatusConfig::default(),
+            integrity: IntegrityConfig::default(),
+            consistency: ConsistencyConfig::default(),
         }
     }
 }
@@ -173,14 +208,29 @@ pub struct GnssConfig {
     pub fixed_floor_m: f64,
     pub float_floor_m: f64,
     pub gnss3d_floor_m: f64,
-    /// After any transition into RTK fixed, the fix must stay fixed this long before the fixed
-    /// floor is used (a fresh fix can be a wrong integer ambiguity); until then it counts as float.
+    /// After any transition into RTK fixed, the fix must stay fixed this long (and pass the
+    /// trust check below) before the fixed floor is used: a fresh fix can be a wrong integer
+    /// ambiguity or still carry the float bias. Until then it is fused as a degraded fix at
+    /// `candidate_floor_m`.
     pub fixed_hold_s: f64,
-    /// Degraded fixes (float, 3-D) carry errors correlated over tens of seconds; fused at 5 Hz
-    /// as if white they would drag a centimetre dead-reckoned estimate to their decimetre bias.
-    /// So they are fused only while the filter's own horizontal σ exceeds their floor times
-    /// this factor: they then bound the error growth without overruling better dead reckoning.
-    pub degraded_fuse_sigma_ratio: f64,
+    /// Degraded fixes (float, 3-D, and RTK fixed not yet trusted) carry a slowly wandering
+    /// bias (Gauss–Markov, correlated over tens of seconds), not white noise: fused at 5 Hz
+    /// at their σ they would claim √N more information than they hold and collapse the
+    /// filter's σ below their bias. So each is gated at its σ but fused with its variance
+    /// times `degraded_correlation_s / Δt` (Δt since the previous degraded fusion, ≥ 1): over
+    /// one correlation time the filter gains one measurement's worth, whatever its own σ.
+    pub degraded_correlation_s: f64,
+    /// σ floor of an RTK-fixed epoch that is not yet trusted: right after reacquisition it can
+    /// still carry the decaying float bias, or a wrong integer fix (decimetres).
+    pub candidate_floor_m: f64,
+    /// A run of RTK fixed is trusted (fused at `fixed_floor_m`) only after `fixed_hold_s`
+    /// and once its last `trust_epochs` innovations against the filter are consistent: the
+    /// newest within the gate at the fix's own σ, and all spread (max − min per axis) at most
+    /// `trust_spread_m` — a decaying bias or a wrong fix moves against the dead-reckoned
+    /// track, a filter that merely drifted moves slowly. A trusted fix that fails the gate
+    /// loses the trust.
+    pub trust_epochs: u32,
+    pub trust_spread_m: f64,
     /// Quality checks (PX4 EKF2_REQ_*): satellites, PDOP, reported hAcc.
     pub min_num_sv: u8,
     pub max_p_dop: f64,
@@ -194,7 +244,10 @@ pub struct GnssConfig {
     pub plausibility_margin_m: f64,
     pub plausibility_k_sigma: f64,
     /// Usable fixes rejected continuously for this long reset the position to GNSS (PX4 7 s;
-    /// a 1 m/s robot cannot wait that long). Counted, and the reset delta is reported.
+    /// a 1 m/s robot cannot wait that long) — an RTK fixed run only once it is self-consistent
+    /// (spread within `trust_spread_m`). The reset inflates the position covariance to the
+    /// disagreement and fuses the fix, so the heading and biases stay; the output predictor
+    /// spreads the step. Counted, and the delta is reported.
     pub reset_after_s: f64,
     /// Fuse the receiver's velocity (helps heading observability at speed).
     pub vel_enabled: bool,
@@ -216,8 +269,11 @@ impl Default for GnssConfig {
             fixed_floor_m: 0.02,
             float_floor_m: 0.15,
             gnss3d_floor_m: 1.5,
-            fixed_hold_s: 1.0,
-            degraded_fuse_sigma_ratio: 1.0,
+            fixed_hold_s: 2.0,
+            degraded_correlation_s: 10.0,
+            candidate_floor_m: 0.15,
+            trust_epochs: 10,
+            trust_spread_m: 0.03,
             min_num_sv: 6,
             max_p_dop: 2.5,
             max_h_acc_m: 3.0,
@@ -295,6 +351,9 @@ pub struct FlowConfig {
     pub gyro_gate_sd: f64,
     /// L3GD20 at ±250 °/s.
     pub max_yaw_rate_rps: f64,
+    /// Velocity noise adapted to the innovations (texture, light, height the quality map
+    /// does not see).
+    pub adaptive: AdaptiveConfig,
 }
 
 impl Default for FlowConfig {
@@ -317,6 +376,12 @@ impl Default for FlowConfig {
             gyro_quantum_rad: 1e-4,
             gyro_gate_sd: 100.0,
             max_yaw_rate_rps: 4.3,
+            adaptive: AdaptiveConfig {
+                enabled: true,
+                window: 50,
+                max_factor: 16.0,
+                correlated: false,
+            },
         }
     }
 }
@@ -356,6 +421,11 @@ pub struct MagConfig {
     pub disturbance_threshold_rad: f64,
     pub disturbance_window_s: f64,
     pub disturbance_max_s: f64,
+    /// Heading noise adapted to the innovations: on uneven ground a level magnetometer's
+    /// heading carries the tilt (no accelerometer to level it), ~3° zero-mean at ±2–3° of
+    /// pitch and roll, far above `heading_noise_rad`. 25 fused headings = 5 s; up to 64×
+    /// the nominal variance (σ 1.15° → 9°).
+    pub adaptive: AdaptiveConfig,
 }
 
 impl Default for MagConfig {
@@ -372,6 +442,12 @@ impl Default for MagConfig {
             disturbance_threshold_rad: 0.026,
             disturbance_window_s: 2.0,
             disturbance_max_s: 30.0,
+            adaptive: AdaptiveConfig {
+                enabled: true,
+                window: 25,
+                max_factor: 64.0,
+                correlated: true,
+            },
         }
     }
 }
@@ -411,6 +487,8 @@ pub struct WheelConfig {
     pub heartbeat_max_bound_mps: f64,
     /// Edge intervals longer than this carry no current speed information.
     pub max_interval_s: f64,
+    /// Speed noise adapted to the innovations (soil, bumps).
+    pub adaptive: AdaptiveConfig,
 }
 
 impl Default for WheelConfig {
@@ -430,6 +508,131 @@ impl Default for WheelConfig {
             max_midpoint_shift_s: 0.1,
             heartbeat_max_bound_mps: 0.3,
             max_interval_s: 1.0,
+            adaptive: AdaptiveConfig {
+                enabled: true,
+                window: 20,
+                max_factor: 16.0,
+                correlated: false,
+            },
+        }
+    }
+}
+
+/// Innovation-based adaptive measurement noise (`aid::consistency::AdaptiveNoise`).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AdaptiveConfig {
+    pub enabled: bool,
+    /// Tested innovations in the window (fused-rate samples, at most 64).
+    pub window: u32,
+    /// Upper bound on the factor applied to the nominal noise variance (the lower bound is 1:
+    /// the nominal noise is what the sensor delivers at its best).
+    pub max_factor: f64,
+    /// The noise may be correlated between fused samples (tilt on bumps): the factor also
+    /// covers the innovations' lag-1 autocorrelation.
+    pub correlated: bool,
+}
+
+impl Default for AdaptiveConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            window: 25,
+            max_factor: 16.0,
+            correlated: false,
+        }
+    }
+}
+
+/// Cross-source speed consistency (`aid::consistency::SpeedMonitor`).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ConsistencyConfig {
+    pub enabled: bool,
+    /// Cross-check period (s) on the filter's time.
+    pub tick_s: f64,
+    /// Comparisons older than this leave a pair's window (s).
+    pub window_s: f64,
+    /// A pair needs this many comparisons in its window before it says anything.
+    pub min_comparisons: u32,
+    /// One-signed test: |Σd|/√n above this is a persistent offset (z; 3.3 is 99.9 %, more
+    /// because readings a tick apart are not independent).
+    pub one_sided_z: f64,
+    /// Consecutive ticks a source must be the odd one out before it is isolated.
+    pub isolate_ticks: u32,
+    /// An isolated source is used again after its pairs agreed for this long (s).
+    pub release_s: f64,
+    /// Flow readings bit-identical this long while another source moves: frozen (s).
+    pub frozen_s: f64,
+    /// "Moves": a trusted source's speed at least this (m/s).
+    pub moving_speed_mps: f64,
+    /// The conflict flag and inflation stay this long after the last conflicting tick (s).
+    pub conflict_hold_s: f64,
+    /// Tolerances added to each reading's own variance: a relative one (scale factors not yet
+    /// calibrated: flow ±2 % per unit, wheel radius on soil), a floor, and the speed change
+    /// allowed between two readings' times (m/s²).
+    pub relative_tolerance: f64,
+    pub speed_floor_mps: f64,
+    pub accel_tolerance_mps2: f64,
+    /// A reading is fresh for a tick while younger than this (s): flow is fused at 50 Hz,
+    /// the wheel reports an edge every ~0.1 s at row speed, GNSS at 5 Hz.
+    pub flow_max_age_s: f64,
+    pub wheel_max_age_s: f64,
+    pub gnss_max_age_s: f64,
+}
+
+impl Default for ConsistencyConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            tick_s: 0.1,
+            window_s: 2.0,
+            min_comparisons: 3,
+            one_sided_z: 4.0,
+            isolate_ticks: 2,
+            release_s: 3.0,
+            frozen_s: 0.1,
+            moving_speed_mps: 0.2,
+            conflict_hold_s: 1.0,
+            relative_tolerance: 0.03,
+            speed_floor_mps: 0.01,
+            accel_tolerance_mps2: 1.0,
+            flow_max_age_s: 0.1,
+            wheel_max_age_s: 0.3,
+            gnss_max_age_s: 0.3,
+        }
+    }
+}
+
+/// The horizontal protection level published on every pose (README "Integrity"):
+/// `hpl = k(risk)·σ_max + |output offset| + fault allowance`, with k = √(−2 ln risk) (the
+/// Rayleigh quantile of the larger axis: conservative for an elongated ellipse).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct IntegrityConfig {
+    /// Probability per pose that the horizontal error exceeds the protection level while the
+    /// pose is flagged `INTEGRITY_OK` (1e-4 → k = 4.29).
+    pub risk_per_pose: f64,
+    /// Allowance for an undetected fault of a trusted RTK fix: an epoch just inside the gate
+    /// (√13.8 · √(1² + 2²) cm ≈ 8 cm off) moves a converged filter by its gain (≈ 0.2) — 1.7 cm;
+    /// a persistent one fails the gate within an epoch or two and ends the trust.
+    pub rtk_fault_m: f64,
+    /// Allowance while the position rests on degraded fixes (float, 3-D, untrusted fixed):
+    /// their bias beyond the σ they are gated at (float hAcc is optimistic).
+    pub degraded_fault_m: f64,
+    /// Allowance per metre travelled since the last fused absolute position: what dead
+    /// reckoning can err beyond its model (tilt on the magnetometer, a scale error beyond
+    /// its prior, an unmodelled gyro bias change).
+    pub dead_reckoning_fault_per_m: f64,
+}
+
+impl Default for IntegrityConfig {
+    fn default() -> Self {
+        Self {
+            risk_per_pose: 1e-4,
+            rtk_fault_m: 0.02,
+            degraded_fault_m: 0.10,
+            dead_reckoning_fault_per_m: 0.005,
         }
     }
 }
@@ -642,10 +845,9 @@ impl FusionConfig {
             ("gnss.vel_floor_mps", g.vel_floor_mps),
             ("gnss.vel_gate_nis", g.vel_gate_nis),
             ("gnss.max_s_acc_mps", g.max_s_acc_mps),
-            (
-                "gnss.degraded_fuse_sigma_ratio",
-                g.degraded_fuse_sigma_ratio,
-            ),
+            ("gnss.degraded_correlation_s", g.degraded_correlation_s),
+            ("gnss.candidate_floor_m", g.candidate_floor_m),
+            ("gnss.trust_spread_m", g.trust_spread_m),
         ] {
             if !pos(v) {
                 return bad(k, "must be > 0");
@@ -653,6 +855,28 @@ impl FusionConfig {
         }
         if !nonneg(g.fixed_hold_s) {
             return bad("gnss.fixed_hold_s", "must be >= 0");
+        }
+        let i = &self.integrity;
+        if !(i.risk_per_pose > 0.0 && i.risk_per_pose < 0.5) {
+            return bad("integrity.risk_per_pose", "must be within (0, 0.5)");
+        }
+        for (k, v) in [
+            ("integrity.rtk_fault_m", i.rtk_fault_m),
+            ("integrity.degraded_fault_m", i.degraded_fault_m),
+            (
+                "integrity.dead_reckoning_fault_per_m",
+                i.dead_reckoning_fault_per_m,
+            ),
+        ] {
+            if !nonneg(v) {
+                return bad(k, "must be >= 0");
+            }
+        }
+        if !pos(self.output_max_correction_mps) {
+            return bad("output_max_correction_mps", "must be > 0");
+        }
+        if !(1..=crate::aid::gnss::TRUST_WINDOW as u32).contains(&g.trust_epochs) {
+            return bad("gnss.trust_epochs", "must be within 1..=32");
         }
         if !nonneg(g.plausibility_margin_m) {
             return bad("gnss.plausibility_margin_m", "must be >= 0");
@@ -753,6 +977,73 @@ impl FusionConfig {
                 "must be >= 0 and shorter than the horizon",
             );
         }
+        for (k, a) in [
+            ("flow.adaptive", &self.flow.adaptive),
+            ("mag.adaptive", &self.mag.adaptive),
+            ("wheel.adaptive", &self.wheel.adaptive),
+        ] {
+            if !(1..=crate::aid::consistency::ADAPTIVE_CAP as u32).contains(&a.window) {
+                return bad(
+                    match k {
+                        "flow.adaptive" => "flow.adaptive.window",
+                        "mag.adaptive" => "mag.adaptive.window",
+                        _ => "wheel.adaptive.window",
+                    },
+                    "must be within 1..=64",
+                );
+            }
+            if !(a.max_factor.is_finite() && a.max_factor >= 1.0) {
+                return bad(
+                    match k {
+                        "flow.adaptive" => "flow.adaptive.max_factor",
+                        "mag.adaptive" => "mag.adaptive.max_factor",
+                        _ => "wheel.adaptive.max_factor",
+                    },
+                    "must be >= 1",
+                );
+            }
+        }
+        let c = &self.consistency;
+        for (k, v) in [
+            ("consistency.tick_s", c.tick_s),
+            ("consistency.window_s", c.window_s),
+            ("consistency.one_sided_z", c.one_sided_z),
+            ("consistency.release_s", c.release_s),
+            ("consistency.frozen_s", c.frozen_s),
+            ("consistency.moving_speed_mps", c.moving_speed_mps),
+            ("consistency.flow_max_age_s", c.flow_max_age_s),
+            ("consistency.wheel_max_age_s", c.wheel_max_age_s),
+            ("consistency.gnss_max_age_s", c.gnss_max_age_s),
+        ] {
+            if !pos(v) {
+                return bad(k, "must be > 0");
+            }
+        }
+        for (k, v) in [
+            ("consistency.conflict_hold_s", c.conflict_hold_s),
+            ("consistency.relative_tolerance", c.relative_tolerance),
+            ("consistency.speed_floor_mps", c.speed_floor_mps),
+            ("consistency.accel_tolerance_mps2", c.accel_tolerance_mps2),
+        ] {
+            if !nonneg(v) {
+                return bad(k, "must be >= 0");
+            }
+        }
+        if c.min_comparisons == 0
+            || c.min_comparisons as usize > crate::aid::consistency::PAIR_WINDOW_CAP
+        {
+            return bad("consistency.min_comparisons", "must be within 1..=32");
+        }
+        if c.isolate_ticks == 0 {
+            return bad("consistency.isolate_ticks", "must be >= 1");
+        }
+        // A pair compared every tick must fit its window in the fixed buffer.
+        if c.window_s / c.tick_s > crate::aid::consistency::PAIR_WINDOW_CAP as f64 {
+            return bad(
+                "consistency.window_s",
+                "must be at most 32 ticks (consistency.tick_s)",
+            );
+        }
         let s = &self.status;
         for (k, v) in [
             ("status.contrib_timeout_s", s.contrib_timeout_s),
@@ -802,6 +1093,12 @@ mod tests {
         assert_eq!(c.gnss.lever_arm_m, [0.30, 0.0]);
         assert_eq!(c.flow.position_m, [0.25, 0.0]);
         assert_eq!((c.step_us, c.horizon_ms), (4000, 200));
+        // The horizon from a source's worst delay: margin, 10 ms steps, bounds.
+        assert_eq!(FusionConfig::horizon_ms_for_delay(100.0), 200);
+        assert_eq!(FusionConfig::horizon_ms_for_delay(189.6), 210);
+        assert_eq!(FusionConfig::horizon_ms_for_delay(400.0), 420);
+        assert_eq!(FusionConfig::horizon_ms_for_delay(5000.0), 1000);
+        assert_eq!(FusionConfig::horizon_ms_for_delay(f64::NAN), 1000);
     }
 
     #[test]

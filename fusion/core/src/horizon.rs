@@ -5,6 +5,7 @@
 //! never at step times, so the delayed state after consuming a set of measurements does not
 //! depend on when the steps happened: the same inputs give the same state, bit for bit.
 
+use crate::aid::consistency::{SpeedMonitor, SpeedSource};
 use crate::aid::flow::FlowAid;
 use crate::aid::gnss::GnssAid;
 use crate::aid::mag::MagAid;
@@ -44,12 +45,17 @@ pub struct DelayedFilter {
     /// heading a filter starts with (one magnetometer sample, possibly uncalibrated, or one
     /// course) is a guess until then.
     pub yaw_observed: bool,
+    /// Initialised from GNSS alone without a heading (at rest, no magnetometer): the position
+    /// follows each fix and the heading is unknown until the course over ground gives one.
+    pub heading_unknown: bool,
     /// Time up to which measurements have been consumed (≥ `ekf.t_ns`).
     pub t_consumed_ns: i64,
     pub gnss: GnssAid,
     pub flow: FlowAid,
     pub mag: MagAid,
     pub wheel: WheelAid,
+    /// Cross-source speed consistency: isolation and conflict.
+    pub consistency: SpeedMonitor,
     /// Change of [x, y, ψ] made by updates since the last [`DelayedFilter::take_correction`].
     correction: [f64; 3],
     /// Position resets since the last take (their jump is reported, not smoothed).
@@ -118,11 +124,13 @@ impl DelayedFilter {
             ekf: Ekf::new(Vec9::zeros(), Mat9::identity(), i64::MIN),
             initialised: false,
             yaw_observed: false,
+            heading_unknown: false,
             t_consumed_ns: i64::MIN,
             gnss: GnssAid::new(&cfg.gnss),
             flow: FlowAid::new(&cfg.flow),
             mag: MagAid::new(&cfg.mag),
             wheel: WheelAid::new(&cfg.wheel),
+            consistency: SpeedMonitor::new(&cfg.consistency),
             correction: [0.0; 3],
             reset_happened: false,
             cov_resets: 0,
@@ -225,6 +233,7 @@ impl DelayedFilter {
         self.restarts = self.restarts.saturating_add(1);
         self.initialised = false;
         self.yaw_observed = false;
+        self.heading_unknown = false;
         self.t_last_abs_fix_ns = i64::MIN;
         self.recent_len = 0;
     }
@@ -249,10 +258,23 @@ impl DelayedFilter {
         let faults_before = self.faults();
         match &e.m.kind {
             MeasurementKind::Gnss(g) => self.process_gnss(g, t),
+            // While the heading is unknown (GNSS alone so far) the filter only holds the fix:
+            // the other sources wait as before initialisation, the magnetometer to start the
+            // full initialisation at the next fix.
             MeasurementKind::Flow(f) => {
-                if self.initialised {
+                if self.initialised && !self.heading_unknown {
                     let obs = self.scales_observable(t);
+                    self.flow.isolated = self.consistency.is_isolated(SpeedSource::Flow);
+                    self.flow.gyro_isolated = self.consistency.gyro_frozen;
+                    self.flow.extra_var = self.consistency.conflict_var(t);
+                    if crate::aid::flow::check_flow(self.flow.config(), f).is_ok() {
+                        self.consistency
+                            .observe_flow_raw(t, f.velocity_body_mps, f.yaw_rate_rps);
+                    }
                     let d = self.flow.process(&mut self.ekf, f, t, obs);
+                    if let Some((tw, v, var)) = self.flow.witness.take() {
+                        self.consistency.observe(SpeedSource::Flow, tw, v, var);
+                    }
                     self.add_correction(d);
                     self.remember_flow(t, f);
                 } else {
@@ -260,7 +282,7 @@ impl DelayedFilter {
                 }
             }
             MeasurementKind::Mag(m) => {
-                if self.initialised {
+                if self.initialised && !self.heading_unknown {
                     let fused_before = self.mag.record.fused;
                     let d = self.mag.process(&mut self.ekf, m, t);
                     self.add_correction(d);
@@ -270,10 +292,15 @@ impl DelayedFilter {
                 }
             }
             MeasurementKind::Wheel(wm) => {
-                if self.initialised {
+                if self.initialised && !self.heading_unknown {
                     let speed_ref = self.speed_ref(t);
                     let obs = self.scales_observable(t);
+                    self.wheel.isolated = self.consistency.is_isolated(SpeedSource::Wheel);
+                    self.wheel.extra_var = self.consistency.conflict_var(t);
                     let d = self.wheel.process(&mut self.ekf, wm, t, speed_ref, obs);
+                    if let Some((tw, v, var)) = self.wheel.witness.take() {
+                        self.consistency.observe(SpeedSource::Wheel, tw, v, var);
+                    }
                     self.add_correction(d);
                 } else {
                     self.wheel.record.unusable(Unusable::NotInitialised, 1);
@@ -281,6 +308,33 @@ impl DelayedFilter {
             }
         }
         if self.faults() != faults_before {
+            self.numerical_fault();
+        }
+        if self.initialised {
+            self.cross_check(t);
+        }
+    }
+
+    /// Runs the speed cross-check and acts on it: an isolated source's pull on the speed and
+    /// position is covered by inflating their variances (so that the good sources, GNSS
+    /// included, are accepted again instead of gated out); a conflict keeps the speed
+    /// variance at least half the disagreement.
+    fn cross_check(&mut self, t: i64) {
+        let r = self.consistency.tick(t);
+        let before = self.ekf.p;
+        if let Some((_, consensus, since_s)) = r.newly_isolated {
+            let dv = self.ekf.x[V] - consensus;
+            self.ekf.p[(V, V)] += dv * dv;
+            let dp = dv * since_s;
+            self.ekf.p[(PX, PX)] += dp * dp;
+            self.ekf.p[(PY, PY)] += dp * dp;
+        }
+        if r.conflict_delta_mps > 0.0 {
+            let h = 0.5 * r.conflict_delta_mps;
+            let p = &mut self.ekf.p[(V, V)];
+            *p = p.max(h * h);
+        }
+        if self.ekf.p != before && self.ekf.condition().is_err() {
             self.numerical_fault();
         }
     }
@@ -297,15 +351,23 @@ impl DelayedFilter {
         let fresh = |r: Option<(i64, f64)>, max_ns: i64| {
             r.filter(|(tr, _)| t_ns - tr <= max_ns).map(|(_, v)| v)
         };
-        fresh(self.flow.speed_ref, 200_000_000).or(fresh(self.gnss_speed_ref, 500_000_000))
+        let flow = fresh(self.flow.speed_ref, 200_000_000)
+            .filter(|_| !self.consistency.is_isolated(SpeedSource::Flow));
+        let gnss = fresh(self.gnss_speed_ref, 500_000_000)
+            .filter(|_| !self.consistency.is_isolated(SpeedSource::Gnss));
+        flow.or(gnss)
     }
 
     fn process_gnss(&mut self, g: &GnssMeas, t: i64) {
         let class = self.gnss.classify(g, t);
-        if !self.initialised {
+        if !self.initialised || self.heading_unknown {
             match class {
+                // A heading source (magnetometer, course at speed) initialises fully; without
+                // one, GNSS alone gives a position with an unknown heading.
                 Ok((_, sigma)) => {
-                    if !self.try_initialise(g, sigma, t) {
+                    if !self.try_initialise(g, sigma, t)
+                        && !self.initialise_without_heading(g, sigma, t)
+                    {
                         self.gnss.pos.unusable(Unusable::NotInitialised, 1);
                     }
                 }
@@ -326,16 +388,32 @@ impl DelayedFilter {
                 self.add_correction(d);
                 self.t_last_abs_fix_ns = t;
                 if class == crate::aid::gnss::FixClass::Fixed
+                    && self.gnss.trusted()
                     && self.ekf.x[V].abs() >= self.scale_min_speed_mps
                 {
                     self.t_last_gnss_speed_ns = t;
                 }
             }
-            R::Reset(_) => {
+            R::Reset(d) => {
+                // Spread by the output predictor like any correction (its delta is reported).
+                self.add_correction(d);
                 self.reset_happened = true;
                 self.t_last_abs_fix_ns = t;
             }
-            R::NotNeeded | R::Rejected | R::Fault => {}
+            R::Rejected | R::Fault => {}
+        }
+        // The receiver's own forward speed, fused or not: the monitor's GNSS witness.
+        if let Some(ve) = g.vel_en_mps
+            && g.gnss_fix_ok
+        {
+            let (s, c) = sin_cos(self.ekf.x[PSI]);
+            let ly = self.gnss.lever_arm_m()[1];
+            let fwd = c * ve[0] + s * ve[1] + self.ekf.x[W] * ly;
+            self.consistency
+                .observe(SpeedSource::Gnss, t, fwd, g.s_acc_mps * g.s_acc_mps);
+        }
+        if self.consistency.is_isolated(SpeedSource::Gnss) {
+            return;
         }
         if let Some(d) = self.gnss.fuse_velocity(&mut self.ekf, g, t) {
             self.add_correction(d);
@@ -420,10 +498,64 @@ impl DelayedFilter {
             return false;
         }
         self.initialised = true;
+        self.heading_unknown = false;
         self.yaw_observed = false;
         self.t_last_abs_fix_ns = t;
         self.gnss.pos.fused(t, 1);
         self.recent_len = 0;
+        true
+    }
+
+    /// GNSS alone, at rest (no magnetometer, no course yet): the filter starts from the fix
+    /// with an unknown heading, and follows every later fix the same way until a heading source
+    /// appears. The antenna is somewhere on the lever-arm circle around the reference point, so
+    /// the reference point is the fix with the circle's exact second moment (|l|²/2 per axis)
+    /// added to the fix's variance, plus the motion allowed below the course speed within one
+    /// 0.2 s epoch; the heading is uniform (variance π²/3), uncorrelated, and speed and yaw rate
+    /// are held at 0 (an unknown heading gives a motion no direction). Not `yaw_observed`.
+    fn initialise_without_heading(&mut self, g: &GnssMeas, sigma: f64, t: i64) -> bool {
+        let ic = self.init_cfg.clone();
+        let sq = |v: f64| v * v;
+        let [lx, ly] = self.gnss.lever_arm_m();
+        let var_pos = sq(sigma) + 0.5 * (sq(lx) + sq(ly)) + sq(ic.course_min_speed_mps * 0.2);
+        let mut x = Vec9::zeros();
+        x[PX] = g.enu_m[0];
+        x[PY] = g.enu_m[1];
+        x[KF] = 1.0;
+        x[KW] = 1.0;
+        let mut p = Mat9::zeros();
+        p[(PX, PX)] = var_pos;
+        p[(PY, PY)] = var_pos;
+        p[(PSI, PSI)] = sq(core::f64::consts::PI) / 3.0;
+        // Below the course speed (else the course would have initialised fully): uniform in
+        // [0, course_min_speed].
+        p[(V, V)] = sq(ic.course_min_speed_mps) / 3.0;
+        p[(W, W)] = sq(ic.yaw_rate_sigma_rps);
+        p[(BG, BG)] = sq(ic.gyro_bias_sigma_rps);
+        p[(KF, KF)] = sq(ic.flow_scale_sigma);
+        p[(KW, KW)] = sq(ic.wheel_scale_sigma);
+        p[(BPSI, BPSI)] = sq(ic.mag_bias_sigma_rad);
+        if self.initialised {
+            // Keep the learned biases and scales; only the pose starts over.
+            for k in [BG, KF, KW, BPSI] {
+                x[k] = self.ekf.x[k];
+                p[(k, k)] = self.ekf.p[(k, k)];
+            }
+        }
+        let mut ekf = Ekf::new(x, p, t);
+        if ekf.condition().is_err() {
+            return false;
+        }
+        let first = !self.initialised;
+        self.ekf = ekf;
+        self.initialised = true;
+        self.heading_unknown = true;
+        self.yaw_observed = false;
+        self.t_last_abs_fix_ns = t;
+        self.gnss.pos.fused(t, 1);
+        if first {
+            self.recent_len = 0;
+        }
         true
     }
 
@@ -436,6 +568,17 @@ impl DelayedFilter {
             gyro: self.flow.gyro,
             mag: self.mag.record,
             wheel: self.wheel.record,
+        }
+    }
+
+    /// The sensor's speed is isolated by the consistency monitor (the magnetometer has no
+    /// speed; GNSS only its velocity).
+    pub fn is_isolated(&self, s: Sensor) -> bool {
+        match s {
+            Sensor::Gnss => self.consistency.is_isolated(SpeedSource::Gnss),
+            Sensor::Flow => self.consistency.is_isolated(SpeedSource::Flow),
+            Sensor::Wheel => self.consistency.is_isolated(SpeedSource::Wheel),
+            Sensor::Mag => false,
         }
     }
 

@@ -93,6 +93,16 @@ impl FusionRunner {
         self.core.aid_records()
     }
 
+    /// Cross-source consistency and adaptive noise, for health.
+    pub fn consistency(&self) -> agriloc_fusion::ConsistencyReport {
+        self.core.consistency()
+    }
+
+    /// Late inputs of one sensor (how many, by how much), for health.
+    pub fn lateness(&self, sensor: agriloc_fusion::Sensor) -> Option<agriloc_fusion::Lateness> {
+        self.core.lateness(sensor)
+    }
+
     /// Filter restarts (re-initialisations) and inputs waiting on the horizon, for health.
     pub fn restarts_and_buffered(&self) -> (u32, usize) {
         (self.core.restarts(), self.core.buffered())
@@ -138,6 +148,8 @@ pub fn pose_from(out: &Output, trigger: Trigger) -> FusedPose {
     }
     let st = &out.status;
     p.t_last_abs_fix_ns = ns_u64(st.t_last_abs_fix_ns);
+    p.hpl_m = out.hpl_m;
+    p.integrity_risk = out.integrity_risk;
     p.status = FusionStatus {
         flags: st.flags,
         cov_resets: st.cov_resets,
@@ -174,6 +186,14 @@ mod tests {
             (core::MODE_OUTPUT_VALID, shm::MODE_OUTPUT_VALID),
             (core::MODE_TIMER_TICK, shm::MODE_TIMER_TICK),
             (core::MODE_AT_REST, shm::MODE_AT_REST),
+            (core::INTEGRITY_OK, shm::INTEGRITY_OK),
+            (core::INTEGRITY_RTK_TRUSTED, shm::INTEGRITY_RTK_TRUSTED),
+            (core::INTEGRITY_GNSS_DEGRADED, shm::INTEGRITY_GNSS_DEGRADED),
+            (
+                core::INTEGRITY_GNSS_DISAGREES,
+                shm::INTEGRITY_GNSS_DISAGREES,
+            ),
+            (core::INTEGRITY_CONFLICT, shm::INTEGRITY_CONFLICT),
         ] {
             assert_eq!(a, b);
         }
@@ -182,6 +202,7 @@ mod tests {
             (core::SOURCE_OK, shm::SOURCE_OK),
             (core::SOURCE_LOST, shm::SOURCE_LOST),
             (core::SOURCE_REJECTING, shm::SOURCE_REJECTING),
+            (core::SOURCE_ISOLATED, shm::SOURCE_ISOLATED),
         ] {
             assert_eq!(a, b);
         }

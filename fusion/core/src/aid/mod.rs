@@ -5,6 +5,7 @@
 //! as a whole on the prior, then fused as sequential scalars with the model re-evaluated in
 //! between (exact for the linear parts, PX4's treatment of flow Y for the rest).
 
+pub mod consistency;
 pub mod flow;
 pub mod gnss;
 pub mod mag;
@@ -24,7 +25,8 @@ pub enum Unusable {
     NoFix,
     /// GNSS: satellites, PDOP or hAcc / sAcc outside the configured limits.
     QualityChecks,
-    /// GNSS float / 3-D while the filter is better than that solution's floor.
+    /// No longer produced (degraded GNSS is now fused with bias-inflated noise whenever it
+    /// agrees); kept so that every other reason keeps its index.
     NotNeeded,
     /// Flow: quality below the minimum (bad light, no texture).
     LowQuality,
@@ -110,6 +112,8 @@ pub enum Outcome {
     Plausibility,
     /// Wheel slip ratio against the flow / GNSS speed.
     Slip,
+    /// The source disagrees with the others and is isolated (`aid::consistency`).
+    Isolated,
     Unusable(Unusable),
     /// The update was refused by the covariance checks.
     Fault,
