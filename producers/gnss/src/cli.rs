@@ -214,7 +214,7 @@ fn pace(
             ],
         )?;
         for r in &paced.records {
-            cap.record(r.t_rel_ns, &r.bytes)?;
+            cap.record(r.t_ns, &r.bytes)?;
         }
     }
     if as_json {

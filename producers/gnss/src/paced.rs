@@ -78,7 +78,7 @@ pub fn pace(data: &[u8], o: &PaceOptions) -> Paced {
     let flush = |pending: &mut Vec<u8>, t_ns: f64, out: &mut Vec<ReplayRecord>| {
         if !pending.is_empty() {
             out.push(ReplayRecord {
-                t_rel_ns: t_ns.round() as u64,
+                t_ns: t_ns.round() as u64,
                 bytes: std::mem::take(pending),
             });
         }
@@ -144,10 +144,10 @@ pub fn measure(paced: &Paced, config: EpochConfig) -> Vec<Closed> {
         });
     };
     for r in &paced.records {
-        while let Some(dl) = d.deadline_ns().filter(|&dl| dl <= r.t_rel_ns) {
+        while let Some(dl) = d.deadline_ns().filter(|&dl| dl <= r.t_ns) {
             d.poll(dl, &mut |e| closed(e, dl));
         }
-        let t = r.t_rel_ns;
+        let t = r.t_ns;
         d.feed(t, &r.bytes, &mut |e| closed(e, t), &mut |_| {});
     }
     while let Some(dl) = d.deadline_ns() {
