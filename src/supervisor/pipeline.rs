@@ -129,6 +129,9 @@ pub struct PipelineSpec {
     pub watchdog: Watchdog,
     /// Restart a replay producer that played its file to the end (else it stays finished).
     pub loop_replays: bool,
+    /// `[pipeline] replay = "DIR"`: a recording whose sensors run as replays unless a
+    /// `[sensors.<x>]` table runs them otherwise.
+    pub replay: Option<PathBuf>,
 }
 
 impl PipelineSpec {
@@ -169,6 +172,7 @@ impl PipelineSpec {
             config_file: None,
             watchdog: Watchdog::default(),
             loop_replays: false,
+            replay: None,
         }
     }
 }
@@ -200,6 +204,7 @@ struct PipelineSection {
     watchdog_s: f64,
     hang_grace_s: f64,
     loop_replays: bool,
+    replay: Option<String>,
 }
 
 impl Default for PipelineSection {
@@ -216,6 +221,7 @@ impl Default for PipelineSection {
             watchdog_s: DEFAULT_WATCHDOG_S,
             hang_grace_s: DEFAULT_HANG_GRACE_S,
             loop_replays: false,
+            replay: None,
         }
     }
 }
@@ -315,7 +321,7 @@ fn parse(
     if let Some(fusion) = &doc.fusion {
         validate_fusion(file, text, fusion.clone())?;
     }
-    if sensors.is_empty() {
+    if sensors.is_empty() && p.replay.is_none() {
         return Err(ConfigError {
             file: file.to_owned(),
             line: None,
@@ -340,6 +346,10 @@ fn parse(
         config_file: Some(path.to_path_buf()),
         watchdog,
         loop_replays: p.loop_replays,
+        replay: p
+            .replay
+            .filter(|r| !r.is_empty())
+            .map(|r| PathBuf::from(resolve_relative(path, &r))),
     })
 }
 
