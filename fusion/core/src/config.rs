@@ -510,7 +510,9 @@ pub struct ConsistencyConfig {
     pub release_s: f64,
     /// Flow readings bit-identical this long while another source moves: frozen (s).
     pub frozen_s: f64,
-    /// "Moves": a trusted source's speed at least this (m/s).
+    /// "Moves": a trusted source's speed at least this (m/s) and 3 σ of its reading. (A
+    /// PX4Flow at 0.3 m reads ≥ 13 counts per 4 ms read at 0.1 m/s: 25 identical zeros are
+    /// not a live sensor.)
     pub moving_speed_mps: f64,
     /// The conflict flag and inflation stay this long after the last conflicting tick (s).
     pub conflict_hold_s: f64,
@@ -531,14 +533,14 @@ impl Default for ConsistencyConfig {
     fn default() -> Self {
         Self {
             enabled: true,
-            tick_s: 0.1,
-            window_s: 2.0,
-            min_comparisons: 3,
+            tick_s: 0.05,
+            window_s: 1.5,
+            min_comparisons: 2,
             one_sided_z: 4.0,
             isolate_ticks: 2,
             release_s: 3.0,
-            frozen_s: 0.1,
-            moving_speed_mps: 0.2,
+            frozen_s: 0.06,
+            moving_speed_mps: 0.1,
             conflict_hold_s: 1.0,
             relative_tolerance: 0.03,
             speed_floor_mps: 0.01,

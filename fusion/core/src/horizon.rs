@@ -309,8 +309,9 @@ impl DelayedFilter {
 
     /// Runs the speed cross-check and acts on it: an isolated source's pull on the speed and
     /// position is covered by inflating their variances (so that the good sources, GNSS
-    /// included, are accepted again instead of gated out); a conflict keeps the speed
-    /// variance at least half the disagreement.
+    /// included, are accepted again instead of gated out). A conflict inflates the speed
+    /// sources' noise by half the disagreement (`conflict_var`), not the state's speed
+    /// variance: that would open the gates to the very source that is wrong.
     fn cross_check(&mut self, t: i64) {
         let r = self.consistency.tick(t);
         let before = self.ekf.p;
@@ -320,11 +321,6 @@ impl DelayedFilter {
             let dp = dv * since_s;
             self.ekf.p[(PX, PX)] += dp * dp;
             self.ekf.p[(PY, PY)] += dp * dp;
-        }
-        if r.conflict_delta_mps > 0.0 {
-            let h = 0.5 * r.conflict_delta_mps;
-            let p = &mut self.ekf.p[(V, V)];
-            *p = p.max(h * h);
         }
         if self.ekf.p != before && self.ekf.condition().is_err() {
             self.numerical_fault();

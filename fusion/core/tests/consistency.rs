@@ -253,3 +253,65 @@ fn tilt_noise_on_the_magnetometer_is_learnt_and_the_heading_stays_honest() {
     assert!(v.in_band >= 0.85, "{}", v.in_band);
     assert!(hdg_z(&outs) < 3.3, "heading within 3.3 σ");
 }
+
+#[test]
+fn a_flow_frozen_while_standing_is_isolated_as_soon_as_the_robot_drives_off() {
+    // Frozen at 1 s, while the robot still waits at the start: zero is right until it moves.
+    let scn = Scenario::builtin("demo").unwrap();
+    let tr = scn.trajectory();
+    let mut inputs = common::generate(&scn, None);
+    freeze_flow(&mut inputs, 1.0);
+    let (f, outs) = run(&scn, &inputs);
+    let c = f.consistency();
+    let v = judge(&tr, &outs, 1.0, 40.0);
+    let t_move = (0..4000)
+        .map(|k| k as f64 * 0.01)
+        .find(|&t| tr.state_at(t).speed_mps > 0.05)
+        .unwrap();
+    let t_iso = outs
+        .iter()
+        .find(|o| o.status.source_state[1] == flags::SOURCE_ISOLATED)
+        .map(|o| common::secs(o.t_ns))
+        .unwrap();
+    println!(
+        "frozen while standing: moves at {t_move:.2} s, isolated at {t_iso:.2} s, isolations {:?}, misleading {} of {} valid, max error {:.3} m",
+        c.isolations, v.misleading, v.valid, v.max_error_m
+    );
+    assert!(
+        t_iso - t_move < 1.0,
+        "isolated {:.2} s after moving off",
+        t_iso - t_move
+    );
+    // Known limit: while the robot creeps off (< 0.15 m/s, inside the GNSS velocity's own
+    // noise) a frozen zero is indistinguishable from standing, and the pose lags by a few cm
+    // for the ~0.3 s until the isolation. Nothing after the isolation is misleading.
+    let after = judge(&tr, &outs, t_iso, 40.0);
+    assert_eq!(after.misleading, 0);
+    assert!(v.max_error_m < 0.2, "{}", v.max_error_m);
+}
+
+#[test]
+fn a_frozen_flow_swapped_in_after_a_gap_does_not_drag_the_pose() {
+    // As in a live swap: 0.3 s without flow (the producer restarts), then frozen samples.
+    // The gap opens the speed's variance; the frozen zeros must still not pull the pose.
+    let scn = Scenario::builtin("demo").unwrap();
+    let tr = scn.trajectory();
+    let mut inputs = common::generate(&scn, None);
+    freeze_flow(&mut inputs, 70.3);
+    inputs.retain(|x| {
+        !(matches!(x.m.kind, MeasurementKind::Flow(_))
+            && (70.0..70.3).contains(&common::secs(x.m.t_meas_ns)))
+    });
+    let (f, outs) = run(&scn, &inputs);
+    let v = judge(&tr, &outs, 70.0, 1e9);
+    println!(
+        "frozen after a gap: isolations {:?}, misleading {} of {} valid, max error {:.3} m",
+        f.consistency().isolations,
+        v.misleading,
+        v.valid,
+        v.max_error_m
+    );
+    assert_eq!(f.consistency().isolations[0], 1);
+    assert_eq!(v.misleading, 0);
+    assert!(v.max_error_m < 0.1, "{}", v.max_error_m);
+}

@@ -118,6 +118,15 @@ impl PairWindow {
         self.len = (self.len + 1).min(PAIR_WINDOW_CAP);
     }
 
+    /// The newest entry's Δ, if it is within `window_ns` before `t_ns`.
+    fn newest(&self, t_ns: i64, window_ns: i64) -> Option<f64> {
+        if self.len == 0 {
+            return None;
+        }
+        let k = (self.head + PAIR_WINDOW_CAP - 1) % PAIR_WINDOW_CAP;
+        (t_ns - self.t_ns[k] <= window_ns).then_some(self.delta_mps[k])
+    }
+
     /// (n, Σd², Σd, mean Δ) over the entries within `window_ns` before `t_ns`, oldest first.
     fn stats(&self, t_ns: i64, window_ns: i64) -> (usize, f64, f64, f64) {
         let start = (self.head + PAIR_WINDOW_CAP - self.len) % PAIR_WINDOW_CAP;
@@ -167,10 +176,14 @@ pub struct SpeedMonitor {
     agree_since_ns: [i64; 3],
     /// Times each source was isolated.
     pub isolations: [u32; 3],
-    /// Flow velocity readings bit-identical since (time, the reading); the same for its
-    /// gyro.
-    flow_same_since: Option<(i64, [u64; 2])>,
-    gyro_same_since: Option<(i64, u64)>,
+    /// Flow velocity readings bit-identical since (first time, newest time, the reading);
+    /// the same for its gyro. (The newest time, not the tick's: a dropout is no reading, not a
+    /// frozen one.)
+    flow_same_since: Option<(i64, i64, [u64; 2])>,
+    gyro_same_since: Option<(i64, i64, u64)>,
+    /// When each source was last isolated (a frozen flow is released only once its reading
+    /// has changed since).
+    isolated_at_ns: [i64; 3],
     pub flow_frozen: bool,
     /// The whole PX4Flow frame is frozen (velocity and gyro): its gyro is not used either.
     pub gyro_frozen: bool,
@@ -203,6 +216,7 @@ impl SpeedMonitor {
             outlier_since_ns: [i64::MIN; 3],
             isolated: [false; 3],
             agree_since_ns: [i64::MIN; 3],
+            isolated_at_ns: [i64::MIN; 3],
             isolations: [0; 3],
             flow_same_since: None,
             gyro_same_since: None,
@@ -261,14 +275,14 @@ impl SpeedMonitor {
     /// One raw flow sample (both axes and the gyro), for the frozen-output test.
     pub fn observe_flow_raw(&mut self, t_ns: i64, v: [f64; 2], yaw_rate_rps: f64) {
         let bits = [v[0].to_bits(), v[1].to_bits()];
-        match self.flow_same_since {
-            Some((_, b)) if b == bits => {}
-            _ => self.flow_same_since = Some((t_ns, bits)),
+        match &mut self.flow_same_since {
+            Some((_, last, b)) if *b == bits => *last = t_ns,
+            _ => self.flow_same_since = Some((t_ns, t_ns, bits)),
         }
         let g = yaw_rate_rps.to_bits();
-        match self.gyro_same_since {
-            Some((_, b)) if b == g => {}
-            _ => self.gyro_same_since = Some((t_ns, g)),
+        match &mut self.gyro_same_since {
+            Some((_, last, b)) if *b == g => *last = t_ns,
+            _ => self.gyro_same_since = Some((t_ns, t_ns, g)),
         }
     }
 
@@ -310,7 +324,10 @@ impl SpeedMonitor {
         let mut deltas = [0.0; 3];
         for p in 0..3 {
             let (n, s2, s1, mean_delta) = self.pairs[p].stats(t_ns, self.window_ns);
-            deltas[p] = mean_delta.abs();
+            // The mean lags a disagreement that grows (a frozen sensor while the robot speeds
+            // up): cover the newest one too.
+            let newest = self.pairs[p].newest(t_ns, self.window_ns).unwrap_or(0.0);
+            deltas[p] = mean_delta.abs().max(newest.abs());
             self.verdicts[p] = if n < self.cfg.min_comparisons as usize {
                 PairVerdict::Unknown
             } else if s2 > chi2_999(n)
@@ -324,17 +341,20 @@ impl SpeedMonitor {
         // Frozen flow: bit-identical readings while a trusted other source says it moves.
         let moving_elsewhere = [1, 2].iter().any(|&k| {
             !self.isolated[k]
-                && fresh[k].is_some_and(|w| w.speed_mps.abs() >= self.cfg.moving_speed_mps)
+                && fresh[k].is_some_and(|w| {
+                    let v = w.speed_mps.abs();
+                    v >= self.cfg.moving_speed_mps && v * v >= 9.0 * w.var
+                })
         });
         self.flow_frozen = moving_elsewhere
             && self
                 .flow_same_since
-                .is_some_and(|(since, _)| t_ns - since >= self.frozen_ns)
+                .is_some_and(|(since, last, _)| last - since >= self.frozen_ns)
             && fresh[0].is_some();
         self.gyro_frozen = self.flow_frozen
             && self
                 .gyro_same_since
-                .is_some_and(|(since, _)| t_ns - since >= self.frozen_ns);
+                .is_some_and(|(since, last, _)| last - since >= self.frozen_ns);
         let v = self.verdicts;
         let pairs_of = |k: usize| -> [usize; 2] {
             match k {
@@ -364,14 +384,18 @@ impl SpeedMonitor {
                 // The disagreement began at the oldest comparison that shows it, at most a
                 // window ago (for a frozen flow: when it froze).
                 self.outlier_since_ns[k] = match (k, self.flow_same_since) {
-                    (0, Some((since, _))) if self.flow_frozen => since,
+                    (0, Some((since, _, _))) if self.flow_frozen => since,
                     _ => t_ns - self.window_ns,
                 };
             }
             self.outlier_ticks[k] = self.outlier_ticks[k].saturating_add(1);
         }
         // Release: an isolated source whose known pairs with trusted sources all agree (and,
-        // for the flow, that is not frozen) for `release_s`.
+        // for the flow, that is not frozen and has read something new since its isolation: a
+        // frozen zero agrees with a robot that stops) for `release_s`.
+        let flow_changed = self
+            .flow_same_since
+            .is_some_and(|(since, _, _)| since > self.isolated_at_ns[0]);
         for k in 0..3 {
             if !self.isolated[k] {
                 continue;
@@ -379,7 +403,7 @@ impl SpeedMonitor {
             let [a, b] = pairs_of(k);
             let agrees = [a, b].iter().all(|&p| v[p] != PairVerdict::Disagree)
                 && [a, b].iter().any(|&p| v[p] == PairVerdict::Agree)
-                && !(k == 0 && self.flow_frozen);
+                && !(k == 0 && (self.flow_frozen || !flow_changed));
             if !agrees {
                 self.agree_since_ns[k] = i64::MIN;
             } else if self.agree_since_ns[k] == i64::MIN {
@@ -401,6 +425,7 @@ impl SpeedMonitor {
                 };
                 if self.outlier_ticks[k] >= needed {
                     self.isolated[k] = true;
+                    self.isolated_at_ns[k] = t_ns;
                     self.isolations[k] = self.isolations[k].saturating_add(1);
                     self.agree_since_ns[k] = i64::MIN;
                     let (mut sum, mut n) = (0.0, 0.0);
@@ -429,16 +454,14 @@ impl SpeedMonitor {
                 conflict_delta = conflict_delta.max(deltas[p]);
             }
         }
-        if conflict_delta > 0.0 && self.outlier_ticks.iter().all(|&n| n == 0) {
+        // (Also while a candidate is being confirmed: until it is isolated, the filter is
+        // still fusing it.)
+        if conflict_delta > 0.0 {
             if !self.in_conflict(t_ns) {
                 self.conflicts = self.conflicts.saturating_add(1);
             }
             self.t_last_conflict_ns = t_ns;
             self.conflict_delta_mps = conflict_delta;
-        } else if conflict_delta > 0.0 && self.in_conflict(t_ns) {
-            // Still disagreeing while a candidate is being confirmed: keep covering it.
-            self.t_last_conflict_ns = t_ns;
-            self.conflict_delta_mps = self.conflict_delta_mps.max(conflict_delta);
         }
         if self.in_conflict(t_ns) {
             out.conflict_delta_mps = self.conflict_delta_mps;
@@ -626,6 +649,46 @@ mod tests {
         );
         assert!(!m.is_isolated(SpeedSource::Flow));
         assert_eq!(m.isolations[0], 1);
+    }
+
+    #[test]
+    fn a_flow_dropout_is_no_frozen_flow_and_a_frozen_one_stays_isolated_when_the_robot_stops() {
+        let mut m = SpeedMonitor::new(&cfg());
+        let (t, _) = drive(&mut m, 0, 5.0, |_| [0.8, 0.8, 0.8]);
+        // 1 s without any flow sample while wheel and GNSS say 0.8 m/s: no reading, not a
+        // frozen one.
+        for k in 1..50i64 {
+            let tk = t + k * 20_000_000;
+            if k % 5 == 0 {
+                m.observe(SpeedSource::Wheel, tk, 0.8, 0.035 * 0.035);
+            }
+            if k % 10 == 0 {
+                m.observe(SpeedSource::Gnss, tk, 0.8, 0.05 * 0.05);
+            }
+            m.tick(tk);
+            assert!(!m.flow_frozen, "dropout taken for frozen at {k}");
+        }
+        assert_eq!(m.isolations, [0; 3]);
+        // Frozen at speed, then the robot stops: the frozen zero agrees with the others, but
+        // it has read nothing new, so it stays isolated.
+        let t1 = t + 50 * 20_000_000;
+        let (t2, _) = drive(&mut m, t1, 2.0, |_| [0.8, 0.8, 0.8]);
+        let mut tk = t2;
+        for k in 1..(50 * 10) as i64 {
+            tk = t2 + k * 20_000_000;
+            let v = if k < 100 { 0.8 } else { 0.0 };
+            m.observe(SpeedSource::Flow, tk, 0.0, 0.02 * 0.02);
+            m.observe_flow_raw(tk, [0.0, 0.0], 0.0);
+            if k % 5 == 0 {
+                m.observe(SpeedSource::Wheel, tk, v, 0.035 * 0.035);
+            }
+            if k % 10 == 0 {
+                m.observe(SpeedSource::Gnss, tk, v, 0.05 * 0.05);
+            }
+            m.tick(tk);
+        }
+        assert!(m.is_isolated(SpeedSource::Flow), "released at {tk}");
+        assert_eq!(m.isolations, [1, 0, 0]);
     }
 
     #[test]

@@ -332,9 +332,11 @@ pub fn sample_motion(
 }
 
 /// Whether a not-yet-fused flow sample may drive the output predictor: its speed within
-/// 4 SD of the delayed state's speed, plus what an acceleration of `accel_mps2` changes over
-/// `dt_s`. A sensor that freezes or lies would otherwise move the published pose before the
-/// filter (200 ms behind) has seen a single one of its samples.
+/// 4 SD of its own noise plus up to 3 SD (at most 0.2 m/s) of the delayed state's speed, plus
+/// what an acceleration of `accel_mps2` changes over `dt_s`. A sensor that freezes or lies
+/// would otherwise move the published pose before the filter (200 ms behind) has seen a single
+/// one of its samples. (The state's own σ alone is no bound: between speed updates its random
+/// walk opens it to tenths of m/s within 0.1 s.)
 pub fn plausible_for_output(
     cfg: &FlowConfig,
     m: &FlowMeas,
@@ -348,7 +350,7 @@ pub fn plausible_for_output(
         return true; // not used for speed by the predictor anyway
     };
     let v = m.velocity_body_mps[0] / k_f;
-    let bound = 4.0 * libm::sqrt(var_v.max(0.0) + sigma * sigma) + accel_mps2 * dt_s.abs();
+    let bound = 4.0 * sigma + (3.0 * libm::sqrt(var_v.max(0.0))).min(0.2) + accel_mps2 * dt_s.abs();
     (v - v_state).abs() <= bound
 }
 
