@@ -267,7 +267,7 @@ fn rtk_name(s: u8) -> &'static str {
 
 /// Names of the set `CONTRIB_*` and `MODE_*` flags.
 pub fn flag_names(flags: u32, out: &mut String) {
-    const NAMES: [(u32, &str); 12] = [
+    const NAMES: [(u32, &str); 16] = [
         (FusionStatus::CONTRIB_GNSS_POS, "gnss-pos"),
         (FusionStatus::CONTRIB_GNSS_VEL, "gnss-vel"),
         (FusionStatus::CONTRIB_FLOW, "flow"),
@@ -279,6 +279,10 @@ pub fn flag_names(flags: u32, out: &mut String) {
         (FusionStatus::MODE_OUTPUT_VALID, "valid"),
         (FusionStatus::MODE_TIMER_TICK, "timer-tick"),
         (FusionStatus::MODE_AT_REST, "at-rest"),
+        (FusionStatus::INTEGRITY_OK, "INTEGRITY-OK"),
+        (FusionStatus::INTEGRITY_RTK_TRUSTED, "rtk-trusted"),
+        (FusionStatus::INTEGRITY_GNSS_DEGRADED, "gnss-degraded"),
+        (FusionStatus::INTEGRITY_GNSS_DISAGREES, "GNSS-DISAGREES"),
         (FusionStatus::INTEGRITY_CONFLICT, "CONFLICT"),
     ];
     let mut first = true;
@@ -293,6 +297,15 @@ pub fn flag_names(flags: u32, out: &mut String) {
     }
     if first {
         out.push('-');
+    }
+}
+
+/// The protection level, or "none" when fusion does not vouch for the pose.
+fn pl_text(p: &FusedPose) -> String {
+    if p.integrity_ok() {
+        format!("{:.3}", p.hpl_m)
+    } else {
+        "none".into()
     }
 }
 
@@ -342,9 +355,10 @@ pub fn render(view: &StatusView, now: u64, out: &mut String) {
             flag_names(st.flags, out);
             let _ = writeln!(
                 out,
-                "\n  RTK {}  σxy {:.3} m  cov resets {}  pos resets {}",
+                "\n  RTK {}  σxy {:.3} m  PL {} m  cov resets {}  pos resets {}",
                 rtk_name(st.rtk_state),
                 p.sigma_xy_m(),
+                pl_text(p),
                 st.cov_resets,
                 st.pos_resets
             );
@@ -365,6 +379,14 @@ pub fn render(view: &StatusView, now: u64, out: &mut String) {
                     st.invalid[i],
                     st.late[i]
                 );
+            }
+            // Late inputs are never fused: say why, with fusion's own words (how late, the
+            // horizon, the remedy), from its health report.
+            if st.late.iter().any(|&n| n > 0)
+                && let Some(f) = view.board.state.get(Role::Fusion)
+                && !f.report.message().is_empty()
+            {
+                let _ = writeln!(out, "  not fused: {}", f.report.message());
             }
             let _ = writeln!(
                 out,
@@ -514,9 +536,10 @@ pub fn render_line(view: &StatusView, now: u64, out: &mut String) {
     if let Some(p) = &view.last_pose {
         let _ = write!(
             out,
-            " rtk {} σ {:.3}m",
+            " rtk {} σ {:.3}m PL {}m",
             rtk_name(p.status.rtk_state),
-            p.sigma_xy_m()
+            p.sigma_xy_m(),
+            pl_text(p)
         );
     }
     out.push_str(" |");

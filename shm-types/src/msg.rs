@@ -395,8 +395,8 @@ pub struct FusionStatus {
     pub source_state: [u8; 4],
     /// The receiver's carrier solution (0 none, 1 float, 2 fixed) in the newest GNSS epoch the
     /// filter processed (on its delayed horizon, ~0.2 s behind the pose); 0 when GNSS is absent
-    /// or lost. A float fix is not necessarily fused: fusion uses float or plain fixes only while
-    /// its own σ is worse.
+    /// or lost. A fix is not necessarily fused as it claims: float and plain fixes (and RTK
+    /// fixed until it is trusted, `INTEGRITY_RTK_TRUSTED`) are fused with bias-inflated noise.
     pub rtk_state: u8,
     pub _reserved: [u8; 3],
     /// Position resets to GNSS (after a long rejection).
@@ -432,8 +432,17 @@ impl FusionStatus {
     /// This step was triggered by the 4 ms fallback timer (no flow sample).
     pub const MODE_TIMER_TICK: u32 = 1 << 11;
     pub const MODE_AT_REST: u32 = 1 << 12;
-    /// Speed sources disagree and none could be isolated: covariance inflated, the pose
-    /// cannot be vouched for.
+    /// The filter vouches for the pose: its horizontal error is within `FusedPose::hpl_m`
+    /// except with probability `FusedPose::integrity_risk`. Without it, do not steer on it.
+    pub const INTEGRITY_OK: u32 = 1 << 16;
+    /// The position rests on a trusted RTK fixed run.
+    pub const INTEGRITY_RTK_TRUSTED: u32 = 1 << 17;
+    /// The position rests on degraded GNSS (float, 3-D, RTK fixed not yet trusted).
+    pub const INTEGRITY_GNSS_DEGRADED: u32 = 1 << 18;
+    /// The newest usable GNSS fix disagrees with the filter; `hpl_m` covers the separation.
+    pub const INTEGRITY_GNSS_DISAGREES: u32 = 1 << 19;
+    /// Sources disagree and none could be isolated: covariance inflated, the pose cannot be
+    /// vouched for (`INTEGRITY_OK` is never set with it).
     pub const INTEGRITY_CONFLICT: u32 = 1 << 20;
 
     /// Never seen.
@@ -448,10 +457,11 @@ impl FusionStatus {
     pub const SOURCE_ISOLATED: u8 = 4;
 }
 
-/// The fused pose, 448 bytes. Guidance reads it in place in shared memory.
+/// The fused pose, 464 bytes. Guidance reads it in place in shared memory.
+/// v2: `hpl_m` and `integrity_risk` appended (the `INTEGRITY_*` flags are in `status.flags`).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Zeroable, PlainOldDataWithoutPadding)]
-#[type_name("agriloc::FusedPose/v1")]
+#[type_name("agriloc::FusedPose/v2")]
 pub struct FusedPose {
     /// `t_meas_ns` = the time the pose refers to (t_k, the trigger time).
     pub header: SampleHeader,
@@ -477,10 +487,22 @@ pub struct FusedPose {
     /// Time of the last fused absolute (GNSS) position, 0 if none yet.
     pub t_last_abs_fix_ns: u64,
     pub status: FusionStatus,
+    /// Horizontal protection level (m): the radius the position error stays inside except
+    /// with probability `integrity_risk`; meaningful only with `FusionStatus::INTEGRITY_OK`
+    /// (README "Integrity"). Infinite before initialisation.
+    pub hpl_m: f64,
+    /// The per-pose probability `hpl_m` is stated for (e.g. 1e-4).
+    pub integrity_risk: f64,
 }
-message!(FusedPose, "agriloc::FusedPose/v1", Source::Pose, size = 448);
+message!(FusedPose, "agriloc::FusedPose/v2", Source::Pose, size = 464);
 
 impl FusedPose {
+    /// `MODE_OUTPUT_VALID` and `INTEGRITY_OK` are set: the pose may be steered on.
+    pub fn integrity_ok(&self) -> bool {
+        let need = FusionStatus::MODE_OUTPUT_VALID | FusionStatus::INTEGRITY_OK;
+        self.status.flags & need == need
+    }
+
     /// 1-σ horizontal position uncertainty (m): sqrt of the larger eigenvalue of the xy block.
     pub fn sigma_xy_m(&self) -> f64 {
         let (a, b, d) = (self.cov[0], self.cov[1], self.cov[6]);
