@@ -1,7 +1,8 @@
 //! Issue 11, "done when": in a real multi-process run, a frozen PX4Flow capture (every frame
 //! reads zero motion) is swapped in while the robot drives. Fusion must isolate the flow and
 //! keep wheel and GNSS, and no pose may be *misleading*: flagged valid while its true error,
-//! against the simulator's ground truth service, lies outside its own 99.9 % ellipse.
+//! against the simulator's ground truth service, lies outside its own 99.9 % ellipse or beyond
+//! its protection level (`hpl_m`).
 
 mod common;
 
@@ -165,7 +166,9 @@ fn a_frozen_flow_swapped_in_live_is_isolated_and_no_pose_is_misleading() {
             let e = ex.hypot(ey);
             ev.max_valid_error_m = ev.max_valid_error_m.max(e);
             let n = nees(&p, ex, ey);
-            if n > CHI2_2_999 {
+            // Misleading (README "Integrity"): outside its 99.9 % ellipse or beyond its
+            // protection level, on every valid pose (not only the INTEGRITY_OK ones).
+            if n > CHI2_2_999 || e > p.hpl_m {
                 ev.misleading += 1;
                 let t = (p.header.t_meas_ns - t_swap) as f64 * 1e-9;
                 if ev.worst_misleading.is_none_or(|(_, _, w)| n > w) {

@@ -313,20 +313,31 @@ impl Fusion {
                         accel,
                     )
             };
-            let recent = self
-                .filter
-                .recent_flow()
-                .map(|(t, m)| (*t, m))
-                .filter(|(t, m)| usable(*t, m));
+            // A velocity bit-identical to the previous sample's while the delayed state moves
+            // is a frozen frame (a live PX4Flow's integrals never repeat exactly at speed):
+            // not used before the monitor has seen enough of it to isolate the flow (its zero
+            // gyro would turn the published heading off in a turn within the horizon).
+            let moving = libm::fabs(x[state::V]) >= self.config.consistency.moving_speed_mps;
+            let mut prev_bits: Option<[u64; 2]> = None;
+            let mut not_repeated = |m: &FlowMeas| {
+                let bits = m.velocity_body_mps.map(f64::to_bits);
+                let repeated = prev_bits == Some(bits);
+                prev_bits = Some(bits);
+                !(moving && repeated)
+            };
+            let recent = self.filter.recent_flow().map(|(t, m)| (*t, m));
             let buffered = self.buffer.iter().filter_map(|e| match &e.m.kind {
-                MeasurementKind::Flow(f) if usable(e.t_fuse_ns, f) => Some((e.t_fuse_ns, f)),
+                MeasurementKind::Flow(f) => Some((e.t_fuse_ns, f)),
                 _ => None,
             });
+            let flows = recent
+                .chain(buffered)
+                .filter(|(t, m)| not_repeated(m) && usable(*t, m));
             let pose = self.predictor.predict(
                 &self.filter,
                 self.filter.flow.config(),
                 self.filter.process_noise(),
-                recent.chain(buffered),
+                flows,
                 t_out,
                 correction,
             );

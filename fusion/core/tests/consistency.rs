@@ -63,7 +63,9 @@ fn judge(tr: &Trajectory, outs: &[Output], from_s: f64, to_s: f64) -> Verdict {
         let n = nees(tr, o);
         let (e, _) = common::errors(tr, o);
         v.max_error_m = v.max_error_m.max(e);
-        if n > CHI2_2_999 {
+        // Misleading (README "Integrity"): outside its 99.9 % ellipse or beyond its
+        // protection level — judged on every valid pose, stricter than on INTEGRITY_OK ones.
+        if n > CHI2_2_999 || e > o.hpl_m {
             v.misleading += 1;
         }
         n_band += usize::from((0.0506..=7.378).contains(&n));

@@ -89,8 +89,12 @@ impl WheelAid {
         // Hall pulses carry no direction).
         let scale_sd = libm::sqrt(ekf.p[(KW, KW)].max(0.0)) / k;
         let speed = z / k + w * y;
-        self.witness = Some((
-            t_ns,
+        // The mean over the edge interval refers to the interval's middle: dated there, the
+        // monitor's acceleration allowance covers the lag while the robot speeds up. A
+        // heartbeat (no edge for a while) is only an upper bound, no witness: compared as a
+        // reading it disagrees with every source while the robot drives off.
+        self.witness = (!heartbeat).then_some((
+            t_ns - crate::config::s_to_ns(0.5 * m.interval_s),
             speed,
             r / (k * k) + (speed * scale_sd) * (speed * scale_sd),
         ));
