@@ -15,6 +15,23 @@ use super::record::{Recording, record, replay_steps};
 /// The default scenarios: the study's straight line, the field, the stress test.
 pub const DEFAULT_SCENARIOS: [&str; 3] = ["thesis-straight", "field", "stress"];
 
+/// The scenarios of a `--suite`: `default`, `integrity` (data the filter was not tuned on,
+/// issue 11), `all`.
+pub fn suite(name: &str) -> Result<Vec<&'static str>, String> {
+    match name {
+        "default" => Ok(DEFAULT_SCENARIOS.to_vec()),
+        "integrity" => Ok(agriloc_scenario::INTEGRITY.to_vec()),
+        "all" => Ok(DEFAULT_SCENARIOS
+            .iter()
+            .chain(agriloc_scenario::INTEGRITY.iter())
+            .copied()
+            .collect()),
+        _ => Err(format!(
+            "--suite {name:?}: the suites are default, integrity and all"
+        )),
+    }
+}
+
 /// The filter configuration for a scenario: `base` with the robot's mounting and the site's
 /// declination taken from the scenario (they are facts about the robot and the field, which a
 /// real deployment configures the same way).
@@ -313,7 +330,7 @@ fn cell(v: Option<f64>, scale: f64, prec: usize) -> String {
 /// The human-readable table.
 pub fn print_table(rows: &[Value]) {
     println!(
-        "{:<16} {:<13} {:>7} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>7} {:>6} {:>7} {:>7} {:>5} {:>5} {:>6} {:>6}  rejected g/f/m/w",
+        "{:<16} {:<13} {:>7} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>7} {:>6} {:>7} {:>7} {:>5} {:>5} {:>6} {:>6}  rejected g/f/m/w",
         "scenario",
         "filter",
         "dist m",
@@ -321,6 +338,7 @@ pub fn print_table(rows: &[Value]) {
         "fixed cm",
         "max cm",
         "outage",
+        "out max",
         "jump",
         "step",
         "hdg °",
@@ -344,7 +362,7 @@ pub fn print_table(rows: &[Value]) {
             },
         );
         println!(
-            "{:<16} {:<13} {:>7} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>7} {:>6} {:>7} {:>7} {:>5} {:>5} {:>6} {:>6}  {}",
+            "{:<16} {:<13} {:>7} {:>8} {:>8} {:>8} {:>8} {:>8} {:>7} {:>7} {:>7} {:>6} {:>7} {:>7} {:>5} {:>5} {:>6} {:>6}  {}",
             r.get("scenario").and_then(Value::as_str).unwrap_or(""),
             r.get("filter").and_then(Value::as_str).unwrap_or(""),
             cell(num(r, "distance_m"), 1.0, 1),
@@ -352,6 +370,7 @@ pub fn print_table(rows: &[Value]) {
             cell(num(r, "ate_rmse_fixed_m"), 100.0, 2),
             cell(num(r, "max_err_m"), 100.0, 2),
             cell(num(r, "outage_end_err_m"), 100.0, 2),
+            cell(num(r, "outage_max_err_m"), 100.0, 2),
             cell(num(r, "jump_on_reacquire_m"), 100.0, 2),
             cell(num(r, "max_step_jump_m"), 100.0, 2),
             cell(num(r, "heading_rmse_deg"), 1.0, 3),
@@ -366,23 +385,26 @@ pub fn print_table(rows: &[Value]) {
         );
     }
     println!(
-        "(ATE = RMSE of all valid steps; fixed = while RTK fixed ≥ 3 s; outage = error at the end of the \
-         first no-fix window; jump = max |e(t) − e(t_end)| of the error \
-         vector over the 7 s after a window without RTK fixed ends (the correction on \
-         reacquisition), worst window; step = largest step-to-step change of the error within 7 s \
-         after such a window; MI = misleading poses (INTEGRITY_OK, error > PL); out = of \
-         those vouched for, outside their 99.9 % ellipse; PL95 / PLmax = protection level \
-         while RTK fixed ≥ 3 s, p95 / max; NEES = % of steps inside the 95 % χ² band; dist % = straight \
-         runs only; all in cm unless marked)"
+        "(ATE = RMSE of all valid steps; fixed = while truly RTK fixed ≥ 3 s; outage / out max = \
+         error at the end of / largest within the first stretch without RTK fixed that has a \
+         no-fix part (adjacent float, no-fix and false-fix windows are one stretch); jump = max \
+         |e(t) − e(t_end)| of the error vector over the 7 s after a stretch ends (the correction \
+         on reacquisition), worst stretch; step = largest change of the error between \
+         consecutive poses within those 7 s; MI = misleading poses (vouched for — INTEGRITY_OK, \
+         or valid for filters without a PL — while the error exceeds the PL or lies outside the \
+         99.9 % ellipse); out = of those vouched for, outside their 99.9 % ellipse; PL95 / PLmax \
+         = protection level while RTK fixed ≥ 3 s, p95 / max; NEES = % of steps inside the 95 % \
+         χ² band; dist % = straight runs only; all in cm unless marked)"
     );
 }
 
 /// Metrics summarised over seeds, and whether larger is worse.
-const SUMMARISED: [(&str, bool); 18] = [
+const SUMMARISED: [(&str, bool); 20] = [
     ("ate_rmse_m", true),
     ("ate_rmse_fixed_m", true),
     ("max_err_m", true),
     ("outage_end_err_m", true),
+    ("outage_max_err_m", true),
     ("outage30_end_err_m", true),
     ("jump_on_reacquire_m", true),
     ("outage30_jump_m", true),
@@ -394,6 +416,7 @@ const SUMMARISED: [(&str, bool); 18] = [
     ("dr_distance_err_pct", true),
     ("misleading_poses", true),
     ("outside_ellipse_999_poses", true),
+    ("beyond_pl_poses", true),
     ("pl_fixed_mean_m", true),
     ("pl_fixed_p95_m", true),
     ("pl_fixed_max_m", true),
@@ -483,13 +506,15 @@ pub fn summarise(rows: &[Value]) -> Vec<Value> {
 /// The summary table: mean (worst) per metric.
 pub fn print_summary(rows: &[Value]) {
     println!(
-        "{:<16} {:<13} {:>15} {:>15} {:>15} {:>15} {:>13} {:>15} {:>15} {:>15} {:>13} {:>15} {:>15}",
+        "{:<16} {:<13} {:>15} {:>15} {:>15} {:>15} {:>15} {:>15} {:>13} {:>15} {:>15} {:>15} {:>13} {:>15} {:>15}",
         "scenario",
         "filter",
         "ATE cm",
         "fixed cm",
         "outage cm",
+        "out max cm",
         "jump cm",
+        "step cm",
         "hdg °",
         "NEES %",
         "dist %",
@@ -507,13 +532,15 @@ pub fn print_summary(rows: &[Value]) {
     };
     for r in rows {
         println!(
-            "{:<16} {:<13} {:>15} {:>15} {:>15} {:>15} {:>13} {:>15} {:>15} {:>15} {:>13} {:>15} {:>15}",
+            "{:<16} {:<13} {:>15} {:>15} {:>15} {:>15} {:>15} {:>15} {:>13} {:>15} {:>15} {:>15} {:>13} {:>15} {:>15}",
             r.get("scenario").and_then(Value::as_str).unwrap_or(""),
             r.get("filter").and_then(Value::as_str).unwrap_or(""),
             pair(r, "ate_rmse_m", 100.0, 2),
             pair(r, "ate_rmse_fixed_m", 100.0, 2),
             pair(r, "outage_end_err_m", 100.0, 2),
+            pair(r, "outage_max_err_m", 100.0, 2),
             pair(r, "jump_on_reacquire_m", 100.0, 2),
+            pair(r, "max_step_jump_m", 100.0, 2),
             pair(r, "heading_rmse_deg", 1.0, 2),
             pair(r, "nees_in_band", 100.0, 1),
             pair(r, "distance_err_pct", 1.0, 3),

@@ -1,12 +1,15 @@
 //! Error metrics against the simulator's ground truth (fusion.md §7).
 
 use agriloc_producer_runtime::SimContext;
-use agriloc_scenario::{RtkState, SegmentKind, Trajectory, wrap_pi};
+use agriloc_scenario::{GnssModel, RtkState, SegmentKind, Trajectory, wrap_pi};
 use serde_json::{Value, json};
 
 /// 95 % two-sided χ² bands (2.5 % and 97.5 % quantiles) for 1 and 2 degrees of freedom.
 pub const NEES_BAND_1: (f64, f64) = (0.000_982, 5.024);
 pub const NEES_BAND_2: (f64, f64) = (0.050_6, 7.378);
+/// 99.9 % χ² quantiles for 1 and 2 degrees of freedom: outside this ellipse is misleading.
+pub const NEES_999_1: f64 = 10.83;
+pub const NEES_999_2: f64 = 13.82;
 
 /// After a window without RTK fixed, the correction the pose undergoes is measured over this
 /// long: the filter trusts a new fix only after it held 2 s and stayed steady over its window
@@ -15,10 +18,26 @@ pub const NEES_BAND_2: (f64, f64) = (0.050_6, 7.378);
 const REACQUIRE_CORRECTION_S: f64 = 7.0;
 /// Step-to-step discontinuities are looked for this long after a window ends.
 const REACQUIRE_STEP_WINDOW_S: f64 = 7.0;
-/// χ²₂ 99.9 %.
-const NEES_999_2D: f64 = 13.82;
 /// "While RTK fixed" = fixed for at least this long (the filter's fixed hold is 1 s).
 const FIXED_SETTLED_S: f64 = 3.0;
+
+/// Whether a pose is vouched for: `INTEGRITY_OK` for filters that publish a protection level,
+/// otherwise simply flagged valid (the baselines).
+fn vouched(s: &Sample) -> bool {
+    s.valid && (s.hpl_m.is_none() || s.integrity_ok)
+}
+
+/// Outside its own 99.9 % ellipse.
+fn outside_ellipse_999(s: &Sample) -> bool {
+    s.nees
+        .is_some_and(|(nees, dof)| !(nees <= if dof == 1 { NEES_999_1 } else { NEES_999_2 }))
+}
+
+/// A pose that misleads: vouched for while its true error exceeds its protection level or lies
+/// outside its own 99.9 % ellipse (issue 11). The one definition every benchmark row counts by.
+pub fn is_misleading(s: &Sample, err_m: f64) -> bool {
+    vouched(s) && (outside_ellipse_999(s) || s.hpl_m.is_some_and(|pl| !(err_m <= pl)))
+}
 
 /// One evaluated output.
 #[derive(Debug, Clone, Copy)]
@@ -37,7 +56,8 @@ pub struct Sample {
     pub integrity_ok: bool,
 }
 
-/// A window of the scenario without RTK fixed.
+/// A stretch of the scenario without (true) RTK fixed: adjacent float / no-fix / false-fix
+/// windows merged, since the filter sees one contiguous loss of the fix.
 #[derive(Debug, Clone)]
 struct Window {
     from_s: f64,
@@ -47,9 +67,9 @@ struct Window {
     peak_err_m: f64,
     /// Position error vector at the first valid step at or after the window's end.
     err_at_end: Option<(f64, f64)>,
-    /// max |e(t) − e(t_end)| for t in [t_end, t_end + 2 s]: the correction on reacquisition.
+    /// max |e(t) − e(t_end)| for t in [t_end, t_end + 7 s]: the correction on reacquisition.
     jump_m: f64,
-    /// Largest change of the error between consecutive valid steps within 5 s after the end.
+    /// Largest change of the error between consecutive valid steps within 7 s after the end.
     step_jump_m: f64,
     /// Seconds after the window until the error is below 2 cm again.
     reconverged_after_s: Option<f64>,
@@ -77,6 +97,7 @@ pub struct Evaluator {
     /// the worst error / PL; the PL while RTK fixed (settled).
     integrity_ok: u64,
     misleading: u64,
+    beyond_pl: u64,
     outside_ellipse: u64,
     max_err_over_pl: f64,
     pl_fixed: Vec<f64>,
@@ -89,21 +110,12 @@ pub struct Evaluator {
 
 impl Evaluator {
     pub fn new(ctx: &SimContext) -> Self {
-        let windows = ctx
-            .scenario
-            .gnss
-            .windows
-            .iter()
-            .filter(|w| w.state != RtkState::Fixed)
-            .map(|w| Window {
-                from_s: w.from_s,
-                to_s: w.to_s,
-                state: match w.state {
-                    RtkState::Fixed => "fixed",
-                    RtkState::Float => "float",
-                    RtkState::Gnss3d => "3d",
-                    RtkState::NoFix => "none",
-                },
+        let windows = stretches_without_fix(&ctx.scenario.gnss)
+            .into_iter()
+            .map(|(from_s, to_s, state)| Window {
+                from_s,
+                to_s,
+                state,
                 end_err_m: None,
                 peak_err_m: 0.0,
                 err_at_end: None,
@@ -131,6 +143,7 @@ impl Evaluator {
             prev_err: None,
             integrity_ok: 0,
             misleading: 0,
+            beyond_pl: 0,
             outside_ellipse: 0,
             max_err_over_pl: 0.0,
             pl_fixed: Vec::new(),
@@ -146,7 +159,7 @@ impl Evaluator {
         let g = &self.ctx.scenario.gnss;
         t_s >= FIXED_SETTLED_S
             && (0..=(FIXED_SETTLED_S * 10.0) as u32)
-                .all(|k| g.state_at(t_s - 0.1 * f64::from(k)) == RtkState::Fixed)
+                .all(|k| g.truly_fixed_at(t_s - 0.1 * f64::from(k)))
     }
 
     pub fn observe(&mut self, s: &Sample) {
@@ -167,16 +180,16 @@ impl Evaluator {
             self.sum_e2_fixed += e * e;
             self.n_fixed += 1;
         }
+        self.misleading += u64::from(is_misleading(s, e));
+        if vouched(s) {
+            self.outside_ellipse += u64::from(outside_ellipse_999(s));
+        }
         if let Some(pl) = s.hpl_m {
             self.has_pl = true;
             if s.integrity_ok {
                 self.integrity_ok += 1;
-                self.misleading += u64::from(!(e <= pl));
+                self.beyond_pl += u64::from(!(e <= pl));
                 self.max_err_over_pl = self.max_err_over_pl.max(e / pl);
-                self.outside_ellipse += u64::from(
-                    s.nees
-                        .is_some_and(|(n, dof)| dof == 2 && !(n <= NEES_999_2D)),
-                );
                 if fixed {
                     self.pl_fixed.push(pl);
                 }
@@ -238,6 +251,7 @@ impl Evaluator {
         let rms = |s: f64, n: u64| (n > 0).then(|| (s / n as f64).sqrt());
         let nofix: Vec<&Window> = self.windows.iter().filter(|w| w.state == "none").collect();
         let outage_end = nofix.first().and_then(|w| w.end_err_m);
+        let outage_peak = nofix.first().map(|w| w.peak_err_m);
         let max_of = |f: fn(&Window) -> f64| {
             self.windows
                 .iter()
@@ -270,14 +284,16 @@ impl Evaluator {
             "ate_rmse_fixed_m": rms(self.sum_e2_fixed, self.n_fixed),
             "max_err_m": (self.valid > 0).then_some(self.max_err),
             "outage_end_err_m": outage_end,
+            "outage_max_err_m": outage_peak,
             "jump_on_reacquire_m": jump,
             "max_step_jump_m": step_jump,
             "heading_rmse_deg": rms(self.sum_h2, self.n_h).map(f64::to_degrees),
             "nees_in_band": (self.n_nees > 0).then(|| self.nees_in as f64 / self.n_nees as f64),
             "xte_rms_m": rms(self.sum_xte2, self.n_xte),
             "integrity_ok_poses": has(self.integrity_ok),
-            "misleading_poses": has(self.misleading),
-            "outside_ellipse_999_poses": has(self.outside_ellipse),
+            "misleading_poses": self.misleading,
+            "beyond_pl_poses": has(self.beyond_pl),
+            "outside_ellipse_999_poses": self.outside_ellipse,
             "max_err_over_pl": (self.has_pl && self.integrity_ok > 0).then_some(self.max_err_over_pl),
             "pl_fixed_mean_m": (!pl.is_empty()).then(|| pl.iter().sum::<f64>() / pl.len() as f64),
             "pl_fixed_p95_m": pl_at(0.95),
@@ -295,5 +311,113 @@ impl Evaluator {
                 "reconverged_after_s": w.reconverged_after_s,
             })).collect::<Vec<_>>(),
         })
+    }
+}
+
+/// The stretches of `gnss` without true RTK fixed, as (from, to, worst state): adjacent
+/// windows merged, a false fix counted as not fixed, the state the worst inside ("none" if any
+/// part had no fix or plain 3-D, else "false_fix" if any, else "float").
+fn stretches_without_fix(gnss: &GnssModel) -> Vec<(f64, f64, &'static str)> {
+    let mut edges: Vec<f64> = gnss
+        .windows
+        .iter()
+        .flat_map(|w| [w.from_s, w.to_s])
+        .chain(gnss.false_fixes.iter().flat_map(|w| [w.from_s, w.to_s]))
+        .filter(|t| t.is_finite())
+        .collect();
+    edges.sort_by(f64::total_cmp);
+    edges.dedup();
+    let rank = |t: f64| {
+        if gnss.truly_fixed_at(t) {
+            0
+        } else if gnss.false_fix_at(t).is_some() {
+            2
+        } else {
+            match gnss.state_at(t) {
+                RtkState::Float => 1,
+                _ => 3,
+            }
+        }
+    };
+    let mut out: Vec<(f64, f64, u8)> = Vec::new();
+    for pair in edges.windows(2) {
+        let (a, b) = (pair[0], pair[1]);
+        let r = rank(0.5 * (a + b));
+        if r == 0 {
+            continue;
+        }
+        match out.last_mut() {
+            Some(last) if last.1 == a => {
+                last.1 = b;
+                last.2 = last.2.max(r);
+            }
+            _ => out.push((a, b, r)),
+        }
+    }
+    out.into_iter()
+        .map(|(a, b, r)| {
+            let state = match r {
+                1 => "float",
+                2 => "false_fix",
+                _ => "none",
+            };
+            (a, b, state)
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use agriloc_scenario::{FalseFixWindow, GnssWindow};
+
+    fn w(from_s: f64, to_s: f64, state: RtkState) -> GnssWindow {
+        GnssWindow {
+            from_s,
+            to_s,
+            state,
+        }
+    }
+
+    #[test]
+    fn adjacent_windows_merge_and_a_false_fix_is_not_a_fix() {
+        let mut g = GnssModel::default();
+        g.windows = vec![
+            w(10.0, 40.0, RtkState::Float),
+            w(40.0, 65.0, RtkState::NoFix),
+            w(65.0, 70.0, RtkState::Float),
+            w(100.0, 110.0, RtkState::Float),
+        ];
+        g.false_fixes = vec![FalseFixWindow {
+            from_s: 70.0,
+            to_s: 73.0,
+            offset_m: [0.3, 0.0],
+        }];
+        assert_eq!(
+            stretches_without_fix(&g),
+            vec![(10.0, 73.0, "none"), (100.0, 110.0, "float")]
+        );
+    }
+
+    #[test]
+    fn misleading_is_outside_the_999_ellipse_or_beyond_the_protection_level() {
+        let s = |nees: f64, hpl_m: Option<f64>, valid: bool| Sample {
+            t_ns: 0,
+            x_m: 0.0,
+            y_m: 0.0,
+            heading_rad: None,
+            nees: Some((nees, 2)),
+            hpl_m,
+            valid,
+            integrity_ok: valid,
+        };
+        assert!(!is_misleading(&s(13.0, None, true), 0.5));
+        assert!(is_misleading(&s(14.0, None, true), 0.01));
+        assert!(
+            !is_misleading(&s(14.0, None, false), 0.5),
+            "invalid poses never mislead"
+        );
+        assert!(is_misleading(&s(1.0, Some(0.05), true), 0.06));
+        assert!(!is_misleading(&s(1.0, Some(0.05), true), 0.04));
     }
 }

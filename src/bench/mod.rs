@@ -7,7 +7,13 @@
 //! core exactly as the process feeds it ([`record::replay`]).
 
 mod accuracy;
+<<<<<<< HEAD
+mod faults;
+=======
+pub mod latency;
+>>>>>>> latency
 mod metrics;
+mod peers;
 mod record;
 mod sensors;
 mod speed;
@@ -25,14 +31,29 @@ pub enum Command {
     Accuracy(BenchArgs),
     /// Cost of the fusion step: time per step, heap allocations per step, offline replay speed.
     Fusion(BenchArgs),
+<<<<<<< HEAD
+    /// The fault suite on the running simulated pipeline (kills, hangs, bad samples, floods,
+    /// a second logger, a supervisor kill): detections, recovery, pose outages, misleading
+    /// poses, lost records, replay check.
+    Faults(faults::FaultArgs),
+=======
+    /// Pose latency of the live pipeline beside raw iceoryx2 and a no-work chain, same run.
+    Latency(latency::LatencyArgs),
+>>>>>>> latency
 }
 
 #[derive(Debug, clap::Args)]
 pub struct BenchArgs {
-    /// Scenario: a built-in name (thesis-straight, field, stress, demo) or a TOML file;
-    /// repeatable. Default: thesis-straight, field and stress (accuracy), field (fusion).
+    /// Scenario: a built-in name (thesis-straight, field, stress, demo, bumpy-outage,
+    /// false-fix, frozen-flow, mud) or a TOML file; repeatable. Default: the suite's
+    /// (accuracy), field (fusion).
     #[arg(long)]
     pub scenario: Vec<String>,
+    /// Accuracy: the built-in set to run when no --scenario is given: default
+    /// (thesis-straight, field, stress), integrity (bumpy-outage, false-fix, frozen-flow,
+    /// mud: data the filter was not tuned on) or all.
+    #[arg(long, default_value = "default")]
+    pub suite: String,
     /// One JSON object per line instead of the table.
     #[arg(long)]
     pub json: bool,
@@ -92,7 +113,8 @@ pub fn run(cmd: Command) -> Result<(), String> {
                 return Err("--seeds must be at least 1".into());
             }
             let mut rows = Vec::new();
-            for scn in scenarios(&a.scenario, &accuracy::DEFAULT_SCENARIOS)? {
+            let suite = accuracy::suite(&a.suite)?;
+            for scn in scenarios(&a.scenario, &suite)? {
                 let first = a.seed.unwrap_or(scn.seed);
                 for k in 0..a.seeds {
                     let seed = first.wrapping_add(k);
@@ -132,6 +154,11 @@ pub fn run(cmd: Command) -> Result<(), String> {
             }
             Ok(())
         }
+<<<<<<< HEAD
+        Command::Faults(a) => faults::run(&a),
+=======
+        Command::Latency(a) => latency::run(&a),
+>>>>>>> latency
         Command::Fusion(a) => {
             let base = load_config(a.fusion_config.as_ref())?;
             for scn in scenarios(&a.scenario, &["field"])? {

@@ -12,6 +12,10 @@
 //!   and correlation time (vertical: twice the horizontal sigma). All processes advance every
 //!   epoch, so a state change switches to an already-running process (deterministic, no jump
 //!   artefact of re-seeding).
+//! * From float to fixed the float error decays into the fixed solution (`gnss.fix_decay_s`):
+//!   the first fixed epochs still carry it, reported with the fixed hAcc.
+//! * A false fix (`gnss.false_fix` windows): reported fixed, flags and hAcc as for a true fix,
+//!   with the solution off by the window's offset (a wrong integer ambiguity).
 //! * *Reported* accuracy per state from the model: hAcc 3 mm when fixed is optimistic against a
 //!   7 mm real error, as on the real receiver; vAcc = 2 × hAcc.
 //! * hMSL = height − 47.0 m (constant geoid separation; the geoid is not modelled).
@@ -51,6 +55,10 @@ pub struct SimReceiver {
     rng: Rng,
     /// Error processes [fixed, float, 3-D] × [east, north, up].
     err: [[GaussMarkov; 3]; 3],
+    /// State reported in the previous epoch, and the float error it carried.
+    prev: Option<(RtkState, [f64; 3])>,
+    /// The float error that decays into a new fix, and the fix's first epoch time (s).
+    decaying: Option<([f64; 3], f64)>,
     frame: [u8; 3200],
 }
 
@@ -90,6 +98,8 @@ impl SimReceiver {
             k: 0,
             rng,
             err,
+            prev: None,
+            decaying: None,
             frame: [0; 3200],
         }
     }
@@ -107,6 +117,20 @@ impl SimReceiver {
     /// When the next epoch's bytes are available.
     pub fn next_available_ns(&self) -> u64 {
         self.epoch_time_ns(self.k) + self.latency_ns
+    }
+
+    /// Produces and drops every epoch whose bytes were available before `now_ns` (a restart):
+    /// the noise processes advance exactly as in an uninterrupted run, so the next epoch is the
+    /// one the receiver would have sent anyway. Returns how many epochs were skipped.
+    pub fn skip_until(&mut self, now_ns: u64) -> u64 {
+        let mut scratch = Vec::with_capacity(4096);
+        let mut skipped = 0;
+        while self.next_available_ns() < now_ns {
+            scratch.clear();
+            self.produce(&mut scratch);
+            skipped += 1;
+        }
+        skipped
     }
 
     /// Epochs produced so far.
@@ -127,7 +151,13 @@ impl SimReceiver {
         self.k += 1;
         let t_ns = self.epoch_time_ns(k);
         let t_s = self.ctx.scenario_time_s(t_ns);
-        let state = self.model.state_at(t_s);
+        let false_fix = self.model.false_fix_at(t_s);
+        // A false fix is reported as fixed whatever the sky allows.
+        let state = if false_fix.is_some() {
+            RtkState::Fixed
+        } else {
+            self.model.state_at(t_s)
+        };
         let dt = self.period_ns as f64 * 1e-9;
         if k > 0 {
             for axes in &mut self.err {
@@ -136,7 +166,28 @@ impl SimReceiver {
                 }
             }
         }
-        let e = self.err[state_index(state)].map(|g| g.value);
+        let mut e = self.err[state_index(state)].map(|g| g.value);
+        let float_now = self.err[state_index(RtkState::Float)].map(|g| g.value);
+        if state == RtkState::Fixed {
+            if let Some((RtkState::Float, float_err)) = self.prev
+                && self.model.fix_decay_s > 0.0
+            {
+                self.decaying = Some((float_err, t_s));
+            }
+            if let Some((b, t_fix)) = self.decaying {
+                let k = (-(t_s - t_fix) / self.model.fix_decay_s).exp();
+                for (ei, bi) in e.iter_mut().zip(b) {
+                    *ei += k * bi;
+                }
+            }
+        } else {
+            self.decaying = None;
+        }
+        if let Some([de, dn]) = false_fix {
+            e[0] += de;
+            e[1] += dn;
+        }
+        self.prev = Some((state, float_now));
         let truth = self.ctx.truth_at_ns(t_ns);
         let lever = self.model.lever_arm_m;
         let p = truth.point_enu(lever);
@@ -331,6 +382,32 @@ mod tests {
     fn sim_epoch_is_2024_05_14() {
         assert_eq!(days_from_civil(2024, 5, 14), 19_857);
         assert_eq!(SIM_EPOCH_UNIX_MS % 86_400_000, 6 * 3_600_000);
+    }
+
+    #[test]
+    fn a_restarted_receiver_resumes_with_the_epoch_it_would_have_sent() {
+        let ctx = SimContext::new(Scenario::default(), Some(7), 1_000_000_000);
+        let mut uninterrupted = SimReceiver::new(&ctx);
+        let mut restarted = SimReceiver::new(&ctx);
+        // Restarted 30.05 s into the run: the epochs available before then are stale.
+        let now = 1_000_000_000 + 30_050_000_000;
+        let skipped = restarted.skip_until(now);
+        assert!(restarted.next_available_ns() >= now);
+        assert!(restarted.next_available_ns() < now + restarted.period_ns);
+        let mut expected = Vec::new();
+        for _ in 0..skipped {
+            expected.clear();
+            uninterrupted.produce(&mut expected);
+        }
+        assert!(skipped >= 149, "{skipped}");
+        let (mut a, mut b) = (Vec::new(), Vec::new());
+        assert_eq!(uninterrupted.produce(&mut a), restarted.produce(&mut b));
+        assert_eq!(
+            a, b,
+            "the resumed epoch is bit-identical to the uninterrupted one"
+        );
+        // Before t0 nothing is skipped.
+        assert_eq!(SimReceiver::new(&ctx).skip_until(500_000_000), 0);
     }
 
     #[test]

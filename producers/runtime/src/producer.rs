@@ -2,6 +2,7 @@
 
 use std::path::PathBuf;
 
+use shm_types::alloc::allocations;
 use shm_types::clock::{monotonic_ns, sleep_until_ns, stop_requested};
 use shm_types::health::HEALTH_PERIOD_NS;
 use shm_types::latency::LatencyHistogram;
@@ -202,6 +203,10 @@ pub struct RunSummary {
     pub publish_errors: u64,
     /// Polls that started more than 2 ms after they were due (scheduling hiccups).
     pub late_polls: u64,
+    pub polls: u64,
+    /// Heap allocations in the polls (the producer's own work), and inside iceoryx2's publish.
+    pub loop_allocations: u64,
+    pub ipc_allocations: u64,
 }
 
 /// Runs `source` until SIGINT/SIGTERM, `stop_at_ns`, the end of a replay, or a fatal error:
@@ -220,6 +225,7 @@ pub fn run_producer<S: SensorSource>(
     let mut sum = RunSummary::default();
     let mut errors = PollErrors::default();
     let mut last_health_ns = 0u64;
+    source.resume_at(monotonic_ns());
     let result = loop {
         if stop_requested() {
             break Ok(());
@@ -235,6 +241,37 @@ pub fn run_producer<S: SensorSource>(
             if stop_at_ns.is_some_and(|s| due > s) {
                 break Ok(());
             }
+            // Sleep at most one health period at a time: a source due far ahead (a capture
+            // whose time jumps forward) keeps reporting, and says why it is silent.
+            let now = monotonic_ns();
+            if due > now.saturating_add(HEALTH_PERIOD_NS) {
+                if !sleep_until_ns(now + HEALTH_PERIOD_NS) {
+                    break Ok(());
+                }
+                let now = monotonic_ns();
+                if due > now.saturating_add(FAR_AHEAD_NS) {
+                    errors.record(
+                        now,
+                        format!(
+                            "next sample due in {:.3e} s: the source's time jumped ahead",
+                            (due - now) as f64 * 1e-9
+                        ),
+                    );
+                }
+                if now.saturating_sub(last_health_ns) >= HEALTH_PERIOD_NS {
+                    fill_health(
+                        health.report(),
+                        source,
+                        &sum,
+                        &meas_to_pub,
+                        &mut errors,
+                        now,
+                    );
+                    health.publish_now(now);
+                    last_health_ns = now;
+                }
+                continue;
+            }
             if !sleep_until_ns(due) {
                 break Ok(());
             }
@@ -245,16 +282,25 @@ pub fn run_producer<S: SensorSource>(
             break Ok(());
         }
         let now = monotonic_ns();
-        let polled = source.poll(
-            now,
-            &mut |sample: S::Sample| match publisher.publish(&sample) {
+        // Heap allocations of the poll (driver, decoder, sim model) apart from iceoryx2's own
+        // in `publish` (one `Rc` per loan, eclipse-iceoryx/iceoryx2#101); the target is zero.
+        let allocs_before = allocations();
+        let mut ipc_allocs = 0;
+        let polled = source.poll(now, &mut |sample: S::Sample| {
+            let a = allocations();
+            let sent = publisher.publish(&sample);
+            ipc_allocs += allocations() - a;
+            match sent {
                 Ok(sent) => {
                     meas_to_pub.record_between(sample.header().t_meas_ns, sent.t_pub_ns);
                     sum.published += 1;
                 }
                 Err(_) => sum.publish_errors += 1,
-            },
-        );
+            }
+        });
+        sum.polls += 1;
+        sum.ipc_allocations += ipc_allocs;
+        sum.loop_allocations += (allocations() - allocs_before).saturating_sub(ipc_allocs);
         if let Err(e) = polled {
             sum.poll_errors += 1;
             if e.fatal {
@@ -290,6 +336,9 @@ pub fn run_producer<S: SensorSource>(
     health.publish_final();
     result.map(|()| sum)
 }
+
+/// A source due further ahead than this is reported as stalled (DEGRADED, with the wait).
+const FAR_AHEAD_NS: u64 = 10_000_000_000;
 
 /// How long a finished replay keeps its publisher alive before exiting.
 const REPLAY_LINGER_NS: u64 = 500_000_000;
@@ -336,6 +385,9 @@ fn fill_health<S: SensorSource>(
     health.set_counter("poll_errors", sum.poll_errors as i64);
     health.set_counter("publish_errors", sum.publish_errors as i64);
     health.set_counter("late_polls", sum.late_polls as i64);
+    health.set_counter("polls", sum.polls as i64);
+    health.set_counter("loop_allocations", sum.loop_allocations as i64);
+    health.set_counter("ipc_allocations", sum.ipc_allocations as i64);
     health.set_latency(meas_to_pub.stats());
     if errors.failing(now_ns) {
         health.state = Health::STATE_DEGRADED;
@@ -485,6 +537,66 @@ mod tests {
             );
             assert_ne!(*state, Health::STATE_STARTING, "{reports:?}");
         }
+    }
+
+    /// A source whose next sample is due 1e18 ns ahead (a capture jumping forward) keeps
+    /// reporting health, DEGRADED with the wait in its message, instead of going silent.
+    #[test]
+    fn a_source_due_far_ahead_keeps_reporting_and_says_so() {
+        use std::sync::Arc;
+        use std::sync::atomic::{AtomicBool, Ordering};
+        struct FarAhead(u64, Arc<AtomicBool>);
+        impl SensorSource for FarAhead {
+            type Sample = shm_types::GroundTruth;
+            fn next_due_ns(&self) -> Option<u64> {
+                Some(self.0)
+            }
+            fn finished(&self) -> bool {
+                self.1.load(Ordering::Relaxed)
+            }
+            fn poll(
+                &mut self,
+                _now_ns: u64,
+                _emit: &mut dyn FnMut(Self::Sample),
+            ) -> Result<(), crate::SourceError> {
+                Ok(())
+            }
+            fn report(&self, _health: &mut Health) {}
+        }
+        let ns = shm_types::Namespace::new(&format!("t-rt-far-{}", std::process::id())).unwrap();
+        let ipc = Ipc::open(&ns, Role::Status).unwrap();
+        let sub = ipc
+            .subscriber(&shm_types::service::health(Role::Truth), 16)
+            .unwrap();
+        let done = Arc::new(AtomicBool::new(false));
+        let finish = done.clone();
+        let producer = std::thread::spawn(move || {
+            let ipc = Ipc::open(&ns, Role::Truth).unwrap();
+            let mut src = FarAhead(monotonic_ns() + 1_000_000_000_000_000_000, finish);
+            run_producer(
+                &ipc,
+                &shm_types::service::TRUTH,
+                Backend::Replay,
+                &mut src,
+                None,
+            )
+        });
+        let mut degraded = Vec::new();
+        let deadline = monotonic_ns() + 30_000_000_000;
+        while degraded.is_empty() && monotonic_ns() < deadline {
+            while let Some(h) = sub.receive().unwrap() {
+                if h.state == Health::STATE_DEGRADED {
+                    degraded.push(h.message().to_owned());
+                }
+            }
+            sleep_until_ns(monotonic_ns() + 10_000_000);
+        }
+        done.store(true, Ordering::Relaxed);
+        producer.join().unwrap().unwrap();
+        assert!(
+            degraded.iter().any(|m| m.contains("jumped ahead")),
+            "{degraded:?}"
+        );
     }
 
     #[test]
