@@ -363,6 +363,8 @@ pub fn replay_spec(m: &Manifest, ns: Namespace, log: Option<PathBuf>) -> Pipelin
         // The recorded effective `[fusion]` table (producers find no table of theirs in it).
         config_file: m.fusion_config.clone().filter(|f| f.exists()),
         replay: Some(m.dir.clone()),
+        watchdog: super::pipeline::Watchdog::default(),
+        loop_replays: false,
     };
     add_replays(&mut spec, m);
     spec
