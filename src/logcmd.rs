@@ -53,8 +53,18 @@ pub fn run(cmd: &LogCmd) -> Result<(), String> {
                 };
                 let extra = match r.typed() {
                     Some(LoggedSample::Pose(p)) => {
-                        format!(" x={:.4} y={:.4} flags={:#x}", p.x_m, p.y_m, p.status.flags)
+                        format!(
+                            " x={:.4} y={:.4} flags={:#x} sigma_xy={:.4} cov_xy={:e},{:e},{:e}",
+                            p.x_m,
+                            p.y_m,
+                            p.status.flags,
+                            p.sigma_xy_m(),
+                            p.cov[0],
+                            p.cov[1],
+                            p.cov[6]
+                        )
                     }
+                    Some(LoggedSample::Truth(t)) => format!(" x={:.4} y={:.4}", t.x_m, t.y_m),
                     _ => String::new(),
                 };
                 let line = writeln!(

@@ -1,5 +1,5 @@
-//! `agriloc replay LOG [--check]`: runs the fusion core again on the inputs of a logged run and
-//! compares every pose with the one the live process published, bit for bit.
+//! `agriloc replay LOG [--check]`: runs the fusion core again on the inputs of a logged run (all
+//! its segments) and compares every pose with the one the live process published, bit for bit.
 //!
 //! Every pose carries its input watermark: per sensor, the newest measurement time the live
 //! process had received when it computed the pose. The replay pushes, before each logged pose,
@@ -7,13 +7,19 @@
 //! trigger, so it gives the core the same inputs the live step had. A sample the logger missed
 //! would show as a difference; the pose's `late` counters show inputs that reached the live
 //! process after the horizon had passed them.
+//!
+//! A run may hold several fusion processes (a killed fusion restarted by the supervisor): the
+//! poses are grouped by their publisher pid and each process is replayed on its own, from its
+//! own start — cold, or the warm-start state its start record (`fusion/state`,
+//! `STATE_START_RECORD`) holds — on each stream from the first sample it received (its published
+//! `first_input_ns`). A mismatch names the generation it is in.
 
 use std::path::PathBuf;
 
 use agriloc_consumers::logfile::{LoggedSample, read_run};
 use agriloc_fusion::FusionConfig;
 use agriloc_fusion_node::runner::{FusionRunner, Trigger};
-use shm_types::{FlowSample, FusedPose, FusionStatus, GnssFix, MagSample, WheelOdom};
+use shm_types::{FlowSample, FusedPose, FusionState, FusionStatus, GnssFix, MagSample, WheelOdom};
 
 /// `agriloc replay`.
 #[derive(Debug, Clone, clap::Args)]
@@ -48,6 +54,30 @@ impl Input {
             Input::Odom(s) => s.header.t_meas_ns,
         }
     }
+
+    fn push(&self, runner: &mut FusionRunner) {
+        match self {
+            Input::Gnss(s) => runner.push_gnss(s),
+            Input::Flow(s) => runner.push_flow(s),
+            Input::Mag(s) => runner.push_mag(s),
+            Input::Odom(s) => runner.push_odom(s),
+        };
+    }
+}
+
+/// One fusion process of the run (poses of one publisher pid).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct GenerationReport {
+    pub pid: u32,
+    /// From its published state (0 if it published none).
+    pub generation: u32,
+    /// The pid of the fusion whose state it resumed from (a warm start), if any.
+    pub warm_from_pid: Option<u32>,
+    pub poses: u64,
+    pub identical: u64,
+    /// Index (within this generation) and description of the first differing pose.
+    pub first_difference: Option<(u64, String)>,
+    pub first_late: Option<u64>,
 }
 
 /// What the replay found.
@@ -56,10 +86,13 @@ pub struct ReplayReport {
     pub poses: u64,
     pub identical: u64,
     pub inputs: u64,
-    /// Index and description of the first differing pose.
+    /// Index and description of the first differing pose (over all generations, in order).
     pub first_difference: Option<(u64, String)>,
     /// Index of the first logged pose that counted a late input (replay cannot match from there).
     pub first_late: Option<u64>,
+    /// Poses logged twice (same publisher and seq), left out.
+    pub duplicate_poses: u64,
+    pub generations: Vec<GenerationReport>,
 }
 
 /// The fields a replay must reproduce: everything but the publisher's header stamps and the
@@ -126,66 +159,142 @@ fn late_total(p: &FusedPose) -> u32 {
     p.status.late.iter().sum()
 }
 
-/// Replays the inputs of a log through the core with `config`.
+/// A fusion process's poses and what it published about its start.
+struct Generation {
+    pid: u32,
+    poses: Vec<FusedPose>,
+    start_record: Option<FusionState>,
+    /// Its newest published state (first inputs per stream, generation number).
+    last_state: Option<FusionState>,
+}
+
+/// Replays the inputs of a log through the core with `config`: every fusion process (publisher
+/// pid of the poses) separately, each from its own start (cold, or the warm-start state it
+/// recorded), on the inputs it received (each stream from the first sample it got).
 pub fn replay(
     records: &[agriloc_consumers::logfile::LogRecord],
     config: FusionConfig,
 ) -> Result<ReplayReport, String> {
-    let mut inputs: Vec<Input> = Vec::new();
-    let mut poses: Vec<FusedPose> = Vec::new();
+    // Per stream in log order (= the order each publisher sent, one publisher at a time).
+    let mut streams: [Vec<Input>; 4] = Default::default();
+    let mut gens: Vec<Generation> = Vec::new();
+    let gen_of = |pid: u32, gens: &mut Vec<Generation>| -> usize {
+        match gens.iter().position(|g| g.pid == pid) {
+            Some(i) => i,
+            None => {
+                gens.push(Generation {
+                    pid,
+                    poses: Vec::new(),
+                    start_record: None,
+                    last_state: None,
+                });
+                gens.len() - 1
+            }
+        }
+    };
     for r in records {
         match r.typed() {
-            Some(LoggedSample::Gnss(s)) => inputs.push(Input::Gnss(s)),
-            Some(LoggedSample::Flow(s)) => inputs.push(Input::Flow(s)),
-            Some(LoggedSample::Mag(s)) => inputs.push(Input::Mag(s)),
-            Some(LoggedSample::Odom(s)) => inputs.push(Input::Odom(s)),
-            Some(LoggedSample::Pose(p)) => poses.push(p),
+            Some(LoggedSample::Gnss(s)) => streams[0].push(Input::Gnss(s)),
+            Some(LoggedSample::Flow(s)) => streams[1].push(Input::Flow(s)),
+            Some(LoggedSample::Mag(s)) => streams[2].push(Input::Mag(s)),
+            Some(LoggedSample::Odom(s)) => streams[3].push(Input::Odom(s)),
+            Some(LoggedSample::Pose(p)) => {
+                let i = gen_of(p.header.producer_pid, &mut gens);
+                gens[i].poses.push(p);
+            }
+            Some(LoggedSample::State(st)) => {
+                let i = gen_of(st.header.producer_pid, &mut gens);
+                if st.flags & FusionState::STATE_START_RECORD != 0 {
+                    gens[i].start_record.get_or_insert(st);
+                } else {
+                    gens[i].last_state = Some(st);
+                }
+            }
             _ => {}
         }
     }
-    // Per stream, arrival order is measurement order (one publisher at a time).
-    inputs.sort_by_key(|i| i.t_meas());
-    poses.sort_by_key(|p| p.header.seq);
-    let mut runner = FusionRunner::new(config)?;
+    gens.retain(|g| !g.poses.is_empty());
     let mut report = ReplayReport {
-        inputs: inputs.len() as u64,
+        inputs: streams.iter().map(|s| s.len() as u64).sum(),
         ..Default::default()
     };
-    let mut pushed = vec![false; inputs.len()];
-    let mut first_unpushed = 0;
-    for (k, live) in poses.iter().enumerate() {
-        let t_k = live.header.t_meas_ns;
-        // Push what the live step had received: per sensor, up to the pose's input watermark.
-        for i in first_unpushed..inputs.len() {
-            if pushed[i] {
-                continue;
-            }
-            let (sensor, t) = match &inputs[i] {
-                Input::Gnss(s) => (0, s.header.t_meas_ns),
-                Input::Flow(s) => (1, s.header.t_meas_ns),
-                Input::Mag(s) => (2, s.header.t_meas_ns),
-                Input::Odom(s) => (3, s.header.t_meas_ns),
+    for g in &mut gens {
+        g.poses.sort_by_key(|p| p.header.seq);
+        let n = g.poses.len();
+        g.poses.dedup_by_key(|p| p.header.seq);
+        report.duplicate_poses += (n - g.poses.len()) as u64;
+    }
+    let mut offset = 0u64;
+    for g in &gens {
+        let gr = replay_generation(g, &streams, &config)?;
+        report.poses += gr.poses;
+        report.identical += gr.identical;
+        if report.first_late.is_none() {
+            report.first_late = gr.first_late.map(|k| offset + k);
+        }
+        if report.first_difference.is_none()
+            && let Some((k, d)) = &gr.first_difference
+        {
+            let start = match gr.warm_from_pid {
+                Some(p) => format!("warm-started from pid {p}"),
+                None => "cold start".to_owned(),
             };
-            if t > live.watermark_ns[sensor] {
-                // Inputs are sorted by time: nothing later of any sensor can be due either once
-                // every watermark is passed.
-                if live.watermark_ns.iter().all(|w| t > *w) {
+            report.first_difference = Some((
+                offset + k,
+                format!(
+                    "fusion generation {} (pid {}, {start}), its pose {k}: {d}",
+                    gr.generation, gr.pid
+                ),
+            ));
+        }
+        offset += gr.poses;
+        report.generations.push(gr);
+    }
+    Ok(report)
+}
+
+fn replay_generation(
+    g: &Generation,
+    streams: &[Vec<Input>; 4],
+    config: &FusionConfig,
+) -> Result<GenerationReport, String> {
+    let warm = g
+        .start_record
+        .as_ref()
+        .and_then(agriloc_fusion_node::warm::warm_state_of);
+    let mut runner = match &warm {
+        Some(w) => FusionRunner::warm_start(config.clone(), w)
+            .map_err(|e| format!("fusion pid {}: its start state: {e}", g.pid))?,
+        None => FusionRunner::new(config.clone())?,
+    };
+    let mut report = GenerationReport {
+        pid: g.pid,
+        generation: g.last_state.or(g.start_record).map_or(0, |s| s.generation),
+        warm_from_pid: warm.and(g.start_record).map(|s| s.origin_pid),
+        ..Default::default()
+    };
+    // Each stream from the first sample this process received (all of it if unknown).
+    let first = g.last_state.map(|s| s.first_input_ns).unwrap_or([0; 4]);
+    let mut cursor: [usize; 4] = [0; 4];
+    for (i, c) in cursor.iter_mut().enumerate() {
+        if first[i] > 0 {
+            *c = streams[i]
+                .iter()
+                .position(|s| s.t_meas() >= first[i])
+                .unwrap_or(streams[i].len());
+        }
+    }
+    for (k, live) in g.poses.iter().enumerate() {
+        // Push what the live step had received: per sensor, up to the pose's input watermark.
+        for (i, stream) in streams.iter().enumerate() {
+            while let Some(s) = stream.get(cursor[i]) {
+                if s.t_meas() > live.watermark_ns[i] {
                     break;
                 }
-                continue;
+                s.push(&mut runner);
+                cursor[i] += 1;
             }
-            match &inputs[i] {
-                Input::Gnss(s) => runner.push_gnss(s),
-                Input::Flow(s) => runner.push_flow(s),
-                Input::Mag(s) => runner.push_mag(s),
-                Input::Odom(s) => runner.push_odom(s),
-            };
-            pushed[i] = true;
         }
-        while first_unpushed < inputs.len() && pushed[first_unpushed] {
-            first_unpushed += 1;
-        }
-        let _ = t_k;
         let trigger = if live.status.flags & FusionStatus::MODE_TIMER_TICK != 0 {
             Trigger::Timer
         } else {
@@ -194,7 +303,7 @@ pub fn replay(
                 t_recv_ns: live.t_trigger_recv_ns,
             }
         };
-        let replayed = runner.step(t_k, trigger);
+        let replayed = runner.step(live.header.t_meas_ns, trigger);
         report.poses += 1;
         if report.first_late.is_none() && late_total(live) > 0 {
             report.first_late = Some(k as u64);
@@ -273,6 +382,15 @@ pub fn run(args: &ReplayArgs) -> Result<(), String> {
                 "identical": r.identical,
                 "first_difference": r.first_difference.as_ref().map(|(k, d)| serde_json::json!({"pose": k, "detail": d})),
                 "first_late": r.first_late,
+                "duplicate_poses": r.duplicate_poses,
+                "generations": r.generations.iter().map(|g| serde_json::json!({
+                    "pid": g.pid,
+                    "generation": g.generation,
+                    "warm_from_pid": g.warm_from_pid,
+                    "poses": g.poses,
+                    "identical": g.identical,
+                    "first_difference": g.first_difference.as_ref().map(|(k, d)| serde_json::json!({"pose": k, "detail": d})),
+                })).collect::<Vec<_>>(),
                 "verdict": verdict,
             })
         );
@@ -281,6 +399,19 @@ pub fn run(args: &ReplayArgs) -> Result<(), String> {
             "replayed {} inputs, {} poses with the fusion configuration from {origin}: {} of {} bit-identical ({verdict})",
             r.inputs, r.poses, r.identical, r.poses
         );
+        if r.generations.len() > 1 {
+            for g in &r.generations {
+                println!(
+                    "  fusion generation {} (pid {}, {}): {} of {} bit-identical",
+                    g.generation,
+                    g.pid,
+                    g.warm_from_pid
+                        .map_or("cold start".to_owned(), |p| format!("warm from pid {p}")),
+                    g.identical,
+                    g.poses
+                );
+            }
+        }
     }
     if args.check && (r.poses == 0 || r.identical != r.poses) {
         return Err(format!("replay check failed: {verdict}"));

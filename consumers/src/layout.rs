@@ -10,8 +10,8 @@ use core::mem::offset_of;
 use serde_json::{Value, json};
 use shm_types::msg::{Counter, LatencyStats, Name24, SampleHeader, ServiceStats};
 use shm_types::{
-    FlowSample, FusedPose, FusionStatus, GnssFix, GroundTruth, Health, MagSample, Message,
-    WheelOdom,
+    FlowSample, FusedPose, FusionState, FusionStatus, GnssFix, GroundTruth, Health, MagSample,
+    Message, WheelOdom,
 };
 
 /// The type of one field (its elements, for an array).
@@ -174,6 +174,10 @@ pub fn message_layout(type_name: &str) -> Option<Layout> {
             t_horizon_ns: u64, t_trigger_meas_ns: u64, t_trigger_recv_ns: u64,
             watermark_ns: u64[4], t_last_abs_fix_ns: u64, status: FusionStatus, hpl_m: f64,
             integrity_risk: f64),
+        FusionState::TYPE_NAME => layout!(FusionState; header: SampleHeader, x: f64[9],
+            p: f64[81], t_consumed_ns: u64, t_last_abs_fix_ns: u64, first_input_ns: u64[4],
+            config_hash: u64, generation: u32, flags: u32, origin_pid: u32,
+            layout_version: u32, origin_seq: u64, dr_dist_m: f64, t_dr_ns: u64),
         GroundTruth::TYPE_NAME => layout!(GroundTruth; header: SampleHeader, x_m: f64, y_m: f64,
             heading_rad: f64, speed_mps: f64, yaw_rate_rps: f64, distance_m: f64,
             row_index: i32, segment: u32),

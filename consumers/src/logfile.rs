@@ -31,7 +31,7 @@ use std::sync::Arc;
 
 use mcap::records::{MessageHeader, Metadata, Record};
 use mcap::{Compression, WriteOptions};
-use shm_types::service::{FLOW, GNSS, MAG, ODOM, POSE, ServiceSpec, TRUTH, health};
+use shm_types::service::{FLOW, FUSION_STATE, GNSS, MAG, ODOM, POSE, ServiceSpec, TRUTH, health};
 use shm_types::{Message, Role};
 
 /// Message encoding of every channel: the raw bytes of the `#[repr(C)]` sample.
@@ -64,7 +64,7 @@ impl LoggedService {
     }
 }
 
-/// Every service of the pipeline: the six streams, then `health/<role>` for every role.
+/// Every service of the pipeline: the six streams, fusion's state, then `health/<role>` for every role.
 pub fn logged_services() -> Vec<LoggedService> {
     let mut v = vec![
         LoggedService::of(&GNSS),
@@ -73,6 +73,7 @@ pub fn logged_services() -> Vec<LoggedService> {
         LoggedService::of(&ODOM),
         LoggedService::of(&POSE),
         LoggedService::of(&TRUTH),
+        LoggedService::of(&FUSION_STATE),
     ];
     v.extend(Role::ALL.iter().map(|r| LoggedService::of(&health(*r))));
     v
@@ -312,6 +313,8 @@ pub enum LoggedSample {
     Odom(shm_types::WheelOdom),
     Pose(shm_types::FusedPose),
     Truth(shm_types::GroundTruth),
+    /// Fusion's published state (warm-start source and replay start record).
+    State(shm_types::FusionState),
     /// A health report and the role whose `health/<role>` service carried it (boxed: 3.7 KB).
     Health(Role, Box<shm_types::Health>),
 }
@@ -327,6 +330,7 @@ impl LogRecord {
             p if p == ODOM.path => LoggedSample::Odom(self.decode()?),
             p if p == POSE.path => LoggedSample::Pose(self.decode()?),
             p if p == TRUTH.path => LoggedSample::Truth(self.decode()?),
+            p if p == FUSION_STATE.path => LoggedSample::State(self.decode()?),
             p => {
                 let role = Role::ALL.into_iter().find(|r| health(*r).path == p)?;
                 LoggedSample::Health(role, Box::new(self.decode()?))
@@ -963,7 +967,8 @@ impl RunLog {
 mod tests {
     use super::*;
     use shm_types::{
-        Backend, FlowSample, FusedPose, GnssFix, GroundTruth, Health, MagSample, WheelOdom,
+        Backend, FlowSample, FusedPose, FusionState, GnssFix, GroundTruth, Health, MagSample,
+        WheelOdom,
     };
     use std::io::Cursor;
 
@@ -1011,9 +1016,10 @@ mod tests {
             put(&mut w, 3, seq, scrambled::<WheelOdom>(seq).as_bytes());
             put(&mut w, 4, seq, scrambled::<FusedPose>(seq).as_bytes());
             put(&mut w, 5, seq, scrambled::<GroundTruth>(seq).as_bytes());
+            put(&mut w, 6, seq, scrambled::<FusionState>(seq).as_bytes());
             put(
                 &mut w,
-                6 + (seq as usize % 10),
+                7 + (seq as usize % 10),
                 seq,
                 scrambled::<Health>(seq).as_bytes(),
             );
@@ -1062,7 +1068,8 @@ mod tests {
                     (0, LoggedSample::Gnss(_)) | (1, LoggedSample::Flow(_)) => true,
                     (2, LoggedSample::Mag(_)) | (3, LoggedSample::Odom(_)) => true,
                     (4, LoggedSample::Pose(_)) | (5, LoggedSample::Truth(_)) => true,
-                    (i, LoggedSample::Health(role, _)) => Role::ALL[*i - 6] == *role,
+                    (6, LoggedSample::State(_)) => true,
+                    (i, LoggedSample::Health(role, _)) => Role::ALL[*i - 7] == *role,
                     _ => false,
                 };
                 assert!(ok, "{} decoded as {t:?}", r.service);
@@ -1093,7 +1100,7 @@ mod tests {
                 log.metadata(METADATA_SUMMARY).unwrap()["sensor/gnss.samples"],
                 "21"
             );
-            assert_eq!(log.channels.len(), 16);
+            assert_eq!(log.channels.len(), 17);
             let pose_ch = log
                 .channels
                 .values()
@@ -1127,7 +1134,7 @@ mod tests {
         assert!(!e.is_empty());
         let (part, why) = LogReader::parse(cut, true);
         assert!(why.is_some());
-        assert!(part.records.len() >= 11 * 7, "{}", part.records.len());
+        assert!(part.records.len() >= 11 * 8, "{}", part.records.len());
         for (r, (_, _, bytes)) in part.records.iter().zip(&expected) {
             assert_eq!(&r.bytes, bytes);
         }
@@ -1153,7 +1160,7 @@ mod tests {
         }
         let log = LogReader::from_bytes(&w.finish(BTreeMap::new()).unwrap().into_inner()).unwrap();
         let info = log.service_info();
-        assert_eq!(info.len(), 16);
+        assert_eq!(info.len(), 17);
         let flow = info.iter().find(|i| &*i.service == "sensor/flow").unwrap();
         assert_eq!((flow.records, flow.gaps, flow.publishers_seen), (6, 4, 1));
         assert_eq!(flow.last_log_time_ns - flow.first_log_time_ns, 36_000_000);

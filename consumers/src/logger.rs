@@ -37,7 +37,7 @@ use shm_types::health::HEALTH_PERIOD_NS;
 use shm_types::latency::LatencyHistogram;
 use shm_types::msg::LatencyStats;
 use shm_types::poller::Poller;
-use shm_types::service::{FLOW, GNSS, MAG, ODOM, POSE, ServiceSpec, TRUTH, health};
+use shm_types::service::{FLOW, FUSION_STATE, GNSS, MAG, ODOM, POSE, ServiceSpec, TRUTH, health};
 use shm_types::{Backend, Health, HealthReporter, Ipc, LinkEvent, Message, Role, Subscriber};
 
 use crate::RunControl;
@@ -58,7 +58,7 @@ pub struct LoggerArgs {
     /// Chunk compression: none, lz4 or zstd.
     #[arg(long, default_value = "zstd")]
     pub compression: LogCompression,
-    /// Buffers between the receive loop and the writer thread for stream samples (464 B each;
+    /// Buffers between the receive loop and the writer thread for stream samples (848 B each;
     /// 4096 ≈ 4 s of the whole pipeline).
     #[arg(long, default_value_t = 4096)]
     pub queue_slots: usize,
@@ -82,7 +82,7 @@ pub struct LoggerArgs {
 pub struct LoggerConfig {
     pub out: PathBuf,
     pub compression: LogCompression,
-    /// Stream-sample buffers (464 B each).
+    /// Stream-sample buffers (848 B each).
     pub small_slots: usize,
     /// Health-report buffers (4216 B each).
     pub large_slots: usize,
@@ -252,6 +252,7 @@ fn open_tap(ipc: &Ipc, s: &LoggedService) -> Result<Box<dyn Tap>, String> {
         p if p == ODOM.path => tap(ipc, &ODOM),
         p if p == POSE.path => tap(ipc, &POSE),
         p if p == TRUTH.path => tap(ipc, &TRUTH),
+        p if p == FUSION_STATE.path => tap(ipc, &FUSION_STATE),
         p => match Role::ALL.into_iter().find(|r| health(*r).path == p) {
             Some(r) => tap(ipc, &health(r)),
             None => Err(format!("logger: no subscriber type for service {p}")),

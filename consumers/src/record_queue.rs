@@ -4,13 +4,15 @@
 //! Every buffer is allocated up front and circulates: the receive loop takes a free buffer,
 //! copies the sample's bytes into it (the one copy the logger makes) and pushes it onto the
 //! `filled` queue; the writer thread pops it, writes it to the file and returns it to its free
-//! pool. Two size classes keep memory proportional to what is logged: stream samples (≤ 464 bytes,
+//! pool. Two size classes keep memory proportional to what is logged: stream samples and fusion states (≤ 848 bytes,
 //! [`SMALL_BYTES`]) and health reports (4216 bytes, [`LARGE_BYTES`]). One `filled` queue keeps the
 //! records in receive order. When a pool is empty the sample is refused and the caller counts it
 //! ([`Overflow`]): nothing is dropped silently.
 
 use crossbeam::queue::ArrayQueue;
-use shm_types::{FlowSample, FusedPose, GnssFix, GroundTruth, Health, MagSample, WheelOdom};
+use shm_types::{
+    FlowSample, FusedPose, FusionState, GnssFix, GroundTruth, Health, MagSample, WheelOdom,
+};
 
 /// Capacity of a small buffer: the largest stream sample.
 pub const SMALL_BYTES: usize = max_of(&[
@@ -20,6 +22,7 @@ pub const SMALL_BYTES: usize = max_of(&[
     size_of::<WheelOdom>(),
     size_of::<FusedPose>(),
     size_of::<GroundTruth>(),
+    size_of::<FusionState>(),
 ]);
 /// Capacity of a large buffer: a health report.
 pub const LARGE_BYTES: usize = size_of::<Health>();
@@ -174,7 +177,7 @@ mod tests {
 
     #[test]
     fn sizes_cover_every_type() {
-        assert_eq!(SMALL_BYTES, 464);
+        assert_eq!(SMALL_BYTES, 848);
         assert_eq!(LARGE_BYTES, 4216);
     }
 

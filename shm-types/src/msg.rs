@@ -432,6 +432,10 @@ impl FusionStatus {
     /// This step was triggered by the 4 ms fallback timer (no flow sample).
     pub const MODE_TIMER_TICK: u32 = 1 << 11;
     pub const MODE_AT_REST: u32 = 1 << 12;
+    /// This fusion process resumed from its predecessor's published [`FusionState`] (a warm
+    /// start): set for the first horizon + 0.5 s of steps and until it has fused an absolute
+    /// (GNSS) position of its own.
+    pub const MODE_WARM_START: u32 = 1 << 13;
     /// The filter vouches for the pose: its horizontal error is within `FusedPose::hpl_m`
     /// except with probability `FusedPose::integrity_risk`. Without it, do not steer on it.
     pub const INTEGRITY_OK: u32 = 1 << 16;
@@ -452,6 +456,68 @@ impl FusionStatus {
     pub const SOURCE_LOST: u8 = 2;
     /// Arriving but rejected (gate, quality).
     pub const SOURCE_REJECTING: u8 = 3;
+}
+
+/// The fusion filter's delayed-horizon state, published at 20 Hz on `fusion/state` (and kept
+/// alive for a restarted fusion on `fusion/state_kept`): what a (re)started fusion resumes from
+/// instead of re-initialising (a warm start). 848 bytes.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Zeroable, PlainOldDataWithoutPadding)]
+#[type_name("agriloc::FusionState/v1")]
+pub struct FusionState {
+    /// `t_meas_ns` = the time the state is valid at (the delayed horizon); `producer_pid` = the
+    /// fusion process that published it.
+    pub header: SampleHeader,
+    /// `[x, y, ψ, v, ω, b_g, k_f, k_w, b_ψ]` (m, m, rad, m/s, rad/s, rad/s, –, –, rad).
+    pub x: [f64; 9],
+    /// Row-major 9×9 covariance of `x`.
+    pub p: [f64; 81],
+    /// Time up to which inputs were consumed (≥ the state time).
+    pub t_consumed_ns: u64,
+    /// Time of the last fused absolute (GNSS) position, 0 if none.
+    pub t_last_abs_fix_ns: u64,
+    /// Per sensor (gnss, flow, mag, odom): measurement time of the first sample this fusion
+    /// process received (0 until one arrived) — where its replay starts each stream.
+    pub first_input_ns: [u64; 4],
+    /// FNV-1a hash of the effective fusion configuration: a state from another configuration
+    /// is refused.
+    pub config_hash: u64,
+    /// Fusion generation: 0 for a cold start, the predecessor's + 1 for a warm start.
+    pub generation: u32,
+    /// `STATE_*` bits.
+    pub flags: u32,
+    /// For a warm-started process: pid and seq of the state it started from (0 otherwise).
+    pub origin_pid: u32,
+    /// [`FusionState::LAYOUT_VERSION`] of the publisher: the meaning of `x` and `p` (state
+    /// order and units). A state of another version is refused.
+    pub layout_version: u32,
+    pub origin_seq: u64,
+    /// Distance travelled (m) since the last trusted RTK fix, counted up to `t_dr_ns` (the
+    /// protection level's dead-reckoning allowance carries over a restart).
+    pub dr_dist_m: f64,
+    pub t_dr_ns: u64,
+}
+message!(
+    FusionState,
+    "agriloc::FusionState/v1",
+    Source::Pose,
+    size = 848
+);
+
+impl FusionState {
+    /// The filter is initialised: `x`/`p` hold a state (else only the generation bookkeeping).
+    pub const STATE_INITIALISED: u32 = 1 << 0;
+    /// The heading has been observed since initialisation (see `MODE_YAW_ALIGNED`).
+    pub const STATE_YAW_OBSERVED: u32 = 1 << 1;
+    /// This process was warm-started (from `origin_pid`/`origin_seq`).
+    pub const STATE_WARM_STARTED: u32 = 1 << 2;
+    /// The process's start record: the state exactly as it resumed from it, published once
+    /// before its first step (what `agriloc replay` restarts the generation from).
+    pub const STATE_START_RECORD: u32 = 1 << 3;
+    /// Initialised from GNSS alone, heading not known yet.
+    pub const STATE_HEADING_UNKNOWN: u32 = 1 << 4;
+    /// Version of the state vector's layout (`x`, `p`); bump it when the filter's state changes.
+    pub const LAYOUT_VERSION: u32 = 1;
 }
 
 /// The fused pose, 464 bytes. Guidance reads it in place in shared memory.

@@ -25,8 +25,8 @@ use iceoryx2::service::port_factory::{event, publish_subscribe, request_response
 
 use crate::clock::monotonic_ns;
 use crate::msg::{
-    Backend, ControlRequest, ControlResponse, FlowSample, FusedPose, GnssFix, GroundTruth, Health,
-    MagSample, Message, WheelOdom,
+    Backend, ControlRequest, ControlResponse, FlowSample, FusedPose, FusionState, GnssFix,
+    GroundTruth, Health, MagSample, Message, WheelOdom,
 };
 use crate::names::{Namespace, Role};
 
@@ -106,12 +106,40 @@ impl<T> ServiceSpec<T> {
     }
 }
 
-pub const GNSS: ServiceSpec<GnssFix> = ServiceSpec::new("sensor/gnss", STREAM_QOS);
-pub const FLOW: ServiceSpec<FlowSample> = ServiceSpec::new("sensor/flow", STREAM_QOS);
-pub const MAG: ServiceSpec<MagSample> = ServiceSpec::new("sensor/mag", STREAM_QOS);
-pub const ODOM: ServiceSpec<WheelOdom> = ServiceSpec::new("sensor/odom", STREAM_QOS);
+/// A sensor stream keeping `history` samples for a restarted fusion (≥ 4 s at the rate of the
+/// simulated device and of the real one's usual setting): a warm-started fusion catches up on
+/// what it missed while down instead of predicting blind across the gap. Ordinary subscribers
+/// still ask for one sample ([`Ipc::subscriber`]); only fusion's warm start asks for it all.
+const fn sensor_qos(history: usize) -> Qos {
+    Qos {
+        history,
+        max_buffer: if history > STREAM_QOS.max_buffer {
+            history
+        } else {
+            STREAM_QOS.max_buffer
+        },
+        ..STREAM_QOS
+    }
+}
+
+/// 5 Hz: 12.8 s.
+pub const GNSS: ServiceSpec<GnssFix> = ServiceSpec::new("sensor/gnss", sensor_qos(64));
+/// 250 Hz: 4.1 s.
+pub const FLOW: ServiceSpec<FlowSample> = ServiceSpec::new("sensor/flow", sensor_qos(1024));
+/// 75 Hz: 6.8 s.
+pub const MAG: ServiceSpec<MagSample> = ServiceSpec::new("sensor/mag", sensor_qos(512));
+/// 10 Hz (Hall edges, ≤ 26 Hz at 2 m/s): ≥ 9.8 s.
+pub const ODOM: ServiceSpec<WheelOdom> = ServiceSpec::new("sensor/odom", sensor_qos(256));
 pub const POSE: ServiceSpec<FusedPose> = ServiceSpec::new("fusion/pose", STREAM_QOS);
 pub const TRUTH: ServiceSpec<GroundTruth> = ServiceSpec::new("sim/truth", STREAM_QOS);
+/// Fusion's delayed-horizon state at 20 Hz (logged: a replay restarts each fusion generation
+/// from the state it resumed from).
+pub const FUSION_STATE: ServiceSpec<FusionState> = ServiceSpec::new("fusion/state", STREAM_QOS);
+/// The newest [`FUSION_STATE`] sample, republished by a keeper that outlives fusion (a dead
+/// publisher delivers no history in iceoryx2: the publisher hands history to new subscribers),
+/// so that a restarted fusion finds its predecessor's state.
+pub const FUSION_STATE_KEPT: ServiceSpec<FusionState> =
+    ServiceSpec::new("fusion/state_kept", STREAM_QOS);
 
 /// Path of the supervisor's request-response control service.
 pub const CONTROL_PATH: &str = "control/supervisor";
@@ -665,11 +693,24 @@ impl Ipc {
         spec: &ServiceSpec<T>,
         buffer: usize,
     ) -> Result<Subscriber<T>, IpcError> {
+        self.subscriber_with_history(spec, buffer, 1)
+    }
+
+    /// A subscriber that receives up to `history` past samples on connecting (at most the
+    /// service's history and its own buffer).
+    pub fn subscriber_with_history<T: Message>(
+        &self,
+        spec: &ServiceSpec<T>,
+        buffer: usize,
+        history: usize,
+    ) -> Result<Subscriber<T>, IpcError> {
         let (service, ps, ev) = self.open_pair(spec)?;
         let buffer = buffer.clamp(1, spec.qos.max_buffer);
+        let history = history.min(spec.qos.history).min(buffer);
         let subscriber = ps
             .subscriber_builder()
             .buffer_size(buffer)
+            .history_request(history)
             .create()
             .map_err(|e| IpcError::Port {
                 service: service.clone(),
@@ -778,6 +819,12 @@ impl<T: Message> Publisher<T> {
     /// Sequence number the next sample will carry.
     pub fn next_seq(&self) -> u64 {
         self.next_seq
+    }
+
+    /// Connects new subscribers and hands them the history (iceoryx2 delivers history from the
+    /// publisher's side: a publisher that sends nothing new must call this for late joiners).
+    pub fn update_connections(&self) {
+        let _ = self.publisher.update_connections();
     }
 
     /// Publishes `msg`. Header fields `seq`, `t_pub_ns`, `producer_pid`, `backend` and `source`
@@ -891,6 +938,12 @@ impl<T: Message> Subscriber<T> {
         if self.subscriber.update_connections().is_err() {
             self.link_errors.set(self.link_errors.get() + 1);
         }
+    }
+
+    /// Live publishers on the service right now.
+    pub fn publishers(&self) -> usize {
+        use iceoryx2::service::port_factory::PortFactory as _;
+        self._ps.dynamic_config().number_of_publishers()
     }
 }
 

@@ -373,6 +373,8 @@ impl Supervisor {
 
     fn run(mut self) -> Result<(), String> {
         let server = self.server.take().ok_or("the control server is gone")?;
+        // Holds fusion's state while fusion is down, so a restarted fusion resumes (warm start).
+        let _state_keeper = agriloc_fusion_node::warm::StateKeeper::spawn(&self.spec.ns)?;
         let started = self.start();
         let outcome = match started {
             Ok(()) => self.supervise(&server),

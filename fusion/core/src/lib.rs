@@ -66,12 +66,14 @@ pub mod output;
 pub mod predictor;
 pub mod state;
 pub mod validate;
+pub mod warm;
 
 pub use config::{ConfigInvalid, FusionConfig, SourceTimeouts};
 pub use horizon::AidRecords;
 pub use input::{FlowMeas, GnssMeas, MagMeas, Measurement, MeasurementKind, Sensor, WheelMeas};
 pub use output::{Output, Status, flags};
 pub use validate::{InvalidReason, Rejection};
+pub use warm::{WarmStartRefused, WarmState};
 
 use buffer::{Entry, InputBuffer};
 use config::s_to_ns;
@@ -120,6 +122,8 @@ pub struct Fusion {
     pl_dr_dist_m: f64,
     pl_ref_fuse_ns: i64,
     pl_t_prev_ns: i64,
+    /// Set by [`Fusion::warm_start`].
+    warm: Option<warm::WarmInfo>,
 }
 
 /// The late inputs of one sensor: how many, and by how much they missed the horizon.
@@ -191,6 +195,7 @@ impl Fusion {
             pl_dr_dist_m: 0.0,
             pl_ref_fuse_ns: i64::MIN,
             pl_t_prev_ns: i64::MIN,
+            warm: None,
             config,
         })
     }
@@ -314,7 +319,8 @@ impl Fusion {
         } else {
             Output::uninitialised(t_now_ns, self.filter.t_consumed_ns)
         };
-        out.status = self.status(t_now_ns, trigger, &out);
+        let warm_grace = self.warm_grace(t_now_ns);
+        out.status = self.status(t_now_ns, trigger, &out, warm_grace);
         self.protect(&mut out, filter_sigma_m, offset_xy_m);
         out
     }
@@ -372,7 +378,7 @@ impl Fusion {
         }
     }
 
-    fn status(&self, t_now_ns: i64, trigger: Trigger, out: &Output) -> Status {
+    fn status(&self, t_now_ns: i64, trigger: Trigger, out: &Output, warm_grace: bool) -> Status {
         let f = &self.filter;
         let t_state = f.ekf.t_ns;
         let mut s = Status {
@@ -436,8 +442,14 @@ impl Fusion {
         if f.yaw_observed {
             s.flags |= flags::MODE_YAW_ALIGNED;
         }
-        let motion_aided =
-            s.flags & (flags::CONTRIB_FLOW | flags::CONTRIB_WHEEL | flags::CONTRIB_GNSS_POS) != 0;
+        // Right after a warm start no source has fused yet: the resumed state (its covariance
+        // grown over the gap) may stand for a short grace period, if its σ allows.
+        let motion_aided = warm_grace
+            || s.flags & (flags::CONTRIB_FLOW | flags::CONTRIB_WHEEL | flags::CONTRIB_GNSS_POS)
+                != 0;
+        if warm_grace || self.is_warm_started() {
+            s.flags |= flags::MODE_WARM_START;
+        }
         if motion_aided && out.sigma_xy_m() <= self.config.status.valid_max_sigma_xy_m {
             s.flags |= flags::MODE_OUTPUT_VALID;
         }

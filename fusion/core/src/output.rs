@@ -16,6 +16,9 @@ pub mod flags {
     pub const MODE_OUTPUT_VALID: u32 = 1 << 10;
     pub const MODE_TIMER_TICK: u32 = 1 << 11;
     pub const MODE_AT_REST: u32 = 1 << 12;
+    /// Resumed from a predecessor's state ([`crate::Fusion::warm_start`]) and no absolute
+    /// position fused since.
+    pub const MODE_WARM_START: u32 = 1 << 13;
 
     /// The filter vouches for this pose: the horizontal error is within `hpl_m` except with
     /// probability `integrity_risk`. Set only when the output is valid and no conflict is

@@ -9,6 +9,7 @@
 pub mod convert;
 pub mod process;
 pub mod runner;
+pub mod warm;
 
 /// Arguments of the fusion role.
 #[derive(Debug, Clone, Default, clap::Args)]

@@ -104,11 +104,42 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
     let ns = Namespace::resolve(args.ns.as_deref())?;
     let ipc = Ipc::open(&ns, Role::Fusion).map_err(|e| e.to_string())?;
     let e = |e: shm_types::IpcError| e.to_string();
-    // Queues hold > 1 s of each stream at its rate: fusion never loses input to a hiccup.
-    let gnss = ipc.subscriber(&GNSS, 32).map_err(e)?;
-    let flow = ipc.subscriber(&FLOW, 256).map_err(e)?;
-    let mag = ipc.subscriber(&MAG, 128).map_err(e)?;
-    let odom = ipc.subscriber(&ODOM, 128).map_err(e)?;
+    // Resume from the predecessor's kept state if there is a usable one (a warm start).
+    let mut start = crate::warm::decide_start(&ipc, &config);
+    let warm_runner = start
+        .resume
+        .as_ref()
+        .map(|(_, w)| FusionRunner::warm_start(config.clone(), w));
+    let mut runner = match warm_runner {
+        Some(Ok(r)) => r,
+        Some(Err(why)) => {
+            // Refused by the core: start cold (exiting would only restart into the same state).
+            start.resume = None;
+            start.reason = format!("cold start: the kept state is refused: {why}");
+            FusionRunner::new(config.clone())?
+        }
+        None => FusionRunner::new(config.clone())?,
+    };
+    // Queues hold > 1 s of each stream at its rate: fusion never loses input to a hiccup. A
+    // warm start also takes each stream's history (≥ 4 s): the inputs published while no fusion
+    // ran, fused in one catch-up step instead of predicting blind across the gap (what the
+    // predecessor had consumed is dropped by the runner).
+    let warm_started = start.resume.is_some();
+    let sub = |spec_buffer: usize, history: usize| {
+        if warm_started {
+            (history.max(spec_buffer), history)
+        } else {
+            (spec_buffer, 1)
+        }
+    };
+    let (b, h) = sub(32, GNSS.qos.history);
+    let gnss = ipc.subscriber_with_history(&GNSS, b, h).map_err(e)?;
+    let (b, h) = sub(256, FLOW.qos.history);
+    let flow = ipc.subscriber_with_history(&FLOW, b, h).map_err(e)?;
+    let (b, h) = sub(128, MAG.qos.history);
+    let mag = ipc.subscriber_with_history(&MAG, b, h).map_err(e)?;
+    let (b, h) = sub(128, ODOM.qos.history);
+    let odom = ipc.subscriber_with_history(&ODOM, b, h).map_err(e)?;
     let mut pose_pub = ipc.publisher(&POSE, Backend::Derived).map_err(e)?;
     let mut health = HealthReporter::new(&ipc, Backend::Derived).map_err(e)?;
 
@@ -124,7 +155,8 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
     poller.add(mag.listener(), TOKEN_MAG).map_err(epoll)?;
     poller.add(odom.listener(), TOKEN_ODOM).map_err(epoll)?;
 
-    let mut runner = FusionRunner::new(config)?;
+    let mut state_pub = crate::warm::StatePublisher::new(&ipc, &config, &start).map_err(e)?;
+    eprintln!("fusion: {}", start.reason);
     let mut hops = [
         Hop::new("gnss"),
         Hop::new("flow"),
@@ -153,7 +185,7 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
         .filter(|d| *d > 0.0)
         .map(|d| monotonic_ns() + (d * 1e9) as u64);
     let mut last_message = String::new();
-    health.set_message("waiting for sensors");
+    health.set_message(&start.reason);
     health.publish_now(monotonic_ns());
 
     loop {
@@ -213,19 +245,22 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
         drain(&odom, &mut hops[3], |s| {
             runner.push_odom(s);
         });
-        let mut n_trig = 0;
-        let mut skipped_overflow = 0u64;
+        let mut n_flow = 0usize;
         drain(&flow, &mut hops[1], |s: &FlowSample| {
-            runner.push_flow(s);
-            if n_trig < MAX_TRIGGERS {
-                triggers[n_trig] = (s.header.t_meas_ns, monotonic_ns());
-                n_trig += 1;
-            } else {
-                // More than 256 ms of flow in one wake: fused, but no pose at its time.
-                skipped_overflow += 1;
+            // A sample the predecessor consumed (warm-start history) triggers nothing.
+            if s.header.t_meas_ns > runner.consumed_before_ns() {
+                triggers[n_flow % MAX_TRIGGERS] = (s.header.t_meas_ns, monotonic_ns());
+                n_flow += 1;
             }
+            runner.push_flow(s);
         });
-        skipped_triggers += skipped_overflow;
+        // More than 256 ms of flow in one wake (a warm start's catch-up, a stall): all fused,
+        // poses only at the newest MAX_TRIGGERS (oldest first), the older ones skipped.
+        let n_trig = n_flow.min(MAX_TRIGGERS);
+        if n_flow > MAX_TRIGGERS {
+            triggers.rotate_left(n_flow % MAX_TRIGGERS);
+        }
+        skipped_triggers += (n_flow - n_trig) as u64;
 
         let mut step_at = |t_k: u64, trigger: Trigger, runner: &mut FusionRunner| {
             let t0 = monotonic_ns();
@@ -274,6 +309,14 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
             timer_steps += 1;
         }
         shm_types::alloc::arm(false);
+        // The state for a successor's warm start, at 20 Hz (its loan allocates inside
+        // iceoryx2, counted with the pose's).
+        let a = allocations();
+        if steps > 0 {
+            let st = runner.warm_state();
+            state_pub.maybe_publish(t_wake, st.as_ref(), runner.first_input_ns());
+        }
+        ipc_allocs += allocations() - a;
         let receive_allocs: u64 = hops.iter().map(|h| h.receive_allocs).sum();
         let allocs = (allocations() - allocs_before)
             .saturating_sub(ipc_allocs - ipc_allocs_before)
@@ -310,6 +353,12 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
                 ],
                 &mut last_message,
             );
+            health.set_counter("warm_start", i64::from(warm_started));
+            health.set_counter("generation", i64::from(start.generation));
+            health.set_counter("warm_history_dropped", runner.already_consumed as i64);
+            if steps == 0 && last_message.is_empty() {
+                health.set_message(&start.reason);
+            }
             if stopping {
                 break;
             }

@@ -32,24 +32,75 @@ pub struct FusionRunner {
     /// whether the core accepted the sample or not. Published on every pose, it says exactly
     /// which inputs the step had, so a replay can reproduce the step bit for bit.
     received_ns: [u64; 4],
+    /// Measurement time of the first sample received per sensor (0 until one arrived): where
+    /// this process's input streams start (published in its state, for replay).
+    first_input_ns: [u64; 4],
+    /// After a warm start: inputs measured at or before this time were consumed by the
+    /// predecessor (the streams' history delivers them again); they are dropped unseen.
+    consumed_before_ns: u64,
+    /// Inputs dropped so (the history overlap of a warm start).
+    pub already_consumed: u64,
 }
 
 impl FusionRunner {
     /// Fails with a one-line reason on an invalid configuration.
     pub fn new(config: FusionConfig) -> Result<Self, String> {
         let core = Fusion::new(config).map_err(|e| format!("invalid fusion configuration: {e}"))?;
-        Ok(Self {
+        Ok(Self::with_core(core))
+    }
+
+    /// Resumes from a predecessor's published state (a warm start; see
+    /// [`agriloc_fusion::warm`]).
+    pub fn warm_start(
+        config: FusionConfig,
+        state: &agriloc_fusion::WarmState,
+    ) -> Result<Self, agriloc_fusion::WarmStartRefused> {
+        let mut r = Self::with_core(Fusion::warm_start(config, state)?);
+        r.consumed_before_ns = u64::try_from(state.t_consumed_ns).unwrap_or(0);
+        Ok(r)
+    }
+
+    fn with_core(core: Fusion) -> Self {
+        Self {
             core,
             gens: [GenerationTracker::default(); 4],
             refused: [0; 4],
             gnss_without_position: 0,
             received_ns: [0; 4],
-        })
+            first_input_ns: [0; 4],
+            consumed_before_ns: 0,
+            already_consumed: 0,
+        }
+    }
+
+    /// After a warm start, the time up to which the predecessor consumed inputs (0 otherwise).
+    pub fn consumed_before_ns(&self) -> u64 {
+        self.consumed_before_ns
+    }
+
+    /// A sample the predecessor of a warm start already consumed (dropped, counted).
+    fn consumed_already(&mut self, h: &shm_types::SampleHeader) -> bool {
+        let old = h.t_meas_ns <= self.consumed_before_ns;
+        self.already_consumed += u64::from(old);
+        old
+    }
+
+    /// The delayed-horizon state to publish (`None` before initialisation).
+    pub fn warm_state(&self) -> Option<agriloc_fusion::WarmState> {
+        self.core.warm_state()
+    }
+
+    /// Per sensor: measurement time of the first sample received (0 for none yet).
+    pub fn first_input_ns(&self) -> [u64; 4] {
+        self.first_input_ns
     }
 
     fn generation(&mut self, s: Source, h: &shm_types::SampleHeader) -> u32 {
         let i = s.sensor_index().unwrap_or(0);
         self.received_ns[i] = self.received_ns[i].max(h.t_meas_ns);
+        if self.first_input_ns[i] == 0 {
+            self.first_input_ns[i] = h.t_meas_ns.max(1);
+        }
         self.gens[i].generation_of(h)
     }
 
@@ -63,6 +114,9 @@ impl FusionRunner {
 
     /// Queues a GNSS fix; false if it was refused (or carried no position).
     pub fn push_gnss(&mut self, s: &GnssFix) -> bool {
+        if self.consumed_already(&s.header) {
+            return false;
+        }
         let g = self.generation(Source::Gnss, &s.header);
         match convert::gnss(s, g) {
             Some(m) => self.push(0, &m),
@@ -74,16 +128,25 @@ impl FusionRunner {
     }
 
     pub fn push_flow(&mut self, s: &FlowSample) -> bool {
+        if self.consumed_already(&s.header) {
+            return false;
+        }
         let g = self.generation(Source::Flow, &s.header);
         self.push(1, &convert::flow(s, g))
     }
 
     pub fn push_mag(&mut self, s: &MagSample) -> bool {
+        if self.consumed_already(&s.header) {
+            return false;
+        }
         let g = self.generation(Source::Mag, &s.header);
         self.push(2, &convert::mag(s, g))
     }
 
     pub fn push_odom(&mut self, s: &WheelOdom) -> bool {
+        if self.consumed_already(&s.header) {
+            return false;
+        }
         let g = self.generation(Source::Odom, &s.header);
         self.push(3, &convert::wheel(s, g))
     }
@@ -176,6 +239,7 @@ mod tests {
             (core::MODE_OUTPUT_VALID, shm::MODE_OUTPUT_VALID),
             (core::MODE_TIMER_TICK, shm::MODE_TIMER_TICK),
             (core::MODE_AT_REST, shm::MODE_AT_REST),
+            (core::MODE_WARM_START, shm::MODE_WARM_START),
             (core::INTEGRITY_OK, shm::INTEGRITY_OK),
             (core::INTEGRITY_RTK_TRUSTED, shm::INTEGRITY_RTK_TRUSTED),
             (core::INTEGRITY_GNSS_DEGRADED, shm::INTEGRITY_GNSS_DEGRADED),
