@@ -395,8 +395,8 @@ pub struct FusionStatus {
     pub source_state: [u8; 4],
     /// The receiver's carrier solution (0 none, 1 float, 2 fixed) in the newest GNSS epoch the
     /// filter processed (on its delayed horizon, ~0.2 s behind the pose); 0 when GNSS is absent
-    /// or lost. A float fix is not necessarily fused: fusion uses float or plain fixes only while
-    /// its own σ is worse.
+    /// or lost. A fix is not necessarily fused as it claims: float and plain fixes (and RTK
+    /// fixed until it is trusted, `INTEGRITY_RTK_TRUSTED`) are fused with bias-inflated noise.
     pub rtk_state: u8,
     pub _reserved: [u8; 3],
     /// Position resets to GNSS (after a long rejection).
@@ -445,7 +445,8 @@ impl FusionStatus {
     pub const INTEGRITY_GNSS_DEGRADED: u32 = 1 << 18;
     /// The newest usable GNSS fix disagrees with the filter; `hpl_m` covers the separation.
     pub const INTEGRITY_GNSS_DISAGREES: u32 = 1 << 19;
-    /// Sources disagree and none could be isolated: `INTEGRITY_OK` is never set with it.
+    /// Sources disagree and none could be isolated: covariance inflated, the pose cannot be
+    /// vouched for (`INTEGRITY_OK` is never set with it).
     pub const INTEGRITY_CONFLICT: u32 = 1 << 20;
 
     /// Never seen.
@@ -456,6 +457,8 @@ impl FusionStatus {
     pub const SOURCE_LOST: u8 = 2;
     /// Arriving but rejected (gate, quality).
     pub const SOURCE_REJECTING: u8 = 3;
+    /// Arriving, but disagreeing with the other sources: isolated, not fused.
+    pub const SOURCE_ISOLATED: u8 = 4;
 }
 
 /// The fusion filter's delayed-horizon state, published at 20 Hz on `fusion/state` (and kept

@@ -32,14 +32,17 @@ pub mod flags {
     /// The newest usable GNSS fix disagrees with the filter beyond its own accuracy: one of
     /// them is wrong, and the protection level covers their separation.
     pub const INTEGRITY_GNSS_DISAGREES: u32 = 1 << 19;
-    /// Sources disagree and none could be isolated (set by the cross-source checks): the
-    /// filter cannot vouch for the pose, `INTEGRITY_OK` is never set with it.
+    /// Speed sources disagree and none could be isolated (set by the cross-source checks):
+    /// the speed covariance is inflated to cover the disagreement, the filter cannot vouch
+    /// for the pose, and `INTEGRITY_OK` is never set with it.
     pub const INTEGRITY_CONFLICT: u32 = 1 << 20;
 
     pub const SOURCE_ABSENT: u8 = 0;
     pub const SOURCE_OK: u8 = 1;
     pub const SOURCE_LOST: u8 = 2;
     pub const SOURCE_REJECTING: u8 = 3;
+    /// Arriving, but disagreeing with the other sources: isolated, not fused.
+    pub const SOURCE_ISOLATED: u8 = 4;
 }
 
 /// Per-source and whole-filter status (after PX4 EKF2's control / fault / innovation status).

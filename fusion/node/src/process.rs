@@ -448,6 +448,20 @@ fn fill_health(
         health.set_counter(&format!("{name}_rejected"), a.rejected as i64);
         health.set_counter(&format!("{name}_unusable"), a.unusable as i64);
     }
+    // Cross-source consistency (whether a source is isolated now is its `source_state` on the
+    // pose): isolation and conflict episodes, frozen flow, adaptive noise factors (× 1000).
+    let c = runner.consistency();
+    for (i, name) in ["flow", "wheel", "gnss_vel"].iter().enumerate() {
+        health.set_counter(&format!("{name}_isolations"), i64::from(c.isolations[i]));
+    }
+    health.set_counter("flow_frozen", i64::from(c.flow_frozen));
+    health.set_counter("speed_conflicts", i64::from(c.conflicts));
+    for (i, name) in ["flow", "wheel", "mag"].iter().enumerate() {
+        health.set_counter(
+            &format!("{name}_noise_factor_milli"),
+            (c.noise_factor[i] * 1000.0) as i64,
+        );
+    }
     let (restarts, buffered) = runner.restarts_and_buffered();
     health.set_counter("filter_restarts", restarts as i64);
     health.set_counter("inputs_buffered", buffered as i64);
@@ -457,11 +471,24 @@ fn fill_health(
         .filter(|(i, _)| hops[*i].received == 0)
         .map(|(_, n)| *n)
         .collect();
-    let msg = if missing.is_empty() {
-        String::new()
-    } else {
-        format!("no samples yet from: {}", missing.join(", "))
-    };
+    // Why a source is not fused, loudest first: late inputs (with how late, and the remedy).
+    let mut why: Vec<String> = Vec::new();
+    for (i, sensor) in agriloc_fusion::Sensor::ALL.into_iter().enumerate() {
+        let name = ["gnss", "flow", "mag", "odom"][i];
+        // Only a late source takes counter slots (the report has 64).
+        if let Some(l) = runner.lateness(sensor) {
+            health.set_counter(&format!("{name}_late"), i64::from(l.count));
+            // Rounded to the ms, as the message says them.
+            let ms = |ns: i64| (ns + 500_000).div_euclid(1_000_000);
+            health.set_counter(&format!("{name}_late_min_ms"), ms(l.min_ns));
+            health.set_counter(&format!("{name}_late_max_ms"), ms(l.max_ns));
+            why.push(l.explain(sensor, hops[i].received));
+        }
+    }
+    if !missing.is_empty() {
+        why.push(format!("no samples yet from: {}", missing.join(", ")));
+    }
+    let msg = why.join("; ");
     if msg != *last_message {
         health.set_message(&msg);
         *last_message = msg;

@@ -156,6 +156,16 @@ impl FusionRunner {
         self.core.aid_records()
     }
 
+    /// Cross-source consistency and adaptive noise, for health.
+    pub fn consistency(&self) -> agriloc_fusion::ConsistencyReport {
+        self.core.consistency()
+    }
+
+    /// Late inputs of one sensor (how many, by how much), for health.
+    pub fn lateness(&self, sensor: agriloc_fusion::Sensor) -> Option<agriloc_fusion::Lateness> {
+        self.core.lateness(sensor)
+    }
+
     /// Filter restarts (re-initialisations) and inputs waiting on the horizon, for health.
     pub fn restarts_and_buffered(&self) -> (u32, usize) {
         (self.core.restarts(), self.core.buffered())
@@ -256,6 +266,7 @@ mod tests {
             (core::SOURCE_OK, shm::SOURCE_OK),
             (core::SOURCE_LOST, shm::SOURCE_LOST),
             (core::SOURCE_REJECTING, shm::SOURCE_REJECTING),
+            (core::SOURCE_ISOLATED, shm::SOURCE_ISOLATED),
         ] {
             assert_eq!(a, b);
         }
