@@ -568,6 +568,13 @@ pub struct ConsistencyConfig {
     /// PX4Flow at 0.3 m reads ≥ 13 counts per 4 ms read at 0.1 m/s: 25 identical zeros are
     /// not a live sensor.)
     pub moving_speed_mps: f64,
+    /// Stalled flow: its speed below `stall_ratio` of every trusted moving source's (and
+    /// 3 σ apart) for `stall_s`. A frozen image pair matches at zero displacement, but the
+    /// gyro compensation (flow − gyro)·h still varies with the body rates, so the readings
+    /// are not bit-identical: on bumpy ground they wander by ~0.1 m/s around zero. A flow
+    /// scale error or a 45 % wheel slip stays far above a ratio of 0.25.
+    pub stall_ratio: f64,
+    pub stall_s: f64,
     /// The conflict flag and inflation stay this long after the last conflicting tick (s).
     pub conflict_hold_s: f64,
     /// Tolerances added to each reading's own variance: a relative one (scale factors not yet
@@ -595,6 +602,8 @@ impl Default for ConsistencyConfig {
             release_s: 3.0,
             frozen_s: 0.06,
             moving_speed_mps: 0.1,
+            stall_ratio: 0.25,
+            stall_s: 0.3,
             conflict_hold_s: 1.0,
             relative_tolerance: 0.03,
             speed_floor_mps: 0.01,
@@ -1013,6 +1022,8 @@ impl FusionConfig {
             ("consistency.release_s", c.release_s),
             ("consistency.frozen_s", c.frozen_s),
             ("consistency.moving_speed_mps", c.moving_speed_mps),
+            ("consistency.stall_ratio", c.stall_ratio),
+            ("consistency.stall_s", c.stall_s),
             ("consistency.flow_max_age_s", c.flow_max_age_s),
             ("consistency.wheel_max_age_s", c.wheel_max_age_s),
             ("consistency.gnss_max_age_s", c.gnss_max_age_s),

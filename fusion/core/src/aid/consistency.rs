@@ -163,6 +163,7 @@ pub struct SpeedMonitor {
     window_ns: i64,
     release_ns: i64,
     frozen_ns: i64,
+    stall_ns: i64,
     conflict_hold_ns: i64,
     max_age_ns: [i64; 3],
     witness: [Option<Witness>; 3],
@@ -181,6 +182,9 @@ pub struct SpeedMonitor {
     /// frozen one.)
     flow_same_since: Option<(i64, i64, [u64; 2])>,
     gyro_same_since: Option<(i64, i64, u64)>,
+    /// Since when the flow has read a small fraction of what the trusted moving sources read
+    /// (a frozen image pair whose gyro compensation still varies).
+    flow_stalled_since: Option<i64>,
     /// When each source was last isolated (a frozen flow is released only once its reading
     /// has changed since).
     isolated_at_ns: [i64; 3],
@@ -203,6 +207,7 @@ impl SpeedMonitor {
             window_ns: s_to_ns(cfg.window_s),
             release_ns: s_to_ns(cfg.release_s),
             frozen_ns: s_to_ns(cfg.frozen_s),
+            stall_ns: s_to_ns(cfg.stall_s),
             conflict_hold_ns: s_to_ns(cfg.conflict_hold_s),
             max_age_ns: [
                 s_to_ns(cfg.flow_max_age_s),
@@ -220,6 +225,7 @@ impl SpeedMonitor {
             isolations: [0; 3],
             flow_same_since: None,
             gyro_same_since: None,
+            flow_stalled_since: None,
             flow_frozen: false,
             gyro_frozen: false,
             t_last_conflict_ns: i64::MIN,
@@ -346,11 +352,40 @@ impl SpeedMonitor {
                     v >= self.cfg.moving_speed_mps && v * v >= 9.0 * w.var
                 })
         });
-        self.flow_frozen = moving_elsewhere
+        // Stalled flow: far below every trusted source that moves (at least one), judged on
+        // the readings themselves, so a dropout (no fresh flow) ends the streak.
+        let stalled_now = fresh[0].is_some_and(|f| {
+            let mut movers = 0;
+            let all = [1, 2].iter().all(|&k| {
+                if self.isolated[k] {
+                    return true;
+                }
+                let Some(w) = fresh[k] else {
+                    return true;
+                };
+                let v = w.speed_mps.abs();
+                let d = w.speed_mps - f.speed_mps;
+                let stalled = v >= self.cfg.moving_speed_mps
+                    && f.speed_mps.abs() <= self.cfg.stall_ratio * v
+                    && d * d >= 9.0 * (w.var + f.var);
+                movers += stalled as u32;
+                stalled
+            });
+            all && movers > 0
+        });
+        self.flow_stalled_since = match (stalled_now, self.flow_stalled_since) {
+            (false, _) => None,
+            (true, None) => Some(t_ns),
+            (true, since) => since,
+        };
+        let stalled = self
+            .flow_stalled_since
+            .is_some_and(|since| t_ns - since >= self.stall_ns);
+        let identical = moving_elsewhere
             && self
                 .flow_same_since
-                .is_some_and(|(since, last, _)| last - since >= self.frozen_ns)
-            && fresh[0].is_some();
+                .is_some_and(|(since, last, _)| last - since >= self.frozen_ns);
+        self.flow_frozen = (identical || stalled) && fresh[0].is_some();
         self.gyro_frozen = self.flow_frozen
             && self
                 .gyro_same_since
@@ -383,8 +418,10 @@ impl SpeedMonitor {
             if self.outlier_ticks[k] == 0 {
                 // The disagreement began at the oldest comparison that shows it, at most a
                 // window ago (for a frozen flow: when it froze).
-                self.outlier_since_ns[k] = match (k, self.flow_same_since) {
-                    (0, Some((since, _, _))) if self.flow_frozen => since,
+                self.outlier_since_ns[k] = match (k, self.flow_same_since, self.flow_stalled_since)
+                {
+                    (0, Some((since, _, _)), _) if self.flow_frozen && !stalled => since,
+                    (0, _, Some(since)) if self.flow_frozen => since,
                     _ => t_ns - self.window_ns,
                 };
             }
@@ -649,6 +686,61 @@ mod tests {
         );
         assert!(!m.is_isolated(SpeedSource::Flow));
         assert_eq!(m.isolations[0], 1);
+    }
+
+    /// The flow reads ±0.08 m/s around zero (a frozen image pair, gyro compensation still
+    /// live: never bit-identical) while the wheel says 0.8 m/s; `gnss` says whether GNSS
+    /// speaks too. Returns when the flow was isolated (ns after the freeze), if it was.
+    fn stall(
+        m: &mut SpeedMonitor,
+        t: i64,
+        flow_of_wheel: f64,
+        gnss: bool,
+        ever_frozen: &mut bool,
+    ) -> Option<i64> {
+        let mut t_iso = None;
+        for k in 1..100i64 {
+            let tk = t + k * 20_000_000;
+            let wob = 0.08 * (((k * 7919) % 13) as f64 - 6.0) / 6.0;
+            let v = flow_of_wheel * 0.8 + wob;
+            m.observe(SpeedSource::Flow, tk, v, 0.02 * 0.02);
+            m.observe_flow_raw(tk, [v, 0.01 * wob], 0.1 * wob);
+            if k % 5 == 0 {
+                m.observe(SpeedSource::Wheel, tk, 0.8, 0.035 * 0.035);
+            }
+            if gnss && k % 10 == 0 {
+                m.observe(SpeedSource::Gnss, tk, 0.8, 0.05 * 0.05);
+            }
+            if let Some((k_iso, _, _)) = m.tick(tk).newly_isolated {
+                if k_iso == SpeedSource::Flow.index() {
+                    t_iso.get_or_insert(tk - t);
+                }
+            }
+            *ever_frozen |= m.flow_frozen;
+        }
+        t_iso
+    }
+
+    #[test]
+    fn a_stalled_flow_that_is_not_bit_identical_is_isolated_even_against_the_wheel_alone() {
+        for gnss in [true, false] {
+            let mut m = SpeedMonitor::new(&cfg());
+            let (t, _) = drive(&mut m, 0, 5.0, |_| [0.8, 0.8, 0.8]);
+            let t_iso = stall(&mut m, t, 0.0, gnss, &mut false).expect("stalled flow isolated");
+            assert!(
+                t_iso <= 600_000_000,
+                "gnss {gnss}: isolated after {t_iso} ns"
+            );
+            assert!(m.flow_frozen && !m.gyro_frozen, "its gyro still reads");
+            assert!(!m.is_isolated(SpeedSource::Wheel));
+        }
+        // A flow at 55 % of a slipping wheel (45 % slip) is no stall (whatever the pairs
+        // then make of it).
+        let mut m = SpeedMonitor::new(&cfg());
+        let (t, _) = drive(&mut m, 0, 5.0, |_| [0.8, 0.8, 0.8]);
+        let mut ever_frozen = false;
+        stall(&mut m, t, 0.55, true, &mut ever_frozen);
+        assert!(!ever_frozen, "a 45 % disagreement taken for a stalled flow");
     }
 
     #[test]

@@ -132,14 +132,19 @@ fn flow(scn: &Scenario, tr: &Trajectory, dur: f64, out: &mut Vec<Timed>) {
                 let q = f64::from(f.bad_light_quality) + rng.normal(f.quality_jitter);
                 (q.clamp(1.0, 255.0) as u8, f.bad_light_noise_factor, false)
             }
-            None => {
+            Some(FlowWindowKind::Shade) => {
+                let q = f64::from(f.shade_quality) + rng.normal(f.quality_jitter);
+                (q.clamp(1.0, 255.0) as u8, f.shade_noise_factor, false)
+            }
+            // A frozen image pair: nominal quality, zero motion (handled below).
+            Some(FlowWindowKind::Frozen) | None => {
                 let q =
                     f64::from(f.quality_nominal) - f.quality_loss_per_rps * s.yaw_rate_rps.abs();
                 (q.clamp(1.0, 255.0) as u8, 1.0, false)
             }
         };
         let vb = s.point_velocity_body(f.position_m);
-        let vel = if stale {
+        let vel = if stale || window == Some(FlowWindowKind::Frozen) {
             [0.0, 0.0]
         } else {
             [
