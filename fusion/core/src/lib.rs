@@ -135,6 +135,10 @@ pub struct Fusion {
     pl_dr_dist_m: f64,
     pl_ref_fuse_ns: i64,
     pl_t_prev_ns: i64,
+    /// The largest GNSS–filter separation seen since the last trusted RTK fix (m): one of the
+    /// two was wrong by about that much, and a later reset onto the GNSS (or its rejection)
+    /// does not say which. Until a trusted fix settles it the pose is not vouched for.
+    pl_unresolved_m: f64,
 }
 
 /// The late inputs of one sensor: how many, and by how much they missed the horizon.
@@ -205,6 +209,7 @@ impl Fusion {
             pl_k: libm::sqrt(-2.0 * libm::log(config.integrity.risk_per_pose)),
             pl_dr_dist_m: 0.0,
             pl_ref_fuse_ns: i64::MIN,
+            pl_unresolved_m: 0.0,
             pl_t_prev_ns: i64::MIN,
             config,
         })
@@ -289,6 +294,7 @@ impl Fusion {
         if self.filter.initialised && !self.was_initialised {
             self.predictor.clear();
             self.pl_dr_dist_m = 0.0;
+            self.pl_unresolved_m = 0.0;
         }
         self.was_initialised = self.filter.initialised;
         let t_out = t_now_ns.max(self.filter.ekf.t_ns);
@@ -388,6 +394,7 @@ impl Fusion {
         if trusted_fuse && g.pos.t_last_fuse_ns != self.pl_ref_fuse_ns {
             self.pl_ref_fuse_ns = g.pos.t_last_fuse_ns;
             self.pl_dr_dist_m = 0.0;
+            self.pl_unresolved_m = 0.0;
         } else if self.pl_t_prev_ns != i64::MIN {
             let dt = (out.t_ns - self.pl_t_prev_ns).max(0) as f64 * 1e-9;
             self.pl_dr_dist_m += out.speed_mps.abs() * dt;
@@ -404,6 +411,11 @@ impl Fusion {
         if g.separation_m > 0.0 {
             hpl = hpl.max(g.separation_m + offset_xy_m);
             st.flags |= flags::INTEGRITY_GNSS_DISAGREES;
+            self.pl_unresolved_m = self.pl_unresolved_m.max(g.separation_m);
+        }
+        // An unresolved disagreement bounds the error from below, whichever side was wrong.
+        if self.pl_unresolved_m > 0.0 {
+            hpl = hpl.max(self.pl_unresolved_m + self.pl_k * filter_sigma_m + offset_xy_m);
         }
         if st.flags & flags::CONTRIB_GNSS_POS != 0 {
             st.flags |= if trusted_fuse && g.trusted() {
@@ -415,6 +427,7 @@ impl Fusion {
         out.hpl_m = hpl;
         if st.flags & flags::MODE_OUTPUT_VALID != 0
             && st.flags & flags::INTEGRITY_CONFLICT == 0
+            && self.pl_unresolved_m == 0.0
             && hpl.is_finite()
         {
             st.flags |= flags::INTEGRITY_OK;
