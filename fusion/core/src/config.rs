@@ -635,6 +635,10 @@ pub struct IntegrityConfig {
     /// reckoning can err beyond its model (tilt on the magnetometer, a scale error beyond
     /// its prior, an unmodelled gyro bias change).
     pub dead_reckoning_fault_per_m: f64,
+    /// A GNSS–filter disagreement is settled by a trusted RTK fix only this long after it was
+    /// last seen (s): a run trusted by overruling the filter can be a wrong integer fix that
+    /// holds steady for seconds (the integrity suite's false fixes last 3–4 s).
+    pub resolve_s: f64,
 }
 
 impl Default for IntegrityConfig {
@@ -644,6 +648,7 @@ impl Default for IntegrityConfig {
             rtk_fault_m: 0.02,
             degraded_fault_m: 0.10,
             dead_reckoning_fault_per_m: 0.005,
+            resolve_s: 10.0,
         }
     }
 }
@@ -878,6 +883,7 @@ impl FusionConfig {
                 "integrity.dead_reckoning_fault_per_m",
                 i.dead_reckoning_fault_per_m,
             ),
+            ("integrity.resolve_s", i.resolve_s),
         ] {
             if !nonneg(v) {
                 return bad(k, "must be >= 0");

@@ -139,6 +139,8 @@ pub struct Fusion {
     /// two was wrong by about that much, and a later reset onto the GNSS (or its rejection)
     /// does not say which. Until a trusted fix settles it the pose is not vouched for.
     pl_unresolved_m: f64,
+    /// When a separation was last seen (output time, ns).
+    pl_unresolved_t_ns: i64,
 }
 
 /// The late inputs of one sensor: how many, and by how much they missed the horizon.
@@ -210,6 +212,7 @@ impl Fusion {
             pl_dr_dist_m: 0.0,
             pl_ref_fuse_ns: i64::MIN,
             pl_unresolved_m: 0.0,
+            pl_unresolved_t_ns: i64::MIN,
             pl_t_prev_ns: i64::MIN,
             config,
         })
@@ -394,7 +397,12 @@ impl Fusion {
         if trusted_fuse && g.pos.t_last_fuse_ns != self.pl_ref_fuse_ns {
             self.pl_ref_fuse_ns = g.pos.t_last_fuse_ns;
             self.pl_dr_dist_m = 0.0;
-            self.pl_unresolved_m = 0.0;
+            // A fix trusted by overruling the filter (a steady run it disagreed with) may be
+            // a wrong integer fix holding steady: it settles the disagreement only after
+            // `resolve_s` without one.
+            if out.t_ns.saturating_sub(self.pl_unresolved_t_ns) >= s_to_ns(ic.resolve_s) {
+                self.pl_unresolved_m = 0.0;
+            }
         } else if self.pl_t_prev_ns != i64::MIN {
             let dt = (out.t_ns - self.pl_t_prev_ns).max(0) as f64 * 1e-9;
             self.pl_dr_dist_m += out.speed_mps.abs() * dt;
@@ -412,6 +420,7 @@ impl Fusion {
             hpl = hpl.max(g.separation_m + offset_xy_m);
             st.flags |= flags::INTEGRITY_GNSS_DISAGREES;
             self.pl_unresolved_m = self.pl_unresolved_m.max(g.separation_m);
+            self.pl_unresolved_t_ns = out.t_ns;
         }
         // An unresolved disagreement bounds the error from below, whichever side was wrong.
         if self.pl_unresolved_m > 0.0 {
