@@ -266,7 +266,11 @@ impl Default for GnssConfig {
             contrib_timeout_s: None,
             lost_timeout_s: None,
             lever_arm_m: [0.30, 0.0],
-            fixed_floor_m: 0.02,
+            // 2 cm of the fix itself plus what an unknown receiver latency costs: 10–20 ms off
+            // the configured one at up to 1 m/s is up to 2 cm along track, correlated over the
+            // whole run, so averaging epochs does not remove it (at 2 cm the integrity suite's
+            // fixed σ fell to 0.8 cm beside 3–5 cm errors: outside the 99.9 % ellipse).
+            fixed_floor_m: 0.03,
             float_floor_m: 0.15,
             gnss3d_floor_m: 1.5,
             fixed_hold_s: 2.0,
@@ -647,7 +651,10 @@ impl Default for IntegrityConfig {
             risk_per_pose: 1e-4,
             rtk_fault_m: 0.02,
             degraded_fault_m: 0.10,
-            dead_reckoning_fault_per_m: 0.005,
+            // Bumpy ground: the level magnetometer heading carries ~3° of tilt noise and leaves a
+            // 1.2–1.4° heading error in an outage; tan(1.3°) ≈ 2.3 cm of cross-track error per
+            // metre, mostly unseen by the covariance (issue 11).
+            dead_reckoning_fault_per_m: 0.023,
             resolve_s: 10.0,
         }
     }

@@ -499,7 +499,7 @@ mod tests {
         let mut g = GnssAid::new(&cfg);
         let mut ekf = ekf_at(0.0, 0.0, 0.0, 0.05);
         let m = fix(2, 0.003, 0.30, 0.0);
-        assert_eq!(g.classify(&m, 0), Ok((FixClass::Fixed, 0.02)));
+        assert_eq!(g.classify(&m, 0), Ok((FixClass::Fixed, cfg.fixed_floor_m)));
         let mut t = 0;
         while t < s_to_ns(cfg.fixed_hold_s) {
             assert!(g.classify(&m, t).is_ok());
