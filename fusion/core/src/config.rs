@@ -266,7 +266,11 @@ impl Default for GnssConfig {
             contrib_timeout_s: None,
             lost_timeout_s: None,
             lever_arm_m: [0.30, 0.0],
-            fixed_floor_m: 0.02,
+            // 2 cm of the fix itself plus what an unknown receiver latency costs: 10–20 ms off
+            // the configured one at up to 1 m/s is up to 2 cm along track, correlated over the
+            // whole run, so averaging epochs does not remove it (at 2 cm the integrity suite's
+            // fixed σ fell to 0.8 cm beside 3–5 cm errors: outside the 99.9 % ellipse).
+            fixed_floor_m: 0.03,
             float_floor_m: 0.15,
             gnss3d_floor_m: 1.5,
             fixed_hold_s: 2.0,
@@ -574,6 +578,13 @@ pub struct ConsistencyConfig {
     /// PX4Flow at 0.3 m reads ≥ 13 counts per 4 ms read at 0.1 m/s: 25 identical zeros are
     /// not a live sensor.)
     pub moving_speed_mps: f64,
+    /// Stalled flow: its speed below `stall_ratio` of every trusted moving source's (and
+    /// 3 σ apart) for `stall_s`. A frozen image pair matches at zero displacement, but the
+    /// gyro compensation (flow − gyro)·h still varies with the body rates, so the readings
+    /// are not bit-identical: on bumpy ground they wander by ~0.1 m/s around zero. A flow
+    /// scale error or a 45 % wheel slip stays far above a ratio of 0.25.
+    pub stall_ratio: f64,
+    pub stall_s: f64,
     /// The conflict flag and inflation stay this long after the last conflicting tick (s).
     pub conflict_hold_s: f64,
     /// Tolerances added to each reading's own variance: a relative one (scale factors not yet
@@ -601,6 +612,8 @@ impl Default for ConsistencyConfig {
             release_s: 3.0,
             frozen_s: 0.06,
             moving_speed_mps: 0.1,
+            stall_ratio: 0.25,
+            stall_s: 0.3,
             conflict_hold_s: 1.0,
             relative_tolerance: 0.03,
             speed_floor_mps: 0.01,
@@ -632,6 +645,10 @@ pub struct IntegrityConfig {
     /// reckoning can err beyond its model (tilt on the magnetometer, a scale error beyond
     /// its prior, an unmodelled gyro bias change).
     pub dead_reckoning_fault_per_m: f64,
+    /// A GNSS–filter disagreement is settled by a trusted RTK fix only this long after it was
+    /// last seen (s): a run trusted by overruling the filter can be a wrong integer fix that
+    /// holds steady for seconds (the integrity suite's false fixes last 3–4 s).
+    pub resolve_s: f64,
 }
 
 impl Default for IntegrityConfig {
@@ -640,7 +657,11 @@ impl Default for IntegrityConfig {
             risk_per_pose: 1e-4,
             rtk_fault_m: 0.02,
             degraded_fault_m: 0.10,
-            dead_reckoning_fault_per_m: 0.005,
+            // Bumpy ground: the level magnetometer heading carries ~3° of tilt noise and leaves a
+            // 1.2–1.4° heading error in an outage; tan(1.3°) ≈ 2.3 cm of cross-track error per
+            // metre, mostly unseen by the covariance (issue 11).
+            dead_reckoning_fault_per_m: 0.023,
+            resolve_s: 10.0,
         }
     }
 }
@@ -875,6 +896,7 @@ impl FusionConfig {
                 "integrity.dead_reckoning_fault_per_m",
                 i.dead_reckoning_fault_per_m,
             ),
+            ("integrity.resolve_s", i.resolve_s),
         ] {
             if !nonneg(v) {
                 return bad(k, "must be >= 0");
@@ -1019,6 +1041,8 @@ impl FusionConfig {
             ("consistency.release_s", c.release_s),
             ("consistency.frozen_s", c.frozen_s),
             ("consistency.moving_speed_mps", c.moving_speed_mps),
+            ("consistency.stall_ratio", c.stall_ratio),
+            ("consistency.stall_s", c.stall_s),
             ("consistency.flow_max_age_s", c.flow_max_age_s),
             ("consistency.wheel_max_age_s", c.wheel_max_age_s),
             ("consistency.gnss_max_age_s", c.gnss_max_age_s),

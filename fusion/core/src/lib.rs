@@ -139,6 +139,12 @@ pub struct Fusion {
     pl_t_prev_ns: i64,
     /// Set by [`Fusion::warm_start`].
     warm: Option<warm::WarmInfo>,
+    /// The largest GNSS–filter separation seen since the last trusted RTK fix (m): one of the
+    /// two was wrong by about that much, and a later reset onto the GNSS (or its rejection)
+    /// does not say which. Until a trusted fix settles it the pose is not vouched for.
+    pl_unresolved_m: f64,
+    /// When a separation was last seen (output time, ns).
+    pl_unresolved_t_ns: i64,
 }
 
 /// The late inputs of one sensor: how many, and by how much they missed the horizon.
@@ -209,6 +215,8 @@ impl Fusion {
             pl_k: libm::sqrt(-2.0 * libm::log(config.integrity.risk_per_pose)),
             pl_dr_dist_m: 0.0,
             pl_ref_fuse_ns: i64::MIN,
+            pl_unresolved_m: 0.0,
+            pl_unresolved_t_ns: i64::MIN,
             pl_t_prev_ns: i64::MIN,
             warm: None,
             config,
@@ -294,6 +302,7 @@ impl Fusion {
         if self.filter.initialised && !self.was_initialised {
             self.predictor.clear();
             self.pl_dr_dist_m = 0.0;
+            self.pl_unresolved_m = 0.0;
         }
         self.was_initialised = self.filter.initialised;
         let t_out = t_now_ns.max(self.filter.ekf.t_ns);
@@ -394,6 +403,12 @@ impl Fusion {
         if trusted_fuse && g.pos.t_last_fuse_ns != self.pl_ref_fuse_ns {
             self.pl_ref_fuse_ns = g.pos.t_last_fuse_ns;
             self.pl_dr_dist_m = 0.0;
+            // A fix trusted by overruling the filter (a steady run it disagreed with) may be
+            // a wrong integer fix holding steady: it settles the disagreement only after
+            // `resolve_s` without one.
+            if out.t_ns.saturating_sub(self.pl_unresolved_t_ns) >= s_to_ns(ic.resolve_s) {
+                self.pl_unresolved_m = 0.0;
+            }
         } else if self.pl_t_prev_ns != i64::MIN {
             let dt = (out.t_ns - self.pl_t_prev_ns).max(0) as f64 * 1e-9;
             self.pl_dr_dist_m += out.speed_mps.abs() * dt;
@@ -410,6 +425,12 @@ impl Fusion {
         if g.separation_m > 0.0 {
             hpl = hpl.max(g.separation_m + offset_xy_m);
             st.flags |= flags::INTEGRITY_GNSS_DISAGREES;
+            self.pl_unresolved_m = self.pl_unresolved_m.max(g.separation_m);
+            self.pl_unresolved_t_ns = out.t_ns;
+        }
+        // An unresolved disagreement bounds the error from below, whichever side was wrong.
+        if self.pl_unresolved_m > 0.0 {
+            hpl = hpl.max(self.pl_unresolved_m + self.pl_k * filter_sigma_m + offset_xy_m);
         }
         if st.flags & flags::CONTRIB_GNSS_POS != 0 {
             st.flags |= if trusted_fuse && g.trusted() {
@@ -421,6 +442,7 @@ impl Fusion {
         out.hpl_m = hpl;
         if st.flags & flags::MODE_OUTPUT_VALID != 0
             && st.flags & flags::INTEGRITY_CONFLICT == 0
+            && self.pl_unresolved_m == 0.0
             && hpl.is_finite()
         {
             st.flags |= flags::INTEGRITY_OK;
