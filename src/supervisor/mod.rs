@@ -9,8 +9,8 @@
 
 pub mod child;
 pub mod pipeline;
-pub mod watch;
 pub mod record;
+pub mod watch;
 
 use std::path::PathBuf;
 use std::time::Duration;
