@@ -239,8 +239,8 @@ pub fn record(scenario: &Scenario, seed: Option<u64>) -> Result<Recording, Strin
 
 /// Feeds a recording to the core exactly as the fusion process does (`process.rs`): every
 /// sample is pushed when it arrives; every flow sample triggers a step at its measurement time
-/// (unless that is not after the last step); after 8 ms without flow a 4 ms timer steps at the
-/// clock time (dead reckoning). `step` performs each step (so a benchmark can time it).
+/// (unless that is not after the last step); after 8 ms without a flow-triggered step a 4 ms
+/// timer steps at the clock time (dead reckoning, or a flow read slower than the timer). `step` performs each step (so a benchmark can time it).
 pub fn replay_steps(
     fusion: &mut Fusion,
     inputs: &[Timed],
@@ -262,8 +262,8 @@ pub fn replay_steps(
             if x.m.t_meas_ns > last_step {
                 step(fusion, x.m.t_meas_ns, Trigger::Flow);
                 last_step = x.m.t_meas_ns;
+                timer_due = Some(x.t_arrival_ns + FLOW_SILENCE_NS);
             }
-            timer_due = Some(x.t_arrival_ns + FLOW_SILENCE_NS);
         }
     }
 }

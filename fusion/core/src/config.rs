@@ -649,6 +649,13 @@ pub struct IntegrityConfig {
     /// last seen (s): a run trusted by overruling the filter can be a wrong integer fix that
     /// holds steady for seconds (the integrity suite's false fixes last 3–4 s).
     pub resolve_s: f64,
+    /// A fixed run trusted after dead reckoning that moves the position by more than this
+    /// (m) from where dead reckoning had it is unresolved for `resolve_s` like an overruling
+    /// one: a wrong integer fix holding steady is indistinguishable from drift until the fix
+    /// has outlived it (the integrity suite's 30 cm false fix after a 20 s outage passes the
+    /// 99.9 % gate against a dead-reckoned σ of 8 cm). Smaller moves are what a good fix
+    /// corrects after an outage (the default suite's 30 s outage: 2–4 cm).
+    pub confirm_jump_m: f64,
 }
 
 impl Default for IntegrityConfig {
@@ -662,6 +669,7 @@ impl Default for IntegrityConfig {
             // metre, mostly unseen by the covariance (issue 11).
             dead_reckoning_fault_per_m: 0.023,
             resolve_s: 10.0,
+            confirm_jump_m: 0.05,
         }
     }
 }
@@ -897,6 +905,7 @@ impl FusionConfig {
                 i.dead_reckoning_fault_per_m,
             ),
             ("integrity.resolve_s", i.resolve_s),
+            ("integrity.confirm_jump_m", i.confirm_jump_m),
         ] {
             if !nonneg(v) {
                 return bad(k, "must be >= 0");

@@ -145,6 +145,8 @@ pub struct Fusion {
     pl_unresolved_m: f64,
     /// When a separation was last seen (output time, ns).
     pl_unresolved_t_ns: i64,
+    /// `gnss.trust_events` already judged by [`Fusion::protect`].
+    pl_trust_events: u32,
 }
 
 /// The late inputs of one sensor: how many, and by how much they missed the horizon.
@@ -217,6 +219,7 @@ impl Fusion {
             pl_ref_fuse_ns: i64::MIN,
             pl_unresolved_m: 0.0,
             pl_unresolved_t_ns: i64::MIN,
+            pl_trust_events: 0,
             pl_t_prev_ns: i64::MIN,
             warm: None,
             config,
@@ -400,6 +403,15 @@ impl Fusion {
         let ic = &self.config.integrity;
         let g = &f.gnss;
         let trusted_fuse = g.last_fused_trusted == Some(true);
+        if g.trust_events != self.pl_trust_events {
+            self.pl_trust_events = g.trust_events;
+            // A run that agreed with the filter but moved it far: a drift corrected, or a
+            // wrong fix holding steady. Only time tells; until then the move bounds the error.
+            if g.trust_jump_m > ic.confirm_jump_m {
+                self.pl_unresolved_m = self.pl_unresolved_m.max(g.trust_jump_m);
+                self.pl_unresolved_t_ns = out.t_ns;
+            }
+        }
         if trusted_fuse && g.pos.t_last_fuse_ns != self.pl_ref_fuse_ns {
             self.pl_ref_fuse_ns = g.pos.t_last_fuse_ns;
             self.pl_dr_dist_m = 0.0;

@@ -57,7 +57,12 @@ fn judge(scn: &Scenario, outs: &[Output], from_s: f64) -> Judged {
         if t >= from_s {
             if o.integrity_ok() {
                 j.ok_poses += 1;
-                j.misleading += usize::from(err > o.hpl_m);
+                // The one definition (bench `metrics::is_misleading`): beyond the PL, or
+                // outside the pose's own 99.9 % ellipse (χ²₂ 13.82).
+                let (a, b, d) = (o.cov[0], o.cov[1], o.cov[6]);
+                let det = a * d - b * b;
+                let nees = (d * e.0 * e.0 - 2.0 * b * e.0 * e.1 + a * e.1 * e.1) / det;
+                j.misleading += usize::from(err > o.hpl_m || !(nees <= 13.8155));
                 j.max_ratio = j.max_ratio.max(err / o.hpl_m);
             }
             let e0 = *at_from.get_or_insert(e);
@@ -130,6 +135,30 @@ fn a_false_fix_for_three_epochs_is_not_followed() {
     assert!(
         st.flags & flags::INTEGRITY_RTK_TRUSTED != 0,
         "trusted again"
+    );
+}
+
+#[test]
+fn a_steady_false_fix_after_the_outage_is_not_vouched_for_until_it_is_outlived() {
+    let scn = Scenario::builtin("demo").unwrap();
+    let mut inputs = common::generate(&scn, Some(80.0));
+    // The fix returns at 55 s 25 cm off and holds that for 4 s (20 epochs, steady: it earns
+    // trust), then is right again: what a wrong integer fix does.
+    bias_gnss(&mut inputs, |t, carr| {
+        if carr == 2 && (55.0..59.0).contains(&t) {
+            [0.25, 0.0]
+        } else {
+            [0.0; 2]
+        }
+    });
+    let (outs, _) = run(&scn, &inputs);
+    let j = judge(&scn, &outs, 54.0);
+    println!("{j:?}");
+    assert_eq!(j.misleading, 0, "max error/PL {:.2}", j.max_ratio);
+    let last = outs.last().unwrap().status;
+    assert!(
+        last.flags & flags::INTEGRITY_OK != 0,
+        "vouched for again once the fix outlived the move"
     );
 }
 

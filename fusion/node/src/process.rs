@@ -283,6 +283,7 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
             steps += 1;
         };
         if n_trig > 0 {
+            let mut stepped = false;
             for &(t_meas, t_recv) in &triggers[..n_trig] {
                 // Steps are monotonic: a flow sample older than the last step (after a timer
                 // tick) is still fused, but no pose is computed at its time.
@@ -299,10 +300,15 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
                     &mut runner,
                 );
                 last_step_ns = t_meas;
+                stepped = true;
             }
-            last_flow_ns = t_wake;
-            // Flow is alive: push the fallback timer back.
-            let _ = timer.arm_at(t_wake + FLOW_SILENCE_NS, TICK);
+            // Flow drives the steps: push the fallback timer back. A flow read slower than
+            // the timer (25 Hz: its mid-window time is 20 ms old on arrival) steps nothing,
+            // and the timer keeps its 4 ms grid.
+            if stepped {
+                last_flow_ns = t_wake;
+                let _ = timer.arm_at(t_wake + FLOW_SILENCE_NS, TICK);
+            }
         } else if tick && t_wake.saturating_sub(last_flow_ns) >= FLOW_SILENCE_NS {
             let t_k = t_wake.max(last_step_ns + 1);
             step_at(t_k, Trigger::Timer, &mut runner);

@@ -114,6 +114,12 @@ impl Accumulator {
         self.sum_var += var * window_s * window_s;
         self.t_last_ns = t_ns;
     }
+    /// Whether `count` samples, or the time they stand for at `nominal_s` each, are gathered:
+    /// one setting then fits any read cadence (at 250 Hz, 5 reads of 4 ms; at 25 Hz, every
+    /// 40 ms read already integrates more than that).
+    fn full(&self, count: u32, nominal_s: f64) -> bool {
+        self.n >= count || self.sum_t >= f64::from(count) * nominal_s
+    }
     /// Mean and variance of the mean.
     fn take(&mut self) -> ([f64; 2], f64, u32) {
         let t = if self.sum_t > 0.0 { self.sum_t } else { 1.0 };
@@ -213,7 +219,10 @@ impl FlowAid {
                     t,
                     t_ns,
                 );
-                if self.gyro_acc.n >= self.cfg.gyro_decimation {
+                if self
+                    .gyro_acc
+                    .full(self.cfg.gyro_decimation, self.cfg.nominal_interval_s)
+                {
                     self.fuse_gyro(ekf, t_ns);
                 }
             }
@@ -227,7 +236,10 @@ impl FlowAid {
                 }
                 self.flow_acc
                     .add(m.velocity_body_mps, sigma * sigma, m.integration_s, t_ns);
-                if self.flow_acc.n >= self.cfg.decimation {
+                if self
+                    .flow_acc
+                    .full(self.cfg.decimation, self.cfg.nominal_interval_s)
+                {
                     self.fuse_flow(ekf, t_ns, scale_observable);
                 }
             }

@@ -87,6 +87,10 @@ pub struct GnssAid {
     pub last_class: Option<FixClass>,
     pub resets: u32,
     pub last_reset_delta: [f64; 3],
+    /// Fixed runs trusted by agreeing with the filter, and how far the last one moved the
+    /// position from where the filter had it before the run (its degraded pull included).
+    pub trust_events: u32,
+    pub trust_jump_m: f64,
 }
 
 impl GnssAid {
@@ -113,6 +117,8 @@ impl GnssAid {
             last_class: None,
             resets: 0,
             last_reset_delta: [0.0; 3],
+            trust_events: 0,
+            trust_jump_m: 0.0,
         }
     }
 
@@ -293,6 +299,9 @@ impl GnssAid {
                 if nis_claim <= gate {
                     self.trusted = true;
                     self.separation_m = 0.0;
+                    self.trust_events = self.trust_events.wrapping_add(1);
+                    self.trust_jump_m =
+                        libm::hypot(nu[0] + self.run_shift[0], nu[1] + self.run_shift[1]);
                 } else if self.pos.t_last_fuse_ns != i64::MIN
                     && self.t_disagreeing_since(t_ns) >= self.reset_after_ns
                 {

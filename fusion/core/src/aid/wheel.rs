@@ -103,7 +103,13 @@ impl WheelAid {
             r = r * self.adaptive.factor() + self.extra_var;
         }
         let vw = v - w * y;
-        let sgn = if vw >= 0.0 { 1.0 } else { -1.0 };
+        // Pulses carry no direction: the wheel reads forward unless the filter is sure the
+        // robot reverses. Taking the sign of an uncertain estimate near zero (a frozen flow
+        // sensor dragged the speed to 0) lets the wheel push the speed to −|v| and hold it
+        // there, a mirror solution no gate catches.
+        let var_vw = ekf.p[(V, V)] - 2.0 * y * ekf.p[(V, W)] + y * y * ekf.p[(W, W)];
+        let reversing = vw < 0.0 && vw * vw > 9.0 * var_vw.max(0.0);
+        let sgn = if reversing { -1.0 } else { 1.0 };
         let h = row(&[(V, sgn * k), (W, -sgn * k * y), (KW, sgn * vw)]);
         let nu = z - sgn * k * vw;
         if self.isolated {
@@ -188,6 +194,24 @@ mod tests {
             upper_bound: false,
             metres_per_edge: 0.078,
         }
+    }
+
+    #[test]
+    fn an_uncertain_speed_near_zero_is_pulled_forward_not_mirrored() {
+        // A frozen flow sensor dragged the speed to −1 cm/s, then a conflict inflated its σ to
+        // 0.5 m/s, while the wheel reads 0.5 m/s: pulses carry no direction, and the robot is
+        // not known to reverse.
+        let mut a = WheelAid::new(&WheelConfig::default());
+        let mut e = ekf(-0.01);
+        e.p[(V, V)] = 0.25;
+        a.process(&mut e, &edge(0.5), 0, None, true);
+        assert!(e.x[V] > 0.1, "mirrored to {}", e.x[V]);
+        // Known to reverse (−0.5 ± 0.03 m/s): the reading is a backward speed.
+        let mut a = WheelAid::new(&WheelConfig::default());
+        let mut e = ekf(-0.5);
+        e.p[(V, V)] = 0.03 * 0.03;
+        a.process(&mut e, &edge(0.45), 0, None, true);
+        assert!(e.x[V] < -0.4, "flipped to {}", e.x[V]);
     }
 
     #[test]
