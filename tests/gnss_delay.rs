@@ -24,6 +24,10 @@ accel_mps2 = 1.0
 [gnss]
 default_state = "fixed"
 latency_ms = 150.0
+# The lever-arm correction takes the fused yaw rate: read at 250 Hz it follows these 1 m turns
+# within 4 ms; at the 25 Hz default its 40 ms windows bias the estimate by ~6 ms.
+[flow]
+read_rate_hz = 250.0
 "#;
 
 fn delay(log: &str, reference: &str) -> serde_json::Value {

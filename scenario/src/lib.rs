@@ -145,7 +145,10 @@ impl Scenario {
     pub fn builtin(name: &str) -> Option<Self> {
         let mut s = Self::default();
         match name {
-            "demo" => {}
+            // The transport showcase: the PX4Flow read at the design's 250 Hz, one fused step
+            // per read (`agriloc demo`, `bench latency`, the pipeline tests). Every other
+            // scenario reads it at 25 Hz, as a robot should (FlowModel::read_rate_hz).
+            "demo" => s.flow.read_rate_hz = 250.0,
             "field" => {
                 s.name = "field".into();
                 s.trajectory = TrajectorySpec {

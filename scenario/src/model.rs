@@ -254,7 +254,8 @@ pub struct FlowWindow {
 #[serde(deny_unknown_fields, default)]
 pub struct FlowModel {
     pub enabled: bool,
-    /// Host read rate of the integral frame.
+    /// Host read rate of the integral frame: 25 Hz, as the real producer's default (each
+    /// read's gyro integral loses its sub-1e-4 rad remainder; at 250 Hz slow yaw rates read 0).
     pub read_rate_hz: f64,
     /// Firmware's internal flow frame rate.
     pub frame_rate_hz: f64,
@@ -306,7 +307,7 @@ impl Default for FlowModel {
     fn default() -> Self {
         Self {
             enabled: true,
-            read_rate_hz: 250.0,
+            read_rate_hz: 25.0,
             frame_rate_hz: 400.0,
             position_m: [0.25, 0.0],
             height_m: 0.30,

@@ -69,7 +69,7 @@ pub struct FlowSettings {
     /// 7-bit address, 0x42..=0x49 (0x42 + the board's address-select offset).
     #[serde(default = "default_address")]
     pub address: u8,
-    /// Read rate of the integral frame (Hz); default 250 (sim: `flow.read_rate_hz`).
+    /// Read rate of the integral frame (Hz); default 25 (sim: `flow.read_rate_hz`).
     pub rate_hz: Option<f64>,
     /// The firmware's flow-frame rate (Hz), for the integration-window check; default 400.
     pub frame_rate_hz: Option<f64>,
@@ -142,8 +142,12 @@ impl Default for FlowSettings {
     }
 }
 
-/// PX4 / firmware defaults for real hardware.
-pub const DEFAULT_RATE_HZ: f64 = 250.0;
+/// PX4 / firmware defaults for real hardware. The integral frame is read at 25 Hz, not at
+/// 250: the firmware truncates each read's gyro integral to 1e-4 rad and drops the rest, so
+/// 250 Hz reads see every yaw rate below 1.4°/s as zero (slow turns, the gyro bias) — the
+/// filter then holds a confident wrong heading. At 25 Hz one count is 0.14°/s and the
+/// noise spreads the fractions (README, "Heading observability").
+pub const DEFAULT_RATE_HZ: f64 = 25.0;
 pub const DEFAULT_FRAME_RATE_HZ: f64 = 400.0;
 pub const DEFAULT_FOCAL_LENGTH_PX: f64 = 666.7;
 pub const DEFAULT_SONAR_MAX_AGE_MS: u32 = 500;
@@ -399,6 +403,8 @@ mod tests {
 
     fn ctx(seed: u64, f: impl FnOnce(&mut Scenario)) -> SimContext {
         let mut s = Scenario::default();
+        // These tests count reads at the fastest cadence (250 Hz, the demo's).
+        s.flow.read_rate_hz = 250.0;
         f(&mut s);
         SimContext::new(s, Some(seed), T0)
     }
@@ -454,7 +460,7 @@ mod tests {
         let r = s.resolve(FlowSettings::hw_defaults()).unwrap();
         assert_eq!(
             (r.rate_hz, r.yaw_mount_deg, r.sonar_max_m),
-            (250.0, 90.0, 3.5)
+            (25.0, 90.0, 3.5)
         );
         let d: FlowSettings = settings::from_pairs(&[]).unwrap();
         assert_eq!(d, FlowSettings::default());

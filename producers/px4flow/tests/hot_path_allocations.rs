@@ -12,7 +12,9 @@ static ALLOC: CountingAllocator = CountingAllocator;
 
 #[test]
 fn polling_the_sim_source_allocates_nothing_after_warm_up() {
-    let ctx = SimContext::new(Scenario::default(), Some(3), 10_000_000_000);
+    let mut scn = Scenario::default();
+    scn.flow.read_rate_hz = 250.0;
+    let ctx = SimContext::new(scn, Some(3), 10_000_000_000);
     let clock = VirtualClock::new(0);
     let mut src = sim_source(&ctx, clock.clone(), &FlowSettings::default()).unwrap();
     let (samples, allocated) = count_allocations_driving(
