@@ -11,7 +11,9 @@
 //! * service names and QoS live in [`service`], and [`Ipc`] is the one way every process opens a
 //!   service (publish-subscribe plus its companion event service), so QoS never diverges;
 //! * [`clock`] holds the CLOCK_MONOTONIC helpers (absolute sleeps, timerfd) every process uses,
-//!   and [`latency`] the histogram → percentile summary every process reports identically.
+//!   and [`latency`] the histogram → percentile summary every process reports identically;
+//! * [`segment`] names the segments every file writer creates instead of touching a file that
+//!   exists.
 
 pub mod alloc;
 pub mod clock;
@@ -20,6 +22,7 @@ pub mod latency;
 pub mod msg;
 pub mod names;
 pub mod poller;
+pub mod segment;
 pub mod service;
 pub mod stream;
 pub mod tuning;
