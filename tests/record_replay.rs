@@ -14,7 +14,7 @@ use std::path::Path;
 use std::time::Duration;
 
 use agriloc_consumers::logfile::{LogReader, LogRecord, header_of, read_log};
-use common::{Running, TempDir, heavy, last_json, unique_ns};
+use common::{Running, TempDir, heavy, last_json, unique_ns, wait_for};
 use shm_types::{GnssFix, MagSample, SampleHeader, WheelOdom};
 
 const RECORD_S: &str = "8";
@@ -334,6 +334,127 @@ fn a_field_day_records_and_replays_in_one_command_to_identical_poses() {
     let r = Running::spawn(&["replay", play_log.to_str().unwrap(), "--check", "--json"]);
     let (st, out, err) = r.finish(Duration::from_secs(120));
     assert!(st.success(), "{out}\n{err}");
+}
+
+/// A producer that dies while `agriloc up --record` runs is restarted by the supervisor and
+/// finds its capture there: it writes the next segment (`flow.1.cap`) and never touches the
+/// first, and `agriloc up --replay` plays both.
+#[test]
+fn a_producer_restarted_while_recording_keeps_its_first_capture_and_the_replay_plays_both() {
+    use agriloc_producer_runtime::capture::{CaptureSensor, KEY_T0, parse_capture, read_capture};
+    use shm_types::service::{FLOW, health};
+    use shm_types::{Ipc, Namespace, Role};
+
+    let _g = heavy();
+    let dir = TempDir::new("recrestart");
+    let rec = dir.path("day");
+    let pipe = concat!(env!("CARGO_MANIFEST_DIR"), "/config/pipelines/sim.toml");
+    let ns = unique_ns("recrestart");
+    let run = Running::spawn(&[
+        "up",
+        pipe,
+        "--record",
+        rec.to_str().unwrap(),
+        "--duration",
+        "14",
+        "--json",
+        "--quiet",
+        "--ns",
+        &ns,
+    ]);
+    let ipc = Ipc::open(&Namespace::new(&ns).unwrap(), Role::Status).unwrap();
+    let flow_health = ipc.subscriber(&health(Role::Flow), 8).unwrap();
+    let newest_pid = || {
+        let mut pid = None;
+        while let Ok(Some(h)) = flow_health.receive() {
+            pid = Some(h.pid);
+        }
+        pid
+    };
+    let (first, second) = (rec.join("flow.cap"), rec.join("flow.1.cap"));
+    let size = |p: &Path| std::fs::metadata(p).map_or(0, |m| m.len());
+    // Over a second of frames (≈ 17 kB/s at 250 Hz) flushed into the first capture.
+    wait_for(Duration::from_secs(60), "the flow capture", || {
+        (size(&first) > 30_000).then_some(())
+    });
+    let pid = wait_for(Duration::from_secs(10), "flow health", newest_pid);
+    // SAFETY: kill(2) on the flow producer the supervisor started.
+    assert_eq!(unsafe { libc::kill(pid as i32, libc::SIGKILL) }, 0);
+    wait_for(
+        Duration::from_secs(30),
+        "the restarted flow producer",
+        || newest_pid().filter(|&p| p != pid),
+    );
+    // The killed producer is reaped (the supervisor restarts only what it has reaped): what
+    // its capture holds now is final.
+    let kept = std::fs::read(&first).unwrap();
+    wait_for(
+        Duration::from_secs(30),
+        "the restarted producer's capture",
+        || (size(&second) > 30_000).then_some(()),
+    );
+    let (st, _, err) = run.finish(Duration::from_secs(120));
+    assert!(st.success(), "the recording failed: {st}\n{err}");
+    assert!(
+        err.contains("writing segment 1 to") && err.contains("flow.1.cap"),
+        "the new segment is announced:\n{err}"
+    );
+
+    assert_eq!(
+        std::fs::read(&first).unwrap(),
+        kept,
+        "the first capture is untouched"
+    );
+    assert!(!rec.join("flow.2.cap").exists());
+    let one = parse_capture("flow.cap", &kept).unwrap();
+    let two = parse_capture("flow.1.cap", &std::fs::read(&second).unwrap()).unwrap();
+    for c in [&one, &two] {
+        assert_eq!(c.header.sensor, CaptureSensor::Px4flow);
+    }
+    assert_eq!(
+        one.header.get::<u64>(KEY_T0).unwrap(),
+        two.header.get::<u64>(KEY_T0).unwrap(),
+        "both segments are on the recording's t0"
+    );
+    assert!(one.records.len() > 250 && two.records.len() > 250);
+    assert!(
+        one.records.last().unwrap().t_ns < two.records[0].t_ns,
+        "the second segment follows the first"
+    );
+    let both = read_capture(&first).unwrap();
+    assert_eq!(both.segments, 2);
+    assert_eq!(both.records.len(), one.records.len() + two.records.len());
+
+    // The replay plays both segments: more flow samples than the first one holds frames.
+    let play_log = dir.path("play.mcap");
+    let j = up(
+        &[
+            "up",
+            "--replay",
+            rec.to_str().unwrap(),
+            "--log",
+            play_log.to_str().unwrap(),
+            "--json",
+            "--quiet",
+            "--ns",
+            &unique_ns("recrestart-play"),
+        ],
+        180,
+    );
+    assert_eq!(j["processes"]["flow"]["backend"], "replay", "{j}");
+    let played = read_log(&play_log).unwrap().samples(&FLOW).unwrap().len();
+    let frames = both.records.len();
+    eprintln!(
+        "flow: {} + {} frames recorded in two segments, {played} samples replayed",
+        one.records.len(),
+        two.records.len()
+    );
+    assert!(
+        played as f64 >= 0.9 * frames as f64 && played > one.records.len() + two.records.len() / 2,
+        "{played} flow samples replayed from {} + {} frames",
+        one.records.len(),
+        two.records.len()
+    );
 }
 
 /// A measurement, not a check: the per-sensor shifts between a recorded run's log and a

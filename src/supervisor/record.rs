@@ -31,8 +31,10 @@
 //! ```
 //!
 //! Nothing recorded is ever overwritten: a DIR that holds a manifest, or any file the recording
-//! would write, is refused before anything starts; the manifest is created (never replaced)
-//! once t0 is known and only appended to at the end.
+//! would write (or a segment of one), is refused before anything starts; the manifest is created
+//! (never replaced) once t0 is known and only appended to at the end. A producer the supervisor
+//! restarts finds its capture there and writes the next segment (`flow.1.cap`, …; the log:
+//! `run.1.mcap`): the manifest names the first, and the replay reads every segment of it.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -69,8 +71,10 @@ impl Recording {
         }
         let mut files = vec![LOG.to_owned()];
         files.extend(spec.sensors.iter().map(|s| capture_name(s.sensor)));
+        // Any segment counts: a replay reads every segment of a capture or log as one.
         for f in &files {
-            if dir.join(f).exists() {
+            if let Some((_, p)) = shm_types::segment::existing_segments(&dir.join(f)).first() {
+                let f = p.file_name().unwrap_or_default().to_string_lossy();
                 return Err(format!(
                     "--record {d}: {f} already exists (the directory already holds a recording); nothing recorded is ever overwritten: choose a new directory"
                 ));
@@ -415,6 +419,10 @@ mod tests {
         std::fs::write(dir.join("odom.cap"), "x").unwrap();
         let e = Recording::begin(&dir, &mut spec(&dir)).unwrap_err();
         assert!(e.contains("odom.cap already exists"), "{e}");
+        std::fs::remove_file(dir.join("odom.cap")).unwrap();
+        std::fs::write(dir.join("flow.2.cap"), "x").unwrap();
+        let e = Recording::begin(&dir, &mut spec(&dir)).unwrap_err();
+        assert!(e.contains("flow.2.cap already exists"), "{e}");
         // The replay: every sensor from its capture, unless the pipeline runs it otherwise.
         let mut p = spec(&dir);
         p.sensors.retain(|x| x.sensor == Source::Gnss);

@@ -22,7 +22,9 @@ use std::fmt::Write as _;
 use std::io::{BufWriter, Write};
 use std::path::Path;
 
-use agriloc_producer_runtime::capture::{CaptureError, CaptureEvent, CaptureHeader, parse_capture};
+use agriloc_producer_runtime::capture::{
+    CaptureError, CaptureEvent, CaptureHeader, CaptureSensor, create_capture_file, read_capture,
+};
 
 use crate::decoder::skip_comment_header;
 use crate::framer::{Frame, Framer, FramerEvent};
@@ -40,14 +42,15 @@ pub struct CaptureFile {
 }
 
 impl CaptureFile {
-    /// Creates the file and writes its header (`keys` as `key=value`).
+    /// Creates the file and writes its header (`keys` as `key=value`): the next free segment of
+    /// `path` ([`create_capture_file`]), so an existing capture is never touched (a restarted
+    /// producer writes `gnss.1.cap`, and the replay reads both). Errors name the file.
     pub fn create(path: &Path, keys: &[(&str, String)]) -> Result<Self, String> {
-        let p = path.display().to_string();
-        let f = std::fs::File::create(path).map_err(|e| format!("capture {p}: {e}"))?;
+        let seg = create_capture_file(path).map_err(|e| format!("capture: {e}"))?;
         let mut w = Self {
-            out: BufWriter::new(f),
+            out: BufWriter::new(seg.file),
             line: String::with_capacity(8192),
-            path: p,
+            path: seg.path.display().to_string(),
             bytes: 0,
             reads: 0,
         };
@@ -60,6 +63,11 @@ impl CaptureFile {
             .flush()
             .map_err(|e| format!("capture {}: {e}", w.path))?;
         Ok(w)
+    }
+
+    /// The file written (a later segment of the path asked for when that existed).
+    pub fn path(&self) -> &str {
+        &self.path
     }
 
     /// Records one read.
@@ -126,9 +134,15 @@ pub struct ReplayFile {
     pub truncated_lines: u64,
     /// Capture lines that were not bytes (skipped).
     pub bad_records: u64,
+    /// Files read (a capture's segments; 1 for a plain stream).
+    pub segments: u32,
 }
 
-/// Loads a replay file (capture or plain stream).
+/// Loads a replay file (capture or plain stream). A capture is read with every segment of it
+/// (`gnss.cap`, `gnss.1.cap`, …: [`read_capture`]), the reads one after the other: a frame a
+/// killed producer left unfinished at the end of a segment fails its checksum and the framer
+/// rescans from its next byte, as after any garbled frame, so the next segment's frames are all
+/// found.
 pub fn load_replay(path: &Path) -> Result<ReplayFile, CaptureError> {
     let name = path.display().to_string();
     let data = std::fs::read(path).map_err(|e| CaptureError::Io {
@@ -136,7 +150,8 @@ pub fn load_replay(path: &Path) -> Result<ReplayFile, CaptureError> {
         message: format!("cannot read: {e}"),
     })?;
     if data.starts_with(CAPTURE_MAGIC.as_bytes()) {
-        let cap = parse_capture(&name, &data)?;
+        let cap = read_capture(path)?;
+        cap.header.expect_sensor(CaptureSensor::Gnss)?;
         let mut records = Vec::with_capacity(cap.records.len());
         let mut bad = 0;
         for r in cap.records {
@@ -154,6 +169,7 @@ pub fn load_replay(path: &Path) -> Result<ReplayFile, CaptureError> {
             records,
             truncated_lines: cap.truncated_lines,
             bad_records: bad,
+            segments: cap.segments,
         })
     } else {
         Ok(ReplayFile {
@@ -162,6 +178,7 @@ pub fn load_replay(path: &Path) -> Result<ReplayFile, CaptureError> {
             records: split_raw_stream(skip_comment_header(&data)),
             truncated_lines: 0,
             bad_records: 0,
+            segments: 1,
         })
     }
 }
@@ -262,6 +279,39 @@ mod tests {
         let e = load_replay(&dir).unwrap_err().to_string();
         assert!(e.contains(":2:") && e.contains("hex"), "{e}");
         std::fs::remove_file(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_restarted_capture_keeps_the_first_file_and_the_replay_reads_both_segments() {
+        let dir = std::env::temp_dir().join(format!("agriloc-gnss-seg-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("gnss.cap");
+        let keys = [("t0_ns", "5".to_owned())];
+        let mut w = CaptureFile::create(&path, &keys).unwrap();
+        assert_eq!(w.path(), path.display().to_string());
+        w.record(1000, &[0xB5, 0x62]).unwrap();
+        drop(w);
+        let first = std::fs::read(&path).unwrap();
+        let mut w = CaptureFile::create(&path, &keys).unwrap();
+        assert_eq!(w.path(), dir.join("gnss.1.cap").display().to_string());
+        w.record(3000, &[0x01]).unwrap();
+        drop(w);
+        assert_eq!(
+            std::fs::read(&path).unwrap(),
+            first,
+            "the first segment is untouched"
+        );
+        let f = load_replay(&path).unwrap();
+        assert_eq!(f.segments, 2);
+        let got: Vec<(u64, Vec<u8>)> = f.records.into_iter().map(|r| (r.t_ns, r.bytes)).collect();
+        assert_eq!(got, vec![(1000, vec![0xB5, 0x62]), (3000, vec![0x01])]);
+        // A path that cannot be created: the error names it.
+        let e = CaptureFile::create(&dir.join("no/gnss.cap"), &keys)
+            .err()
+            .unwrap();
+        assert!(e.contains("no/gnss.cap"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

@@ -618,6 +618,7 @@ mod tests {
             records,
             truncated_lines: 0,
             bad_records: 0,
+            segments: 1,
         };
         let clock = ReplayClock::new(0, true, 1_000_000, true);
         let mut src = ReplaySource::new(file, clock, Speed::Real, decoder());

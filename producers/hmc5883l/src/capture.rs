@@ -12,7 +12,7 @@
 //! capture, e.g. `x,-y,-z`; `mag check` uses it); simulated captures add `kind`
 //! (`rotations` | `level-turn`), `scenario`, `seed`.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use agriloc_producer_runtime::capture::{
     CaptureError, CaptureEvent, CaptureHeader, CaptureSensor, CaptureWriter, KEY_T0, read_capture,
@@ -125,11 +125,16 @@ pub fn read_mag_capture(path: &Path) -> Result<MagCapture, CaptureError> {
     })
 }
 
-/// Writes a capture file.
-pub fn write_mag_capture(path: &Path, capture: &MagCapture) -> Result<(), String> {
-    let err = |e: std::io::Error| format!("cannot write capture {}: {e}", path.display());
-    let w = CaptureWriter::create(path, &capture.header).map_err(err)?;
-    write_records(w, capture).map_err(err)
+/// Writes a capture file: the next free segment of `path` (an existing file is never touched),
+/// whose path it returns.
+pub fn write_mag_capture(path: &Path, capture: &MagCapture) -> Result<PathBuf, String> {
+    let w = CaptureWriter::create(path, &capture.header).map_err(|e| e.to_string())?;
+    let written = w
+        .segment()
+        .map_or(path.to_path_buf(), |(p, _)| p.to_path_buf());
+    write_records(w, capture)
+        .map_err(|e| format!("cannot write capture {}: {e}", written.display()))?;
+    Ok(written)
 }
 
 /// Writes a capture to a stream (standard output).

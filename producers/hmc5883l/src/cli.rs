@@ -243,14 +243,14 @@ pub fn run(cmd: Command) -> Result<(), String> {
                     roll_deg,
                 },
             };
-            let n =
+            let (n, written) =
                 simulate_capture_file(&scenario, seed, kind, rate_hz, gain_lsb_per_gauss, &out)?;
             println!(
                 "wrote {} reads ({} {:.1} s) to {}",
                 n,
                 kind.name(),
                 kind.duration_s(),
-                out.display()
+                written.display()
             );
             Ok(())
         }
@@ -398,10 +398,7 @@ pub fn annotate_file(capture: &Path, marks: &Path, out: Option<&Path>) -> Result
         ));
     }
     let dest = match out {
-        Some(p) => {
-            write_mag_capture(p, &annotated)?;
-            p.display().to_string()
-        }
+        Some(p) => write_mag_capture(p, &annotated)?.display().to_string(),
         None => {
             write_mag_capture_to(Box::new(std::io::stdout()), &annotated)?;
             "standard output".into()
@@ -479,7 +476,8 @@ fn check_text(capture: &Path, cal: &Path, r: &CheckReport) -> String {
     t
 }
 
-/// `agriloc mag simulate-capture`: returns the number of reads written.
+/// `agriloc mag simulate-capture`: returns the number of reads written and the file written
+/// (the next free segment of `out`: an existing file is never touched).
 pub fn simulate_capture_file(
     scenario: &str,
     seed: Option<u64>,
@@ -487,7 +485,7 @@ pub fn simulate_capture_file(
     rate_hz: Option<f64>,
     gain_lsb_per_gauss: Option<u32>,
     out: &Path,
-) -> Result<usize, String> {
+) -> Result<(usize, std::path::PathBuf), String> {
     let ctx = tool_context(scenario, seed)?;
     let mut config = scenario_config(&ctx)?;
     if let Some(r) = rate_hz {
@@ -503,8 +501,8 @@ pub fn simulate_capture_file(
         })?;
     }
     let cap = simulate_capture(&ctx, kind, config, AxisRemap::IDENTITY)?;
-    write_mag_capture(out, &cap)?;
-    Ok(cap.records.len())
+    let written = write_mag_capture(out, &cap)?;
+    Ok((cap.records.len(), written))
 }
 
 /// The self-test on the simulated chip of a scenario (virtual clock: instant, deterministic).

@@ -288,8 +288,7 @@ fn open_capture(
         .with(KEY_T0, t0_ns)
         .with("declination_deg", declination_deg)
         .with("axis_remap", capture::remap_list(remap));
-    CaptureWriter::create(path, &h)
-        .map_err(|e| format!("capture = {}: cannot create: {e}", path.display()))
+    CaptureWriter::create(path, &h).map_err(|e| format!("capture: {e}"))
 }
 
 fn publish<S: SensorSource<Sample = MagSample>>(

@@ -376,7 +376,7 @@ fn the_command_line_workflow_reaches_the_target() {
     let rot = dir.path("rot.cap");
     let turn = dir.path("turn.cap");
     let cal = dir.path("cal.toml");
-    let n = simulate_capture_file(
+    let (n, written) = simulate_capture_file(
         "demo",
         Some(1),
         SimCaptureKind::Rotations { duration_s: 60.0 },
@@ -385,7 +385,7 @@ fn the_command_line_workflow_reaches_the_target() {
         &rot,
     )
     .unwrap();
-    assert_eq!(n, 4500);
+    assert_eq!((n, written.as_path()), (4500, rot.as_path()));
     simulate_capture_file(
         "demo",
         Some(2),

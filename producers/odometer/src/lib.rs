@@ -233,7 +233,7 @@ impl OdomSettings {
             None => Ok(src),
             Some(path) => {
                 let c = EdgeCapture::create(path, r.header(backend, line).with(KEY_T0, t0_ns))
-                    .map_err(|e| format!("cannot create capture {}: {e}", path.display()))?;
+                    .map_err(|e| format!("capture: {e}"))?;
                 Ok(src.with_capture(c))
             }
         }

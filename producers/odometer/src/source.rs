@@ -9,10 +9,11 @@
 //! kernel applied), `sw_debounce_us`, `heartbeat_ms`, `t_start_ns` (when the line was
 //! requested), plus informative `backend` and `line`.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use agriloc_producer_runtime::capture::{
-    CaptureError, CaptureEvent, CaptureHeader, CaptureSensor, CaptureWriter, read_capture,
+    CaptureError, CaptureEvent, CaptureHeader, CaptureSensor, CaptureWriter, SegmentError,
+    create_capture_file, read_capture,
 };
 use agriloc_producer_runtime::{ReplayClock, SensorSource, SourceError};
 use shm_types::{Backend, Health, WheelOdom};
@@ -31,21 +32,30 @@ const MAX_EVENTS_PER_POLL: usize = 256;
 const MAX_CONSECUTIVE_ERRORS: u32 = 50;
 
 /// Writes an odometer capture: edges and gap lines through the shared [`CaptureWriter`]. The
-/// file is created at once (a bad path fails at start-up); the header is written when the line
-/// is requested, with its start time.
+/// file is created at once (a bad path fails at start-up) as the next free segment of `path`
+/// (an existing capture is never touched: [`create_capture_file`]); the header is written when
+/// the line is requested, with its start time.
 pub struct EdgeCapture {
     file: Option<std::fs::File>,
     header: CaptureHeader,
     writer: Option<CaptureWriter>,
+    path: PathBuf,
 }
 
 impl EdgeCapture {
-    pub fn create(path: &Path, header: CaptureHeader) -> std::io::Result<Self> {
+    pub fn create(path: &Path, header: CaptureHeader) -> Result<Self, SegmentError> {
+        let seg = create_capture_file(path)?;
         Ok(Self {
-            file: Some(std::fs::File::create(path)?),
+            file: Some(seg.file),
             header,
             writer: None,
+            path: seg.path,
         })
+    }
+
+    /// The file written (a later segment of the path asked for when that existed).
+    pub fn path(&self) -> &Path {
+        &self.path
     }
 
     /// Writes the header with the time the line was requested.

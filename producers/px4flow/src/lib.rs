@@ -261,7 +261,7 @@ impl FlowSettings {
             None => Ok(src),
             Some(path) => {
                 let w = CaptureWriter::create(path, &self.capture_header(r, backend, t0_ns))
-                    .map_err(|e| format!("cannot create capture {}: {e}", path.display()))?;
+                    .map_err(|e| format!("capture: {e}"))?;
                 Ok(src.with_capture(w))
             }
         }

@@ -22,7 +22,10 @@
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::io::{BufWriter, Write};
-use std::path::Path;
+use std::path::{Path, PathBuf};
+
+pub use shm_types::segment::{NewSegment, SegmentError};
+use shm_types::segment::{create_segment, existing_segments};
 
 /// Sensors that use this format (the GNSS capture holds serial reads in the same line shape).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -154,8 +157,11 @@ pub struct CaptureRecord {
 pub struct Capture {
     pub header: CaptureHeader,
     pub records: Vec<CaptureRecord>,
-    /// A last line without its newline (the writer was cut off: power loss): skipped, counted.
+    /// A last line without its newline (the writer was cut off: power loss): skipped, counted
+    /// (over every segment).
     pub truncated_lines: u64,
+    /// Files it was read from ([`read_capture`]: a restarted producer writes a new segment).
+    pub segments: u32,
 }
 
 /// A capture could not be read or does not hold what its replay needs.
@@ -252,22 +258,48 @@ impl From<CaptureError> for String {
     }
 }
 
+/// Creates the file a capture is written to: the next free segment of `path`
+/// ([`shm_types::segment`]). A file that exists is never opened for writing, so a restarted
+/// producer (or a second run with the same `capture = FILE`) writes `FILE`'s next segment,
+/// `name.1.ext`, `name.2.ext`, … and the replay reads them all ([`read_capture`]). A segment
+/// other than the first is announced on standard error: the capture is not where it was asked.
+pub fn create_capture_file(path: &Path) -> Result<NewSegment, SegmentError> {
+    let seg = create_segment(path)?;
+    if seg.index > 0 {
+        eprintln!(
+            "capture {} exists (kept untouched): writing segment {} to {}",
+            path.display(),
+            seg.index,
+            seg.path.display()
+        );
+    }
+    Ok(seg)
+}
+
 /// Writes a capture. Lines are buffered; [`CaptureWriter::flush`] (or drop) writes them out.
 pub struct CaptureWriter {
     out: BufWriter<Box<dyn Write + Send>>,
     line: String,
+    /// The segment written ([`CaptureWriter::create`]); none for a stream.
+    segment: Option<(PathBuf, u32)>,
 }
 
 impl CaptureWriter {
-    pub fn create(path: &Path, header: &CaptureHeader) -> std::io::Result<Self> {
-        let f = std::fs::File::create(path)?;
-        Self::new(Box::new(f), header)
+    /// Writes the capture into the next free segment of `path` ([`create_capture_file`]):
+    /// an existing file is never truncated. The error names the file.
+    pub fn create(path: &Path, header: &CaptureHeader) -> Result<Self, SegmentError> {
+        let seg = create_capture_file(path)?;
+        let mut w = Self::new(Box::new(seg.file), header)
+            .map_err(|e| SegmentError::Io(seg.path.clone(), e))?;
+        w.segment = Some((seg.path, seg.index));
+        Ok(w)
     }
 
     pub fn new(out: Box<dyn Write + Send>, header: &CaptureHeader) -> std::io::Result<Self> {
         let mut w = Self {
             out: BufWriter::new(out),
             line: String::with_capacity(128),
+            segment: None,
         };
         let mut h = format!("# agriloc-capture v1 {}", header.sensor.name());
         for (k, v) in &header.keys {
@@ -275,6 +307,11 @@ impl CaptureWriter {
         }
         writeln!(w.out, "{h}")?;
         Ok(w)
+    }
+
+    /// The file and segment index written (none for a stream given to [`CaptureWriter::new`]).
+    pub fn segment(&self) -> Option<(&Path, u32)> {
+        self.segment.as_ref().map(|(p, k)| (p.as_path(), *k))
     }
 
     /// One bus read.
@@ -323,14 +360,67 @@ impl CaptureWriter {
 
 const MISSED_PREFIX: &str = "# missed ";
 
-/// Reads a whole capture file.
+/// The files of the capture `path` names, in segment order: every existing segment of its base
+/// (`flow.cap`, `flow.1.cap`, … — any of them may be given, as for the MCAP log), or `path`
+/// itself when none exists (its read then names it).
+pub fn capture_segments(path: &Path) -> Vec<PathBuf> {
+    let segments = existing_segments(path);
+    if segments.is_empty() {
+        vec![path.to_path_buf()]
+    } else {
+        segments.into_iter().map(|(_, p)| p).collect()
+    }
+}
+
+/// Reads a whole capture: every segment of it ([`capture_segments`]; a restarted producer
+/// writes the next segment instead of truncating the file) as one capture, records in segment
+/// order. The header is the first segment's; every later one must be of the same sensor and,
+/// where both say, of the same recording (`t0_ns`).
 pub fn read_capture(path: &Path) -> Result<Capture, CaptureError> {
-    let file = path.display().to_string();
-    let data = std::fs::read(path).map_err(|e| CaptureError::Io {
-        file: file.clone(),
-        message: format!("cannot read: {e}"),
-    })?;
-    parse_capture(&file, &data)
+    let mut merged: Option<Capture> = None;
+    for seg in capture_segments(path) {
+        let file = seg.display().to_string();
+        let data = std::fs::read(&seg).map_err(|e| CaptureError::Io {
+            file: file.clone(),
+            message: format!("cannot read: {e}"),
+        })?;
+        let cap = parse_capture(&file, &data)?;
+        match &mut merged {
+            None => merged = Some(cap),
+            Some(m) => m.append_segment(cap)?,
+        }
+    }
+    Ok(merged.expect("capture_segments names at least one file"))
+}
+
+impl Capture {
+    /// Appends the next segment of the same capture (see [`read_capture`]).
+    pub fn append_segment(&mut self, next: Capture) -> Result<(), CaptureError> {
+        let h = &next.header;
+        if h.sensor != self.header.sensor {
+            return Err(CaptureError::WrongSensor {
+                file: h.file.clone(),
+                expected: self.header.sensor.name(),
+                found: h.sensor.name(),
+            });
+        }
+        if let (Some(a), Some(b)) = (self.header.get::<u64>(KEY_T0)?, h.get::<u64>(KEY_T0)?)
+            && a != b
+        {
+            return Err(CaptureError::Invalid {
+                file: h.file.clone(),
+                key: KEY_T0.into(),
+                message: format!(
+                    "{b}: a segment of another recording ({} has {KEY_T0}={a})",
+                    self.header.file
+                ),
+            });
+        }
+        self.records.extend(next.records);
+        self.truncated_lines += next.truncated_lines;
+        self.segments += 1;
+        Ok(())
+    }
 }
 
 /// Parses a capture (`file` names it in errors). A last line without its newline was cut off
@@ -414,6 +504,7 @@ pub fn parse_capture(file: &str, data: &[u8]) -> Result<Capture, CaptureError> {
         header,
         records,
         truncated_lines,
+        segments: 1,
     })
 }
 
@@ -529,6 +620,70 @@ mod tests {
         );
         assert_eq!(recs[0].reference, Some(40.0));
         assert_eq!(recs[1].reference, None);
+    }
+
+    #[test]
+    fn a_writer_never_touches_an_existing_capture_and_the_reader_plays_every_segment() {
+        let dir = std::env::temp_dir().join(format!("agriloc-capseg-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("odom.cap");
+        let h = CaptureHeader::new(CaptureSensor::Odometer).with(KEY_T0, 7);
+        let mut w = CaptureWriter::create(&path, &h).unwrap();
+        assert_eq!(w.segment(), Some((path.as_path(), 0)));
+        w.edge(10, true, None).unwrap();
+        w.edge(20, false, None).unwrap();
+        drop(w);
+        // Killed mid-line: the last line has no newline.
+        let mut first = std::fs::read(&path).unwrap();
+        first.extend_from_slice(b"25 ris");
+        std::fs::write(&path, &first).unwrap();
+
+        // The restarted producer: the first segment keeps every byte, the new one follows.
+        let mut w = CaptureWriter::create(&path, &h).unwrap();
+        let second = dir.join("odom.1.cap");
+        assert_eq!(w.segment(), Some((second.as_path(), 1)));
+        w.edge(30, true, None).unwrap();
+        drop(w);
+        assert_eq!(std::fs::read(&path).unwrap(), first);
+        assert_eq!(
+            std::fs::read_to_string(&second).unwrap(),
+            "# agriloc-capture v1 odometer t0_ns=7\n30 rising\n"
+        );
+        let c = read_capture(&path).unwrap();
+        let times: Vec<u64> = c.records.iter().map(|r| r.t_ns).collect();
+        assert_eq!(times, [10, 20, 30]);
+        assert_eq!((c.segments, c.truncated_lines), (2, 1));
+        assert_eq!(c.header.file, path.display().to_string());
+        // Any segment names the whole capture.
+        assert_eq!(read_capture(&second).unwrap().records, c.records);
+
+        // A segment of another sensor or another recording is refused, naming it.
+        let third = dir.join("odom.2.cap");
+        std::fs::write(&third, "# agriloc-capture v1 odometer t0_ns=8\n40 rising\n").unwrap();
+        let e = read_capture(&path).unwrap_err().to_string();
+        assert!(
+            e.starts_with(&third.display().to_string()) && e.contains("t0_ns"),
+            "{e}"
+        );
+        std::fs::write(&third, "# agriloc-capture v1 px4flow t0_ns=7\n40 00\n").unwrap();
+        let e = read_capture(&path).unwrap_err();
+        assert!(
+            matches!(&e, CaptureError::WrongSensor { file, found: "px4flow", .. } if *file == third.display().to_string()),
+            "{e}"
+        );
+        // A file that is not there is named.
+        let e = read_capture(&dir.join("none.cap")).unwrap_err().to_string();
+        assert!(e.contains("none.cap: cannot read"), "{e}");
+        // A directory that cannot be written: a typed error naming the path.
+        let e = CaptureWriter::create(&dir.join("no/such.cap"), &h)
+            .err()
+            .unwrap();
+        assert!(
+            matches!(e, SegmentError::Io(ref p, _) if p.ends_with("no/such.cap")),
+            "{e}"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
