@@ -46,9 +46,9 @@ fn nees_xy(p: &FusedPose, t: (f64, f64)) -> f64 {
     (d * ex * ex - 2.0 * b * ex * ey + a * ey * ey) / det
 }
 
-// Passed on branch `logging`; failed on the merged main at the end of the 2026-12-18 session:
-// the restarted fusion reported (warm 1, generation -1). To be diagnosed; see the note.
-#[ignore = "open after the merges: the restarted fusion reported generation -1 (see closing note, issue 9)"]
+// The restarted fusion once reported (warm 1, generation -1): its health report's 64 counter
+// slots were full (the late-input counters of the catch-up came first), so `generation` was
+// dropped. Fusion now sets who it is before anything else; `counters_dropped` must not hide it.
 #[test]
 fn a_fusion_killed_in_an_rtk_outage_resumes_valid_at_once_and_both_generations_replay_bit_for_bit()
 {

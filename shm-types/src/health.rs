@@ -29,6 +29,11 @@ impl HealthReporter {
         report.backend = backend as u8;
         report.pid = std::process::id();
         report.state = Health::STATE_STARTING;
+        // The reporter's own counters take the first slots: a process whose counters fill the
+        // report (64 slots, taken in the order they are first set) loses its last ones, never
+        // these.
+        report.set_counter("cpu_us", 0);
+        report.set_counter("maxrss_kb", 0);
         let now = monotonic_ns();
         Ok(Self {
             publisher,

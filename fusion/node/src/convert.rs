@@ -26,6 +26,11 @@ impl GenerationTracker {
         self.last = Some((h.producer_pid, h.seq));
         self.generation
     }
+
+    /// The generation of the newest sample (0 before any): how many times the producer changed.
+    pub fn current(&self) -> u32 {
+        self.generation
+    }
 }
 
 fn ns(t: u64) -> i64 {

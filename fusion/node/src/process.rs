@@ -41,7 +41,6 @@ struct Hop {
     receive_allocs: u64,
     pub_to_recv: LatencyHistogram,
     meas_to_recv: LatencyHistogram,
-    publisher_events: u64,
 }
 
 impl Hop {
@@ -50,7 +49,6 @@ impl Hop {
             received: 0,
             pub_to_recv: LatencyHistogram::new(&format!("{name}.pub_to_recv")),
             meas_to_recv: LatencyHistogram::new(&format!("{name}.meas_to_recv")),
-            publisher_events: 0,
             receive_allocs: 0,
         }
     }
@@ -142,6 +140,11 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
     let odom = ipc.subscriber_with_history(&ODOM, b, h).map_err(e)?;
     let mut pose_pub = ipc.publisher(&POSE, Backend::Derived).map_err(e)?;
     let mut health = HealthReporter::new(&ipc, Backend::Derived).map_err(e)?;
+    // Who this process is comes first: the report has 64 counter slots, taken in the order
+    // counters are first set, and the per-source ones (late inputs) can fill it.
+    health.set_counter("warm_start", i64::from(warm_started));
+    health.set_counter("generation", i64::from(start.generation));
+    health.set_counter("warm_history_dropped", 0);
 
     let timer = TimerFd::new().map_err(|e| format!("timerfd: {e}"))?;
     timer
@@ -194,12 +197,11 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
         let stopping = stop_requested() || stop_at.is_some_and(|s| monotonic_ns() >= s);
         let mut tick = false;
         let mut link_change = false;
-        let mut on_link = |ev: LinkEvent, hop: &mut Hop| {
+        let mut on_link = |ev: LinkEvent| {
             if matches!(
                 ev,
                 LinkEvent::PublisherUp | LinkEvent::PublisherDown | LinkEvent::PublisherDead
             ) {
-                hop.publisher_events += 1;
                 link_change = true;
             }
         };
@@ -216,10 +218,10 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
             overruns += n.saturating_sub(1);
         }
         // Drain the listeners (else they stay readable), noting publisher comings and goings.
-        flow.drain_events(|ev| on_link(ev, &mut hops[1]));
-        gnss.drain_events(|ev| on_link(ev, &mut hops[0]));
-        mag.drain_events(|ev| on_link(ev, &mut hops[2]));
-        odom.drain_events(|ev| on_link(ev, &mut hops[3]));
+        flow.drain_events(&mut on_link);
+        gnss.drain_events(&mut on_link);
+        mag.drain_events(&mut on_link);
+        odom.drain_events(&mut on_link);
         if link_change {
             // A producer went away or came back: connect to a new one immediately. A crashed
             // one's resources are freed by the supervisor (which reaps it) and by its successor's
@@ -416,13 +418,14 @@ fn fill_health(
     health.set_counter("ipc_receive_allocations", connect_allocs as i64);
     health.set_counter("gnss_without_position", runner.gnss_without_position as i64);
     health.set_counter("link_errors", link_errors as i64);
+    let generations = runner.generations();
     for (i, name) in ["gnss", "flow", "mag", "odom"].iter().enumerate() {
         health.set_counter(&format!("{name}_received"), hops[i].received as i64);
         health.set_counter(&format!("{name}_refused"), runner.refused[i] as i64);
-        health.set_counter(
-            &format!("{name}_link_events"),
-            hops[i].publisher_events as i64,
-        );
+        // How many times the producer changed (a restart, a swap): its publisher generation.
+        // (It took the slot of the publisher up/down event count, which nothing read: the
+        // report has 64 slots.)
+        health.set_counter(&format!("{name}_generation"), i64::from(generations[i]));
         health.set_latency(&hops[i].pub_to_recv);
         health.set_latency(&hops[i].meas_to_recv);
     }

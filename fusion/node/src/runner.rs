@@ -90,6 +90,12 @@ impl FusionRunner {
         self.core.warm_state()
     }
 
+    /// Per sensor (gnss, flow, mag, odom): the publisher generation of the newest sample — how
+    /// many times this process saw the producer change (a restart, a swap).
+    pub fn generations(&self) -> [u32; 4] {
+        self.gens.map(|g| g.current())
+    }
+
     /// Per sensor: measurement time of the first sample received (0 for none yet).
     pub fn first_input_ns(&self) -> [u64; 4] {
         self.first_input_ns
