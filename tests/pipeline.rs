@@ -173,18 +173,25 @@ fn gnss_state(sub: &shm_types::Subscriber<shm_types::FusedPose>) -> Option<(u8, 
     last
 }
 
-// Failed on the merged main at the end of the 2026-12-18 session (closing note, issue 9): the
-// supervisor's fast restart may beat the source's lost timeout, so the test's premise needs a
-// look before it runs again; `cargo test --release --test pipeline -- --ignored`.
-#[ignore = "open after the supervisor/warm-start merges: GNSS never shows lost (restart now faster than its 1 s lost timeout?)"]
+/// GNSS's lost timeout (`fusion/core` `SourceTimeouts::GNSS`, the demo sets no other).
+const GNSS_LOST_S: f64 = 1.0;
+
+// The supervisor restarts a dead producer after 250 ms, so the new GNSS producer may publish
+// before fusion's 1 s lost timeout: whether GNSS is ever marked lost is a race this test does
+// not bet on. What it proves instead holds either way: fusion publishes every pose throughout;
+// no pose calls GNSS OK once the old producer's last fix is older than the lost timeout and the
+// new one has not published; and fusion takes the restarted producer's fixes (its health counts
+// a new GNSS publisher generation, and a pose that only the new fixes can back says OK).
 #[test]
 fn a_killed_producer_does_not_stop_fusion_and_its_restart_is_picked_up() {
     let _g = heavy();
     let ns = unique_ns("kill");
     let _sup = Running::spawn(&["demo", "--quiet", "--no-log", "--ns", &ns]);
     let ipc = Ipc::open(&Namespace::new(&ns).unwrap(), Role::Status).unwrap();
-    let poses = ipc.subscriber(&POSE, 64).unwrap();
+    let poses = ipc.subscriber(&POSE, 256).unwrap();
+    let fixes = ipc.subscriber(&GNSS, 64).unwrap();
     let gnss_health = ipc.subscriber(&health(Role::Gnss), 8).unwrap();
+    let fusion_health = ipc.subscriber(&health(Role::Fusion), 8).unwrap();
 
     wait_for(Duration::from_secs(60), "GNSS fused", || {
         gnss_state(&poses).filter(|(s, _)| *s == FusionStatus::SOURCE_OK)
@@ -196,22 +203,103 @@ fn a_killed_producer_does_not_stop_fusion_and_its_restart_is_picked_up() {
         }
         pid
     });
+    let generation_before = wait_for(Duration::from_secs(10), "fusion's gnss_generation", || {
+        health_counter(&fusion_health, "gnss_generation").map(|(_, g)| g)
+    });
+    // Everything from here on is kept and judged at the end (the streams are read in turns, so
+    // a condition on two of them is only decidable once both have been read past it).
+    let mut old_fixes: Vec<u64> = Vec::new(); // t_meas_ns of the killed producer's fixes
+    let mut new_fixes: Vec<(u32, u64, u64)> = Vec::new(); // (pid, t_meas_ns, t_pub_ns)
+    let mut seen: Vec<(u64, u64, u64, u8)> = Vec::new(); // poses: (seq, t_meas, t_pub, gnss)
+    let drain = |old: &mut Vec<u64>, new: &mut Vec<(u32, u64, u64)>| {
+        while let Ok(Some(f)) = fixes.receive() {
+            let h = f.header;
+            if h.producer_pid == pid {
+                old.push(h.t_meas_ns);
+            } else {
+                new.push((h.producer_pid, h.t_meas_ns, h.t_pub_ns));
+            }
+        }
+    };
+    drain(&mut old_fixes, &mut new_fixes);
     // SAFETY: kill(2) on the GNSS producer the supervisor started.
     assert_eq!(unsafe { libc::kill(pid as i32, libc::SIGKILL) }, 0);
+    let killed_at = shm_types::clock::monotonic_ns();
 
-    // Fusion keeps publishing and marks GNSS lost …
-    let (_, seq_lost) = wait_for(Duration::from_secs(30), "GNSS marked lost", || {
-        gnss_state(&poses).filter(|(s, _)| *s == FusionStatus::SOURCE_LOST)
-    });
-    // … and picks the restarted producer up again.
-    let (_, seq_back) = wait_for(Duration::from_secs(60), "GNSS fused again", || {
-        gnss_state(&poses).filter(|(s, _)| *s == FusionStatus::SOURCE_OK)
-    });
-    assert!(
-        seq_back > seq_lost + 100,
-        "fusion kept publishing: pose seq {seq_lost} → {seq_back}"
+    let lost_ns = (GNSS_LOST_S * 1e9) as u64;
+    let mut generation_after = generation_before;
+    wait_for(
+        Duration::from_secs(60),
+        "fusion fusing the restarted GNSS producer",
+        || {
+            drain(&mut old_fixes, &mut new_fixes);
+            while let Ok(Some(p)) = poses.receive() {
+                let h = p.header;
+                seen.push((h.seq, h.t_meas_ns, h.t_pub_ns, p.status.source_state[0]));
+            }
+            if let Some((_, g)) = health_counter(&fusion_health, "gnss_generation") {
+                generation_after = g;
+            }
+            // Back: fusion counts the new generation, and a pose measured after the new
+            // producer's first fix and past the old one's lost timeout calls GNSS OK.
+            let (&last_old, &(_, first_new, _)) = (old_fixes.last()?, new_fixes.first()?);
+            let backed_only_by_new = first_new.max(last_old + lost_ns);
+            (generation_after > generation_before
+                && seen
+                    .iter()
+                    .any(|&(_, t, _, g)| t > backed_only_by_new && g == FusionStatus::SOURCE_OK))
+            .then_some(())
+        },
     );
-    let new_pid = wait_for(
+    let last_old = *old_fixes.last().unwrap();
+    let (new_pid, first_new_meas, first_new_pub) = new_fixes[0];
+    assert!(new_fixes.iter().all(|f| f.0 == new_pid), "one new producer");
+    assert_eq!(
+        generation_after,
+        generation_before + 1,
+        "fusion saw exactly one new GNSS publisher"
+    );
+    let gap_s = (first_new_meas - last_old) as f64 * 1e-9;
+    let lost_seen = seen
+        .iter()
+        .any(|&(_, _, _, g)| g == FusionStatus::SOURCE_LOST);
+    eprintln!(
+        "GNSS gap {gap_s:.2} s between the killed producer's last fix and the new one's first; marked lost: {lost_seen}"
+    );
+
+    // Fusion kept publishing: every pose from the kill on, at its rate.
+    let gaps = seen.windows(2).filter(|w| w[1].0 != w[0].0 + 1).count();
+    assert_eq!(gaps, 0, "pose sequence gaps after the GNSS kill");
+    let after_kill: Vec<_> = seen.iter().filter(|p| p.2 >= killed_at).collect();
+    let (a, b) = (after_kill[0], after_kill[after_kill.len() - 1]);
+    let span_s = (b.2 - a.2) as f64 * 1e-9;
+    let rate_hz = (b.0 - a.0) as f64 / span_s;
+    assert!(
+        span_s > 0.5 && rate_hz >= 200.0,
+        "{} poses over {span_s:.2} s after the kill: {rate_hz:.1} Hz",
+        b.0 - a.0
+    );
+    // Nothing lies: no pose calls GNSS OK on a fix older than the lost timeout (with 0.25 s for
+    // the fusion step's own timing) while the new producer had published nothing.
+    let slack = 250_000_000;
+    let stale_ok: Vec<_> = seen
+        .iter()
+        .filter(|&&(_, t, t_pub, g)| {
+            g == FusionStatus::SOURCE_OK && t > last_old + lost_ns + slack && t_pub < first_new_pub
+        })
+        .collect();
+    assert!(
+        stale_ok.is_empty(),
+        "{} poses call GNSS OK {:.2}+ s after the last fix, none newer yet: first {:?}",
+        stale_ok.len(),
+        GNSS_LOST_S + 0.25,
+        stale_ok[0]
+    );
+    // A gap longer than the lost timeout shows as lost.
+    if gap_s > GNSS_LOST_S + 0.5 {
+        assert!(lost_seen, "a {gap_s:.2} s GNSS gap never marked lost");
+    }
+    let health_pid = wait_for(
         Duration::from_secs(10),
         "the restarted producer's health",
         || {
@@ -222,7 +310,10 @@ fn a_killed_producer_does_not_stop_fusion_and_its_restart_is_picked_up() {
             p.filter(|&p| p != pid)
         },
     );
-    assert_ne!(new_pid, pid);
+    assert_eq!(
+        health_pid, new_pid,
+        "the new fixes come from the restarted producer"
+    );
 }
 
 /// Drains `sub` and returns the newest report's counter `name` (and the report's pid).
@@ -239,19 +330,46 @@ fn health_counter(
     last
 }
 
-// Failed on the merged main at the end of the 2026-12-18 session (closing note, issue 9): flow
-// was back after 0.04 s, too soon for the timer-step check; see the note.
-#[ignore = "open after the supervisor/warm-start merges: flow was lost for only 0.04 s (fast restart)"]
+/// Sends SIGCONT to a process this test stopped, also when the test fails while it is stopped.
+struct Resume(u32);
+
+impl Resume {
+    fn now(&self) {
+        // SAFETY: kill(2) on the producer this test stopped.
+        assert_eq!(unsafe { libc::kill(self.0 as i32, libc::SIGCONT) }, 0);
+    }
+}
+
+impl Drop for Resume {
+    fn drop(&mut self) {
+        // SAFETY: as above; a second SIGCONT is harmless.
+        unsafe { libc::kill(self.0 as i32, libc::SIGCONT) };
+    }
+}
+
+// Flow is taken away by stopping its producer (SIGSTOP) rather than killing it: the supervisor
+// restarts a dead producer after 250 ms, too soon for a rate measured over more than a second.
+// The watchdog is set far out so that the stopped producer is not killed as hung; the test
+// resumes it (SIGCONT) once it has seen 2 s of timer-driven poses with flow lost.
 #[test]
 fn without_flow_the_4_ms_timer_keeps_fusion_at_250_hz_until_flow_is_back() {
     let _g = heavy();
     let ns = unique_ns("timer");
-    let _sup = Running::spawn(&["demo", "--quiet", "--no-log", "--ns", &ns]);
+    let _sup = Running::spawn(&[
+        "demo",
+        "--quiet",
+        "--no-log",
+        "--ns",
+        &ns,
+        "--watchdog-s",
+        "60",
+    ]);
     let ipc = Ipc::open(&Namespace::new(&ns).unwrap(), Role::Status).unwrap();
     let poses = ipc.subscriber(&POSE, 256).unwrap();
     let flow_health = ipc.subscriber(&health(Role::Flow), 8).unwrap();
     let fusion_health = ipc.subscriber(&health(Role::Fusion), 8).unwrap();
     const FLOW: usize = 1;
+    const STOPPED_S: f64 = 2.0;
     let flow_state = |sub: &shm_types::Subscriber<shm_types::FusedPose>| {
         let mut last = None;
         while let Ok(Some(p)) = sub.receive() {
@@ -275,13 +393,15 @@ fn without_flow_the_4_ms_timer_keeps_fusion_at_250_hz_until_flow_is_back() {
         health_counter(&fusion_health, "timer_steps")
     });
     // SAFETY: kill(2) on the flow producer the supervisor started.
-    assert_eq!(unsafe { libc::kill(pid as i32, libc::SIGKILL) }, 0);
+    assert_eq!(unsafe { libc::kill(pid as i32, libc::SIGSTOP) }, 0);
+    let resume = Resume(pid);
 
-    // Timer-driven poses, flow marked lost: collect them until the restarted producer's flow
-    // is fused again, and measure their rate on the publish clock.
+    // Timer-driven poses, flow marked lost: collect them until flow is fused again, and
+    // measure their rate on the publish clock.
     let mut first: Option<(u64, u64)> = None; // (seq, t_pub_ns)
     let mut last: Option<(u64, u64)> = None;
     let mut lost_seen = false;
+    let mut resumed = false;
     let mut prev_seq: Option<u64> = None;
     let mut gaps = 0u64;
     wait_for(Duration::from_secs(60), "flow fused again", || {
@@ -299,15 +419,23 @@ fn without_flow_the_4_ms_timer_keeps_fusion_at_250_hz_until_flow_is_back() {
                 last = Some((seq, p.header.t_pub_ns));
             }
             if lost_seen && state == FusionStatus::SOURCE_OK && !timer {
+                assert!(resumed, "flow fused again while its producer was stopped");
                 return Some(());
             }
+        }
+        if !resumed
+            && let (Some((_, t0)), Some((_, t1))) = (first, last)
+            && (t1 - t0) as f64 * 1e-9 >= STOPPED_S
+        {
+            resume.now();
+            resumed = true;
         }
         None
     });
     let ((s0, t0), (s1, t1)) = (first.unwrap(), last.unwrap());
     let span_s = (t1 - t0) as f64 * 1e-9;
     let rate_hz = (s1 - s0) as f64 / span_s;
-    assert!(span_s > 1.0, "flow was lost for only {span_s:.2} s");
+    assert!(span_s >= STOPPED_S, "flow was lost for only {span_s:.2} s");
     assert!(
         (200.0..=300.0).contains(&rate_hz),
         "{} timer poses over {span_s:.2} s: {rate_hz:.1} Hz",
@@ -322,18 +450,15 @@ fn without_flow_the_4_ms_timer_keeps_fusion_at_250_hz_until_flow_is_back() {
         "timer_steps {timer_before} → {timer_after} for {} timer poses",
         s1 - s0
     );
-    let new_pid = wait_for(
-        Duration::from_secs(10),
-        "the restarted flow producer",
-        || {
-            let mut p = None;
-            while let Ok(Some(h)) = flow_health.receive() {
-                p = Some(h.pid);
-            }
-            p.filter(|&p| p != pid)
-        },
-    );
-    assert_ne!(new_pid, pid);
+    // Flow is back from the producer that was stopped (not a restart after a watchdog kill).
+    let health_pid = wait_for(Duration::from_secs(10), "the resumed flow producer", || {
+        let mut p = None;
+        while let Ok(Some(h)) = flow_health.receive() {
+            p = Some(h.pid);
+        }
+        p
+    });
+    assert_eq!(health_pid, pid);
 }
 
 #[test]
