@@ -206,6 +206,10 @@ pub struct GnssConfig {
     /// "typically less than 2 cm"). Float ≈ dm; plain 3-D GNSS ≈ m. Never PX4's 0.5 m floor:
     /// it throws RTK away.
     pub fixed_floor_m: f64,
+    /// Float: 25 cm. A float solution wanders by 10–30 cm over tens of seconds (the integrity
+    /// suite draws σ 10–30 cm, τ 20 s); at 15 cm the fused floats pulled a dead-reckoned pose
+    /// 38 cm off inside a σ of 12 cm (bumpy-outage seed 6: 2 597 poses outside their 99.9 %
+    /// ellipse). 25 cm: 0 such poses on seeds 1–20, and the end of the 60 s stretch 18 → 11 cm.
     pub float_floor_m: f64,
     pub gnss3d_floor_m: f64,
     /// After any transition into RTK fixed, the fix must stay fixed this long (and pass the
@@ -271,7 +275,7 @@ impl Default for GnssConfig {
             // whole run, so averaging epochs does not remove it (at 2 cm the integrity suite's
             // fixed σ fell to 0.8 cm beside 3–5 cm errors: outside the 99.9 % ellipse).
             fixed_floor_m: 0.03,
-            float_floor_m: 0.15,
+            float_floor_m: 0.25,
             gnss3d_floor_m: 1.5,
             fixed_hold_s: 2.0,
             degraded_correlation_s: 10.0,
