@@ -1,6 +1,6 @@
 //! GNSS RTK antenna position (with lever arm) and velocity.
 //!
-//! * σ = max(hAcc, floor of the carrier state): fixed 2 cm (once trusted), float 15 cm, 3-D
+//! * σ = max(hAcc, floor of the carrier state): fixed 2 cm (once trusted), float 25 cm, 3-D
 //!   1.5 m.
 //! * Degraded solutions (float, 3-D, RTK fixed not yet trusted) are gated at their σ and fused
 //!   whenever they agree with the filter, with their variance inflated for their wandering
