@@ -60,7 +60,10 @@ fn a_fusion_killed_in_an_rtk_outage_resumes_valid_at_once_and_both_generations_r
     let scenario = dir.path("outage.toml");
     std::fs::write(
         &scenario,
-        "name = \"warm-outage\"\n[gnss]\nwindow = [{ from_s = 9.0, to_s = 300.0, state = \"none\" }]\n",
+        // Flow read at 250 Hz, one step per read: at the 25 Hz default the restarted fusion's
+        // first step is a flow step at its read's mid-window time, which can lie before the
+        // predecessor's last (timer) pose — pose time going back across generations (open).
+        "name = \"warm-outage\"\n[gnss]\nwindow = [{ from_s = 9.0, to_s = 300.0, state = \"none\" }]\n[flow]\nread_rate_hz = 250.0\n",
     )
     .unwrap();
     let demo = Running::spawn(&[

@@ -698,3 +698,39 @@ pub fn print_targets(rows: &[Value]) {
         );
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The filter's row of one scenario and seed.
+    fn ekf_row(name: &str, seed: u64) -> Value {
+        let scn = Scenario::load(name).unwrap();
+        let (rows, _) = evaluate(&scn, Some(seed), &FusionConfig::default(), None).unwrap();
+        rows.into_iter()
+            .find(|r| r["filter"] == "agriloc-ekf")
+            .unwrap()
+    }
+
+    /// The integrity-suite runs that once vouched for wrong poses (issue 11), each for its own
+    /// reason: a frozen flow that flipped the speed sign through the wheel (frozen-flow seed 14,
+    /// 30 m off), a steady 30 cm false fix trusted after an outage (false-fix seed 4), a float
+    /// bias pulling the pose out of its ellipse (bumpy-outage seed 6), an output step that
+    /// held a zero speed at the start of motion (mud seed 11).
+    #[test]
+    fn the_integrity_runs_that_once_misled_vouch_for_no_wrong_pose() {
+        for (name, seed) in [
+            ("frozen-flow", 14),
+            ("false-fix", 4),
+            ("bumpy-outage", 6),
+            ("mud", 11),
+        ] {
+            let r = ekf_row(name, seed);
+            let mi = r["misleading_poses"].as_u64().unwrap();
+            let ate = r["ate_rmse_m"].as_f64().unwrap();
+            println!("{name} seed {seed}: misleading {mi}, ATE {ate:.3} m");
+            assert_eq!(mi, 0, "{name} seed {seed}: {r}");
+            assert!(ate < 0.10, "{name} seed {seed}: ATE {ate} m");
+        }
+    }
+}

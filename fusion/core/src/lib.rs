@@ -310,6 +310,8 @@ impl Fusion {
         self.was_initialised = self.filter.initialised;
         let t_out = t_now_ns.max(self.filter.ekf.t_ns);
         let (mut offset_xy_m, mut filter_sigma_m) = (0.0, f64::INFINITY);
+        // Flow samples the output predictor refused as implausible for the delayed state.
+        let refused = core::cell::Cell::new(0u32);
         let mut out = if self.filter.initialised {
             // An isolated flow does not drive the output either (the delayed state's speed
             // and yaw rate are then held over the horizon), nor does a sample whose speed the
@@ -319,7 +321,7 @@ impl Fusion {
             let flow_cfg = self.filter.flow.config();
             let accel = self.config.consistency.accel_tolerance_mps2;
             let usable = |t: i64, m: &FlowMeas| {
-                !flow_isolated
+                let ok = !flow_isolated
                     && aid::flow::plausible_for_output(
                         flow_cfg,
                         m,
@@ -328,7 +330,11 @@ impl Fusion {
                         p[(state::V, state::V)],
                         (t - t_state) as f64 * 1e-9,
                         accel,
-                    )
+                    );
+                // Refused while not isolated: the pose was predicted without what the flow
+                // says, and either may be wrong until the monitor decides.
+                refused.set(refused.get() + u32::from(!ok && !flow_isolated));
+                ok
             };
             // A velocity bit-identical to the previous sample's while the delayed state moves
             // is a frozen frame (a live PX4Flow's integrals never repeat exactly at speed):
@@ -382,7 +388,7 @@ impl Fusion {
         };
         let warm_grace = self.warm_grace(t_now_ns);
         out.status = self.status(t_now_ns, trigger, &out, warm_grace);
-        self.protect(&mut out, filter_sigma_m, offset_xy_m);
+        self.protect(&mut out, filter_sigma_m, offset_xy_m, refused.get() > 0);
         out
     }
 
@@ -394,7 +400,13 @@ impl Fusion {
     /// `dead_reckoning_fault_per_m` per metre since the last trusted fix. While a usable fix
     /// disagrees with the filter, the level also covers their separation (one of the two is
     /// right). `INTEGRITY_OK` = valid output, no conflict flagged, finite level.
-    fn protect(&mut self, out: &mut Output, filter_sigma_m: f64, offset_xy_m: f64) {
+    fn protect(
+        &mut self,
+        out: &mut Output,
+        filter_sigma_m: f64,
+        offset_xy_m: f64,
+        flow_refused: bool,
+    ) {
         let f = &self.filter;
         if !f.initialised {
             self.pl_t_prev_ns = i64::MIN;
@@ -455,6 +467,7 @@ impl Fusion {
         if st.flags & flags::MODE_OUTPUT_VALID != 0
             && st.flags & flags::INTEGRITY_CONFLICT == 0
             && self.pl_unresolved_m == 0.0
+            && !flow_refused
             && hpl.is_finite()
         {
             st.flags |= flags::INTEGRITY_OK;

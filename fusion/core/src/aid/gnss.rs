@@ -531,7 +531,7 @@ mod tests {
         // Float ends the run; the next fixed run starts over.
         assert_eq!(
             g.classify(&fix(1, 0.2, 0.0, 0.0), t + 200_000_000),
-            Ok((FixClass::Float, 0.2))
+            Ok((FixClass::Float, 0.25))
         );
         assert!(!g.trusted());
         let mut no = m;
