@@ -77,6 +77,32 @@ pub fn gyro_rate(cfg: &FlowConfig, m: &FlowMeas) -> (f64, bool, f64) {
     }
 }
 
+/// The sensor-point velocity a flow reading stands for (m/s, FLU). The firmware truncates the
+/// flow integrals toward zero like the gyro's (`FlowConfig::gyro_truncated`, one count =
+/// `gyro_quantum_rad`): an axis reading c ≠ 0 whole counts means |integral| ∈ [|c|, |c|+1)
+/// counts, taken at its middle c + ½·sign(c). Uncorrected, a 250 Hz read cadence loses half a
+/// count per read (≈ 4 mm/s at 0.3 m): in a headland turn the lateral ω·r_x reads ~0.8°/s
+/// slow, which the filter takes as gyro bias and turns into a heading error its σ does not
+/// cover. An axis that is not a whole number of counts (the gyro's roll/pitch compensation
+/// took part), or zero counts, is taken as it is.
+pub fn flow_velocity(cfg: &FlowConfig, m: &FlowMeas) -> [f64; 2] {
+    let q = cfg.gyro_quantum_rad;
+    let (t, d) = (m.integration_s, m.ground_distance_m);
+    let count = q * d / t;
+    if !(cfg.gyro_truncated && count > 0.0 && count.is_finite()) {
+        return m.velocity_body_mps;
+    }
+    m.velocity_body_mps.map(|v| {
+        let c = v / count;
+        let whole = libm::round(c);
+        if whole != 0.0 && libm::fabs(c - whole) <= 1e-6 {
+            (whole + 0.5 * whole.signum()) * count
+        } else {
+            v
+        }
+    })
+}
+
 /// Per-sample gyro checks (the gyro integrates even in bad light, but not in a stale frame).
 pub fn check_gyro(cfg: &FlowConfig, m: &FlowMeas) -> Result<(), Unusable> {
     if m.stale {
@@ -234,8 +260,12 @@ impl FlowAid {
                 if self.flow_acc.n > 0 && t_ns - self.flow_acc.t_last_ns > gap_ns {
                     self.fuse_flow(ekf, t_ns, scale_observable);
                 }
-                self.flow_acc
-                    .add(m.velocity_body_mps, sigma * sigma, m.integration_s, t_ns);
+                self.flow_acc.add(
+                    flow_velocity(&self.cfg, m),
+                    sigma * sigma,
+                    m.integration_s,
+                    t_ns,
+                );
                 if self
                     .flow_acc
                     .full(self.cfg.decimation, self.cfg.nominal_interval_s)
@@ -362,7 +392,7 @@ pub fn sample_motion(
     let v = check_flow(cfg, m).ok().map(|_| {
         // v_s,x = k_f (v − ω r_y)  ⇒  v = v_s,x / k_f + ω r_y
         let w_for_arm = w.unwrap_or(0.0);
-        m.velocity_body_mps[0] / k_f + w_for_arm * cfg.position_m[1]
+        flow_velocity(cfg, m)[0] / k_f + w_for_arm * cfg.position_m[1]
     });
     (v, w)
 }
@@ -385,7 +415,7 @@ pub fn plausible_for_output(
     let Ok(sigma) = check_flow(cfg, m) else {
         return true; // not used for speed by the predictor anyway
     };
-    let v = m.velocity_body_mps[0] / k_f;
+    let v = flow_velocity(cfg, m)[0] / k_f;
     let bound = 4.0 * sigma + (3.0 * libm::sqrt(var_v.max(0.0))).min(0.2) + accel_mps2 * dt_s.abs();
     (v - v_state).abs() <= bound
 }
@@ -582,6 +612,34 @@ mod tests {
         let m = sample([0.5 * 1.02 - 0.0, 0.0], 8e-4 / 0.004, 200);
         let (v, w) = sample_motion(&cfg, &m, 1.02, 0.0125);
         assert!((w.unwrap() - 0.2).abs() < 1e-12);
-        assert!((v.unwrap() - (0.5 + 0.2 * 0.1)).abs() < 1e-12);
+        // 0.51 m/s over 4 ms at 0.3 m is 68 whole counts of 7.5 mm/s: 68.5 of them.
+        let v_s = 68.5 * 1e-4 * 0.3 / 0.004;
+        assert!((v.unwrap() - (v_s / 1.02 + 0.2 * 0.1)).abs() < 1e-12);
+    }
+
+    #[test]
+    fn truncated_flow_integrals_are_taken_at_the_middle_of_their_count() {
+        // One count of a 4 ms read at 0.3 m is 1e-4 rad × 0.3 m / 4 ms = 7.5 mm/s. The
+        // firmware truncates toward zero: 12 counts forward and −3 lateral stand for 12.5 and
+        // −3.5 (at 250 Hz the loss is half a count per read: the lateral ω·r_x of a headland
+        // turn read ~0.8°/s slow, and the demo's outage drifted 40 cm off its ellipse).
+        let cfg = FlowConfig::default();
+        let count = 1e-4 * 0.3 / 0.004;
+        let m = sample([12.0 * count, -3.0 * count], 0.0, 200);
+        let v = flow_velocity(&cfg, &m);
+        assert!((v[0] - 12.5 * count).abs() < 1e-12, "{v:?}");
+        assert!((v[1] + 3.5 * count).abs() < 1e-12, "{v:?}");
+        let (speed, _) = sample_motion(&cfg, &m, 1.0, 0.0);
+        assert!((speed.unwrap() - 12.5 * count).abs() < 1e-12, "{speed:?}");
+        // Zero counts, and an axis that is not whole counts (the roll/pitch compensation
+        // took part), are taken as they are; so is a rounding source.
+        let m = sample([0.0, 2.3 * count], 0.0, 200);
+        assert_eq!(flow_velocity(&cfg, &m), m.velocity_body_mps);
+        let rounding = FlowConfig {
+            gyro_truncated: false,
+            ..cfg
+        };
+        let m = sample([12.0 * count, 0.0], 0.0, 200);
+        assert_eq!(flow_velocity(&rounding, &m), m.velocity_body_mps);
     }
 }
