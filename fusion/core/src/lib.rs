@@ -357,12 +357,15 @@ impl Fusion {
                 flows,
                 t_out,
                 correction,
+                accel,
             );
             if pose.t_last_flow_ns != i64::MIN {
                 let w = &mut self.filter.watermark_ns[Sensor::Flow.index()];
                 *w = (*w).max(pose.t_last_flow_ns);
             }
-            offset_xy_m = pose.offset_xy_m;
+            // A flow sample the delayed state cannot explain counts like a correction still
+            // being spread: the protection level covers how far the two poses lie apart.
+            offset_xy_m = pose.offset_xy_m + pose.flow_disagreement_m;
             filter_sigma_m = pose.filter_sigma_xy_m;
             Output {
                 t_ns: t_out,
@@ -455,6 +458,7 @@ impl Fusion {
         if st.flags & flags::MODE_OUTPUT_VALID != 0
             && st.flags & flags::INTEGRITY_CONFLICT == 0
             && self.pl_unresolved_m == 0.0
+            && !f.consistency.flow_suspect(f.ekf.t_ns)
             && hpl.is_finite()
         {
             st.flags |= flags::INTEGRITY_OK;

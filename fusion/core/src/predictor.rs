@@ -12,7 +12,7 @@
 //!   honest. Position resets are spread the same way (their delta is reported).
 //! * Without flow (timer tick, dropout) the last speed and yaw rate are held: dead reckoning.
 
-use crate::aid::flow::sample_motion;
+use crate::aid::flow::{check_flow, sample_motion};
 use crate::config::FlowConfig;
 use crate::ekf::{ProcessJacobian, propagate_covariance};
 use crate::horizon::DelayedFilter;
@@ -38,6 +38,11 @@ pub struct PredictedPose {
     pub offset_xy_m: f64,
     /// 1-σ horizontal uncertainty of the predicted filter pose, before the offset (m).
     pub filter_sigma_xy_m: f64,
+    /// While a flow sample of the window reads a speed the delayed state cannot explain (a
+    /// sensor that froze or lies, not fused yet): how far the pose integrated from the flow
+    /// and the one the state's own speed gives lie apart (m), else 0. One of the two is
+    /// right; the variances (and the protection level) cover the separation.
+    pub flow_disagreement_m: f64,
 }
 
 #[derive(Debug, Clone)]
@@ -125,6 +130,7 @@ impl OutputPredictor {
         flows: impl Iterator<Item = (i64, &'a FlowMeas)>,
         t_now_ns: i64,
         correction: [f64; 3],
+        accel_mps2: f64,
     ) -> PredictedPose {
         self.absorb(t_now_ns, correction);
         let e = &f.ekf;
@@ -138,17 +144,28 @@ impl OutputPredictor {
         let mut t_last_flow = i64::MIN;
         // Flow speed samples integrated in the window, and the newest one's ground distance.
         let (mut n_speed, mut h_m) = (0u32, 0.0);
+        // The flow's displacement beyond the delayed state's speed, and whether a sample is
+        // beyond what its noise (3 σ) and an acceleration since the state allow (the state's
+        // own σ_v is no bound: its random walk opens it to tenths of m/s between updates).
+        let v_state = e.x[V];
+        let (mut apart_m, mut suspect) = (0.0, false);
         for (ti, m) in flows {
             if ti <= t || ti > t_now_ns {
                 continue;
             }
             let (vi, wi) = sample_motion(flow_cfg, m, k_f, b_g);
+            if let (Some(vs), Ok(sigma)) = (vi, check_flow(flow_cfg, m)) {
+                let ahead_s = (ti - e.t_ns) as f64 * 1e-9;
+                let tol = 3.0 * sigma / k_f + accel_mps2 * ahead_s;
+                suspect |= !(libm::fabs(vs - v_state) <= tol);
+            }
             if vi.is_some() {
                 n_speed += 1;
                 h_m = m.ground_distance_m;
             }
             let (vi, wi) = (vi.unwrap_or(v), wi.unwrap_or(w));
             let dt = (ti - t) as f64 * 1e-9;
+            apart_m += (0.5 * (v + vi) - v_state) * dt;
             integrate(&mut pose, 0.5 * (v + vi), 0.5 * (w + wi), dt);
             v = vi;
             w = wi;
@@ -159,7 +176,9 @@ impl OutputPredictor {
         }
         if t_now_ns > t {
             integrate(&mut pose, v, w, (t_now_ns - t) as f64 * 1e-9);
+            apart_m += (v - v_state) * (t_now_ns - t) as f64 * 1e-9;
         }
+        let flow_disagreement_m = if suspect { libm::fabs(apart_m) } else { 0.0 };
         let n = n_recent.clamp(1, RATE_WINDOW);
         let (mut sv, mut sw) = (0.0, 0.0);
         for &(a, b) in recent.iter().take(n) {
@@ -197,6 +216,9 @@ impl OutputPredictor {
         for k in 0..3 {
             cov[k * 5 + k] += self.offset[k] * self.offset[k];
         }
+        let d2 = flow_disagreement_m * flow_disagreement_m;
+        cov[0] += d2;
+        cov[6] += d2;
         PredictedPose {
             x_m: pose.0 + self.offset[0],
             y_m: pose.1 + self.offset[1],
@@ -207,6 +229,7 @@ impl OutputPredictor {
             t_last_flow_ns: t_last_flow,
             offset_xy_m: libm::hypot(self.offset[0], self.offset[1]),
             filter_sigma_xy_m,
+            flow_disagreement_m,
         }
     }
 }

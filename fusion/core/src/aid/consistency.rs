@@ -55,6 +55,12 @@ const OTHER_PAIR: [usize; 3] = [2, 1, 0];
 /// Entries a pair window can hold.
 pub const PAIR_WINDOW_CAP: usize = 32;
 
+/// A single flow comparison this many σ off a trusted source (or a stalled / bit-identical
+/// reading while another source moves) is the first sign of a flow fault: long before the
+/// window convicts it, the filter may already follow it (a frozen flow drags the state's speed
+/// to 0 within one decimation), so no pose is vouched for meanwhile ([`SpeedMonitor::flow_suspect`]).
+const SUSPECT_Z: f64 = 4.0;
+
 /// One source's newest speed reading.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Witness {
@@ -120,11 +126,16 @@ impl PairWindow {
 
     /// The newest entry's Δ, if it is within `window_ns` before `t_ns`.
     fn newest(&self, t_ns: i64, window_ns: i64) -> Option<f64> {
+        self.newest_entry(t_ns, window_ns).map(|(_, delta)| delta)
+    }
+
+    /// The newest entry's (d, Δ), if it is within `window_ns` before `t_ns`.
+    fn newest_entry(&self, t_ns: i64, window_ns: i64) -> Option<(f64, f64)> {
         if self.len == 0 {
             return None;
         }
         let k = (self.head + PAIR_WINDOW_CAP - 1) % PAIR_WINDOW_CAP;
-        (t_ns - self.t_ns[k] <= window_ns).then_some(self.delta_mps[k])
+        (t_ns - self.t_ns[k] <= window_ns).then_some((self.d[k], self.delta_mps[k]))
     }
 
     /// (n, Σd², Σd, mean Δ) over the entries within `window_ns` before `t_ns`, oldest first.
@@ -196,6 +207,8 @@ pub struct SpeedMonitor {
     conflict_delta_mps: f64,
     /// Conflict episodes.
     pub conflicts: u32,
+    /// Last tick that saw a sign of a flow fault while the flow was still trusted.
+    t_flow_suspect_ns: i64,
     /// The verdict of each pair at the last tick (flow–wheel, flow–gnss, wheel–gnss).
     pub verdicts: [PairVerdict; 3],
 }
@@ -231,6 +244,7 @@ impl SpeedMonitor {
             t_last_conflict_ns: i64::MIN,
             conflict_delta_mps: 0.0,
             conflicts: 0,
+            t_flow_suspect_ns: i64::MIN,
             verdicts: [PairVerdict::Unknown; 3],
             cfg: cfg.clone(),
         }
@@ -249,6 +263,17 @@ impl SpeedMonitor {
     pub fn in_conflict(&self, t_ns: i64) -> bool {
         self.t_last_conflict_ns != i64::MIN
             && t_ns.saturating_sub(self.t_last_conflict_ns) <= self.conflict_hold_ns
+    }
+
+    /// True within `conflict_hold_s` of a sign that the (still trusted) flow is wrong: one
+    /// comparison with a trusted source beyond [`SUSPECT_Z`] σ, or a stalled or bit-identical
+    /// reading while another source moves. The filter may already follow it, so the pose is
+    /// not vouched for until the window clears or isolates it.
+    pub fn flow_suspect(&self, t_ns: i64) -> bool {
+        self.cfg.enabled
+            && !self.isolated[0]
+            && self.t_flow_suspect_ns != i64::MIN
+            && t_ns.saturating_sub(self.t_flow_suspect_ns) <= self.conflict_hold_ns
     }
 
     /// Extra variance (m²/s²) the speed sources get while in conflict: half the disagreement.
@@ -386,6 +411,23 @@ impl SpeedMonitor {
                 .flow_same_since
                 .is_some_and(|(since, last, _)| last - since >= self.frozen_ns);
         self.flow_frozen = (identical || stalled) && fresh[0].is_some();
+        // The first sign, before any window convicts the flow.
+        let repeated = moving_elsewhere
+            && fresh[0].is_some()
+            && self
+                .flow_same_since
+                .is_some_and(|(since, last, _)| last > since);
+        let far_off = [(0usize, 1usize), (1, 2)].iter().any(|&(p, k)| {
+            !self.isolated[k]
+                && fresh[k].is_some()
+                && fresh[0].is_some()
+                && self.pairs[p]
+                    .newest_entry(t_ns, self.tick_ns)
+                    .is_some_and(|(d, _)| !(libm::fabs(d) <= SUSPECT_Z))
+        });
+        if !self.isolated[0] && (stalled_now || repeated || far_off) {
+            self.t_flow_suspect_ns = t_ns;
+        }
         self.gyro_frozen = self.flow_frozen
             && self
                 .gyro_same_since
@@ -643,6 +685,45 @@ mod tests {
         assert!(outs.iter().all(|o| o.conflict_delta_mps == 0.0));
         assert!(!m.in_conflict(t));
         assert_eq!(m.verdicts, [PairVerdict::Agree; 3]);
+    }
+
+    #[test]
+    fn a_flow_is_suspect_from_its_first_wrong_reading_until_it_is_isolated() {
+        let mut m = SpeedMonitor::new(&cfg());
+        let (t, _) = drive(&mut m, 0, 5.0, |_| [0.8, 0.8, 0.8]);
+        assert!(!m.flow_suspect(t), "agreeing sources are not suspect");
+        // Frozen at 0 while wheel and GNSS read 0.8: suspect at the first tick that compares
+        // it with the wheel (≤ 0.1 s), long before the window isolates it (live, the state
+        // follows the frozen flow meanwhile: fusion vouched for poses 18 cm off).
+        let (mut t_suspect, mut t_iso) = (None, None);
+        for k in 1..100i64 {
+            let tk = t + k * 20_000_000;
+            m.observe(SpeedSource::Flow, tk, 0.0, 0.02 * 0.02);
+            m.observe_flow_raw(tk, [0.0, 0.0], 0.0);
+            if k % 5 == 0 {
+                m.observe(SpeedSource::Wheel, tk, 0.8, 0.035 * 0.035);
+            }
+            if k % 10 == 0 {
+                m.observe(SpeedSource::Gnss, tk, 0.8, 0.05 * 0.05);
+            }
+            m.tick(tk);
+            if m.flow_suspect(tk) {
+                t_suspect.get_or_insert(tk - t);
+            }
+            if m.is_isolated(SpeedSource::Flow) {
+                t_iso.get_or_insert(tk - t);
+                assert!(
+                    !m.flow_suspect(tk),
+                    "isolated: no longer fused, not suspect"
+                );
+            }
+        }
+        let (t_suspect, t_iso) = (t_suspect.expect("suspect"), t_iso.expect("isolated"));
+        assert!(t_suspect <= 100_000_000, "suspect after {t_suspect} ns");
+        assert!(
+            t_suspect < t_iso,
+            "suspect {t_suspect} ns, isolated {t_iso} ns"
+        );
     }
 
     #[test]
