@@ -82,14 +82,10 @@ struct Eval {
     valid_after_isolation: u64,
 }
 
-// Issue 11, open: in the merged pipeline the flow is isolated 0.4–0.46 s after the freeze.
-// Since fusion withholds INTEGRITY_OK from the first sign of the flow disagreeing
-// (`SpeedMonitor::flow_suspect`) and the PL covers a not-yet-fused flow sample the delayed state
-// cannot explain, the offline `frozen-flow` scenario has no misleading pose (25 and 250 Hz,
-// 5 seeds), but live fusion still vouched for 15 poses up to 12 cm off (NEES ≤ 73) ~0.27 s
-// after the swap (was 24–43, up to 18 cm). Run by `cargo test --release --test frozen_flow --
-// --ignored` until that window is closed too.
-#[ignore = "issue 11 open: ~15 vouched poses misleading before isolation (see comment)"]
+// Issue 11: the flow is isolated ~0.4 s after the freeze; until then fusion withholds
+// INTEGRITY_OK from the first sign of the flow disagreeing (`SpeedMonitor::flow_suspect`: a
+// repeat while another source moves, or one comparison > 4 σ off), so the poses of that window
+// may be off their ellipse but are not vouched for (`not vouched for and outside`).
 #[test]
 fn a_frozen_flow_swapped_in_live_is_isolated_and_no_pose_is_misleading() {
     let _g = heavy();

@@ -310,11 +310,33 @@ impl SpeedMonitor {
             Some((_, last, b)) if *b == bits => *last = t_ns,
             _ => self.flow_same_since = Some((t_ns, t_ns, bits)),
         }
+        // A repeat while another source moves is a sign at once, before this sample is fused
+        // (the next tick may come after the filter has followed it for 50 ms).
+        if self.cfg.enabled
+            && !self.isolated[0]
+            && self
+                .flow_same_since
+                .is_some_and(|(since, last, _)| last > since)
+            && self.moving_elsewhere(t_ns)
+        {
+            self.t_flow_suspect_ns = t_ns;
+        }
         let g = yaw_rate_rps.to_bits();
         match &mut self.gyro_same_since {
             Some((_, last, b)) if *b == g => *last = t_ns,
             _ => self.gyro_same_since = Some((t_ns, t_ns, g)),
         }
+    }
+
+    /// A trusted wheel or GNSS reading says the robot moves (beyond 3 σ of its own noise).
+    fn moving_elsewhere(&self, t_ns: i64) -> bool {
+        [1, 2].iter().any(|&k| {
+            !self.isolated[k]
+                && self.fresh(k, t_ns).is_some_and(|w| {
+                    let v = w.speed_mps.abs();
+                    v >= self.cfg.moving_speed_mps && v * v >= 9.0 * w.var
+                })
+        })
     }
 
     fn fresh(&self, i: usize, t_ns: i64) -> Option<Witness> {
