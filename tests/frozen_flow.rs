@@ -82,11 +82,10 @@ struct Eval {
     valid_after_isolation: u64,
 }
 
-// Issue 11, open: in the merged pipeline the flow is isolated 0.3–0.45 s after the freeze,
-// and in that time fusion still vouches (INTEGRITY_OK) for ~30–40 poses up to 18 cm off with
-// NEES up to ~200. The check is kept, and run by `cargo test --release --test frozen_flow --
-// --ignored`, until the stalled-flow detection or the covariance inflation closes that window.
-#[ignore = "issue 11 open: ~35 vouched poses misleading before isolation (see comment)"]
+// Issue 11: the flow is isolated ~0.4 s after the freeze; until then fusion withholds
+// INTEGRITY_OK from the first sign of the flow disagreeing (`SpeedMonitor::flow_suspect`: a
+// repeat while another source moves, or one comparison > 4 σ off), so the poses of that window
+// may be off their ellipse but are not vouched for (`not vouched for and outside`).
 #[test]
 fn a_frozen_flow_swapped_in_live_is_isolated_and_no_pose_is_misleading() {
     let _g = heavy();
