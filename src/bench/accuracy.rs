@@ -63,8 +63,9 @@ fn run_fusion(rec: &Recording, cfg: &FusionConfig, trace: Option<&Path>) -> Resu
     let mut fusion = Fusion::new(cfg.clone()).map_err(|e| e.to_string())?;
     let mut csv = match trace {
         Some(p) => {
-            let f = std::fs::File::create(p).map_err(|e| format!("{}: {e}", p.display()))?;
-            let mut w = std::io::BufWriter::new(f);
+            // A new segment (<scenario>.1.csv, …) beside an earlier trace, never over it.
+            let seg = shm_types::segment::create_segment(p).map_err(|e| e.to_string())?;
+            let mut w = std::io::BufWriter::new(seg.file);
             writeln!(
                 w,
                 "t_s,x_m,y_m,heading_rad,speed_mps,yaw_rate_rps,true_x_m,true_y_m,true_heading_rad,err_m,heading_err_deg,sigma_xy_m,flags,rtk_state,true_yaw_rate_rps,delayed_yaw_rate_rps,gyro_bias_rps,flow_scale,wheel_scale,mag_bias_rad,nees_xy,sigma_heading_rad,sigma_speed_mps,sigma_gyro_bias_rps,sigma_flow_scale,sigma_wheel_scale,hpl_m"

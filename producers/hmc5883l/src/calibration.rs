@@ -599,8 +599,23 @@ impl CalibrationFile {
         ))
     }
 
+    /// Writes a new calibration file; an existing one (a calibration fitted from a capture) is
+    /// never overwritten.
     pub fn write(&self, path: &Path) -> Result<(), String> {
-        std::fs::write(path, self.to_toml()?)
+        use std::io::Write;
+        let text = self.to_toml()?;
+        let mut f = std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(path)
+            .map_err(|e| match e.kind() {
+                std::io::ErrorKind::AlreadyExists => format!(
+                    "calibration {} already exists and is never overwritten: give another --out or remove it",
+                    path.display()
+                ),
+                _ => format!("cannot write calibration {}: {e}", path.display()),
+            })?;
+        f.write_all(text.as_bytes())
             .map_err(|e| format!("cannot write calibration {}: {e}", path.display()))
     }
 

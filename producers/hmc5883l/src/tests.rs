@@ -635,3 +635,16 @@ fn annotating_a_turn_from_its_20_degree_marks_checks_like_the_true_reference() {
         "{e}"
     );
 }
+
+#[test]
+fn an_existing_calibration_file_is_never_overwritten() {
+    let dir = TempDir::new("no-overwrite");
+    let cal = dir.path("cal.toml");
+    std::fs::write(&cal, "# fitted on the robot\n").unwrap();
+    let e = calibrate_sim(&demo_ctx(1), &cal).unwrap_err();
+    assert!(e.contains("already exists"), "{e}");
+    assert_eq!(
+        std::fs::read_to_string(&cal).unwrap(),
+        "# fitted on the robot\n"
+    );
+}
