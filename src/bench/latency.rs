@@ -642,6 +642,7 @@ fn run_pipeline(
     // The log only served to run the logger as in production; it is this run's own file.
     let _ = std::fs::remove_file(&log);
     let _ = std::fs::remove_file(log.with_extension("fusion.toml"));
+    let _ = std::fs::remove_file(log.with_extension("mag-cal.toml"));
     let (line, usage) = result?;
     Ok((parse_line("demo", &line)?, usage))
 }

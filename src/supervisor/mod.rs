@@ -120,8 +120,6 @@ const STOP_GRACE: Duration = Duration::from_secs(5);
 const RESTART_BACKOFF_NS: u64 = 250_000_000;
 const MAX_RESTART_BACKOFF_NS: u64 = 8_000_000_000;
 const QUICK_FAILURE_NS: u64 = 10_000_000_000;
-/// The files a run writes beside its log (or in the temporary directory without one).
-const RUN_FILES: [&str; 2] = ["fusion.toml", "mag-cal.toml"];
 /// Scenario time 0 is this far after the producers are spawned, so that every sim backend
 /// starts on the same grid.
 const T0_MARGIN_NS: u64 = 1_000_000_000;
@@ -342,6 +340,9 @@ struct Supervisor {
     /// recorded in the log.
     fusion_config_file: PathBuf,
     fusion_config_text: String,
+    /// The files this supervisor wrote for its run (fusion configuration, magnetometer
+    /// calibration): see [`Supervisor::new_run_file`].
+    run_files: Vec<PathBuf>,
     /// `up --record DIR`: told t0 and the end.
     recording: Option<record::Recording>,
 }
@@ -387,6 +388,7 @@ impl Supervisor {
             hangs: Vec::new(),
             fusion_config_file: PathBuf::new(),
             fusion_config_text: String::new(),
+            run_files: Vec::new(),
             recording: None,
         })
     }
@@ -501,8 +503,7 @@ impl Supervisor {
         if self.spec.log.is_some() {
             return;
         }
-        for suffix in RUN_FILES {
-            let path = self.run_file(suffix);
+        for path in std::mem::take(&mut self.run_files) {
             if path.exists()
                 && let Err(e) = std::fs::remove_file(&path)
             {
@@ -636,9 +637,8 @@ impl Supervisor {
         let mut doc = toml::Table::new();
         doc.insert("fusion".into(), toml::Value::Table(fusion));
         let text = toml::to_string(&doc).map_err(|e| format!("fusion configuration: {e}"))?;
-        let path = self.run_file("fusion.toml");
-        std::fs::write(&path, &text)
-            .map_err(|e| format!("cannot write {}: {e}", path.display()))?;
+        let path = self.new_run_file("fusion.toml");
+        write_new_file(&path, &text)?;
         self.fusion_config_file = path;
         self.fusion_config_text = text;
         Ok(())
@@ -666,17 +666,26 @@ impl Supervisor {
             .map_err(|e| format!("sensors.gnss: {e}"))
     }
 
-    /// A file of this run: next to the log, else in the temporary directory (see
-    /// [`RUN_FILES`]).
-    fn run_file(&self, suffix: &str) -> PathBuf {
-        match &self.spec.log {
-            Some(log) => log.with_extension(suffix),
+    /// A new file of this run: next to the log, else in the temporary directory. A file that
+    /// exists is never overwritten: a supervisor restarted on the same log (or a second run
+    /// into it) writes the next segment (`run.fusion.1.toml`, …), as the logger does.
+    fn new_run_file(&mut self, suffix: &str) -> PathBuf {
+        let path = match &self.spec.log {
+            Some(log) => {
+                let base = log.with_extension(suffix);
+                let next = shm_types::segment::existing_segments(&base)
+                    .last()
+                    .map_or(0, |(k, _)| k + 1);
+                shm_types::segment::segment_path(&base, next)
+            }
             None => std::env::temp_dir().join(format!(
                 "agriloc-{}-{}-{suffix}",
                 self.spec.ns,
                 std::process::id()
             )),
-        }
+        };
+        self.run_files.push(path.clone());
+        path
     }
 
     /// A simulated magnetometer goes through the calibration path like a real one: fit hard and
@@ -709,7 +718,7 @@ impl Supervisor {
         let scenario =
             agriloc_scenario::Scenario::load(&self.spec.scenario).map_err(|e| e.to_string())?;
         let ctx = agriloc_producer_runtime::SimContext::new(scenario, self.spec.seed, 0);
-        let path = self.run_file("mag-cal.toml");
+        let path = self.new_run_file("mag-cal.toml");
         let report = agriloc_hmc5883l::calibrate_sim(&ctx, &path)
             .map_err(|e| format!("magnetometer calibration: {e}"))?;
         eprintln!(
@@ -1234,4 +1243,16 @@ pub fn site_settings(sc: &agriloc_scenario::Scenario) -> Vec<String> {
         ),
         format!("wheel.lateral_m={:?}", sc.odom.wheel_lateral_m),
     ]
+}
+
+/// Writes `text` to a file that must not exist yet (`O_CREAT | O_EXCL`): nothing a run wrote
+/// is ever overwritten.
+fn write_new_file(path: &std::path::Path, text: &str) -> Result<(), String> {
+    use std::io::Write;
+    std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(path)
+        .and_then(|mut f| f.write_all(text.as_bytes()))
+        .map_err(|e| format!("cannot write {}: {e}", path.display()))
 }
