@@ -223,6 +223,10 @@ pub struct GnssConfig {
     /// filter's σ below their bias. So each is gated at its σ but fused with its variance
     /// times `degraded_correlation_s / Δt` (Δt since the previous degraded fusion, ≥ 1): over
     /// one correlation time the filter gains one measurement's worth, whatever its own σ.
+    /// 30 s: a float bias wanders over tens of seconds (the integrity suite draws τ = 20 s);
+    /// at 10 s the last 5 s of float before reacquisition pulled bumpy-outage seed 2 from 14
+    /// to 23 cm. 30 s: end of the 60 s stretch 10.8 → 9.7 cm (seeds 1–10) and 11.3 → 9.6 cm
+    /// (seeds 11–20), fixed ATE 2.2 → 2.1 cm, no misleading pose.
     pub degraded_correlation_s: f64,
     /// σ floor of an RTK-fixed epoch that is not yet trusted: right after reacquisition it can
     /// still carry the decaying float bias, or a wrong integer fix (decimetres).
@@ -278,7 +282,7 @@ impl Default for GnssConfig {
             float_floor_m: 0.25,
             gnss3d_floor_m: 1.5,
             fixed_hold_s: 2.0,
-            degraded_correlation_s: 10.0,
+            degraded_correlation_s: 30.0,
             candidate_floor_m: 0.15,
             trust_epochs: 10,
             trust_spread_m: 0.03,
