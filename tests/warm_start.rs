@@ -60,10 +60,10 @@ fn a_fusion_killed_in_an_rtk_outage_resumes_valid_at_once_and_both_generations_r
     let scenario = dir.path("outage.toml");
     std::fs::write(
         &scenario,
-        // Flow read at 250 Hz, one step per read: at the 25 Hz default the restarted fusion's
-        // first step is a flow step at its read's mid-window time, which can lie before the
-        // predecessor's last (timer) pose — pose time going back across generations (open).
-        "name = \"warm-outage\"\n[gnss]\nwindow = [{ from_s = 9.0, to_s = 300.0, state = \"none\" }]\n[flow]\nread_rate_hz = 250.0\n",
+        // Flow read at the 25 Hz default: a restarted fusion's first flow trigger has a
+        // mid-window time that can lie before its predecessor's last timer pose; pose time
+        // must still go forward across generations (asserted below).
+        "name = \"warm-outage\"\n[gnss]\nwindow = [{ from_s = 9.0, to_s = 300.0, state = \"none\" }]\n",
     )
     .unwrap();
     let demo = Running::spawn(&[
@@ -147,8 +147,13 @@ fn a_fusion_killed_in_an_rtk_outage_resumes_valid_at_once_and_both_generations_r
     );
     assert_eq!(first.status.rtk_state, 0, "killed inside the RTK outage");
     assert!(
-        outage_s <= 2.5,
-        "pose outage {outage_s:.3} s after a fusion kill"
+        outage_s > 0.0 && outage_s <= 2.5,
+        "pose outage {outage_s:.3} s after a fusion kill (pose time must go forward across generations)"
+    );
+    assert!(
+        gen1.windows(2)
+            .all(|w| w[1].header.t_meas_ns > w[0].header.t_meas_ns),
+        "pose times of the warm-started generation go forward"
     );
     // Every warm-flagged valid pose holds the truth inside its own 99.9 % ellipse (χ²₂ 13.8).
     let mut checked = 0;

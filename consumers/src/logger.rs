@@ -58,7 +58,7 @@ pub struct LoggerArgs {
     /// Chunk compression: none, lz4 or zstd.
     #[arg(long, default_value = "zstd")]
     pub compression: LogCompression,
-    /// Buffers between the receive loop and the writer thread for stream samples (848 B each;
+    /// Buffers between the receive loop and the writer thread for stream samples (864 B each;
     /// 4096 ≈ 4 s of the whole pipeline).
     #[arg(long, default_value_t = 4096)]
     pub queue_slots: usize,
@@ -82,7 +82,7 @@ pub struct LoggerArgs {
 pub struct LoggerConfig {
     pub out: PathBuf,
     pub compression: LogCompression,
-    /// Stream-sample buffers (848 B each).
+    /// Stream-sample buffers (864 B each).
     pub small_slots: usize,
     /// Health-report buffers (4216 B each).
     pub large_slots: usize,

@@ -4,7 +4,7 @@
 //! Every buffer is allocated up front and circulates: the receive loop takes a free buffer,
 //! copies the sample's bytes into it (the one copy the logger makes) and pushes it onto the
 //! `filled` queue; the writer thread pops it, writes it to the file and returns it to its free
-//! pool. Two size classes keep memory proportional to what is logged: stream samples and fusion states (≤ 848 bytes,
+//! pool. Two size classes keep memory proportional to what is logged: stream samples and fusion states (≤ 864 bytes,
 //! [`SMALL_BYTES`]) and health reports (4216 bytes, [`LARGE_BYTES`]). One `filled` queue keeps the
 //! records in receive order. When a pool is empty the sample is refused and the caller counts it
 //! ([`Overflow`]): nothing is dropped silently.
@@ -177,7 +177,7 @@ mod tests {
 
     #[test]
     fn sizes_cover_every_type() {
-        assert_eq!(SMALL_BYTES, 848);
+        assert_eq!(SMALL_BYTES, 864);
         assert_eq!(LARGE_BYTES, 4216);
     }
 

@@ -463,10 +463,12 @@ impl FusionStatus {
 
 /// The fusion filter's delayed-horizon state, published at 20 Hz on `fusion/state` (and kept
 /// alive for a restarted fusion on `fusion/state_kept`): what a (re)started fusion resumes from
-/// instead of re-initialising (a warm start). 848 bytes.
+/// instead of re-initialising (a warm start). 864 bytes.
+/// v2: `unresolved_m` and `t_unresolved_ns` appended (an unresolved GNSS disagreement carries
+/// over a restart).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Zeroable, PlainOldDataWithoutPadding)]
-#[type_name("agriloc::FusionState/v1")]
+#[type_name("agriloc::FusionState/v2")]
 pub struct FusionState {
     /// `t_meas_ns` = the time the state is valid at (the delayed horizon); `producer_pid` = the
     /// fusion process that published it.
@@ -499,12 +501,17 @@ pub struct FusionState {
     /// protection level's dead-reckoning allowance carries over a restart).
     pub dr_dist_m: f64,
     pub t_dr_ns: u64,
+    /// An unresolved disagreement between the filter and a GNSS fix (m, 0 if none) and the
+    /// output time it was last seen at (0 if none): a restarted fusion keeps withholding
+    /// `INTEGRITY_OK` and bounding its protection level by it until it is resolved.
+    pub unresolved_m: f64,
+    pub t_unresolved_ns: u64,
 }
 message!(
     FusionState,
-    "agriloc::FusionState/v1",
+    "agriloc::FusionState/v2",
     Source::Pose,
-    size = 848
+    size = 864
 );
 
 impl FusionState {

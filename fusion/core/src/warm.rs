@@ -36,6 +36,11 @@ pub struct WarmState {
     /// counts the gap on top.
     pub dr_dist_m: f64,
     pub t_dr_ns: i64,
+    /// An unresolved GNSS disagreement (m, 0 if none) and the output time it was last seen at
+    /// (`i64::MIN` if none): the successor goes on withholding `INTEGRITY_OK` and bounding
+    /// its protection level by it until `integrity.resolve_s` of trusted fixes settle it.
+    pub unresolved_m: f64,
+    pub t_unresolved_ns: i64,
 }
 
 /// Why a state cannot be resumed from.
@@ -98,6 +103,11 @@ impl Fusion {
                 "dead-reckoning distance not finite and ≥ 0",
             ));
         }
+        if !(state.unresolved_m.is_finite() && state.unresolved_m >= 0.0) {
+            return Err(WarmStartRefused::NotAState(
+                "unresolved GNSS disagreement not finite and ≥ 0",
+            ));
+        }
         let mut ekf = Ekf::new(Vec9::from_column_slice(&state.x), p, state.t_state_ns);
         if ekf.condition().is_err() {
             return Err(WarmStartRefused::NotAState("covariance out of its limits"));
@@ -123,6 +133,9 @@ impl Fusion {
         } else {
             state.t_dr_ns
         };
+        // An unresolved disagreement is not forgotten by a restart.
+        f.pl_unresolved_m = state.unresolved_m;
+        f.pl_unresolved_t_ns = state.t_unresolved_ns;
         f.warm = Some(WarmInfo {
             t_state_ns: state.t_state_ns,
             grace_until_ns: None,
@@ -154,6 +167,8 @@ impl Fusion {
                 heading_unknown: d.heading_unknown,
                 dr_dist_m: self.pl_dr_dist_m,
                 t_dr_ns: self.pl_t_prev_ns,
+                unresolved_m: self.pl_unresolved_m,
+                t_unresolved_ns: self.pl_unresolved_t_ns,
             }
         })
     }
@@ -207,6 +222,8 @@ mod tests {
             heading_unknown: false,
             dr_dist_m: 1.5,
             t_dr_ns: 10_150_000_000,
+            unresolved_m: 0.0,
+            t_unresolved_ns: i64::MIN,
         }
     }
 
@@ -226,6 +243,36 @@ mod tests {
                 bad_interval: false,
             }),
         }
+    }
+
+    #[test]
+    fn an_unresolved_gnss_disagreement_survives_a_warm_start() {
+        // The predecessor was killed 2 s after a trusted fix moved it 60 cm: the successor
+        // must neither vouch for its poses nor state a protection level below the move.
+        let mut s = state();
+        s.unresolved_m = 0.60;
+        s.t_unresolved_ns = s.t_dr_ns;
+        let mut a = Fusion::warm_start(FusionConfig::default(), &s).unwrap();
+        assert_eq!(a.warm_state().unwrap(), s, "the state round-trips");
+        let t0 = s.t_state_ns + 300_000_000;
+        for k in 0..200 {
+            a.push(&flow(t0 + k * 4_000_000, 1 + k as u64)).unwrap();
+        }
+        let out = a.step(t0 + 100 * 4_000_000, Trigger::Flow);
+        assert!(out.is_valid(), "{:?}", out.status);
+        assert_eq!(out.status.flags & crate::flags::INTEGRITY_OK, 0, "vouched for");
+        assert!(out.hpl_m >= 0.60, "hpl {} m", out.hpl_m);
+        // Without the disagreement the same start vouches for its pose.
+        let mut b = Fusion::warm_start(FusionConfig::default(), &state()).unwrap();
+        for k in 0..200 {
+            b.push(&flow(t0 + k * 4_000_000, 1 + k as u64)).unwrap();
+        }
+        let out = b.step(t0 + 100 * 4_000_000, Trigger::Flow);
+        assert_ne!(out.status.flags & crate::flags::INTEGRITY_OK, 0, "{:?}", out.status);
+        assert!(out.hpl_m < 0.60, "hpl {} m", out.hpl_m);
+        // A non-finite disagreement is not a state.
+        s.unresolved_m = f64::NAN;
+        assert!(Fusion::warm_start(FusionConfig::default(), &s).is_err());
     }
 
     #[test]

@@ -180,7 +180,12 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
     let mut own_alloc_steps: u64 = 0;
     let mut ipc_allocs: u64 = 0;
     let mut connect_allocs: u64;
-    let mut last_step_ns: u64 = 0;
+    // Pose times never go back, also across fusion generations: a predecessor's last pose is
+    // older than this process, so no step lies before its start. (At 25 Hz reads a warm
+    // start's first flow trigger — history, or a read whose window began before the start —
+    // has a mid-window time that can lie before the predecessor's last timer pose; it is
+    // fused, but steps nothing.)
+    let mut last_step_ns: u64 = monotonic_ns();
     let mut last_flow_ns: u64 = 0;
     let mut triggers = [(0u64, 0u64); MAX_TRIGGERS];
     let stop_at = args

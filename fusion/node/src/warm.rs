@@ -56,6 +56,8 @@ pub fn warm_state_of(s: &FusionState) -> Option<WarmState> {
         heading_unknown: s.flags & FusionState::STATE_HEADING_UNKNOWN != 0,
         dr_dist_m: s.dr_dist_m,
         t_dr_ns: ns_i64(s.t_dr_ns),
+        unresolved_m: s.unresolved_m,
+        t_unresolved_ns: ns_i64(s.t_unresolved_ns),
     })
 }
 
@@ -70,6 +72,8 @@ pub fn fill_state(out: &mut FusionState, w: Option<&WarmState>) {
             out.t_last_abs_fix_ns = ns_u64(w.t_last_abs_fix_ns);
             out.dr_dist_m = w.dr_dist_m;
             out.t_dr_ns = ns_u64(w.t_dr_ns);
+            out.unresolved_m = w.unresolved_m;
+            out.t_unresolved_ns = ns_u64(w.t_unresolved_ns);
             out.flags &= !(FusionState::STATE_YAW_OBSERVED | FusionState::STATE_HEADING_UNKNOWN);
             out.flags |= FusionState::STATE_INITIALISED;
             if w.yaw_observed {
