@@ -284,6 +284,9 @@ pub fn evaluate(
         }
         v
     };
+    if let Some(d) = trace_dir {
+        std::fs::create_dir_all(d).map_err(|e| format!("--trace {}: {e}", d.display()))?;
+    }
     let trace = trace_dir.map(|d| d.join(format!("{}.csv", scn.name)));
     let mut ekf = run_fusion(&rec, &config_for(base, scn), trace.as_deref())?;
     if let Some(o) = ekf.as_object_mut() {
@@ -396,7 +399,8 @@ pub fn print_table(rows: &[Value]) {
         );
     }
     println!(
-        "(ATE = RMSE of all valid steps; fixed = while truly RTK fixed ≥ 3 s; outage / out max = \
+        "(ATE = RMSE of all valid steps; fixed = while truly RTK fixed ≥ 3 s; max = largest error \
+         of a vouched pose (INTEGRITY_OK, or valid for filters without a PL); outage / out max = \
          error at the end of / largest within the first stretch without RTK fixed that has a \
          no-fix part (adjacent float, no-fix and false-fix windows are one stretch); jump = max \
          |e(t) − e(t_end)| of the error vector over the 7 s after a stretch ends (the correction \

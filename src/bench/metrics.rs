@@ -179,7 +179,12 @@ impl Evaluator {
         let (ex, ey) = (s.x_m - truth.x_m, s.y_m - truth.y_m);
         let e = ex.hypot(ey);
         self.sum_e2 += e * e;
-        self.max_err = self.max_err.max(e);
+        // The largest error of a pose guidance may steer on: the first valid poses, before
+        // the lever arm is resolved (30 cm off inside a σ of 22 cm), are honest but not
+        // vouched for, and would hide the real maximum.
+        if vouched(s) {
+            self.max_err = self.max_err.max(e);
+        }
         let fixed = self.settled_fixed(t);
         if fixed {
             self.sum_e2_fixed += e * e;

@@ -69,9 +69,10 @@ pub struct BenchArgs {
     #[arg(long)]
     pub fusion_config: Option<PathBuf>,
     /// Read the simulated PX4Flow's integral frame at this rate (Hz) instead of the
-    /// scenario's `flow.read_rate_hz` (250). Each read's gyro integral loses its sub-1e-4 rad
-    /// remainder, so at 250 Hz yaw rates below ~1°/s read 0; at 25 Hz they survive down to
-    /// 0.2°/s. Give the filter matching decimations (config/fusion/flow-25hz.toml).
+    /// scenario's `flow.read_rate_hz` (25 Hz; the `demo` scenario reads at 250). Each read's
+    /// gyro integral loses its sub-1e-4 rad remainder, so at 250 Hz yaw rates below ~1°/s read
+    /// 0; at 25 Hz they survive down to 0.2°/s. The filter decimates flow by time, so no
+    /// setting of it depends on the read rate.
     #[arg(long, value_name = "HZ")]
     pub flow_read_hz: Option<f64>,
 }
