@@ -96,6 +96,7 @@ fn run_fusion(rec: &Recording, cfg: &FusionConfig, trace: Option<&Path>) -> Resu
             valid: o.is_valid(),
             hpl_m: Some(o.hpl_m),
             integrity_ok: o.integrity_ok(),
+            yaw_aligned: o.status.flags & agriloc_fusion::flags::MODE_YAW_ALIGNED != 0,
         });
         if let Some(w) = &mut csv {
             let (x, sd) =
@@ -255,6 +256,7 @@ fn run_baseline(rec: &Recording, kind: ThesisFilter, row: &RowLine) -> Value {
                     valid: true,
                     hpl_m: None,
                     integrity_ok: false,
+                    yaw_aligned: true,
                 });
             }
             _ => {}
@@ -400,7 +402,8 @@ pub fn print_table(rows: &[Value]) {
     }
     println!(
         "(ATE = RMSE of all valid steps; fixed = while truly RTK fixed ≥ 3 s; max = largest error \
-         of a vouched pose (INTEGRITY_OK, or valid for filters without a PL); outage / out max = \
+         of a vouched pose with its heading observed (INTEGRITY_OK, or valid for filters \
+         without a PL); outage / out max = \
          error at the end of / largest within the first stretch without RTK fixed that has a \
          no-fix part (adjacent float, no-fix and false-fix windows are one stretch); jump = max \
          |e(t) − e(t_end)| of the error vector over the 7 s after a stretch ends (the correction \

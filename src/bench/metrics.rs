@@ -54,6 +54,9 @@ pub struct Sample {
     /// `None` for filters without one.
     pub hpl_m: Option<f64>,
     pub integrity_ok: bool,
+    /// The heading has been observed (`MODE_YAW_ALIGNED`; always for filters without one):
+    /// before, the antenna's lever arm is unresolved.
+    pub yaw_aligned: bool,
 }
 
 /// A stretch of the scenario without (true) RTK fixed: adjacent float / no-fix / false-fix
@@ -179,10 +182,10 @@ impl Evaluator {
         let (ex, ey) = (s.x_m - truth.x_m, s.y_m - truth.y_m);
         let e = ex.hypot(ey);
         self.sum_e2 += e * e;
-        // The largest error of a pose guidance may steer on: the first valid poses, before
-        // the lever arm is resolved (30 cm off inside a σ of 22 cm), are honest but not
-        // vouched for, and would hide the real maximum.
-        if vouched(s) {
+        // The largest error of a pose guidance steers on: the first poses, before the heading
+        // is observed, sit at the antenna 30 cm ahead of the reference point (lever arm
+        // unresolved; honest: σ 22 cm, PL 1.06 m) and would hide the real maximum.
+        if vouched(s) && s.yaw_aligned {
             self.max_err = self.max_err.max(e);
         }
         let fixed = self.settled_fixed(t);
@@ -425,6 +428,7 @@ mod tests {
             hpl_m,
             valid,
             integrity_ok: valid,
+            yaw_aligned: true,
         };
         assert!(!is_misleading(&s(13.0, None, true), 0.5));
         assert!(is_misleading(&s(14.0, None, true), 0.01));
