@@ -412,12 +412,12 @@ pub fn print_table(rows: &[Value]) {
          or valid for filters without a PL — while the error exceeds the PL or lies outside the \
          99.9 % ellipse); out = of those vouched for, outside their 99.9 % ellipse; PL95 / PLmax \
          = protection level while RTK fixed ≥ 3 s, p95 / max; NEES = % of steps inside the 95 % \
-         χ² band; dist % = straight runs only; all in cm unless marked)"
+         χ² band (NEES hi % = above it: overconfident; the rest are below: conservative); dist % = straight runs only; all in cm unless marked)"
     );
 }
 
 /// Metrics summarised over seeds, and whether larger is worse.
-const SUMMARISED: [(&str, bool); 21] = [
+const SUMMARISED: [(&str, bool); 22] = [
     ("heading_rmse_turn_deg", true),
     ("ate_rmse_m", true),
     ("ate_rmse_fixed_m", true),
@@ -430,6 +430,7 @@ const SUMMARISED: [(&str, bool); 21] = [
     ("max_step_jump_m", true),
     ("heading_rmse_deg", true),
     ("nees_in_band", false),
+    ("nees_above_band", true),
     ("xte_rms_m", true),
     ("distance_err_pct", true),
     ("dr_distance_err_pct", true),
@@ -525,7 +526,7 @@ pub fn summarise(rows: &[Value]) -> Vec<Value> {
 /// The summary table: mean (worst) per metric.
 pub fn print_summary(rows: &[Value]) {
     println!(
-        "{:<16} {:<13} {:>15} {:>15} {:>15} {:>15} {:>15} {:>15} {:>13} {:>15} {:>15} {:>15} {:>13} {:>15} {:>15}",
+        "{:<16} {:<13} {:>15} {:>15} {:>15} {:>15} {:>15} {:>15} {:>13} {:>15} {:>13} {:>15} {:>15} {:>13} {:>15} {:>15}",
         "scenario",
         "filter",
         "ATE cm",
@@ -536,6 +537,7 @@ pub fn print_summary(rows: &[Value]) {
         "step cm",
         "hdg °",
         "NEES %",
+        "NEES hi %",
         "dist %",
         "DR dist %",
         "MI",
@@ -551,7 +553,7 @@ pub fn print_summary(rows: &[Value]) {
     };
     for r in rows {
         println!(
-            "{:<16} {:<13} {:>15} {:>15} {:>15} {:>15} {:>15} {:>15} {:>13} {:>15} {:>15} {:>15} {:>13} {:>15} {:>15}",
+            "{:<16} {:<13} {:>15} {:>15} {:>15} {:>15} {:>15} {:>15} {:>13} {:>15} {:>13} {:>15} {:>15} {:>13} {:>15} {:>15}",
             r.get("scenario").and_then(Value::as_str).unwrap_or(""),
             r.get("filter").and_then(Value::as_str).unwrap_or(""),
             pair(r, "ate_rmse_m", 100.0, 2),
@@ -562,6 +564,7 @@ pub fn print_summary(rows: &[Value]) {
             pair(r, "max_step_jump_m", 100.0, 2),
             pair(r, "heading_rmse_deg", 1.0, 2),
             pair(r, "nees_in_band", 100.0, 1),
+            pair(r, "nees_above_band", 100.0, 1),
             pair(r, "distance_err_pct", 1.0, 3),
             pair(r, "dr_distance_err_pct", 1.0, 3),
             pair(r, "misleading_poses", 1.0, 0),

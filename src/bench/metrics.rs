@@ -94,6 +94,8 @@ pub struct Evaluator {
     sum_h2_turn: f64,
     n_h_turn: u64,
     nees_in: u64,
+    /// Steps above the band (overconfident); the rest out of band are below (conservative).
+    nees_above: u64,
     n_nees: u64,
     sum_xte2: f64,
     n_xte: u64,
@@ -144,6 +146,7 @@ impl Evaluator {
             sum_h2_turn: 0.0,
             n_h_turn: 0,
             nees_in: 0,
+            nees_above: 0,
             n_nees: 0,
             sum_xte2: 0.0,
             n_xte: 0,
@@ -221,6 +224,7 @@ impl Evaluator {
             let (lo, hi) = if dof == 1 { NEES_BAND_1 } else { NEES_BAND_2 };
             self.n_nees += 1;
             self.nees_in += u64::from(nees >= lo && nees <= hi);
+            self.nees_above += u64::from(nees > hi);
         }
         if let SegmentKind::Row(n) = truth.kind
             && let Some(row) = self.tr.rows().get(n as usize)
@@ -307,6 +311,7 @@ impl Evaluator {
             "heading_rmse_deg": rms(self.sum_h2, self.n_h).map(f64::to_degrees),
             "heading_rmse_turn_deg": rms(self.sum_h2_turn, self.n_h_turn).map(f64::to_degrees),
             "nees_in_band": (self.n_nees > 0).then(|| self.nees_in as f64 / self.n_nees as f64),
+            "nees_above_band": (self.n_nees > 0).then(|| self.nees_above as f64 / self.n_nees as f64),
             "xte_rms_m": rms(self.sum_xte2, self.n_xte),
             "integrity_ok_poses": has(self.integrity_ok),
             "misleading_poses": self.misleading,
