@@ -16,7 +16,8 @@
 //!
 //! Per fault: whether it was detected (the supervisor's exit / watchdog / refusal line, or fusion
 //! counting the bad inputs), the recovery time, the longest pose outage (time between valid
-//! poses), misleading poses (valid, and the truth outside their own 99.9 % ellipse), and the
+//! poses), misleading poses (valid with the truth outside their own 99.9 % ellipse, or
+//! vouched for — `INTEGRITY_OK` — with the error beyond their protection level), and the
 //! records lost by the log (samples seen live but absent from the log). At the end: `agriloc
 //! replay LOG --check` on the log.
 
@@ -144,6 +145,9 @@ struct PoseRow {
     t_pub: u64,
     t_meas: u64,
     valid: bool,
+    /// Valid and `INTEGRITY_OK`.
+    vouched: bool,
+    hpl_m: f64,
     x: f64,
     y: f64,
     cov: [f64; 3],
@@ -216,6 +220,8 @@ impl Observer {
                 t_pub: p.header.t_pub_ns,
                 t_meas: p.header.t_meas_ns,
                 valid: pose_valid(p),
+                vouched: pose_valid(p) && p.status.flags & FusionStatus::INTEGRITY_OK != 0,
+                hpl_m: p.hpl_m,
                 x: p.x_m,
                 y: p.y_m,
                 cov: [p.cov[0], p.cov[1], p.cov[6]],
@@ -881,7 +887,7 @@ fn evaluate(
         last_valid = Some(p.t_pub);
         if let Some((tx, ty)) = obs.truth_at(p.t_meas) {
             evaluated += 1;
-            if mahalanobis2(p, tx, ty) > CHI2_2_999 {
+            if misleads(p, tx, ty) {
                 misleading += 1;
             }
         }
@@ -930,6 +936,13 @@ fn baseline_outage_ms(obs: &Observer, _t_start: u64, until_ns: u64) -> f64 {
 /// only if it exceeds normal pose spacing.
 fn slot_tail_allowance() -> u64 {
     12_000_000
+}
+
+/// Issue 9's definition (valid, the truth outside its own 99.9 % ellipse) and issue 11's (vouched
+/// for while the error exceeds the protection level) together: either one misleads.
+fn misleads(p: &PoseRow, tx: f64, ty: f64) -> bool {
+    let beyond_pl = !((p.x - tx).hypot(p.y - ty) <= p.hpl_m);
+    (p.valid && mahalanobis2(p, tx, ty) > CHI2_2_999) || (p.vouched && beyond_pl)
 }
 
 fn mahalanobis2(p: &PoseRow, tx: f64, ty: f64) -> f64 {
@@ -1003,7 +1016,7 @@ fn totals(
     for p in obs.poses.iter().filter(|p| p.valid) {
         if let Some((tx, ty)) = obs.truth_at(p.t_meas) {
             evaluated_all += 1;
-            if mahalanobis2(p, tx, ty) > CHI2_2_999 {
+            if misleads(p, tx, ty) {
                 misleading_all += 1;
             }
         }
