@@ -260,7 +260,11 @@ mod tests {
         }
         let out = a.step(t0 + 100 * 4_000_000, Trigger::Flow);
         assert!(out.is_valid(), "{:?}", out.status);
-        assert_eq!(out.status.flags & crate::flags::INTEGRITY_OK, 0, "vouched for");
+        assert_eq!(
+            out.status.flags & crate::flags::INTEGRITY_OK,
+            0,
+            "vouched for"
+        );
         assert!(out.hpl_m >= 0.60, "hpl {} m", out.hpl_m);
         // Without the disagreement the same start vouches for its pose.
         let mut b = Fusion::warm_start(FusionConfig::default(), &state()).unwrap();
@@ -268,7 +272,12 @@ mod tests {
             b.push(&flow(t0 + k * 4_000_000, 1 + k as u64)).unwrap();
         }
         let out = b.step(t0 + 100 * 4_000_000, Trigger::Flow);
-        assert_ne!(out.status.flags & crate::flags::INTEGRITY_OK, 0, "{:?}", out.status);
+        assert_ne!(
+            out.status.flags & crate::flags::INTEGRITY_OK,
+            0,
+            "{:?}",
+            out.status
+        );
         assert!(out.hpl_m < 0.60, "hpl {} m", out.hpl_m);
         // A non-finite disagreement is not a state.
         s.unresolved_m = f64::NAN;
