@@ -50,6 +50,11 @@ fn the_quick_fault_suite_detects_every_fault_and_no_pose_misleads() {
                 assert!(outage < 150.0, "{fault}: pose outage {outage} ms: {r}");
                 assert!(recovery.is_some_and(|t| t < 5_000.0), "{fault}: {r}");
             }
+            // The producer is replaced by 0.4 s of NaN, inf, 1e300, 1e18 ns ahead and 10 s back
+            // samples: refused and counted; fusion goes on with the other sources.
+            "bad samples flow" | "bad samples gnss" => {
+                assert!(outage < 1_000.0, "{fault}: pose outage {outage} ms: {r}");
+            }
             "kill fusion" => {
                 assert!(recovery.is_some_and(|t| t <= 2_500.0), "{fault}: {r}");
             }

@@ -454,11 +454,14 @@ pub fn run(args: &FaultArgs) -> Result<(), String> {
     faults.push(Fault::StopCont(Role::Mag));
     faults.push(Fault::SecondLogger);
     faults.push(Fault::Bad(Role::Gnss));
+    // Bad flow samples in the quick suite too: one 1e18 ns ahead once timed a fusion step and
+    // left fusion stepping at that time, every later input late, for the rest of the run.
+    faults.push(Fault::Bad(Role::Flow));
     if !args.quick {
         faults.push(Fault::StopCont(Role::Fusion));
         faults.push(Fault::Frozen(Role::Mag));
         faults.push(Fault::Flood);
-        faults.extend([Role::Flow, Role::Mag, Role::Odom].map(Fault::Bad));
+        faults.extend([Role::Mag, Role::Odom].map(Fault::Bad));
     }
     for i in (1..faults.len()).rev() {
         let j = (rng.next_u64() % (i as u64 + 1)) as usize;

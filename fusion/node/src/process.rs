@@ -32,6 +32,9 @@ const FLOW_SILENCE_NS: u64 = 8_000_000;
 const TICK: Duration = Duration::from_millis(4);
 /// Most flow samples handled in one wake-up (more means fusion fell far behind).
 const MAX_TRIGGERS: usize = 64;
+/// A flow sample stamped later than this after its own arrival (one clock for every process)
+/// steps nothing: it is still offered to the core, which refuses what is too far ahead.
+const MAX_TRIGGER_AHEAD_NS: u64 = 10_000_000;
 
 /// Per-sensor receive statistics and hop histograms.
 struct Hop {
@@ -255,12 +258,18 @@ pub fn run(args: &FusionArgs) -> Result<(), String> {
         });
         let mut n_flow = 0usize;
         drain(&flow, &mut hops[1], |s: &FlowSample| {
-            // A sample the predecessor consumed (warm-start history) triggers nothing.
-            if s.header.t_meas_ns > runner.consumed_before_ns() {
-                triggers[n_flow % MAX_TRIGGERS] = (s.header.t_meas_ns, monotonic_ns());
+            let t_recv = monotonic_ns();
+            // Only a sample the core took can time a step: a refused one (invalid, late, or
+            // 1e18 ns ahead) once stepped fusion to its time, and every later input was late.
+            // Nor can a measurement from after its own arrival, or one the predecessor
+            // consumed (warm-start history).
+            if runner.push_flow(s)
+                && s.header.t_meas_ns > runner.consumed_before_ns()
+                && s.header.t_meas_ns <= t_recv.saturating_add(MAX_TRIGGER_AHEAD_NS)
+            {
+                triggers[n_flow % MAX_TRIGGERS] = (s.header.t_meas_ns, t_recv);
                 n_flow += 1;
             }
-            runner.push_flow(s);
         });
         // More than 256 ms of flow in one wake (a warm start's catch-up, a stall): all fused,
         // poses only at the newest MAX_TRIGGERS (oldest first), the older ones skipped.
