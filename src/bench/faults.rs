@@ -40,6 +40,16 @@ use agriloc_consumers::board::HealthBoard;
 /// Mahalanobis distance (with its own xy covariance) is misleading.
 const CHI2_2_999: f64 = 13.815_510_557_964_274;
 
+/// The streams the observer reads, in its index order (`Observer::seen`).
+const STREAM_NAMES: [&str; 6] = [
+    service::GNSS.path,
+    service::FLOW.path,
+    service::MAG.path,
+    service::ODOM.path,
+    service::POSE.path,
+    service::TRUTH.path,
+];
+
 #[derive(Debug, Clone, clap::Args)]
 pub struct FaultArgs {
     /// One JSON object on the last line of stdout (rows + totals).
@@ -661,14 +671,7 @@ pub fn run(args: &FaultArgs) -> Result<(), String> {
     // The log, read back (every segment).
     let mut logged: HashSet<(u8, u32, u32)> = HashSet::new();
     let mut log_errors = Vec::new();
-    let names = [
-        service::GNSS.path,
-        service::FLOW.path,
-        service::MAG.path,
-        service::ODOM.path,
-        service::POSE.path,
-        service::TRUTH.path,
-    ];
+    let names = STREAM_NAMES;
     for seg in log_segments(&log) {
         match agriloc_consumers::logfile::read_log_recover(&seg) {
             Ok((r, note)) => {
@@ -890,12 +893,32 @@ fn evaluate(
         outage_ns = outage_ns.max(b.saturating_sub(l).saturating_sub(slot_tail_allowance()));
     }
     let own = std::process::id();
-    let lost = obs
+    let lost_rows: Vec<&(u8, u32, u64, u64)> = obs
         .seen
         .iter()
         .filter(|s| s.3 >= a && s.3 < b && s.1 != own)
         .filter(|s| !logged.contains(&(s.0, s.1, s.2 as u32)))
-        .count();
+        .collect();
+    let lost = lost_rows.len();
+    // Where the lost records are: per stream, how many and their publish times (ms after the
+    // fault), so a loss can be told apart (a logger's down time, a stall, one publisher).
+    let mut lost_by_stream = serde_json::Map::new();
+    for (i, name) in STREAM_NAMES.iter().enumerate() {
+        let v: Vec<&&(u8, u32, u64, u64)> =
+            lost_rows.iter().filter(|s| s.0 as usize == i).collect();
+        if let (Some(f), Some(l)) = (v.first(), v.last()) {
+            let pids: std::collections::BTreeSet<u32> = v.iter().map(|s| s.1).collect();
+            lost_by_stream.insert(
+                (*name).to_owned(),
+                json!({
+                    "n": v.len(),
+                    "from_ms": f.3.saturating_sub(a) as f64 * 1e-6,
+                    "to_ms": l.3.saturating_sub(a) as f64 * 1e-6,
+                    "pids": pids,
+                }),
+            );
+        }
+    }
     let ms = |t: Option<u64>| t.map(|t| t.saturating_sub(a) as f64 * 1e-6);
     json!({
         "fault": inj.fault.name(),
@@ -908,6 +931,7 @@ fn evaluate(
         "valid_poses_evaluated": evaluated,
         "misleading_poses": misleading,
         "lost_records": lost,
+        "lost_by_stream": lost_by_stream,
         "note": inj.note,
     })
 }
