@@ -658,6 +658,117 @@ pub fn run_metadata_of(path: &Path) -> Option<BTreeMap<String, String>> {
     log.metadata(METADATA_RUN).cloned()
 }
 
+/// The newest sample of each service in a log segment, as (service path → producer pid, seq),
+/// read from the segment's last complete chunks only: a restarted logger skips what its killed
+/// predecessor's segment already holds of the history it receives again, without reading a long
+/// run's segment whole. The top-level records are walked by their length prefixes (seeking over
+/// their bodies); only the channels and up to `max_chunks` chunks from the end are read. A
+/// partial record at the end (a killed logger's open chunk) ends the walk; a service with no
+/// record in those chunks is absent from the result.
+pub fn newest_samples(
+    path: &Path,
+    max_chunks: usize,
+) -> Result<BTreeMap<String, (u32, u64)>, String> {
+    use mcap::records::op;
+    use std::io::{Read, SeekFrom};
+    let err = |e: std::io::Error| format!("{}: {e}", path.display());
+    let mut f = std::fs::File::open(path).map_err(err)?;
+    let len = f.metadata().map_err(err)?.len();
+    let mut magic = [0u8; 8];
+    if f.read_exact(&mut magic).is_err() || magic != MCAP_MAGIC {
+        return Err(format!("{}: not an MCAP file", path.display()));
+    }
+    // (offset of the body, body length) of every complete chunk; channel id → topic.
+    let mut chunks: Vec<(u64, u64)> = Vec::new();
+    let mut topics: BTreeMap<u16, String> = BTreeMap::new();
+    let read_body = |f: &mut std::fs::File, at: u64, n: u64| -> Result<Vec<u8>, String> {
+        let mut body = vec![0u8; usize::try_from(n).map_err(|_| "record too large".to_owned())?];
+        f.seek(SeekFrom::Start(at)).map_err(err)?;
+        f.read_exact(&mut body).map_err(err)?;
+        Ok(body)
+    };
+    let mut pos = 8u64;
+    loop {
+        let mut head = [0u8; 9];
+        f.seek(SeekFrom::Start(pos)).map_err(err)?;
+        if f.read_exact(&mut head).is_err() {
+            break;
+        }
+        let op_code = head[0];
+        let n = u64::from_le_bytes(head[1..9].try_into().unwrap_or([0; 8]));
+        let body_at = pos + 9;
+        let Some(end) = body_at.checked_add(n).filter(|e| *e <= len) else {
+            break; // the record runs past the end: a killed logger's unfinished chunk
+        };
+        match op_code {
+            op::CHUNK => chunks.push((body_at, n)),
+            op::CHANNEL => {
+                let body = read_body(&mut f, body_at, n)?;
+                if let Ok(Record::Channel(c)) = mcap::parse_record(op_code, &body) {
+                    topics.entry(c.id).or_insert(c.topic);
+                }
+            }
+            op::FOOTER | op::DATA_END => break,
+            _ => {}
+        }
+        pos = end;
+    }
+    // The channels are written before the first message: in the header section, or at the
+    // start of the first chunk.
+    let first = match chunks.first() {
+        Some(&(at, n)) => chunk_messages(&read_body(&mut f, at, n)?, &mut topics),
+        None => Vec::new(),
+    };
+    let mut newest: BTreeMap<String, (u32, u64)> = BTreeMap::new();
+    for (k, &(at, n)) in chunks.iter().enumerate().rev().take(max_chunks.max(1)) {
+        let msgs = if k == 0 {
+            first.clone()
+        } else {
+            chunk_messages(&read_body(&mut f, at, n)?, &mut topics)
+        };
+        // The last record of a service in file order is its newest.
+        for &(ch, pid, seq) in msgs.iter().rev() {
+            if let Some(t) = topics.get(&ch)
+                && !newest.contains_key(t)
+            {
+                newest.insert(t.clone(), (pid, seq));
+            }
+        }
+        if !topics.is_empty() && newest.len() >= topics.len() {
+            break;
+        }
+    }
+    Ok(newest)
+}
+
+/// (channel id, producer pid, seq) of every message of one chunk record's body, in order; the
+/// channel records it holds go into `topics`. A damaged chunk yields what precedes the damage.
+fn chunk_messages(body: &[u8], topics: &mut BTreeMap<u16, String>) -> Vec<(u16, u32, u64)> {
+    let mut out = Vec::new();
+    let Ok(Record::Chunk { header, data }) = mcap::parse_record(mcap::records::op::CHUNK, body)
+    else {
+        return out;
+    };
+    let Ok(reader) = mcap::read::ChunkReader::new(header, &data) else {
+        return out;
+    };
+    for rec in reader {
+        match rec {
+            Ok(Record::Channel(c)) => {
+                topics.entry(c.id).or_insert(c.topic);
+            }
+            Ok(Record::Message { header, data }) => {
+                if let Some(h) = header_of(&data) {
+                    out.push((header.channel_id, h.producer_pid, h.seq));
+                }
+            }
+            Ok(_) => {}
+            Err(_) => break,
+        }
+    }
+    out
+}
+
 /// One segment of a run as read.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct SegmentInfo {

@@ -43,7 +43,7 @@ use shm_types::{Backend, Health, HealthReporter, Ipc, LinkEvent, Message, Role, 
 use crate::RunControl;
 use crate::logfile::{
     LogCompression, LogWriter, LoggedService, NewSegment, create_segment, existing_segments,
-    is_finished, logged_services, run_metadata_of,
+    is_finished, logged_services, newest_samples, run_metadata_of,
 };
 use crate::record_queue::{RecordMeta, RecordQueue};
 use crate::stream_stats::StreamStats;
@@ -199,6 +199,36 @@ struct TapCounters {
     dropped: u64,
     /// Failed receives (the drain stops; the next wake-up retries).
     receive_errors: u64,
+    /// The newest sample of this service the run's previous segment holds (producer pid, seq),
+    /// until the first newer sample arrived: the history received on connecting repeats it and
+    /// what came before, and those are skipped.
+    resume_after: Option<(u32, u64)>,
+    /// History samples skipped because the previous segment holds them.
+    history_duplicates: u64,
+    /// Samples of the previous segment's publisher missing between that segment's newest and
+    /// this logger's first (published before the oldest history sample: not recoverable).
+    missed_across_restart: u64,
+}
+
+impl TapCounters {
+    /// True if the sample with header `h` is new to the run (not in the previous segment);
+    /// accounts the duplicates skipped and the samples missed across the restart.
+    fn admit(&mut self, h: &shm_types::SampleHeader) -> bool {
+        let Some((pid, seq)) = self.resume_after else {
+            return true;
+        };
+        if h.producer_pid == pid {
+            if h.seq <= seq {
+                self.history_duplicates += 1;
+                return false;
+            }
+            self.missed_across_restart += h.seq - seq - 1;
+        }
+        // The first newer sample, or one of another publisher (the segment's publisher is gone,
+        // and what it sent after the segment's end cannot be known here).
+        self.resume_after = None;
+        true
+    }
 }
 
 impl<T: Message> Tap for TypedTap<T> {
@@ -214,13 +244,13 @@ impl<T: Message> Tap for TypedTap<T> {
         link
     }
     fn drain(&self, index: u16, queue: &RecordQueue, c: &mut TapCounters) -> u64 {
-        let TapCounters {
-            stats,
-            dropped,
-            receive_errors,
-        } = c;
-        crate::receive_all(&self.sub, receive_errors, |msg: &T, t_recv| {
+        let mut receive_errors = c.receive_errors;
+        let n = crate::receive_all(&self.sub, &mut receive_errors, |msg: &T, t_recv| {
             let h = msg.header();
+            if !c.admit(h) {
+                return;
+            }
+            let TapCounters { stats, dropped, .. } = &mut *c;
             stats.observe(h, t_recv);
             let meta = RecordMeta {
                 service: index,
@@ -231,13 +261,17 @@ impl<T: Message> Tap for TypedTap<T> {
             if queue.push(meta, msg.as_bytes()).is_err() {
                 *dropped += 1;
             }
-        })
+        });
+        c.receive_errors = receive_errors;
+        n
     }
 }
 
+/// Subscribes with the largest buffer and the whole history the service keeps: a logger
+/// started (or restarted) on a running pipeline also records what was published just before.
 fn tap<T: Message>(ipc: &Ipc, spec: &ServiceSpec<T>) -> Result<Box<dyn Tap>, String> {
     let sub = ipc
-        .subscriber(spec, spec.qos.max_buffer)
+        .subscriber_with_history(spec, spec.qos.max_buffer, spec.qos.history)
         .map_err(|e| e.to_string())?;
     Ok(Box::new(TypedTap { sub }))
 }
@@ -269,16 +303,47 @@ pub fn run_loop(ipc: &Ipc, cfg: &LoggerConfig, ctl: &RunControl) -> Result<Logge
         services.len(),
     ));
     // Everything that can refuse this logger (a second live logger holds `health/logger`)
-    // comes before the file is created: a refused logger touches no file.
+    // comes before the file is created, and before it subscribes to anything: a refused logger
+    // touches no file and takes no history from the publishers.
+    let mut health = HealthReporter::new(ipc, Backend::Derived).map_err(|e| e.to_string())?;
+    // The run's previous segment (a killed predecessor's): what it holds of each service's
+    // history is skipped. Read before subscribing, so the history waits in the queues meanwhile
+    // and none of it is overwritten by newer samples.
+    let previous = existing_segments(&cfg.out).into_iter().last();
+    let run_id = run_id_for(ipc, cfg, previous.as_ref().map(|(_, p)| p.as_path()));
+    let resume = previous
+        .as_ref()
+        .filter(|(_, p)| {
+            run_metadata_of(p).and_then(|m| m.get("run_id").cloned()).as_deref()
+                == Some(run_id.as_str())
+        })
+        .map(|(_, p)| match newest_samples(p, 16) {
+            Ok(m) => m,
+            Err(e) => {
+                // Not fatal: without it the history is logged twice (readers drop the repeats).
+                eprintln!("logger: cannot read {}: {e}", p.display());
+                BTreeMap::new()
+            }
+        })
+        .unwrap_or_default();
     let taps = services
         .iter()
         .map(|s| open_tap(ipc, s))
         .collect::<Result<Vec<_>, _>>()?;
-    let mut health = HealthReporter::new(ipc, Backend::Derived).map_err(|e| e.to_string())?;
     let segment = create_segment(&cfg.out).map_err(|e| e.to_string())?;
     let out = segment.path.clone();
+    // Another writer may have created a segment in between: then that one is the previous.
+    let resume = if existing_segments(&segment.path)
+        .into_iter()
+        .rfind(|(k, _)| *k < segment.index)
+        == previous
+    {
+        resume
+    } else {
+        BTreeMap::new()
+    };
     let mut run_metadata = cfg.run_metadata.clone();
-    run_metadata.extend(segment_metadata(ipc, cfg, &segment));
+    run_metadata.extend(segment_metadata(&segment, run_id));
     let sink = CountingFile::new(segment.file, shared.file_bytes.clone());
     let mut writer = LogWriter::new(
         sink,
@@ -300,6 +365,9 @@ pub fn run_loop(ipc: &Ipc, cfg: &LoggerConfig, ctl: &RunControl) -> Result<Logge
             stats: StreamStats::new(s.path, now),
             dropped: 0,
             receive_errors: 0,
+            resume_after: resume.get(s.path).copied(),
+            history_duplicates: 0,
+            missed_across_restart: 0,
         })
         .collect();
 
@@ -414,28 +482,31 @@ pub fn run_loop(ipc: &Ipc, cfg: &LoggerConfig, ctl: &RunControl) -> Result<Logge
     Ok(summary)
 }
 
-/// The segment's place in its run: `segment`, `segment_base`, `run_id`, `parent_pid` (see
-/// [`LoggerArgs::run_id`] for how a restarted logger continues its predecessor's run).
-fn segment_metadata(ipc: &Ipc, cfg: &LoggerConfig, seg: &NewSegment) -> BTreeMap<String, String> {
+/// The run this logger records (see [`LoggerArgs::run_id`]): `--run-id`, else the run of the
+/// newest existing segment `previous` if a killed logger of the same namespace and parent left
+/// it unfinished, else a new one.
+fn run_id_for(ipc: &Ipc, cfg: &LoggerConfig, previous: Option<&Path>) -> String {
     let ns = ipc.namespace().as_str();
     let parent = std::os::unix::process::parent_id().to_string();
-    let previous = existing_segments(&seg.path)
-        .into_iter()
-        .rfind(|(k, _)| *k < seg.index);
-    let inherited = previous.and_then(|(_, p)| {
-        let m = run_metadata_of(&p)?;
+    let inherited = previous.and_then(|p| {
+        let m = run_metadata_of(p)?;
         let same = m.get("namespace").map(String::as_str) == Some(ns)
             && m.get("parent_pid") == Some(&parent)
-            && !is_finished(&p).unwrap_or(true);
+            && !is_finished(p).unwrap_or(true);
         same.then(|| m.get("run_id").cloned()).flatten()
     });
-    let run_id = cfg.run_id.clone().or(inherited).unwrap_or_else(|| {
+    cfg.run_id.clone().or(inherited).unwrap_or_else(|| {
         let unix_ns = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .map(|d| d.as_nanos())
             .unwrap_or(0);
         format!("{ns}-{}-{unix_ns}", std::process::id())
-    });
+    })
+}
+
+/// The segment's place in its run: `segment`, `segment_base`, `run_id`, `parent_pid`.
+fn segment_metadata(seg: &NewSegment, run_id: String) -> BTreeMap<String, String> {
+    let parent = std::os::unix::process::parent_id().to_string();
     let base = crate::logfile::segment_of(&seg.path).0;
     BTreeMap::from([
         ("segment".to_owned(), seg.index.to_string()),
@@ -461,13 +532,21 @@ fn fill_health(
     let mut received = 0u64;
     let mut dropped = 0u64;
     let mut receive_errors = 0u64;
+    let mut duplicates = 0u64;
+    let mut missed = 0u64;
     for c in counters.iter_mut() {
         c.stats.update_rate(now);
         received += c.stats.seq.samples;
         dropped += c.dropped;
         receive_errors += c.receive_errors;
+        duplicates += c.history_duplicates;
+        missed += c.missed_across_restart;
         health.set_service(c.stats.service_stats(now));
     }
+    // A restarted logger: history samples its predecessor's segment holds (skipped), and
+    // samples neither segment holds (published before the oldest history sample).
+    health.set_counter("history_duplicates", duplicates as i64);
+    health.set_counter("missed_across_restart", missed as i64);
     let written = shared.records_written.load(Ordering::Relaxed);
     let write_errors = shared.write_errors.load(Ordering::Relaxed);
     let bytes = shared.file_bytes.load(Ordering::Relaxed);
@@ -525,6 +604,14 @@ fn summary_metadata(
         m.insert(
             format!("{}.publishers_seen", s.path),
             c.stats.seq.publishers_seen.to_string(),
+        );
+        m.insert(
+            format!("{}.history_duplicates", s.path),
+            c.history_duplicates.to_string(),
+        );
+        m.insert(
+            format!("{}.missed_across_restart", s.path),
+            c.missed_across_restart.to_string(),
         );
         overflow += c.dropped;
     }

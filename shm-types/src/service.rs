@@ -76,9 +76,10 @@ pub const STREAM_QOS: Qos = Qos {
     max_nodes: 16,
 };
 
-/// Health reports: ~2 Hz, 4 KB each.
+/// Health reports: ~2 Hz, 4 KB each. History 16 (8 s): a restarted logger receives the
+/// reports published while it was down (ordinary readers still ask for the newest one).
 pub const HEALTH_QOS: Qos = Qos {
-    history: 1,
+    history: 16,
     max_buffer: 16,
     max_borrowed: 2,
     max_publishers: 1,
@@ -111,10 +112,12 @@ impl<T> ServiceSpec<T> {
     }
 }
 
-/// A sensor stream keeping `history` samples for a restarted fusion (≥ 4 s at the rate of the
-/// simulated device and of the real one's usual setting): a warm-started fusion catches up on
-/// what it missed while down instead of predicting blind across the gap. Ordinary subscribers
-/// still ask for one sample ([`Ipc::subscriber`]); only fusion's warm start asks for it all.
+/// A stream keeping `history` samples (≥ 4 s at the rate of the simulated device and of the
+/// real one's usual setting) for a restarted process: a warm-started fusion catches up on what
+/// it missed while down instead of predicting blind across the gap, and a restarted logger
+/// receives what was published while it was down and what its killed predecessor had not
+/// flushed (it skips what the run's earlier segment holds). Ordinary subscribers still ask for
+/// one sample ([`Ipc::subscriber`]); only fusion's warm start and the logger ask for it all.
 const fn sensor_qos(history: usize) -> Qos {
     Qos {
         history,
@@ -135,11 +138,14 @@ pub const FLOW: ServiceSpec<FlowSample> = ServiceSpec::new("sensor/flow", sensor
 pub const MAG: ServiceSpec<MagSample> = ServiceSpec::new("sensor/mag", sensor_qos(512));
 /// 10 Hz (Hall edges, ≤ 26 Hz at 2 m/s): ≥ 9.8 s.
 pub const ODOM: ServiceSpec<WheelOdom> = ServiceSpec::new("sensor/odom", sensor_qos(256));
-pub const POSE: ServiceSpec<FusedPose> = ServiceSpec::new("fusion/pose", STREAM_QOS);
-pub const TRUTH: ServiceSpec<GroundTruth> = ServiceSpec::new("sim/truth", STREAM_QOS);
+/// Up to 250 Hz (one pose per flow sample): 4.1 s.
+pub const POSE: ServiceSpec<FusedPose> = ServiceSpec::new("fusion/pose", sensor_qos(1024));
+/// 250 Hz: 4.1 s.
+pub const TRUTH: ServiceSpec<GroundTruth> = ServiceSpec::new("sim/truth", sensor_qos(1024));
 /// Fusion's delayed-horizon state at 20 Hz (logged: a replay restarts each fusion generation
-/// from the state it resumed from).
-pub const FUSION_STATE: ServiceSpec<FusionState> = ServiceSpec::new("fusion/state", STREAM_QOS);
+/// from the state it resumed from): 6.4 s.
+pub const FUSION_STATE: ServiceSpec<FusionState> =
+    ServiceSpec::new("fusion/state", sensor_qos(128));
 /// The newest [`FUSION_STATE`] sample, republished by a keeper that outlives fusion (a dead
 /// publisher delivers no history in iceoryx2: the publisher hands history to new subscribers),
 /// so that a restarted fusion finds its predecessor's state.
