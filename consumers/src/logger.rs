@@ -16,8 +16,14 @@
 //! opened for writing. A logger that is refused (another live logger in the namespace) is refused
 //! before it creates anything.
 //!
-//! Subscribers use the largest buffer the QoS allows (256 samples per stream: ≥ 1 s at 250 Hz;
-//! 16 health reports: 8 s at 2 Hz).
+//! Subscribers use the largest buffer the QoS allows (≥ 1 s of every stream; 16 health reports:
+//! 8 s at 2 Hz) and request the whole history each service keeps (≥ 4 s of every stream). A
+//! logger restarted after a SIGKILL so also records what its predecessor had received but not
+//! flushed and what was published while no logger ran; what the run's previous segment already
+//! holds of that history is skipped (the newest (pid, seq) per service is read from the
+//! segment's tail before subscribing), and what the history does not reach back to is counted
+//! (`missed_across_restart`). On a stop signal the logger goes on draining while the processes
+//! that got the same signal still publish (at most [`STOP_LINGER_NS`]).
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -32,7 +38,7 @@ use core::time::Duration;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
 use shm_types::alloc::allocations;
-use shm_types::clock::{TimerFd, monotonic_ns};
+use shm_types::clock::{TimerFd, monotonic_ns, stop_requested};
 use shm_types::health::HEALTH_PERIOD_NS;
 use shm_types::latency::LatencyHistogram;
 use shm_types::msg::LatencyStats;
@@ -142,6 +148,10 @@ impl LoggerSummary {
     }
 }
 
+/// Longest time a logger stopped by a signal goes on recording the processes that got the same
+/// signal and are still publishing their last samples.
+const STOP_LINGER_NS: u64 = 1_000_000_000;
+
 /// The `agriloc logger` role.
 pub fn run(args: &LoggerArgs) -> Result<(), String> {
     let ns = args.common.namespace()?;
@@ -187,6 +197,8 @@ trait Tap {
     fn drain_events(&self) -> bool;
     /// Receives every queued sample into `queue`; returns how many.
     fn drain(&self, index: u16, queue: &RecordQueue, c: &mut TapCounters) -> u64;
+    /// Publishers registered on the service (a SIGKILLed one until its resources are freed).
+    fn publishers(&self) -> usize;
 }
 
 struct TypedTap<T: Message> {
@@ -264,6 +276,9 @@ impl<T: Message> Tap for TypedTap<T> {
         });
         c.receive_errors = receive_errors;
         n
+    }
+    fn publishers(&self) -> usize {
+        self.sub.publishers()
     }
 }
 
@@ -451,9 +466,41 @@ pub fn run_loop(ipc: &Ipc, cfg: &LoggerConfig, ctl: &RunControl) -> Result<Logge
             health.publish_now(now);
         }
     }
-    // What is already queued in shared memory still goes into the file.
-    for (i, t) in taps.iter().enumerate() {
-        t.drain(i as u16, &shared.queue, &mut counters[i]);
+    // What is already queued in shared memory still goes into the file. A signal reaches the
+    // whole process group at once (Ctrl-C, or the supervisor's death: every child gets SIGTERM),
+    // so the others may still be publishing their last samples while they stop: those go into
+    // the file too. The logger drains until no other process publishes (the supervisor's own
+    // health aside, and its own), for at most `STOP_LINGER_NS` (a SIGKILLed publisher stays
+    // registered until its resources are freed). An orderly stop by the supervisor stops the
+    // logger last, when nothing else publishes: no wait.
+    let linger_until = monotonic_ns().saturating_add(if stop_requested() {
+        STOP_LINGER_NS
+    } else {
+        0
+    });
+    let own = [
+        shm_types::service::health(Role::Logger).path,
+        shm_types::service::health(Role::Supervisor).path,
+    ];
+    loop {
+        for (i, t) in taps.iter().enumerate() {
+            t.drain_events();
+            t.drain(i as u16, &shared.queue, &mut counters[i]);
+        }
+        shared.wake_writer();
+        let others_publish = taps
+            .iter()
+            .zip(&services)
+            .any(|(t, s)| !own.contains(&s.path) && t.publishers() > 0);
+        if !others_publish || monotonic_ns() >= linger_until {
+            break;
+        }
+        // Wakes on a sample or the timer (consumed, so the wait does not spin).
+        for token in poller.wait(20) {
+            if token == token_timer {
+                timer.consume();
+            }
+        }
     }
     let summary_meta = summary_metadata(&services, &counters, &shared);
     *lock(&shared.final_summary) = Some(summary_meta);
@@ -855,5 +902,46 @@ impl Seek for CountingFile {
     fn seek(&mut self, pos: SeekFrom) -> std::io::Result<u64> {
         self.pos = self.inner.seek(pos)?;
         Ok(self.pos)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn header(pid: u32, seq: u64) -> shm_types::SampleHeader {
+        shm_types::SampleHeader {
+            seq,
+            producer_pid: pid,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn the_history_a_restarted_logger_receives_is_skipped_up_to_the_previous_segment() {
+        let mut c = TapCounters {
+            stats: StreamStats::new("sensor/flow", 0),
+            dropped: 0,
+            receive_errors: 0,
+            resume_after: Some((7, 100)),
+            history_duplicates: 0,
+            missed_across_restart: 0,
+        };
+        // History of the same publisher: what the segment holds is skipped, the rest admitted.
+        let admitted: Vec<u64> = (90..110).filter(|s| c.admit(&header(7, *s))).collect();
+        assert_eq!(admitted, (101..110).collect::<Vec<_>>());
+        assert_eq!((c.history_duplicates, c.missed_across_restart), (11, 0));
+        // Once past it, even an old number (a restarted producer) is admitted.
+        assert!(c.admit(&header(7, 3)));
+
+        // History older than the segment's end is missing: the hole is counted.
+        c.resume_after = Some((7, 100));
+        assert!(c.admit(&header(7, 105)));
+        assert_eq!(c.missed_across_restart, 4);
+        // Another publisher: nothing of it is in the segment.
+        c.resume_after = Some((7, 100));
+        assert!(c.admit(&header(8, 0)));
+        assert!(c.admit(&header(7, 50)));
+        assert_eq!((c.history_duplicates, c.missed_across_restart), (11, 4));
     }
 }
