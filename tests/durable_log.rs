@@ -1,7 +1,8 @@
 //! Durable logging with real processes: a second logger on a live log is refused before it
-//! touches the file (issue 9's repro), a logger killed with SIGKILL leaves every flushed record
-//! readable, its restart writes the next segment of the same run, and `replay`/`log` read the
-//! segments as one run.
+//! touches the file (issue 9's repro) and the first's log stays complete, a logger killed with
+//! SIGKILL leaves every flushed record readable, its restart writes the next segment of the same
+//! run with every sample published across the gap (from the services' history, none twice), and
+//! `replay`/`log` read the segments as one run.
 
 mod common;
 
@@ -75,6 +76,10 @@ fn a_second_logger_on_a_live_log_is_refused_before_touching_it_and_the_run_repla
     assert!(st.success(), "demo failed: {st}\n{err}");
     let full = read_log(&log).unwrap();
     assert!(full.records.len() > 5000, "{}", full.records.len());
+    // The refused logger took nothing from the live one: no sample is missing from any stream.
+    for s in full.service_info() {
+        assert_eq!(s.gaps, 0, "{} has sequence gaps in the log: {s:?}", s.service);
+    }
     let r = Running::spawn(&["replay", &log_s, "--check"]);
     let (st, out, err) = r.finish(Duration::from_secs(120));
     assert!(st.success(), "replay --check failed:\n{out}\n{err}");
@@ -140,8 +145,9 @@ fn a_killed_logger_leaves_every_flushed_record_and_its_restart_continues_the_run
         read_run(&seg1).unwrap().log.records.len(),
         run.log.records.len()
     );
-    // Ground truth across both: strictly increasing seq, one publisher, and the only missing
-    // samples are one contiguous stretch (the logger's down time and its unflushed chunk).
+    // Ground truth across both: every sample, once, in order. The restarted logger took the
+    // service's history (4 s): what its predecessor had not flushed and what was published
+    // while no logger ran; it skipped what segment 0 holds already.
     let seqs: Vec<u64> = run
         .log
         .samples(&TRUTH)
@@ -153,10 +159,20 @@ fn a_killed_logger_leaves_every_flushed_record_and_its_restart_continues_the_run
         seqs.windows(2).all(|w| w[1] > w[0]),
         "duplicates or reordering"
     );
-    let holes = seqs.windows(2).filter(|w| w[1] != w[0] + 1).count();
-    assert!(holes <= 1, "{holes} holes in ground truth");
+    let holes: Vec<(u64, u64)> = seqs
+        .windows(2)
+        .filter(|w| w[1] != w[0] + 1)
+        .map(|w| (w[0], w[1]))
+        .collect();
+    assert!(holes.is_empty(), "ground truth missing across the restart: {holes:?}");
     let seg0_truth = part.samples(&TRUTH).unwrap().len();
     assert!(seqs.len() > seg0_truth + 400);
+    assert_eq!(run.segments[1].duplicates, 0, "{}", run.describe());
+    let summary = read_log(&seg1).unwrap();
+    let summary = summary.metadata("agriloc.logger.summary").unwrap();
+    assert_eq!(summary["sim/truth.missed_across_restart"], "0", "{summary:?}");
+    let skipped: u64 = summary["sim/truth.history_duplicates"].parse().unwrap();
+    assert!(skipped > 0, "the history repeated nothing of segment 0? {summary:?}");
 
     // `agriloc log recover` writes a finished copy holding every readable record of segment 0.
     let rec = dir.path("recovered.mcap");

@@ -2,7 +2,9 @@
 //! role its own process, the logger on). What the supervisor side guarantees is asserted here:
 //! every injected fault is detected, a hung producer within 2 × its health period + the
 //! watchdog timeout, fusion keeps publishing valid poses through every producer kill, a killed
-//! fusion is back with a valid pose within 2.5 s, and no valid pose is misleading.
+//! fusion is back with a valid pose within 2.5 s, no valid pose is misleading, and the log holds
+//! every record seen live across every fault (a killed logger's successor takes the history it
+//! missed; a refused second logger disturbs nothing).
 
 mod common;
 
@@ -41,6 +43,7 @@ fn the_quick_fault_suite_detects_every_fault_and_no_pose_misleads() {
             assert_eq!(r["detected"], true, "{fault} not detected: {r}");
         }
         assert_eq!(r["misleading_poses"], 0, "{fault}: {r}");
+        assert_eq!(r["lost_records"], 0, "{fault}: records missing from the log: {r}");
         let outage = r["pose_outage_ms"].as_f64().unwrap();
         let recovery = r["recovery_ms"].as_f64();
         match fault {
@@ -66,6 +69,11 @@ fn the_quick_fault_suite_detects_every_fault_and_no_pose_misleads() {
         }
     }
     assert_eq!(j["totals"]["misleading_poses"], 0, "{j}");
+    assert_eq!(j["totals"]["records_missing_from_log"], 0, "{j}");
+    assert!(
+        j["totals"]["records_seen_live"].as_u64().unwrap() > 20_000,
+        "{j}"
+    );
     assert!(
         j["totals"]["valid_poses_evaluated"].as_u64().unwrap() > 5_000,
         "{j}"

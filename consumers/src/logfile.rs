@@ -1247,6 +1247,69 @@ mod tests {
     }
 
     #[test]
+    fn newest_samples_reads_the_tail_of_a_killed_loggers_segment() {
+        let dir = std::env::temp_dir().join(format!("agriloc-newest-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let services = logged_services();
+        let path = dir.join("run.mcap");
+        let mut w = LogWriter::new(
+            std::io::BufWriter::new(std::fs::File::create(&path).unwrap()),
+            LogCompression::Zstd,
+            "t",
+            &services,
+            &BTreeMap::new(),
+        )
+        .unwrap();
+        // Flow (service 1) from pid 7, then from pid 8 (a restarted producer); truth (5) in
+        // the first chunks only; 30 chunks, one flush each.
+        for k in 0..30u64 {
+            for i in 0..10 {
+                let seq = k * 10 + i;
+                let mut f = scrambled::<FlowSample>(seq);
+                f.header_mut().producer_pid = if k < 20 { 7 } else { 8 };
+                f.header_mut().seq = if k < 20 { seq } else { seq - 200 };
+                w.write(1, seq, 0, seq, f.as_bytes()).unwrap();
+                if k < 3 {
+                    let mut t = scrambled::<GroundTruth>(seq);
+                    t.header_mut().producer_pid = 9;
+                    t.header_mut().seq = seq;
+                    w.write(5, seq, 0, seq, t.as_bytes()).unwrap();
+                }
+            }
+            w.flush().unwrap();
+        }
+        // SIGKILL: a sample in the open chunk never reaches the file (the writer is not
+        // finished), and the file ends in a partly written chunk record.
+        let mut f = scrambled::<FlowSample>(999);
+        f.header_mut().producer_pid = 8;
+        f.header_mut().seq = 999;
+        w.write(1, 999, 0, 999, f.as_bytes()).unwrap();
+        std::mem::forget(w);
+        {
+            use std::io::Write as _;
+            let mut file = std::fs::OpenOptions::new().append(true).open(&path).unwrap();
+            file.write_all(&[mcap::records::op::CHUNK]).unwrap();
+            file.write_all(&1000u64.to_le_bytes()).unwrap();
+            file.write_all(&[0u8; 100]).unwrap();
+        }
+
+        let newest = newest_samples(&path, 4).unwrap();
+        assert_eq!(newest.get(FLOW.path).copied(), Some((8, 99)), "{newest:?}");
+        // Truth is only in the first chunks: beyond the 4 read from the end, not found.
+        assert_eq!(newest.get(TRUTH.path), None, "{newest:?}");
+        let all = newest_samples(&path, 64).unwrap();
+        assert_eq!(all.get(TRUTH.path).copied(), Some((9, 29)), "{all:?}");
+        assert_eq!(all.len(), 2, "{all:?}");
+
+        // Not an MCAP file: an error, no panic.
+        let junk = dir.join("junk.mcap");
+        std::fs::write(&junk, b"not mcap at all").unwrap();
+        assert!(newest_samples(&junk, 4).is_err());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
     fn utc_formatting() {
         assert_eq!(utc_rfc3339(0), "1970-01-01T00:00:00.000Z");
         // 2024-02-29T12:34:56.789Z
