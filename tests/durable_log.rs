@@ -78,7 +78,11 @@ fn a_second_logger_on_a_live_log_is_refused_before_touching_it_and_the_run_repla
     assert!(full.records.len() > 5000, "{}", full.records.len());
     // The refused logger took nothing from the live one: no sample is missing from any stream.
     for s in full.service_info() {
-        assert_eq!(s.gaps, 0, "{} has sequence gaps in the log: {s:?}", s.service);
+        assert_eq!(
+            s.gaps, 0,
+            "{} has sequence gaps in the log: {s:?}",
+            s.service
+        );
     }
     let r = Running::spawn(&["replay", &log_s, "--check"]);
     let (st, out, err) = r.finish(Duration::from_secs(120));
@@ -164,15 +168,24 @@ fn a_killed_logger_leaves_every_flushed_record_and_its_restart_continues_the_run
         .filter(|w| w[1] != w[0] + 1)
         .map(|w| (w[0], w[1]))
         .collect();
-    assert!(holes.is_empty(), "ground truth missing across the restart: {holes:?}");
+    assert!(
+        holes.is_empty(),
+        "ground truth missing across the restart: {holes:?}"
+    );
     let seg0_truth = part.samples(&TRUTH).unwrap().len();
     assert!(seqs.len() > seg0_truth + 400);
     assert_eq!(run.segments[1].duplicates, 0, "{}", run.describe());
     let summary = read_log(&seg1).unwrap();
     let summary = summary.metadata("agriloc.logger.summary").unwrap();
-    assert_eq!(summary["sim/truth.missed_across_restart"], "0", "{summary:?}");
+    assert_eq!(
+        summary["sim/truth.missed_across_restart"], "0",
+        "{summary:?}"
+    );
     let skipped: u64 = summary["sim/truth.history_duplicates"].parse().unwrap();
-    assert!(skipped > 0, "the history repeated nothing of segment 0? {summary:?}");
+    assert!(
+        skipped > 0,
+        "the history repeated nothing of segment 0? {summary:?}"
+    );
 
     // `agriloc log recover` writes a finished copy holding every readable record of segment 0.
     let rec = dir.path("recovered.mcap");

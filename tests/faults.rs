@@ -43,7 +43,10 @@ fn the_quick_fault_suite_detects_every_fault_and_no_pose_misleads() {
             assert_eq!(r["detected"], true, "{fault} not detected: {r}");
         }
         assert_eq!(r["misleading_poses"], 0, "{fault}: {r}");
-        assert_eq!(r["lost_records"], 0, "{fault}: records missing from the log: {r}");
+        assert_eq!(
+            r["lost_records"], 0,
+            "{fault}: records missing from the log: {r}"
+        );
         let outage = r["pose_outage_ms"].as_f64().unwrap();
         let recovery = r["recovery_ms"].as_f64();
         match fault {

@@ -1288,7 +1288,10 @@ mod tests {
         std::mem::forget(w);
         {
             use std::io::Write as _;
-            let mut file = std::fs::OpenOptions::new().append(true).open(&path).unwrap();
+            let mut file = std::fs::OpenOptions::new()
+                .append(true)
+                .open(&path)
+                .unwrap();
             file.write_all(&[mcap::records::op::CHUNK]).unwrap();
             file.write_all(&1000u64.to_le_bytes()).unwrap();
             file.write_all(&[0u8; 100]).unwrap();

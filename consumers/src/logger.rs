@@ -329,7 +329,9 @@ pub fn run_loop(ipc: &Ipc, cfg: &LoggerConfig, ctl: &RunControl) -> Result<Logge
     let resume = previous
         .as_ref()
         .filter(|(_, p)| {
-            run_metadata_of(p).and_then(|m| m.get("run_id").cloned()).as_deref()
+            run_metadata_of(p)
+                .and_then(|m| m.get("run_id").cloned())
+                .as_deref()
                 == Some(run_id.as_str())
         })
         .map(|(_, p)| match newest_samples(p, 16) {
@@ -473,11 +475,8 @@ pub fn run_loop(ipc: &Ipc, cfg: &LoggerConfig, ctl: &RunControl) -> Result<Logge
     // health aside, and its own), for at most `STOP_LINGER_NS` (a SIGKILLed publisher stays
     // registered until its resources are freed). An orderly stop by the supervisor stops the
     // logger last, when nothing else publishes: no wait.
-    let linger_until = monotonic_ns().saturating_add(if stop_requested() {
-        STOP_LINGER_NS
-    } else {
-        0
-    });
+    let linger_until =
+        monotonic_ns().saturating_add(if stop_requested() { STOP_LINGER_NS } else { 0 });
     let own = [
         shm_types::service::health(Role::Logger).path,
         shm_types::service::health(Role::Supervisor).path,
