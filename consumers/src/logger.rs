@@ -475,8 +475,9 @@ pub fn run_loop(ipc: &Ipc, cfg: &LoggerConfig, ctl: &RunControl) -> Result<Logge
     // health aside, and its own), for at most `STOP_LINGER_NS` (a SIGKILLed publisher stays
     // registered until its resources are freed). An orderly stop by the supervisor stops the
     // logger last, when nothing else publishes: no wait.
+    let linger_start = monotonic_ns();
     let linger_until =
-        monotonic_ns().saturating_add(if stop_requested() { STOP_LINGER_NS } else { 0 });
+        linger_start.saturating_add(if stop_requested() { STOP_LINGER_NS } else { 0 });
     let own = [
         shm_types::service::health(Role::Logger).path,
         shm_types::service::health(Role::Supervisor).path,
@@ -501,7 +502,9 @@ pub fn run_loop(ipc: &Ipc, cfg: &LoggerConfig, ctl: &RunControl) -> Result<Logge
             }
         }
     }
-    let summary_meta = summary_metadata(&services, &counters, &shared);
+    let stop_linger_ms = (monotonic_ns() - linger_start) / 1_000_000;
+    let mut summary_meta = summary_metadata(&services, &counters, &shared);
+    summary_meta.insert("stop_linger_ms".to_owned(), stop_linger_ms.to_string());
     *lock(&shared.final_summary) = Some(summary_meta);
     shared.done.store(true, Ordering::Release);
     shared.wake_writer();
@@ -511,6 +514,7 @@ pub fn run_loop(ipc: &Ipc, cfg: &LoggerConfig, ctl: &RunControl) -> Result<Logge
 
     let now = monotonic_ns();
     fill_health(&mut health, &mut counters, &shared, high_water, &out, now);
+    health.set_counter("stop_linger_ms", stop_linger_ms as i64);
     let mut summary = logger_summary(&services, &counters, &shared);
     summary.path = out.clone();
     summary.segment = segment.index;
