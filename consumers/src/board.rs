@@ -250,16 +250,6 @@ fn latency_json(l: &LatencyStats) -> Value {
     })
 }
 
-fn state_name(s: u8) -> &'static str {
-    match s {
-        Health::STATE_STARTING => "starting",
-        Health::STATE_RUNNING => "running",
-        Health::STATE_DEGRADED => "degraded",
-        Health::STATE_FINAL => "final",
-        _ => "unknown",
-    }
-}
-
 /// Whose `services` entries win when several processes report the same service.
 const SERVICE_PRIORITY: [Role; 4] = [Role::Logger, Role::Status, Role::Fusion, Role::Guidance];
 
@@ -332,7 +322,7 @@ pub fn summary_json(board: &BoardState) -> Value {
         processes.insert(
             role.name().to_owned(),
             json!({
-                "state": state_name(h.state),
+                "state": Health::state_name(h.state),
                 "final": e.is_final(),
                 "pid": h.pid,
                 "backend": Backend::from_u8(h.backend).name(),

@@ -236,13 +236,11 @@ fn fill_health(view: &mut StatusView, health: &mut HealthReporter, now: u64) {
 // Rendering
 // ---------------------------------------------------------------------------------------------
 
+/// [`Health::state_name`], with a degraded process in capitals (like `SILENT`, `LOST`).
 fn state_name(s: u8) -> &'static str {
     match s {
-        Health::STATE_STARTING => "starting",
-        Health::STATE_RUNNING => "running",
         Health::STATE_DEGRADED => "DEGRADED",
-        Health::STATE_FINAL => "exited",
-        _ => "?",
+        _ => Health::state_name(s),
     }
 }
 

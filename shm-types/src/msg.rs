@@ -18,6 +18,7 @@ use iceoryx2_bb_elementary_traits::plain_old_data_without_padding::PlainOldDataW
 use iceoryx2_bb_elementary_traits::zeroable::Zeroable;
 
 use crate::names::Source;
+use agriloc_defs::status;
 
 /// Who produced the bytes behind a sample.
 #[repr(u8)]
@@ -415,50 +416,31 @@ pub struct FusionStatus {
     pub last_reset_delta: [f64; 3],
 }
 
+/// The status bits and source states are defined once, in [`agriloc_defs::status`] (the
+/// fusion core's `flags` are the same constants); see there for what each means.
 impl FusionStatus {
-    pub const CONTRIB_GNSS_POS: u32 = 1 << 0;
-    pub const CONTRIB_GNSS_VEL: u32 = 1 << 1;
-    pub const CONTRIB_FLOW: u32 = 1 << 2;
-    pub const CONTRIB_GYRO: u32 = 1 << 3;
-    pub const CONTRIB_MAG: u32 = 1 << 4;
-    pub const CONTRIB_WHEEL: u32 = 1 << 5;
-    /// No absolute position fused within its timeout: the pose is dead-reckoned.
-    pub const MODE_DEAD_RECKONING: u32 = 1 << 8;
-    /// Heading has been observed since initialisation (a magnetometer heading fused, or a GNSS
-    /// velocity at speed), not merely initialised.
-    pub const MODE_YAW_ALIGNED: u32 = 1 << 9;
-    /// The pose is usable for guidance (initialised, covariance healthy, aiding within timeout).
-    pub const MODE_OUTPUT_VALID: u32 = 1 << 10;
-    /// This step was triggered by the 4 ms fallback timer (no flow sample).
-    pub const MODE_TIMER_TICK: u32 = 1 << 11;
-    pub const MODE_AT_REST: u32 = 1 << 12;
-    /// This fusion process resumed from its predecessor's published [`FusionState`] (a warm
-    /// start): set for the first horizon + 0.5 s of steps and until it has fused an absolute
-    /// (GNSS) position of its own.
-    pub const MODE_WARM_START: u32 = 1 << 13;
-    /// The filter vouches for the pose: its horizontal error is within `FusedPose::hpl_m`
-    /// except with probability `FusedPose::integrity_risk`. Without it, do not steer on it.
-    pub const INTEGRITY_OK: u32 = 1 << 16;
-    /// The position rests on a trusted RTK fixed run.
-    pub const INTEGRITY_RTK_TRUSTED: u32 = 1 << 17;
-    /// The position rests on degraded GNSS (float, 3-D, RTK fixed not yet trusted).
-    pub const INTEGRITY_GNSS_DEGRADED: u32 = 1 << 18;
-    /// The newest usable GNSS fix disagrees with the filter; `hpl_m` covers the separation.
-    pub const INTEGRITY_GNSS_DISAGREES: u32 = 1 << 19;
-    /// Sources disagree and none could be isolated: covariance inflated, the pose cannot be
-    /// vouched for (`INTEGRITY_OK` is never set with it).
-    pub const INTEGRITY_CONFLICT: u32 = 1 << 20;
-
-    /// Never seen.
-    pub const SOURCE_ABSENT: u8 = 0;
-    /// Fusing normally.
-    pub const SOURCE_OK: u8 = 1;
-    /// Was seen, but nothing arrived within the timeout (producer gone or silent).
-    pub const SOURCE_LOST: u8 = 2;
-    /// Arriving but rejected (gate, quality).
-    pub const SOURCE_REJECTING: u8 = 3;
-    /// Arriving, but disagreeing with the other sources: isolated, not fused.
-    pub const SOURCE_ISOLATED: u8 = 4;
+    pub const CONTRIB_GNSS_POS: u32 = status::CONTRIB_GNSS_POS;
+    pub const CONTRIB_GNSS_VEL: u32 = status::CONTRIB_GNSS_VEL;
+    pub const CONTRIB_FLOW: u32 = status::CONTRIB_FLOW;
+    pub const CONTRIB_GYRO: u32 = status::CONTRIB_GYRO;
+    pub const CONTRIB_MAG: u32 = status::CONTRIB_MAG;
+    pub const CONTRIB_WHEEL: u32 = status::CONTRIB_WHEEL;
+    pub const MODE_DEAD_RECKONING: u32 = status::MODE_DEAD_RECKONING;
+    pub const MODE_YAW_ALIGNED: u32 = status::MODE_YAW_ALIGNED;
+    pub const MODE_OUTPUT_VALID: u32 = status::MODE_OUTPUT_VALID;
+    pub const MODE_TIMER_TICK: u32 = status::MODE_TIMER_TICK;
+    pub const MODE_AT_REST: u32 = status::MODE_AT_REST;
+    pub const MODE_WARM_START: u32 = status::MODE_WARM_START;
+    pub const INTEGRITY_OK: u32 = status::INTEGRITY_OK;
+    pub const INTEGRITY_RTK_TRUSTED: u32 = status::INTEGRITY_RTK_TRUSTED;
+    pub const INTEGRITY_GNSS_DEGRADED: u32 = status::INTEGRITY_GNSS_DEGRADED;
+    pub const INTEGRITY_GNSS_DISAGREES: u32 = status::INTEGRITY_GNSS_DISAGREES;
+    pub const INTEGRITY_CONFLICT: u32 = status::INTEGRITY_CONFLICT;
+    pub const SOURCE_ABSENT: u8 = status::SOURCE_ABSENT;
+    pub const SOURCE_OK: u8 = status::SOURCE_OK;
+    pub const SOURCE_LOST: u8 = status::SOURCE_LOST;
+    pub const SOURCE_REJECTING: u8 = status::SOURCE_REJECTING;
+    pub const SOURCE_ISOLATED: u8 = status::SOURCE_ISOLATED;
 }
 
 /// The fusion filter's delayed-horizon state, published at 20 Hz on `fusion/state` (and kept
@@ -728,6 +710,18 @@ impl Health {
     pub const STATE_DEGRADED: u8 = 2;
     /// The last report before a clean exit.
     pub const STATE_FINAL: u8 = 3;
+
+    /// The name of a `STATE_*` value, the one every report uses (the run summary's `state`,
+    /// the status display): `starting`, `running`, `degraded`, `final`, else `unknown`.
+    pub fn state_name(state: u8) -> &'static str {
+        match state {
+            Self::STATE_STARTING => "starting",
+            Self::STATE_RUNNING => "running",
+            Self::STATE_DEGRADED => "degraded",
+            Self::STATE_FINAL => "final",
+            _ => "unknown",
+        }
+    }
 
     pub fn message(&self) -> &str {
         str_of(&self.message)

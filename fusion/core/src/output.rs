@@ -1,49 +1,9 @@
 //! What the core produces at each step.
 
-/// Status bit constants. Identical in value to `shm_types::FusionStatus`'s (the process loop
-/// copies the bits through, and a test there checks that they agree).
-pub mod flags {
-    pub const CONTRIB_GNSS_POS: u32 = 1 << 0;
-    pub const CONTRIB_GNSS_VEL: u32 = 1 << 1;
-    pub const CONTRIB_FLOW: u32 = 1 << 2;
-    pub const CONTRIB_GYRO: u32 = 1 << 3;
-    pub const CONTRIB_MAG: u32 = 1 << 4;
-    pub const CONTRIB_WHEEL: u32 = 1 << 5;
-    pub const MODE_DEAD_RECKONING: u32 = 1 << 8;
-    /// The heading has been observed since initialisation (a magnetometer heading fused, or
-    /// a GNSS velocity at speed), not merely guessed from the initial sample.
-    pub const MODE_YAW_ALIGNED: u32 = 1 << 9;
-    pub const MODE_OUTPUT_VALID: u32 = 1 << 10;
-    pub const MODE_TIMER_TICK: u32 = 1 << 11;
-    pub const MODE_AT_REST: u32 = 1 << 12;
-    /// Resumed from a predecessor's state ([`crate::Fusion::warm_start`]) and no absolute
-    /// position fused since.
-    pub const MODE_WARM_START: u32 = 1 << 13;
-
-    /// The filter vouches for this pose: the horizontal error is within `hpl_m` except with
-    /// probability `integrity_risk`. Set only when the output is valid and no conflict is
-    /// flagged (`INTEGRITY_CONFLICT`); a pose without it must not be steered on.
-    pub const INTEGRITY_OK: u32 = 1 << 16;
-    /// The position rests on a trusted RTK fixed run (held, consistent over its window).
-    pub const INTEGRITY_RTK_TRUSTED: u32 = 1 << 17;
-    /// The position rests on degraded GNSS (float, 3-D, or RTK fixed not yet trusted), fused
-    /// with bias-inflated noise.
-    pub const INTEGRITY_GNSS_DEGRADED: u32 = 1 << 18;
-    /// The newest usable GNSS fix disagrees with the filter beyond its own accuracy: one of
-    /// them is wrong, and the protection level covers their separation.
-    pub const INTEGRITY_GNSS_DISAGREES: u32 = 1 << 19;
-    /// Speed sources disagree and none could be isolated (set by the cross-source checks):
-    /// the speed covariance is inflated to cover the disagreement, the filter cannot vouch
-    /// for the pose, and `INTEGRITY_OK` is never set with it.
-    pub const INTEGRITY_CONFLICT: u32 = 1 << 20;
-
-    pub const SOURCE_ABSENT: u8 = 0;
-    pub const SOURCE_OK: u8 = 1;
-    pub const SOURCE_LOST: u8 = 2;
-    pub const SOURCE_REJECTING: u8 = 3;
-    /// Arriving, but disagreeing with the other sources: isolated, not fused.
-    pub const SOURCE_ISOLATED: u8 = 4;
-}
+/// The status bits (`CONTRIB_*`, `MODE_*`, `INTEGRITY_*`) and per-source states (`SOURCE_*`):
+/// defined once, in `agriloc-defs`, which the wire type `shm_types::FusionStatus` names too, so
+/// the node copies the bits through unchanged.
+pub use agriloc_defs::status as flags;
 
 /// Per-source and whole-filter status (after PX4 EKF2's control / fault / innovation status).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
