@@ -220,11 +220,13 @@ pub fn run_producer<S: SensorSource>(
     stop_at_ns: Option<u64>,
 ) -> Result<RunSummary, String> {
     let mut publisher = ipc.publisher(spec, backend).map_err(|e| e.to_string())?;
-    let mut health = HealthReporter::new(ipc, backend).map_err(|e| e.to_string())?;
-    let mut meas_to_pub = LatencyHistogram::new("meas_to_pub");
+    let mut rep = Reporting {
+        health: HealthReporter::new(ipc, backend).map_err(|e| e.to_string())?,
+        meas_to_pub: LatencyHistogram::new("meas_to_pub"),
+        errors: PollErrors::default(),
+        last_ns: 0,
+    };
     let mut sum = RunSummary::default();
-    let mut errors = PollErrors::default();
-    let mut last_health_ns = 0u64;
     source.resume_at(monotonic_ns());
     let result = loop {
         if stop_requested() {
@@ -250,7 +252,7 @@ pub fn run_producer<S: SensorSource>(
                 }
                 let now = monotonic_ns();
                 if due > now.saturating_add(FAR_AHEAD_NS) {
-                    errors.record(
+                    rep.errors.record(
                         now,
                         format!(
                             "next sample due in {:.3e} s: the source's time jumped ahead",
@@ -258,18 +260,7 @@ pub fn run_producer<S: SensorSource>(
                         ),
                     );
                 }
-                if now.saturating_sub(last_health_ns) >= HEALTH_PERIOD_NS {
-                    fill_health(
-                        health.report(),
-                        source,
-                        &sum,
-                        &meas_to_pub,
-                        &mut errors,
-                        now,
-                    );
-                    health.publish_now(now);
-                    last_health_ns = now;
-                }
+                rep.report_if_due(source, &sum, now);
                 continue;
             }
             if !sleep_until_ns(due) {
@@ -292,7 +283,8 @@ pub fn run_producer<S: SensorSource>(
             ipc_allocs += allocations() - a;
             match sent {
                 Ok(sent) => {
-                    meas_to_pub.record_between(sample.header().t_meas_ns, sent.t_pub_ns);
+                    rep.meas_to_pub
+                        .record_between(sample.header().t_meas_ns, sent.t_pub_ns);
                     sum.published += 1;
                 }
                 Err(_) => sum.publish_errors += 1,
@@ -306,34 +298,15 @@ pub fn run_producer<S: SensorSource>(
             if e.fatal {
                 break Err(e.message);
             }
-            errors.record(now, e.message);
+            rep.errors.record(now, e.message);
         }
-        // Filled first, then sent: each report carries the counters of its own time.
-        if now.saturating_sub(last_health_ns) >= HEALTH_PERIOD_NS {
-            fill_health(
-                health.report(),
-                source,
-                &sum,
-                &meas_to_pub,
-                &mut errors,
-                now,
-            );
-            health.publish_now(now);
-            last_health_ns = now;
-        }
+        rep.report_if_due(source, &sum, now);
     };
-    fill_health(
-        health.report(),
-        source,
-        &sum,
-        &meas_to_pub,
-        &mut errors,
-        monotonic_ns(),
-    );
+    rep.fill(source, &sum, monotonic_ns());
     if let Err(e) = &result {
-        health.set_message(e);
+        rep.health.set_message(e);
     }
-    health.publish_final();
+    rep.health.publish_final();
     result.map(|()| sum)
 }
 
@@ -370,6 +343,38 @@ impl PollErrors {
     fn failing(&self, now_ns: u64) -> bool {
         self.last_ns
             .is_some_and(|t| now_ns.saturating_sub(t) < RECOVERY_NS)
+    }
+}
+
+/// A producer's health reporting: the reporter, what its reports carry besides the source's
+/// own part, and when it last sent one.
+struct Reporting {
+    health: HealthReporter,
+    meas_to_pub: LatencyHistogram,
+    errors: PollErrors,
+    last_ns: u64,
+}
+
+impl Reporting {
+    /// Sends a report if one is due at `now_ns` (every [`HEALTH_PERIOD_NS`]): filled first,
+    /// then sent, so that each report carries the counters of its own time.
+    fn report_if_due<S: SensorSource>(&mut self, source: &S, sum: &RunSummary, now_ns: u64) {
+        if now_ns.saturating_sub(self.last_ns) >= HEALTH_PERIOD_NS {
+            self.fill(source, sum, now_ns);
+            self.health.publish_now(now_ns);
+            self.last_ns = now_ns;
+        }
+    }
+
+    fn fill<S: SensorSource>(&mut self, source: &S, sum: &RunSummary, now_ns: u64) {
+        fill_health(
+            self.health.report(),
+            source,
+            sum,
+            &self.meas_to_pub,
+            &mut self.errors,
+            now_ns,
+        );
     }
 }
 
