@@ -12,7 +12,9 @@
 use shm_types::clock::monotonic_ns;
 use shm_types::{GnssFix, Health};
 
-use agriloc_producer_runtime::{Due, ReplayClock, SensorSource, SimContext, SourceError};
+use agriloc_producer_runtime::{
+    Due, ReplayClock, ReplayRecords, SensorSource, SimContext, SourceError,
+};
 
 use crate::capture::{CaptureFile, ReplayFile, ReplayKind, ReplayRecord};
 use crate::decoder::GnssDecoder;
@@ -219,13 +221,6 @@ impl SimSource {
             skipped_epochs: 0,
         }
     }
-
-    pub fn receiver(&self) -> &SimReceiver {
-        &self.rx
-    }
-    pub fn decoder(&self) -> &GnssDecoder {
-        &self.decoder
-    }
 }
 
 impl SensorSource for SimSource {
@@ -290,15 +285,12 @@ const MAX_SPEED_BATCH: usize = 32;
 
 /// Plays a capture or a plain stream on the shared replay clock.
 pub struct ReplaySource {
-    records: Vec<ReplayRecord>,
+    /// Pieces whose time went backwards (an edited capture) are skipped and counted.
+    records: ReplayRecords<ReplayRecord>,
     kind: ReplayKind,
-    next: usize,
     speed: Speed,
     clock: ReplayClock,
     last_poll_ns: u64,
-    last_t_rec: Option<u64>,
-    /// Pieces whose time went backwards (an edited capture): skipped.
-    out_of_order: u64,
     truncated_lines: u64,
     bad_records: u64,
     decoder: GnssDecoder,
@@ -310,23 +302,16 @@ impl ReplaySource {
     /// measured at the live t0, delivered the receiver latency later).
     pub fn new(file: ReplayFile, clock: ReplayClock, speed: Speed, decoder: GnssDecoder) -> Self {
         Self {
-            records: file.records,
+            records: ReplayRecords::new(file.records, |r| r.t_ns),
             kind: file.kind,
-            next: 0,
             speed,
             clock,
             last_poll_ns: 0,
-            last_t_rec: None,
-            out_of_order: 0,
             truncated_lines: file.truncated_lines,
             bad_records: file.bad_records,
             decoder,
             done: false,
         }
-    }
-
-    pub fn decoder(&self) -> &GnssDecoder {
-        &self.decoder
     }
 }
 
@@ -334,10 +319,10 @@ impl SensorSource for ReplaySource {
     type Sample = GnssFix;
 
     fn next_due_ns(&self) -> Option<u64> {
-        match (self.speed, self.records.get(self.next)) {
+        match (self.speed, self.records.next_t_rec_ns()) {
             (Speed::Max, _) | (_, None) => Some(self.last_poll_ns),
-            (Speed::Real, Some(r)) => {
-                let due = self.clock.live_ns(r.t_ns);
+            (Speed::Real, Some(t_rec)) => {
+                let due = self.clock.live_ns(t_rec);
                 Some(self.decoder.deadline_ns().map_or(due, |d| d.min(due)))
             }
         }
@@ -346,33 +331,20 @@ impl SensorSource for ReplaySource {
     fn poll(&mut self, now_ns: u64, emit: &mut dyn FnMut(GnssFix)) -> Result<(), SourceError> {
         self.last_poll_ns = now_ns;
         let mut fed = 0;
-        while let Some(r) = self.records.get(self.next) {
-            let t = match self.speed {
-                Speed::Max if fed == MAX_SPEED_BATCH => break,
-                // As fast as possible; the stamps still keep the recorded spacing.
-                Speed::Max => self.clock.live_ns(r.t_ns),
-                Speed::Real => match self.clock.due(r.t_ns, now_ns) {
-                    Due::Later => break,
-                    Due::Skip => {
-                        self.next += 1;
-                        continue;
-                    }
-                    Due::Now(t) => t,
-                },
-            };
-            self.next += 1;
-            if self.last_t_rec.is_some_and(|last| r.t_ns < last) {
-                self.out_of_order += 1;
-                continue;
-            }
-            self.last_t_rec = Some(r.t_ns);
+        let (speed, clock) = (self.speed, &mut self.clock);
+        while let Some((r, t)) = self.records.next_due(|t_rec| match speed {
+            Speed::Max if fed == MAX_SPEED_BATCH => Due::Later,
+            // As fast as possible; the stamps still keep the recorded spacing.
+            Speed::Max => Due::Now(clock.live_ns(t_rec)),
+            Speed::Real => clock.due(t_rec, now_ns),
+        }) {
             self.decoder.poll(t, &mut emit_fix(emit));
             self.decoder
                 .feed(t, &r.bytes, &mut emit_fix(emit), &mut |_| {});
             fed += 1;
         }
         self.clock.polled();
-        if self.next >= self.records.len() && !self.done {
+        if self.records.finished() && !self.done {
             self.decoder.flush(&mut emit_fix(emit));
             self.done = true;
         } else if self.speed == Speed::Real {
@@ -384,12 +356,15 @@ impl SensorSource for ReplaySource {
     fn report(&self, h: &mut Health) {
         self.decoder.report(h);
         h.set_counter("replay_pieces", self.records.len() as i64);
-        h.set_counter("replay_played", self.next as i64);
+        h.set_counter(
+            "replay_played",
+            (self.records.len() - self.records.remaining()) as i64,
+        );
         h.set_counter(
             "replay_is_capture",
             (self.kind == ReplayKind::Capture) as i64,
         );
-        h.set_counter("replay_out_of_order", self.out_of_order as i64);
+        h.set_counter("replay_out_of_order", self.records.out_of_order() as i64);
         h.set_counter("replay_bad_records", self.bad_records as i64);
         h.set_counter("replay_truncated_lines", self.truncated_lines as i64);
         self.clock.report(h);

@@ -4,7 +4,9 @@
 
 use agriloc_producer_runtime::capture::CaptureWriter;
 use agriloc_producer_runtime::producer::stamped;
-use agriloc_producer_runtime::{Due, ReplayClock, SensorSource, SourceError, VirtualClock};
+use agriloc_producer_runtime::{
+    ReplayClock, ReplayRecords, SensorSource, SourceError, VirtualClock,
+};
 use embedded_hal::i2c::I2c;
 use shm_types::{Health, MagSample};
 
@@ -271,13 +273,11 @@ impl SensorSource for VirtualSimSource {
 /// Plays a capture through the decoder on the shared replay clock (the recording's t0 at the
 /// pipeline's), keeping the recorded spacing.
 pub struct ReplayMagSource {
-    records: Vec<MagRecord>,
-    next: usize,
+    records: ReplayRecords<MagRecord>,
     clock: ReplayClock,
     decoder: MagDecoder,
     counters: MagCounters,
     truncated_lines: u64,
-    last_t_rec: Option<u64>,
     status: String,
 }
 
@@ -289,13 +289,11 @@ impl ReplayMagSource {
         };
         Self {
             status: format!("replay {file}: {} reads", capture.records.len()),
-            records: capture.records,
-            next: 0,
+            records: ReplayRecords::new(capture.records, |r| r.t_ns),
             clock,
             decoder,
             counters,
             truncated_lines: capture.truncated_lines,
-            last_t_rec: None,
         }
     }
 
@@ -310,29 +308,14 @@ impl SensorSource for ReplayMagSource {
     fn next_due_ns(&self) -> Option<u64> {
         Some(
             self.records
-                .get(self.next)
-                .map_or(u64::MAX, |r| self.clock.live_ns(r.t_ns)),
+                .next_t_rec_ns()
+                .map_or(u64::MAX, |t| self.clock.live_ns(t)),
         )
     }
 
     fn poll(&mut self, now_ns: u64, emit: &mut dyn FnMut(MagSample)) -> Result<(), SourceError> {
-        while let Some(r) = self.records.get(self.next) {
-            let t = match self.clock.due(r.t_ns, now_ns) {
-                Due::Later => break,
-                Due::Skip => {
-                    self.next += 1;
-                    continue;
-                }
-                Due::Now(t) => t,
-            };
-            self.next += 1;
-            // A capture whose time goes backwards (edited, concatenated) must not make
-            // t_meas go backwards downstream: skip and count.
-            if self.last_t_rec.is_some_and(|last| r.t_ns < last) {
-                self.counters.out_of_order += 1;
-                continue;
-            }
-            self.last_t_rec = Some(r.t_ns);
+        let clock = &mut self.clock;
+        while let Some((r, t)) = self.records.next_due(|t_rec| clock.due(t_rec, now_ns)) {
             self.counters.reads += 1;
             match self.decoder.decode(&r.bytes) {
                 Ok(d) => {
@@ -345,13 +328,15 @@ impl SensorSource for ReplayMagSource {
                 Err(_) => self.counters.decode_errors += 1,
             }
         }
+        // A capture whose time goes backwards (edited, concatenated): skipped and counted.
+        self.counters.out_of_order = self.records.out_of_order();
         self.clock.polled();
         Ok(())
     }
 
     fn report(&self, health: &mut Health) {
         report_counters(&self.counters, health);
-        health.set_counter("replay_remaining", (self.records.len() - self.next) as i64);
+        health.set_counter("replay_remaining", self.records.remaining() as i64);
         health.set_counter("replay_truncated_lines", self.truncated_lines as i64);
         self.clock.report(health);
         if health.message().is_empty() {
@@ -360,6 +345,6 @@ impl SensorSource for ReplayMagSource {
     }
 
     fn finished(&self) -> bool {
-        self.next >= self.records.len()
+        self.records.finished()
     }
 }

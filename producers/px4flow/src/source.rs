@@ -14,7 +14,7 @@ use agriloc_producer_runtime::capture::{
     CaptureError, CaptureEvent, CaptureHeader, CaptureSensor, CaptureWriter, read_capture,
 };
 use agriloc_producer_runtime::replay_clock::live_t0_ns;
-use agriloc_producer_runtime::{Due, ReplayClock, SourceError};
+use agriloc_producer_runtime::{ReplayClock, ReplayRecords, SourceError};
 use shm_types::{Backend, FlowSample, Health};
 
 use crate::driver::Px4Flow;
@@ -163,17 +163,12 @@ impl<I2C: I2c> FrameInput for I2cInput<I2C> {
 
 /// Frames played back from an `agriloc-capture v1` file, on the shared replay clock.
 pub struct ReplayInput {
-    records: Vec<(u64, RawFrame)>,
-    next: usize,
+    records: ReplayRecords<(u64, RawFrame)>,
     clock: ReplayClock,
     /// Lines that were not a 28-byte integral frame (skipped).
     pub bad_records: u64,
     /// A last line cut off by power loss (skipped).
     pub truncated_lines: u64,
-    /// Lines whose time went backwards (an edited or concatenated capture): skipped, so that
-    /// `t_meas` never goes backwards downstream.
-    pub out_of_order: u64,
-    last_t_rec: Option<u64>,
 }
 
 impl ReplayInput {
@@ -212,26 +207,29 @@ impl ReplayInput {
         bad_records: u64,
     ) -> Self {
         Self {
-            records,
-            next: 0,
+            records: ReplayRecords::new(records, |r| r.0),
             clock,
             bad_records,
             truncated_lines: 0,
-            out_of_order: 0,
-            last_t_rec: None,
         }
     }
 
     pub fn clock(&self) -> &ReplayClock {
         &self.clock
     }
+
+    /// Lines whose time went backwards (an edited or concatenated capture): skipped, so that
+    /// `t_meas` never goes backwards downstream.
+    pub fn out_of_order(&self) -> u64 {
+        self.records.out_of_order()
+    }
 }
 
 impl FrameInput for ReplayInput {
     fn next_due_ns(&self) -> u64 {
         self.records
-            .get(self.next)
-            .map_or(u64::MAX, |r| self.clock.live_ns(r.0))
+            .next_t_rec_ns()
+            .map_or(u64::MAX, |t| self.clock.live_ns(t))
     }
 
     fn read(
@@ -239,40 +237,24 @@ impl FrameInput for ReplayInput {
         now_ns: u64,
         frame: &mut dyn FnMut(u64, &RawFrame),
     ) -> Result<(), SourceError> {
-        while let Some(&(t_rec, raw)) = self.records.get(self.next) {
-            let t = match self.clock.due(t_rec, now_ns) {
-                Due::Later => break,
-                Due::Skip => {
-                    self.next += 1;
-                    continue;
-                }
-                Due::Now(t) => t,
-            };
-            self.next += 1;
-            if self.last_t_rec.is_some_and(|last| t_rec < last) {
-                self.out_of_order += 1;
-                continue;
-            }
-            self.last_t_rec = Some(t_rec);
-            frame(t, &raw);
+        let clock = &mut self.clock;
+        while let Some(((_, raw), t)) = self.records.next_due(|t_rec| clock.due(t_rec, now_ns)) {
+            frame(t, raw);
         }
         self.clock.polled();
         Ok(())
     }
 
     fn report(&self, health: &mut Health) {
-        health.set_counter(
-            "replay_frames_left",
-            (self.records.len() - self.next) as i64,
-        );
+        health.set_counter("replay_frames_left", self.records.remaining() as i64);
         health.set_counter("replay_bad_records", self.bad_records as i64);
         health.set_counter("replay_truncated_lines", self.truncated_lines as i64);
-        health.set_counter("replay_out_of_order", self.out_of_order as i64);
+        health.set_counter("replay_out_of_order", self.out_of_order() as i64);
         self.clock.report(health);
     }
 
     fn finished(&self) -> bool {
-        self.next >= self.records.len()
+        self.records.finished()
     }
 }
 
@@ -521,7 +503,7 @@ mod tests {
             .unwrap();
         assert_eq!(out.len(), 3);
         assert!(out.windows(2).all(|w| w[1] > w[0]), "{out:?}");
-        assert_eq!(src.input().out_of_order, 1);
+        assert_eq!(src.input().out_of_order(), 1);
         let mut h = Health::zeroed();
         src.report(&mut h);
         assert_eq!(h.counter("replay_out_of_order"), Some(1));

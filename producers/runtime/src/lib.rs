@@ -25,6 +25,6 @@ pub mod source;
 pub mod truth;
 
 pub use producer::{ProducerArgs, RunSummary, run_producer};
-pub use replay_clock::{Due, ReplayClock};
+pub use replay_clock::{Due, ReplayClock, ReplayRecords};
 pub use sim::{SimContext, VirtualClock};
 pub use source::{SensorSource, SourceError};

@@ -143,6 +143,85 @@ impl ReplayClock {
     }
 }
 
+/// A replay's records, in recorded order, and its place in them: what every replay backend
+/// walks through on its [`ReplayClock`]. A record whose recorded time goes backwards (an
+/// edited or concatenated capture) is passed over and counted: it must not make `t_meas` go
+/// backwards downstream.
+#[derive(Debug, Clone)]
+pub struct ReplayRecords<R> {
+    records: Vec<R>,
+    /// The recorded time of a record.
+    t_rec_ns: fn(&R) -> u64,
+    next: usize,
+    last_t_rec_ns: Option<u64>,
+    out_of_order: u64,
+}
+
+impl<R> ReplayRecords<R> {
+    pub fn new(records: Vec<R>, t_rec_ns: fn(&R) -> u64) -> Self {
+        Self {
+            records,
+            t_rec_ns,
+            next: 0,
+            last_t_rec_ns: None,
+            out_of_order: 0,
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.records.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.records.is_empty()
+    }
+
+    /// Records not yet played (nor passed over).
+    pub fn remaining(&self) -> usize {
+        self.records.len() - self.next
+    }
+
+    /// Every record has been played or passed over.
+    pub fn finished(&self) -> bool {
+        self.next >= self.records.len()
+    }
+
+    /// Records passed over because their recorded time went backwards.
+    pub fn out_of_order(&self) -> u64 {
+        self.out_of_order
+    }
+
+    /// The recorded time of the next record, `None` when none is left.
+    pub fn next_t_rec_ns(&self) -> Option<u64> {
+        self.records.get(self.next).map(self.t_rec_ns)
+    }
+
+    /// The next record to play and its live time: `due` decides from the recorded time (for a
+    /// real-time replay, [`ReplayClock::due`]). Records it skips and records out of order are
+    /// passed over; `None` when the next record is not due yet ([`Due::Later`]) or none is left.
+    pub fn next_due(&mut self, mut due: impl FnMut(u64) -> Due) -> Option<(&R, u64)> {
+        while let Some(r) = self.records.get(self.next) {
+            let t_rec = (self.t_rec_ns)(r);
+            let t = match due(t_rec) {
+                Due::Later => return None,
+                Due::Skip => {
+                    self.next += 1;
+                    continue;
+                }
+                Due::Now(t) => t,
+            };
+            self.next += 1;
+            if self.last_t_rec_ns.is_some_and(|last| t_rec < last) {
+                self.out_of_order += 1;
+                continue;
+            }
+            self.last_t_rec_ns = Some(t_rec);
+            return Some((r, t));
+        }
+        None
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -168,6 +247,32 @@ mod tests {
         assert_eq!(c.live_ns(5), 0);
         let c = ReplayClock::new(0, false, u64::MAX - 1, true);
         assert_eq!(c.live_ns(u64::MAX), u64::MAX);
+    }
+
+    #[test]
+    fn records_out_of_order_and_skipped_ones_are_passed_over() {
+        let mut clock = ReplayClock::new(0, true, 1000 * MS, true);
+        let mut r = ReplayRecords::new(vec![0, 500 * MS, 400 * MS, 600 * MS, 900 * MS], |t| *t);
+        assert_eq!(r.len(), 5);
+        // Polled 1.6 s in: the first record is skipped (joined late), 400 ms is out of order,
+        // 900 ms is not due yet.
+        let now = 1600 * MS;
+        let mut played = Vec::new();
+        while let Some((&t_rec, t)) = r.next_due(|t_rec| clock.due(t_rec, now)) {
+            played.push((t_rec, t));
+        }
+        clock.polled();
+        assert_eq!(played, [(500 * MS, 1500 * MS), (600 * MS, 1600 * MS)]);
+        assert_eq!(r.out_of_order(), 1);
+        assert_eq!(clock.skipped_before_start(), 1);
+        assert_eq!(r.next_t_rec_ns(), Some(900 * MS));
+        assert_eq!((r.remaining(), r.finished()), (1, false));
+        assert_eq!(
+            r.next_due(|t_rec| clock.due(t_rec, 2000 * MS)),
+            Some((&(900 * MS), 1900 * MS))
+        );
+        assert!(r.finished());
+        assert_eq!(r.next_due(|_| Due::Now(0)), None);
     }
 
     #[test]
