@@ -117,6 +117,24 @@ fn up(args: &[&str], timeout_s: u64) -> serde_json::Value {
     last_json(&out)
 }
 
+/// `agriloc up --replay REC --log LOG --json --quiet` in a namespace of its own: the run summary.
+fn replay_recording(rec: &Path, log: &Path, ns: &str) -> serde_json::Value {
+    up(
+        &[
+            "up",
+            "--replay",
+            rec.to_str().unwrap(),
+            "--log",
+            log.to_str().unwrap(),
+            "--json",
+            "--quiet",
+            "--ns",
+            &unique_ns(ns),
+        ],
+        180,
+    )
+}
+
 #[test]
 fn a_multi_sensor_recording_replays_with_its_recorded_inter_sensor_timing() {
     let _g = heavy();
@@ -290,20 +308,7 @@ fn a_field_day_records_and_replays_in_one_command_to_identical_poses() {
 
     // The replay: one command, every sensor from the recording.
     let play_log = dir.path("play.mcap");
-    let j = up(
-        &[
-            "up",
-            "--replay",
-            rec.to_str().unwrap(),
-            "--log",
-            play_log.to_str().unwrap(),
-            "--json",
-            "--quiet",
-            "--ns",
-            &unique_ns("dayplay"),
-        ],
-        180,
-    );
+    let j = replay_recording(&rec, &play_log, "dayplay");
     for s in ["gnss", "flow", "mag", "odom"] {
         assert_eq!(j["processes"][s]["backend"], "replay", "{s}: {j}");
     }
@@ -427,20 +432,7 @@ fn a_producer_restarted_while_recording_keeps_its_first_capture_and_the_replay_p
 
     // The replay plays both segments: more flow samples than the first one holds frames.
     let play_log = dir.path("play.mcap");
-    let j = up(
-        &[
-            "up",
-            "--replay",
-            rec.to_str().unwrap(),
-            "--log",
-            play_log.to_str().unwrap(),
-            "--json",
-            "--quiet",
-            "--ns",
-            &unique_ns("recrestart-play"),
-        ],
-        180,
-    );
+    let j = replay_recording(&rec, &play_log, "recrestart-play");
     assert_eq!(j["processes"]["flow"]["backend"], "replay", "{j}");
     let played = read_log(&play_log).unwrap().samples(&FLOW).unwrap().len();
     let frames = both.records.len();
