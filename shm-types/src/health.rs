@@ -56,9 +56,6 @@ impl HealthReporter {
     pub fn set_state(&mut self, state: u8) {
         self.report.state = state;
     }
-    pub fn set_backend(&mut self, backend: Backend) {
-        self.report.backend = backend as u8;
-    }
     pub fn set_counter(&mut self, name: &str, value: i64) {
         self.report.set_counter(name, value);
     }

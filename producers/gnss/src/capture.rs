@@ -66,7 +66,8 @@ impl CaptureFile {
     }
 
     /// The file written (a later segment of the path asked for when that existed).
-    pub fn path(&self) -> &str {
+    #[cfg(test)]
+    fn path(&self) -> &str {
         &self.path
     }
 
@@ -93,12 +94,6 @@ impl CaptureFile {
                 .map_err(|e| format!("capture {}: {e}", self.path))?;
         }
         Ok(())
-    }
-
-    pub fn flush(&mut self) -> Result<(), String> {
-        self.out
-            .flush()
-            .map_err(|e| format!("capture {}: {e}", self.path))
     }
 }
 

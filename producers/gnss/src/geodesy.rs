@@ -157,11 +157,6 @@ pub fn ned_to_enu(ned: [f64; 3]) -> [f64; 3] {
     [ned[1], ned[0], -ned[2]]
 }
 
-/// ENU → NED.
-pub fn enu_to_ned(enu: [f64; 3]) -> [f64; 3] {
-    [enu[1], enu[0], -enu[2]]
-}
-
 /// How the local frame's origin is chosen.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum OriginMode {
@@ -358,7 +353,8 @@ mod tests {
         let base = Geodetic::new(48.4, 11.7, 500.0);
         let bf = LocalFrame::new(base);
         let rover = bf.enu_to_geodetic([12.0, 34.0, 0.5]);
-        let ned = enu_to_ned([12.0, 34.0, 0.5]);
+        // The same offset as the receiver reports it: north, east, down.
+        let ned = [34.0, 12.0, -0.5];
         let mut r = EnuResolver::new(OriginMode::Base { base: None });
         assert_eq!(r.resolve(Some(rover), None), None, "no base known yet");
         let (enu, code) = r.resolve(Some(rover), Some((ned, 2))).unwrap();

@@ -19,7 +19,7 @@
 //! * [`source`] — the hw / sim / replay `SensorSource`s;
 //! * [`cli`] — `agriloc gnss decode|configure`.
 
-pub mod capture;
+pub(crate) mod capture;
 pub mod cli;
 pub mod configure;
 pub mod decoder;
@@ -32,7 +32,7 @@ pub mod paced;
 pub mod rtcm3;
 pub mod serial;
 pub mod sim;
-pub mod source;
+pub(crate) mod source;
 
 use std::path::PathBuf;
 use std::time::Duration;
@@ -312,7 +312,7 @@ pub fn sim_source(
 /// at `pipeline_t0_ns` (standalone: shortly after the parse); a plain stream has no host times,
 /// so its first epoch is taken as measured at that t0 and every epoch is delivered the receiver
 /// latency after its iTOW. The base position comes from the capture header unless set.
-pub fn replay_source(
+pub(crate) fn replay_source(
     settings: &GnssSettings,
     pipeline_t0_ns: Option<u64>,
 ) -> Result<ReplaySource, String> {

@@ -335,7 +335,9 @@ impl NavSvin {
         p[37] = u8::from(self.active);
         p
     }
-    pub fn mean_ecef_m(&self) -> [f64; 3] {
+    /// The survey-in mean (m, ECEF); only the simulator's test reads it back.
+    #[cfg(test)]
+    pub(crate) fn mean_ecef_m(&self) -> [f64; 3] {
         [0, 1, 2].map(|i| {
             (self.mean_ecef_cm[i] as i64 * 100 + self.mean_ecef_hp_01mm[i] as i64) as f64 * 1e-4
         })

@@ -138,13 +138,6 @@ impl SimReceiver {
         self.k
     }
 
-    /// The true antenna position (ENU in the datum frame) at a CLOCK_MONOTONIC time.
-    pub fn antenna_truth_enu(&self, t_ns: u64) -> [f64; 3] {
-        let s = self.ctx.truth_at_ns(t_ns);
-        let p = s.point_enu(self.model.lever_arm_m);
-        [p[0], p[1], 0.0]
-    }
-
     /// Appends the bytes of the next epoch to `out`; returns (availability time, RTK state).
     pub fn produce(&mut self, out: &mut Vec<u8>) -> (u64, RtkState) {
         let k = self.k;
