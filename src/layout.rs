@@ -420,7 +420,10 @@ mod tests {
             "assert ctypes.sizeof(FusedPose) == {}",
             size_of::<shm_types::FusedPose>()
         )));
-        assert!(py.contains("\"subscriber_max_buffer_size\": 256"));
+        assert!(py.contains(&format!(
+            "\"subscriber_max_buffer_size\": {}",
+            shm_types::service::POSE.qos.max_buffer
+        )));
         assert!(py.contains(&format!(
             "MODE_OUTPUT_VALID = {}",
             FusionStatus::MODE_OUTPUT_VALID
