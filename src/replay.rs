@@ -1,10 +1,11 @@
 //! `agriloc replay LOG [--check]`: runs the fusion core again on the inputs of a logged run (all
 //! its segments) and compares every pose with the one the live process published, bit for bit.
 //!
-//! Every pose carries its input watermark: per sensor, the newest measurement time the live
-//! process had received when it computed the pose. The replay pushes, before each logged pose,
-//! exactly the logged samples up to those watermarks, and steps at the pose's time with the same
-//! trigger, so it gives the core the same inputs the live step had. A sample the logger missed
+//! Every pose carries, per sensor, how many samples the live process had taken from each stream
+//! when it computed the pose (`inputs_received`). The replay pushes, before each logged pose,
+//! the next logged samples in log order up to those counts, and steps at the pose's time with
+//! the same trigger, so it gives the core the same inputs the live step had — also when a
+//! stream is not sorted by time (a bad sample stamped 1e18 ns ahead or 10 s back). A sample the logger missed
 //! would show as a difference; the pose's `late` counters show inputs that reached the live
 //! process after the horizon had passed them.
 //!
@@ -99,7 +100,7 @@ pub struct ReplayReport {
 /// trigger's receive time (which are stamps of the live run, not outputs of the filter).
 fn differences(live: &FusedPose, replayed: &FusedPose) -> Option<String> {
     let f = |a: f64, b: f64| a.to_bits() == b.to_bits();
-    let checks: [(&str, bool); 14] = [
+    let checks: [(&str, bool); 15] = [
         (
             "t_meas_ns",
             live.header.t_meas_ns == replayed.header.t_meas_ns,
@@ -128,6 +129,10 @@ fn differences(live: &FusedPose, replayed: &FusedPose) -> Option<String> {
         (
             "integrity_risk",
             f(live.integrity_risk, replayed.integrity_risk),
+        ),
+        (
+            "inputs_received (the log lacks samples the live step had)",
+            live.inputs_received == replayed.inputs_received,
         ),
     ];
     let bad: Vec<&str> = checks
@@ -273,24 +278,29 @@ fn replay_generation(
         warm_from_pid: warm.and(g.start_record).map(|s| s.origin_pid),
         ..Default::default()
     };
-    // Each stream from the first sample this process received (all of it if unknown).
+    // Each stream from the first sample this process received (all of it if unknown). That
+    // sample is found by its exact time: a stream need not be sorted by time (a sample stamped
+    // 1e18 ns ahead, a replayed capture), so "the first at or after" could be an earlier one.
     let first = g.last_state.map(|s| s.first_input_ns).unwrap_or([0; 4]);
     let mut cursor: [usize; 4] = [0; 4];
     for (i, c) in cursor.iter_mut().enumerate() {
         if first[i] > 0 {
-            *c = streams[i]
+            let stream = &streams[i];
+            *c = stream
                 .iter()
-                .position(|s| s.t_meas() >= first[i])
-                .unwrap_or(streams[i].len());
+                .position(|s| s.t_meas().max(1) == first[i])
+                .or_else(|| stream.iter().position(|s| s.t_meas() >= first[i]))
+                .unwrap_or(stream.len());
         }
     }
     for (k, live) in g.poses.iter().enumerate() {
-        // Push what the live step had received: per sensor, up to the pose's input watermark.
+        // Push what the live step had taken: per sensor, the next samples in log order until
+        // as many were taken as the pose says (`inputs_received`; the counts wrap at 2³²).
         for (i, stream) in streams.iter().enumerate() {
-            while let Some(s) = stream.get(cursor[i]) {
-                if s.t_meas() > live.watermark_ns[i] {
+            while live.inputs_received[i].wrapping_sub(runner.inputs_received()[i]) as i32 > 0 {
+                let Some(s) = stream.get(cursor[i]) else {
                     break;
-                }
+                };
                 s.push(&mut runner);
                 cursor[i] += 1;
             }

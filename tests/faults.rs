@@ -78,6 +78,13 @@ fn the_quick_fault_suite_detects_every_fault_and_no_pose_misleads() {
     }
     assert_eq!(j["totals"]["misleading_poses"], 0, "{j}");
     assert_eq!(j["totals"]["records_missing_from_log"], 0, "{j}");
+    // Every fusion generation (cold, warm after the fusion kill, the new supervisor's) replays
+    // bit for bit, bad samples stamped 1e18 ns ahead and 10 s back included.
+    assert_eq!(j["totals"]["replay_verdict"], "bit-identical", "{j}");
+    assert_eq!(
+        j["totals"]["replay_identical"], j["totals"]["replay_poses"],
+        "{j}"
+    );
     assert!(
         j["totals"]["records_seen_live"].as_u64().unwrap() > 20_000,
         "{j}"

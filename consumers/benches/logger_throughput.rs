@@ -137,7 +137,7 @@ fn main() {
     let pose = sample_bytes(4, 1);
     let health = sample_bytes(6, 1);
     let n = 2_000_000u64;
-    for (what, bytes) in [("pose 464 B", &pose), ("health 4216 B", &health)] {
+    for (what, bytes) in [("pose 480 B", &pose), ("health 4216 B", &health)] {
         let t0 = Instant::now();
         for k in 0..n {
             let meta = RecordMeta {

@@ -173,7 +173,7 @@ pub fn message_layout(type_name: &str) -> Option<Layout> {
             heading_rad: f64, speed_mps: f64, yaw_rate_rps: f64, cov: f64[25],
             t_horizon_ns: u64, t_trigger_meas_ns: u64, t_trigger_recv_ns: u64,
             watermark_ns: u64[4], t_last_abs_fix_ns: u64, status: FusionStatus, hpl_m: f64,
-            integrity_risk: f64),
+            integrity_risk: f64, inputs_received: u32[4]),
         FusionState::TYPE_NAME => layout!(FusionState; header: SampleHeader, x: f64[9],
             p: f64[81], t_consumed_ns: u64, t_last_abs_fix_ns: u64, first_input_ns: u64[4],
             config_hash: u64, generation: u32, flags: u32, origin_pid: u32,

@@ -9,7 +9,7 @@
 //!   types are padding-free, so every byte is defined), in the writer's byte order (recorded in the
 //!   `agriloc.run` metadata as `endianness`; little-endian on x86-64 and aarch64). Decode with
 //!   [`shm_types::Message::from_bytes`] or [`LogRecord::decode`].
-//! * Schema: name = the pinned, versioned type name (`agriloc::FusedPose/v2`), encoding
+//! * Schema: name = the pinned, versioned type name (`agriloc::FusedPose/v3`), encoding
 //!   [`SCHEMA_ENCODING`] (`agriloc-layout-json`), data = the type's byte layout as JSON: every
 //!   field's name, offset, element type and count, and the nested structs' layouts
 //!   ([`crate::layout`]), enough to decode a log without agriloc (e.g. as a numpy structured
@@ -303,7 +303,7 @@ impl LogRecord {
 }
 
 /// A logged sample, typed by its service.
-// By value: a replay handles one at a time, and boxing the 464-byte pose would allocate per pose.
+// By value: a replay handles one at a time, and boxing the 480-byte pose would allocate per pose.
 #[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, PartialEq)]
 pub enum LoggedSample {
@@ -1104,12 +1104,12 @@ mod tests {
                 .unwrap();
             assert_eq!(pose_ch.message_encoding, MESSAGE_ENCODING);
             assert_eq!(pose_ch.metadata["service"], "t-ns/fusion/pose");
-            assert_eq!(pose_ch.metadata["size_bytes"], "464");
-            assert_eq!(&*pose_ch.type_name, "agriloc::FusedPose/v2");
+            assert_eq!(pose_ch.metadata["size_bytes"], "480");
+            assert_eq!(&*pose_ch.type_name, "agriloc::FusedPose/v3");
             assert_eq!(pose_ch.schema_encoding, SCHEMA_ENCODING);
             let layout: serde_json::Value = serde_json::from_slice(&pose_ch.schema).unwrap();
-            assert_eq!(layout["size"], 464);
-            assert_eq!(layout["type_name"], "agriloc::FusedPose/v2");
+            assert_eq!(layout["size"], 480);
+            assert_eq!(layout["type_name"], "agriloc::FusedPose/v3");
         }
     }
 

@@ -5,7 +5,7 @@
 //! the fusion core names it `agriloc_fusion::flags`, the wire types
 //! `shm_types::FusionStatus::*`, and both are these constants.
 //!
-//! The values are wire values (they are in every `agriloc::FusedPose/v2` in shared memory and
+//! The values are wire values (they are in every `agriloc::FusedPose/v3` in shared memory and
 //! in every log): never renumber one; a new bit takes a free one.
 
 #![no_std]

@@ -1,6 +1,6 @@
 # The dora-rs peer of `agriloc bench latency`'s chain baseline (written by --peers,
 # which fills in the binary, the cycle count and the result directory).
-# source: 128 B (FlowSample) at 250 Hz -> relay: 464 B (FusedPose) per input -> sink
+# source: 128 B (FlowSample) at 250 Hz -> relay: 480 B (FusedPose) per input -> sink
 nodes:
   - id: source
     path: target/release/agriloc-dora-peer
@@ -9,7 +9,7 @@ nodes:
       - flow
   - id: relay
     path: target/release/agriloc-dora-peer
-    args: relay --bytes 464 --out out
+    args: relay --bytes 480 --out out
     inputs:
       flow: source/flow
     outputs:

@@ -512,11 +512,12 @@ impl FusionState {
     pub const LAYOUT_VERSION: u32 = 1;
 }
 
-/// The fused pose, 464 bytes. Guidance reads it in place in shared memory.
+/// The fused pose, 480 bytes. Guidance reads it in place in shared memory.
 /// v2: `hpl_m` and `integrity_risk` appended (the `INTEGRITY_*` flags are in `status.flags`).
+/// v3: `inputs_received` appended (what the step had, by count: the replay's schedule).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Zeroable, PlainOldDataWithoutPadding)]
-#[type_name("agriloc::FusedPose/v2")]
+#[type_name("agriloc::FusedPose/v3")]
 pub struct FusedPose {
     /// `t_meas_ns` = the time the pose refers to (t_k, the trigger time).
     pub header: SampleHeader,
@@ -536,8 +537,8 @@ pub struct FusedPose {
     /// When fusion received that trigger sample.
     pub t_trigger_recv_ns: u64,
     /// Input watermark: newest measurement time *received* per sensor (gnss, flow, mag, odom)
-    /// when this step ran. Everything at or before `t_horizon_ns` was fused; the watermark tells
-    /// exactly which inputs the step had, so a replay reproduces it bit for bit.
+    /// when this step ran. Everything at or before `t_horizon_ns` was fused; the watermark
+    /// says how fresh the inputs were (`inputs_received` says which they were).
     pub watermark_ns: [u64; 4],
     /// Time of the last fused absolute (GNSS) position, 0 if none yet.
     pub t_last_abs_fix_ns: u64,
@@ -548,8 +549,14 @@ pub struct FusedPose {
     pub hpl_m: f64,
     /// The per-pose probability `hpl_m` is stated for (e.g. 1e-4).
     pub integrity_risk: f64,
+    /// Per sensor (gnss, flow, mag, odom): samples this fusion process had taken from the
+    /// stream when the step ran, refused ones included (a warm start's already-consumed
+    /// history excluded). Exact where the watermark cannot be: a sample stamped out of order
+    /// (1e18 ns ahead, 10 s back) moves a time watermark but not the count, so a replay pushes
+    /// exactly these samples, in log order, before the step.
+    pub inputs_received: [u32; 4],
 }
-message!(FusedPose, "agriloc::FusedPose/v2", Source::Pose, size = 464);
+message!(FusedPose, "agriloc::FusedPose/v3", Source::Pose, size = 480);
 
 impl FusedPose {
     /// `MODE_OUTPUT_VALID` and `INTEGRITY_OK` are set: the pose may be steered on.

@@ -6,7 +6,7 @@
 //!
 //! 1. **raw**: one publisher → one subscriber across two processes (`FlowSample`, 128 B, 250 Hz);
 //! 2. **chain**: producer → relay → consumer, three processes, the relay publishing a
-//!    `FusedPose` (448 B) per flow sample with no fusion work — the floor for our pipeline;
+//!    `FusedPose` (480 B) per flow sample with no fusion work — the floor for our pipeline;
 //! 3. **pipeline**: the full simulated pipeline (`agriloc demo`: four producers, truth, fusion,
 //!    guidance, status, logger), whose guidance measures transport per pose.
 //!

@@ -8,7 +8,7 @@
 //! The dora configuration is its default data plane: zenoh, node to node, `express` publishes
 //! at `Priority::RealTime`, zenoh's shared-memory transport on; payloads at or above
 //! `DORA_ZERO_COPY_THRESHOLD` go through zenoh shared memory, smaller ones are copied into the
-//! zenoh message. The payloads here (128 and 464 bytes + dora's Arrow IPC framing) are below the
+//! zenoh message. The payloads here (128 and 480 bytes + dora's Arrow IPC framing) are below the
 //! default 4096, and forcing them into shared memory was measured slower (README, "Latency"):
 //! the default is dora's fastest honest configuration for this chain. Variables set in the
 //! environment of `agriloc bench latency` (`DORA_ZERO_COPY_THRESHOLD`, `ZENOH_CONFIG`, …) reach

@@ -29,9 +29,12 @@ pub struct FusionRunner {
     /// GNSS fixes without a local position (not measurements).
     pub gnss_without_position: u64,
     /// Input watermark: newest measurement time received per sensor (gnss, flow, mag, odom),
-    /// whether the core accepted the sample or not. Published on every pose, it says exactly
-    /// which inputs the step had, so a replay can reproduce the step bit for bit.
+    /// whether the core accepted the sample or not (published on every pose).
     received_ns: [u64; 4],
+    /// Samples taken per sensor, refused ones included, from `first_input_ns` on: published on
+    /// every pose, they say exactly which inputs the step had (by count, so a sample stamped
+    /// out of order cannot blur it), and a replay reproduces the step bit for bit.
+    received: [u32; 4],
     /// Measurement time of the first sample received per sensor (0 until one arrived): where
     /// this process's input streams start (published in its state, for replay).
     first_input_ns: [u64; 4],
@@ -67,6 +70,7 @@ impl FusionRunner {
             refused: [0; 4],
             gnss_without_position: 0,
             received_ns: [0; 4],
+            received: [0; 4],
             first_input_ns: [0; 4],
             consumed_before_ns: 0,
             already_consumed: 0,
@@ -101,9 +105,15 @@ impl FusionRunner {
         self.first_input_ns
     }
 
+    /// Per sensor: samples taken so far (what the next pose's `inputs_received` says).
+    pub fn inputs_received(&self) -> [u32; 4] {
+        self.received
+    }
+
     fn generation(&mut self, s: Source, h: &shm_types::SampleHeader) -> u32 {
         let i = s.sensor_index().unwrap_or(0);
         self.received_ns[i] = self.received_ns[i].max(h.t_meas_ns);
+        self.received[i] = self.received[i].wrapping_add(1);
         if self.first_input_ns[i] == 0 {
             self.first_input_ns[i] = h.t_meas_ns.max(1);
         }
@@ -188,6 +198,7 @@ impl FusionRunner {
             .step(i64::try_from(t_k_ns).unwrap_or(i64::MAX), cause);
         let mut pose = pose_from(&out, trigger);
         pose.watermark_ns = self.received_ns;
+        pose.inputs_received = self.received;
         pose
     }
 }

@@ -7,7 +7,7 @@
 //!
 //! ```text
 //! agriloc-dora-peer source --bytes 128 --cycles 15000 --out DIR
-//! agriloc-dora-peer relay  --bytes 464 --out DIR
+//! agriloc-dora-peer relay  --bytes 480 --out DIR
 //! agriloc-dora-peer sink   --cycles 15000 --out DIR
 //! ```
 //!
