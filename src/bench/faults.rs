@@ -142,6 +142,12 @@ struct Observer {
     /// (stream index, pid, seq, t_pub) of every sample seen (stream order gnss, flow, mag,
     /// odom, pose, truth).
     seen: Vec<(u8, u32, u64, u64)>,
+    /// (stream index, pid, seq) already taken: a sample delivered twice is counted in
+    /// `duplicates` and evaluated once (a second copy with an old `t_pub` would read as a
+    /// pause between valid poses).
+    keys: HashSet<(u8, u32, u64)>,
+    /// Per stream (same order): samples delivered again.
+    duplicates: [u64; 6],
     /// (t_pub, t_meas, valid, x, y, cov xx, xy, yy, invalid counters) per pose.
     poses: Vec<PoseRow>,
     truth_rows: Vec<(u64, f64, f64)>,
@@ -181,6 +187,8 @@ impl Observer {
             pose: sub(ipc, &service::POSE)?,
             truth: sub(ipc, &service::TRUTH)?,
             seen: Vec::with_capacity(200_000),
+            keys: HashSet::with_capacity(200_000),
+            duplicates: [0; 6],
             poses: Vec::with_capacity(60_000),
             truth_rows: Vec::with_capacity(60_000),
             last_mag: None,
@@ -193,38 +201,47 @@ impl Observer {
         fn take<T: Message>(
             s: &Subscriber<T>,
             idx: u8,
-            seen: &mut Vec<(u8, u32, u64, u64)>,
+            (seen, keys, dups): Seen<'_>,
             mut f: impl FnMut(&T),
         ) {
             s.drain_events(|_| {});
             while let Ok(Some(x)) = s.receive() {
                 let h = Message::header(&*x);
+                if !keys.insert((idx, h.producer_pid, h.seq)) {
+                    dups[usize::from(idx)] += 1;
+                    continue;
+                }
                 seen.push((idx, h.producer_pid, h.seq, h.t_pub_ns));
                 f(&x);
             }
         }
-        let seen = &mut self.seen;
+        type Seen<'a> = (
+            &'a mut Vec<(u8, u32, u64, u64)>,
+            &'a mut HashSet<(u8, u32, u64)>,
+            &'a mut [u64; 6],
+        );
+        let (seen, keys, dups) = (&mut self.seen, &mut self.keys, &mut self.duplicates);
         let last = &mut self.last;
-        take(&self.gnss, 0, seen, |x| {
+        take(&self.gnss, 0, (&mut *seen, &mut *keys, &mut *dups), |x| {
             last[0] = Some(x.as_bytes().to_vec())
         });
-        take(&self.flow, 1, seen, |x| {
+        take(&self.flow, 1, (&mut *seen, &mut *keys, &mut *dups), |x| {
             last[1] = Some(x.as_bytes().to_vec())
         });
         let last_mag = &mut self.last_mag;
-        take(&self.mag, 2, seen, |x| {
+        take(&self.mag, 2, (&mut *seen, &mut *keys, &mut *dups), |x| {
             last[2] = Some(x.as_bytes().to_vec());
             *last_mag = Some(*x);
         });
-        take(&self.odom, 3, seen, |x| {
+        take(&self.odom, 3, (&mut *seen, &mut *keys, &mut *dups), |x| {
             last[3] = Some(x.as_bytes().to_vec())
         });
         let truth = &mut self.truth_rows;
-        take(&self.truth, 5, seen, |t| {
+        take(&self.truth, 5, (&mut *seen, &mut *keys, &mut *dups), |t| {
             truth.push((t.header.t_meas_ns, t.x_m, t.y_m))
         });
         let poses = &mut self.poses;
-        take(&self.pose, 4, seen, |p| {
+        take(&self.pose, 4, (&mut *seen, &mut *keys, &mut *dups), |p| {
             poses.push(PoseRow {
                 pid: p.header.producer_pid,
                 t_pub: p.header.t_pub_ns,
@@ -489,8 +506,12 @@ pub fn run(args: &FaultArgs) -> Result<(), String> {
     } else {
         8_000_000_000
     };
+    // The first supervisor is always ended by the last fault (its SIGKILL), never by its own
+    // duration: the start-up wait and the longer slots (stop/cont) push the schedule past its
+    // nominal length, and an orderly end before the kill read as a ~1 s pose outage in the
+    // slot before it. Hence the margin.
     let duration_s =
-        (warmup_ns + slot_ns * faults.len() as u64 + after_restart_ns) as f64 * 1e-9 + 5.0;
+        (warmup_ns + slot_ns * faults.len() as u64 + after_restart_ns) as f64 * 1e-9 + 60.0;
 
     let ipc = Ipc::open(&ns, Role::Supervisor).map_err(|e| e.to_string())?;
     let mut obs = Observer::new(&ipc)?;
@@ -1057,6 +1078,9 @@ fn totals(
         "valid_poses_evaluated": evaluated_all,
         "misleading_poses": misleading_all,
         "poses_seen": obs.poses.len(),
+        // Samples the bench's own subscriptions received twice (same publisher and seq), per
+        // stream gnss, flow, mag, odom, pose, truth: evaluated once.
+        "duplicates_seen_live": obs.duplicates,
         "replay_identical": replay.get("identical"),
         "replay_poses": replay.get("poses"),
         "replay_verdict": replay.get("verdict"),
