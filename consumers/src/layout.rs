@@ -132,7 +132,7 @@ fn sample_header() -> Layout {
 }
 fn fusion_status() -> Layout {
     layout!(FusionStatus; flags: u32, cov_resets: u32, source_state: u8[4], rtk_state: u8,
-        _reserved: u8[3], pos_resets: u32, _reserved2: u32, rejected: u32[4], invalid: u32[4],
+        _reserved: u8[3], pos_resets: u32, steps_clamped: u32, rejected: u32[4], invalid: u32[4],
         late: u32[4], fused: u32[4], last_reset_delta: f64[3])
 }
 fn name24() -> Layout {

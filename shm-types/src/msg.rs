@@ -402,7 +402,9 @@ pub struct FusionStatus {
     pub _reserved: [u8; 3],
     /// Position resets to GNSS (after a long rejection).
     pub pos_resets: u32,
-    pub _reserved2: u32,
+    /// Steps whose time fusion held to `max_future_ms` beyond the newest step and input (a
+    /// clock fault or a bogus trigger time; 0 in a healthy run).
+    pub steps_clamped: u32,
     /// Innovation-gate rejections per sensor.
     pub rejected: [u32; 4],
     /// Inputs refused before fusion per sensor: NaN/inf, out of range, time going backwards,

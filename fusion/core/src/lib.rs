@@ -126,6 +126,8 @@ pub struct Fusion {
     /// Newest measurement time received per sensor (valid inputs, even late ones).
     last_seen_ns: [i64; 4],
     invalid: [u32; 4],
+    /// Steps held to `max_future_ms` beyond everything seen ([`Fusion::bounded_step_time`]).
+    steps_clamped: u32,
     late: [u32; 4],
     /// How far behind the horizon late inputs were, per sensor (ns): min, max.
     late_by_ns: [(i64, i64); 4],
@@ -211,6 +213,7 @@ impl Fusion {
             t_last_step_ns: i64::MIN,
             last_seen_ns: [i64::MIN; 4],
             invalid: [0; 4],
+            steps_clamped: 0,
             late: [0; 4],
             late_by_ns: [(i64::MAX, i64::MIN); 4],
             overflow: [0; 4],
@@ -291,6 +294,7 @@ impl Fusion {
     /// pose predicted to `t_now`. Step times should not go backwards; if they do, the horizon
     /// stays where it is.
     pub fn step(&mut self, t_now_ns: i64, trigger: Trigger) -> Output {
+        let t_now_ns = self.bounded_step_time(t_now_ns);
         let t_h = t_now_ns.saturating_sub(self.horizon_ns);
         let due = self.buffer.due(t_h);
         for k in 0..due {
@@ -478,12 +482,36 @@ impl Fusion {
         }
     }
 
+    /// A step time far ahead of everything the core has seen (the last step and every input
+    /// it took) is a clock fault or a bogus trigger — a flow sample stamped 1e18 ns ahead once
+    /// timed a step. Stepping there would move the horizon past every later input, and the
+    /// core would refuse them all as late for the rest of the run. Such a step is held to
+    /// `max_future_ms` beyond the newest of them, and counted (`Status::steps_clamped`).
+    fn bounded_step_time(&mut self, t_now_ns: i64) -> i64 {
+        let newest = self
+            .last_seen_ns
+            .iter()
+            .copied()
+            .fold(self.t_last_step_ns, i64::max);
+        if newest == i64::MIN {
+            return t_now_ns;
+        }
+        let bound = newest.saturating_add(self.max_future_ns);
+        if t_now_ns > bound {
+            self.steps_clamped = self.steps_clamped.saturating_add(1);
+            bound
+        } else {
+            t_now_ns
+        }
+    }
+
     fn status(&self, t_now_ns: i64, trigger: Trigger, out: &Output, warm_grace: bool) -> Status {
         let f = &self.filter;
         let t_state = f.ekf.t_ns;
         let mut s = Status {
             rtk_state: f.gnss.rtk_state,
             invalid: self.invalid,
+            steps_clamped: self.steps_clamped,
             late: self.late,
             overflow: self.overflow,
             cov_resets: f.cov_resets,

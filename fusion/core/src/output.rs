@@ -34,6 +34,9 @@ pub struct Status {
     pub overflow: [u32; 4],
     pub cov_resets: u32,
     pub pos_resets: u32,
+    /// Steps whose time was held to `max_future_ms` beyond everything seen (a clock fault or
+    /// a bogus trigger time).
+    pub steps_clamped: u32,
     /// Δx, Δy (m), Δψ (rad) of the last reset.
     pub last_reset_delta: [f64; 3],
     /// Time of the last fused absolute position (`i64::MIN` if none yet).

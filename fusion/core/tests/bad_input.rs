@@ -257,3 +257,38 @@ proptest! {
         }
     }
 }
+
+/// A step timed 1e18 ns ahead (a bogus trigger, a clock fault) is held to `max_future_ms`
+/// beyond everything seen, counted, and fusion goes on: the inputs after it are fused, not
+/// refused as late for the rest of the run.
+#[test]
+fn a_step_far_in_the_future_is_held_and_fusion_goes_on() {
+    let scn = Scenario::builtin("demo").unwrap();
+    let inputs = common::generate(&scn, Some(20.0));
+    let (before, after): (Vec<_>, Vec<_>) = inputs
+        .iter()
+        .partition(|x| x.m.t_meas_ns < inputs[0].m.t_meas_ns + 10_000_000_000);
+    let before: Vec<_> = before.into_iter().copied().collect();
+    let mut f = Fusion::new(FusionConfig::default()).unwrap();
+    let last = *run(&mut f, &before).last().unwrap();
+    assert!(last.is_valid());
+    assert_eq!(last.status.steps_clamped, 0);
+    let newest = before.iter().map(|x| x.m.t_meas_ns).max().unwrap();
+    let bogus = f.step(last.t_ns + 1_000_000_000_000_000_000, Trigger::Flow);
+    let bound = newest.max(last.t_ns) + 1_000_000_000;
+    assert_eq!(bogus.t_ns, bound, "held to max_future_ms beyond the newest");
+    assert_eq!(bogus.status.steps_clamped, 1);
+    // The next 1 s of inputs is behind the held step's horizon (late); then fusion resumes.
+    let late_before = bogus.status.late.iter().sum::<u32>();
+    let after: Vec<_> = after.into_iter().copied().collect();
+    let outs = run(&mut f, &after);
+    let end = *outs.last().unwrap();
+    let late = end.status.late.iter().sum::<u32>() - late_before;
+    let n_after = after.len() as u32;
+    assert!(late < n_after / 5, "{late} of {n_after} inputs late");
+    assert!(end.is_valid(), "fusion goes on after the bogus step");
+    assert!(end.status.fused.iter().sum::<u32>() > last.status.fused.iter().sum::<u32>() + 500);
+    assert_eq!(end.status.steps_clamped, 1);
+    let truth = scn.trajectory().state_at(common::secs(end.t_ns));
+    assert!((end.x_m - truth.x_m).hypot(end.y_m - truth.y_m) < 0.1);
+}

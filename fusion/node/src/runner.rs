@@ -237,7 +237,7 @@ pub fn pose_from(out: &Output, trigger: Trigger) -> FusedPose {
         rtk_state: st.rtk_state,
         _reserved: [0; 3],
         pos_resets: st.pos_resets,
-        _reserved2: 0,
+        steps_clamped: st.steps_clamped,
         rejected: st.rejected,
         invalid: st.invalid,
         late: st.late,
