@@ -249,26 +249,8 @@ fn run_metadata(namespace: &str) -> BTreeMap<String, String> {
 
 /// `YYYY-MM-DDThh:mm:ss.mmmZ` of a Unix time in ns.
 pub fn utc_rfc3339(unix_ns: u64) -> String {
-    let secs = unix_ns / 1_000_000_000;
-    let ms = (unix_ns / 1_000_000) % 1000;
-    let days = (secs / 86_400) as i64;
-    let sod = secs % 86_400;
-    // Howard Hinnant's civil_from_days.
-    let z = days + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z.rem_euclid(146_097);
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let d = doy - (153 * mp + 2) / 5 + 1;
-    let m = if mp < 10 { mp + 3 } else { mp - 9 };
-    let y = yoe + era * 400 + i64::from(m <= 2);
-    format!(
-        "{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}.{ms:03}Z",
-        sod / 3600,
-        (sod / 60) % 60,
-        sod % 60
-    )
+    let t = agriloc_defs::civil::UtcTime::of_unix_s(unix_ns / 1_000_000_000);
+    format!("{t}.{:03}Z", (unix_ns / 1_000_000) % 1000)
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -65,3 +65,5 @@ pub mod status {
     /// Arriving, but disagreeing with the other sources: isolated, not fused.
     pub const SOURCE_ISOLATED: u8 = 4;
 }
+
+pub mod civil;

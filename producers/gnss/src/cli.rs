@@ -507,7 +507,7 @@ fn close_name(why: CloseReason) -> &'static str {
 fn epoch_json(e: &Epoch) -> serde_json::Value {
     let f = &e.fix;
     let utc = e.pvt.utc_unix_ms().map(|ms| {
-        let (y, mo, d) = crate::nav::civil_from_days(ms.div_euclid(86_400_000));
+        let (y, mo, d) = agriloc_defs::civil::civil_from_days(ms.div_euclid(86_400_000));
         let t = ms.rem_euclid(86_400_000);
         format!(
             "{y:04}-{mo:02}-{d:02}T{:02}:{:02}:{:02}.{:03}Z",

@@ -112,7 +112,11 @@ impl NavPvt {
         {
             return None;
         }
-        let days = days_from_civil(self.year as i64, self.month as i64, self.day as i64);
+        let days = agriloc_defs::civil::days_from_civil(
+            self.year as i64,
+            self.month as i64,
+            self.day as i64,
+        );
         let ms = days * 86_400_000
             + self.hour as i64 * 3_600_000
             + self.min as i64 * 60_000
@@ -126,31 +130,6 @@ impl NavPvt {
         };
         Some(ms + nano_ms)
     }
-}
-
-/// Days since 1970-01-01 of a proleptic Gregorian date (H. Hinnant's algorithm).
-pub fn days_from_civil(y: i64, m: i64, d: i64) -> i64 {
-    let y = if m <= 2 { y - 1 } else { y };
-    let era = if y >= 0 { y } else { y - 399 } / 400;
-    let yoe = y - era * 400;
-    let mp = (m + 9) % 12;
-    let doy = (153 * mp + 2) / 5 + d - 1;
-    let doe = yoe * 365 + yoe / 4 - yoe / 100 + doy;
-    era * 146_097 + doe - 719_468
-}
-
-/// (year, month, day) of a day count since 1970-01-01.
-pub fn civil_from_days(z: i64) -> (i64, u8, u8) {
-    let z = z + 719_468;
-    let era = if z >= 0 { z } else { z - 146_096 } / 146_097;
-    let doe = z - era * 146_097;
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let y = yoe + era * 400;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let d = (doy - (153 * mp + 2) / 5 + 1) as u8;
-    let m = if mp < 10 { mp + 3 } else { mp - 9 } as u8;
-    (if m <= 2 { y + 1 } else { y }, m, d)
 }
 
 /// UBX-NAV-HPPOSLLH (36 bytes), wire units.
@@ -1171,7 +1150,10 @@ mod tests {
         };
         let ms = pvt.utc_unix_ms().unwrap();
         assert_eq!(ms % 86_400_000, ((18 * 60 + 18) * 60 + 55) * 1000 + 750);
-        assert_eq!(civil_from_days(ms.div_euclid(86_400_000)), (2021, 6, 10));
+        assert_eq!(
+            agriloc_defs::civil::civil_from_days(ms.div_euclid(86_400_000)),
+            (2021, 6, 10)
+        );
         assert_eq!(NavPvt { valid: 0, ..pvt }.utc_unix_ms(), None);
     }
 }

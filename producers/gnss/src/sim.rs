@@ -30,7 +30,8 @@ use agriloc_scenario::{GaussMarkov, GnssModel, Rng, RtkState};
 
 use crate::framer::write_ubx;
 use crate::geodesy::{Geodetic, LocalFrame};
-use crate::nav::{self, NavHpPosLlh, NavPvt, NavRelPosNed, civil_from_days};
+use crate::nav::{self, NavHpPosLlh, NavPvt, NavRelPosNed};
+use agriloc_defs::civil::civil_from_days;
 
 /// Constant geoid separation used for hMSL (m).
 pub const SIM_GEOID_SEPARATION_M: f64 = 47.0;
@@ -456,7 +457,7 @@ impl SimBase {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::nav::days_from_civil;
+    use agriloc_defs::civil::days_from_civil;
     use agriloc_scenario::Scenario;
 
     #[test]

@@ -407,7 +407,7 @@ fn hpposllh_integer_arithmetic_reproduces_the_check_values() {
 /// ms since 1970 of gpsd's `"2021-06-10T18:18:55.750Z"`.
 fn parse_iso_ms(s: &str) -> i64 {
     let n = |a: usize, b: usize| s[a..b].parse::<i64>().unwrap();
-    let days = nav::days_from_civil(n(0, 4), n(5, 7), n(8, 10));
+    let days = agriloc_defs::civil::days_from_civil(n(0, 4), n(5, 7), n(8, 10));
     let frac = s[19..].trim_end_matches('Z');
     let ms = if frac.is_empty() {
         0

@@ -536,25 +536,9 @@ pub struct CalibrationFile {
     pub fit: FitStats,
 }
 
-/// ISO 8601 UTC of a Unix time (civil-from-days, H. Hinnant).
+/// ISO 8601 UTC of a Unix time.
 pub fn utc_iso8601(unix_s: u64) -> String {
-    let days = (unix_s / 86_400) as i64;
-    let secs = unix_s % 86_400;
-    let z = days + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z - era * 146_097;
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let d = doy - (153 * mp + 2) / 5 + 1;
-    let m = if mp < 10 { mp + 3 } else { mp - 9 };
-    let y = yoe + era * 400 + (m <= 2) as i64;
-    format!(
-        "{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}Z",
-        secs / 3600,
-        (secs / 60) % 60,
-        secs % 60
-    )
+    format!("{}Z", agriloc_defs::civil::UtcTime::of_unix_s(unix_s))
 }
 
 fn now_utc() -> String {
