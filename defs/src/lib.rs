@@ -7,6 +7,8 @@
 //!
 //! The values are wire values (they are in every `agriloc::FusedPose/v3` in shared memory and
 //! in every log): never renumber one; a new bit takes a free one.
+//!
+//! Also here, because every crate needs it the same way and it needs nothing: [`civil`] dates.
 
 #![no_std]
 
