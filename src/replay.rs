@@ -347,14 +347,7 @@ fn load_config(
             ),
         },
     };
-    let doc: toml::Table =
-        agriloc_scenario::parse_toml(&origin, &text).map_err(|e| e.to_string())?;
-    let table = doc
-        .get("fusion")
-        .and_then(|f| f.as_table())
-        .cloned()
-        .unwrap_or_default();
-    let cfg = agriloc_scenario::config::from_table::<FusionConfig>(table, &origin)
+    let cfg = agriloc_fusion_node::config::fusion_config(&origin, Some(&text), toml::Table::new())
         .map_err(|e| e.to_string())?;
     Ok((cfg, origin))
 }

@@ -19,7 +19,6 @@ use std::path::PathBuf;
 
 use agriloc_fusion::FusionConfig;
 use agriloc_scenario::Scenario;
-use serde::Deserialize;
 
 /// Benchmarks.
 #[derive(Debug, clap::Subcommand)]
@@ -77,21 +76,12 @@ pub struct BenchArgs {
     pub flow_read_hz: Option<f64>,
 }
 
-#[derive(Deserialize, Default)]
-struct ConfigFile {
-    #[serde(default)]
-    fusion: FusionConfig,
-}
-
 fn load_config(path: Option<&PathBuf>) -> Result<FusionConfig, String> {
-    let Some(path) = path else {
-        return Ok(FusionConfig::default());
-    };
-    let file = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|e| format!("{file}: cannot read: {e}"))?;
-    let doc: ConfigFile = agriloc_scenario::parse_toml(&file, &text).map_err(|e| e.to_string())?;
-    doc.fusion.validate().map_err(|e| format!("{file}: {e}"))?;
-    Ok(doc.fusion)
+    match path {
+        Some(p) => agriloc_fusion_node::config::fusion_config_file(p, toml::Table::new())
+            .map_err(|e| e.to_string()),
+        None => Ok(FusionConfig::default()),
+    }
 }
 
 fn scenarios(names: &[String], default: &[&str]) -> Result<Vec<Scenario>, String> {

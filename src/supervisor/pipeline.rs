@@ -388,21 +388,24 @@ pub fn check_devices(spec: &PipelineSpec) -> Result<(), ConfigError> {
     Ok(())
 }
 
-/// Checks a `[fusion]` table with the core's own configuration type and its range checks.
+/// Checks a `[fusion]` table with the core's own configuration type and its range checks (the
+/// fusion process's own loader, so the check and the run cannot disagree).
 fn validate_fusion(file: &str, text: &str, table: toml::Table) -> Result<(), ConfigError> {
-    let relocate = |key: &str, message: String| {
-        let path = format!("fusion.{key}");
-        let mut e = invalid(file, Some(text), &path, message);
-        if e.line.is_none() {
-            e.line = find_key_line(text, "fusion");
-        }
-        e
-    };
-    let cfg: agriloc_fusion::FusionConfig =
-        agriloc_scenario::config::from_table(table, agriloc_scenario::config::COMMAND_LINE)
-            .map_err(|e| relocate(e.field.as_deref().unwrap_or(""), e.message))?;
-    cfg.validate()
-        .map_err(|e| relocate(e.key, e.message.to_owned()))
+    let mut doc = toml::Table::new();
+    doc.insert("fusion".into(), toml::Value::Table(table));
+    let fusion_only = toml::to_string(&doc).unwrap_or_default();
+    agriloc_fusion_node::config::fusion_config(file, Some(&fusion_only), toml::Table::new())
+        .map(|_| ())
+        .map_err(|mut e| {
+            // The line in the pipeline file itself, not in the re-rendered table.
+            e.line = e
+                .field
+                .as_deref()
+                .and_then(|f| find_key_line(text, f))
+                .or_else(|| find_key_line(text, "fusion"));
+            e.column = None;
+            e
+        })
 }
 
 fn located(file: &str, text: &str, field: &str, message: String) -> ConfigError {

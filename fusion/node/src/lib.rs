@@ -1,11 +1,13 @@
 //! # agriloc-fusion-node — the fusion process
 //!
+//! * [`config`]: the one loader of a fusion configuration (file, log metadata, overrides);
 //! * [`convert`]: shared-memory samples → core measurements (the one conversion);
 //! * [`runner`]: the core behind the shm types (pure; shared by the process, the benchmark and
 //!   log replay);
 //! * [`process`]: the 250 Hz process loop (epoll on the listeners, 4 ms fallback timer, latency
 //!   histograms per hop, health).
 
+pub mod config;
 pub mod convert;
 pub mod process;
 pub mod runner;

@@ -64,44 +64,21 @@ impl Hop {
 }
 
 /// Reads the `[fusion]` table of `--config` and applies `key=value` overrides.
-pub fn load_config(args: &FusionArgs) -> Result<FusionConfig, String> {
-    let mut table = toml::Table::new();
-    let mut origin = agriloc_scenario::config::COMMAND_LINE.to_owned();
-    let mut text = None;
-    if let Some(path) = &args.config {
-        let file = path.display().to_string();
-        let t = std::fs::read_to_string(path).map_err(|e| format!("{file}: cannot read: {e}"))?;
-        let doc: toml::Table =
-            agriloc_scenario::parse_toml(&file, &t).map_err(|e| e.to_string())?;
-        if let Some(toml::Value::Table(f)) = doc.get("fusion") {
-            table = f.clone();
-            origin = file;
-            text = Some(t);
+pub fn load_config(
+    args: &FusionArgs,
+) -> Result<FusionConfig, agriloc_scenario::config::ConfigError> {
+    let overrides = agriloc_scenario::config::parse_pairs(&args.settings)?;
+    match &args.config {
+        Some(path) => crate::config::fusion_config_file(path, overrides),
+        None => {
+            crate::config::fusion_config(agriloc_scenario::config::COMMAND_LINE, None, overrides)
         }
     }
-    let overrides =
-        agriloc_scenario::config::parse_pairs(&args.settings).map_err(|e| e.to_string())?;
-    if !overrides.is_empty() {
-        origin = agriloc_scenario::config::COMMAND_LINE.to_owned();
-        text = None;
-    }
-    agriloc_scenario::config::merge(&mut table, overrides);
-    agriloc_scenario::config::from_table::<FusionConfig>(table, &origin)
-        .map_err(|mut e| {
-            if let (Some(text), Some(field)) = (&text, &e.field) {
-                let path = format!("fusion.{field}");
-                e.line = agriloc_scenario::config::find_key_line(text, &path);
-                e.column = None;
-                e.field = Some(path);
-            }
-            e
-        })
-        .map_err(|e| e.to_string())
 }
 
 pub fn run(args: &FusionArgs) -> Result<(), String> {
     shm_types::alloc::enable_trace_from_env();
-    let config = load_config(args)?;
+    let config = load_config(args).map_err(|e| e.to_string())?;
     let ns = Namespace::resolve(args.ns.as_deref())?;
     let ipc = Ipc::open(&ns, Role::Fusion).map_err(|e| e.to_string())?;
     let e = |e: shm_types::IpcError| e.to_string();
