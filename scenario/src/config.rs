@@ -39,6 +39,60 @@ impl fmt::Display for ConfigError {
 
 impl std::error::Error for ConfigError {}
 
+/// Reads a configuration file; the error names the file.
+pub fn read_config_file(path: &std::path::Path) -> Result<String, ConfigError> {
+    std::fs::read_to_string(path).map_err(|e| ConfigError {
+        file: path.display().to_string(),
+        line: None,
+        column: None,
+        field: None,
+        message: format!("cannot read: {e}"),
+    })
+}
+
+/// The table at a dotted `section` (`fusion`, `sensors.gnss`) of a document, if there is one.
+pub fn section<'a>(doc: &'a toml::Table, section: &str) -> Option<&'a toml::Table> {
+    section
+        .split('.')
+        .try_fold(doc, |t, k| t.get(k).and_then(|v| v.as_table()))
+}
+
+/// The error at `<section>.<key>` of a section read from `text` (named `origin`; `None`: no
+/// file) with `overrides` (command-line `key=value`s) on top: on the command line when an
+/// override set the key, else at the key's line in the text, or the section's own line. One
+/// rule for every settings loader (fusion, each sensor).
+pub fn locate_in_section(
+    origin: &str,
+    text: Option<&str>,
+    section: &str,
+    overrides: &toml::Table,
+    key: &str,
+    message: impl Into<String>,
+) -> ConfigError {
+    let path = if key.is_empty() {
+        section.to_owned()
+    } else {
+        format!("{section}.{key}")
+    };
+    let top = key.split(['.', '[']).next().unwrap_or("");
+    let from_command_line = text.is_none() || (!top.is_empty() && overrides.contains_key(top));
+    ConfigError {
+        file: if from_command_line {
+            COMMAND_LINE.to_owned()
+        } else {
+            origin.to_owned()
+        },
+        line: if from_command_line {
+            None
+        } else {
+            text.and_then(|t| find_key_line(t, &path).or_else(|| find_key_line(t, section)))
+        },
+        column: None,
+        field: Some(path),
+        message: message.into(),
+    }
+}
+
 /// 1-based (line, column) of a byte offset.
 pub fn line_col(text: &str, offset: usize) -> (usize, usize) {
     let offset = offset.min(text.len());

@@ -8,7 +8,9 @@
 //! `[fusion]` table), or `<command line>: fusion.key: …` for an override.
 
 use agriloc_fusion::FusionConfig;
-use agriloc_scenario::config::{COMMAND_LINE, ConfigError, find_key_line, from_table};
+use agriloc_scenario::config::{
+    COMMAND_LINE, ConfigError, from_table, locate_in_section, read_config_file, section,
+};
 
 /// A fusion configuration from `text` (`None`: the defaults) with `overrides` (keys of the
 /// `[fusion]` table, e.g. parsed `key=value` pairs) on top. `origin` names the text in errors
@@ -18,33 +20,26 @@ pub fn fusion_config(
     text: Option<&str>,
     overrides: toml::Table,
 ) -> Result<FusionConfig, ConfigError> {
+    let at = |key: &str, message: String, over: &toml::Table| {
+        locate_in_section(origin, text, "fusion", over, key, message)
+    };
     let mut table = match text {
         Some(t) => {
             let doc: toml::Table = agriloc_scenario::parse_toml(origin, t)?;
-            match doc.get("fusion") {
-                Some(toml::Value::Table(f)) => f.clone(),
-                Some(_) => {
-                    return Err(locate(
-                        origin,
-                        text,
-                        &overrides,
-                        "",
-                        "must be a table".into(),
-                    ));
-                }
-                None => toml::Table::new(),
+            match (section(&doc, "fusion"), doc.get("fusion")) {
+                (Some(f), _) => f.clone(),
+                (None, Some(_)) => return Err(at("", "must be a table".into(), &overrides)),
+                (None, None) => toml::Table::new(),
             }
         }
         None => toml::Table::new(),
     };
     let overridden = overrides.clone();
     agriloc_scenario::config::merge(&mut table, overrides);
-    let cfg: FusionConfig = from_table(table, COMMAND_LINE).map_err(|e| {
-        let key = e.field.clone().unwrap_or_default();
-        locate(origin, text, &overridden, &key, e.message)
-    })?;
+    let cfg: FusionConfig = from_table(table, COMMAND_LINE)
+        .map_err(|e| at(e.field.as_deref().unwrap_or(""), e.message, &overridden))?;
     cfg.validate()
-        .map_err(|e| locate(origin, text, &overridden, e.key, e.message.to_owned()))?;
+        .map_err(|e| at(e.key, e.message.to_owned(), &overridden))?;
     Ok(cfg)
 }
 
@@ -53,49 +48,8 @@ pub fn fusion_config_file(
     path: &std::path::Path,
     overrides: toml::Table,
 ) -> Result<FusionConfig, ConfigError> {
-    let file = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|e| ConfigError {
-        file: file.clone(),
-        line: None,
-        column: None,
-        field: None,
-        message: format!("cannot read: {e}"),
-    })?;
-    fusion_config(&file, Some(&text), overrides)
-}
-
-/// The error at `fusion.<key>`: on the command line if an override set that key, else at the
-/// key's line in the text (or its `[fusion]` table's line).
-fn locate(
-    origin: &str,
-    text: Option<&str>,
-    overrides: &toml::Table,
-    key: &str,
-    message: String,
-) -> ConfigError {
-    let path = if key.is_empty() {
-        "fusion".to_owned()
-    } else {
-        format!("fusion.{key}")
-    };
-    let top = key.split(['.', '[']).next().unwrap_or("");
-    if !top.is_empty() && overrides.contains_key(top) {
-        return ConfigError {
-            file: COMMAND_LINE.to_owned(),
-            line: None,
-            column: None,
-            field: Some(path),
-            message,
-        };
-    }
-    let line = text.and_then(|t| find_key_line(t, &path).or_else(|| find_key_line(t, "fusion")));
-    ConfigError {
-        file: origin.to_owned(),
-        line,
-        column: None,
-        field: Some(path),
-        message,
-    }
+    let text = read_config_file(path)?;
+    fusion_config(&path.display().to_string(), Some(&text), overrides)
 }
 
 #[cfg(test)]

@@ -9,7 +9,7 @@ use shm_types::latency::LatencyHistogram;
 use shm_types::service::ServiceSpec;
 use shm_types::{Backend, Health, HealthReporter, Ipc, Message, Namespace, Role};
 
-use agriloc_scenario::{ConfigError, Scenario};
+use agriloc_scenario::{ConfigError, Scenario, config};
 
 use crate::settings;
 use crate::sim::SimContext;
@@ -59,22 +59,15 @@ impl ProducerArgs {
         &self,
         sensor: &str,
     ) -> Result<(toml::Table, String, Option<String>), ConfigError> {
+        let section = format!("sensors.{sensor}");
         let mut origin = settings::COMMAND_LINE.to_owned();
         let mut table = toml::Table::new();
         let mut file_text = None;
         if let Some(path) = &self.config {
             let file = path.display().to_string();
-            let text = std::fs::read_to_string(path).map_err(|e| ConfigError {
-                file: file.clone(),
-                line: None,
-                column: None,
-                field: None,
-                message: format!("cannot read: {e}"),
-            })?;
+            let text = config::read_config_file(path)?;
             let doc: toml::Table = agriloc_scenario::parse_toml(&file, &text)?;
-            if let Some(toml::Value::Table(sensors)) = doc.get("sensors")
-                && let Some(toml::Value::Table(t)) = sensors.get(sensor)
-            {
+            if let Some(t) = config::section(&doc, &section) {
                 table = t.clone();
                 resolve_paths(&mut table, path);
                 origin = file;
@@ -82,44 +75,43 @@ impl ProducerArgs {
             }
         }
         let overrides = settings::parse_pairs(&self.settings)?;
-        if !overrides.is_empty() {
-            origin = settings::COMMAND_LINE.to_owned();
-            file_text = None;
-        }
-        agriloc_scenario::config::merge(&mut table, overrides);
+        agriloc_scenario::config::merge(&mut table, overrides.clone());
         if let Some(path) = &self.capture {
             table.insert(
                 "capture".into(),
                 toml::Value::String(path.display().to_string()),
             );
         }
-        check_capture(sensor, &table).map_err(|mut e| {
-            e.file = origin.clone();
+        check_capture(sensor, &table).map_err(|e| {
             if self.capture.is_some() {
-                e.field = Some("--capture".into());
-            } else if let Some(text) = &file_text {
-                let key = format!("sensors.{sensor}.capture");
-                e.line = agriloc_scenario::config::find_key_line(text, &key);
-                e.field = Some(key);
+                ConfigError {
+                    file: origin.clone(),
+                    field: Some("--capture".into()),
+                    ..e
+                }
+            } else {
+                let text = file_text.as_deref();
+                config::locate_in_section(&origin, text, &section, &overrides, "capture", e.message)
             }
-            e
         })?;
         Ok((table, origin, file_text))
     }
 
-    /// Deserializes this sensor's settings; an error from a pipeline file names its line there.
+    /// Deserializes this sensor's settings; an error from a pipeline file names its line there
+    /// (one from a `key=value` override names the command line).
     pub fn settings<T: serde::de::DeserializeOwned>(&self, sensor: &str) -> Result<T, ConfigError> {
         let (table, origin, text) = self.settings_table(sensor)?;
-        settings::from_table(table, &origin).map_err(|mut e| {
-            if let (Some(text), Some(field)) = (&text, &e.field) {
-                let path = format!("sensors.{sensor}.{field}");
-                e.line = agriloc_scenario::config::find_key_line(text, &path).or_else(|| {
-                    agriloc_scenario::config::find_key_line(text, &format!("sensors.{sensor}"))
-                });
-                e.column = None;
-                e.field = Some(path);
-            }
-            e
+        let overrides = settings::parse_pairs(&self.settings)?;
+        settings::from_table(table, &origin).map_err(|e| match &e.field {
+            Some(field) => config::locate_in_section(
+                &origin,
+                text.as_deref(),
+                &format!("sensors.{sensor}"),
+                &overrides,
+                field,
+                e.message,
+            ),
+            None => e,
         })
     }
 
@@ -662,14 +654,29 @@ mod tests {
             "[pipeline]\nseed = 1\n\n[sensors.gnss]\nbackend = \"hw\"\nbaudrate = 9600\n",
         )
         .unwrap();
-        // Command-line overrides win and are reported as such.
+        // Each error names where its key came from: the file's misspelt key is the file's,
+        // even with overrides beside it…
         let args = ProducerArgs {
-            config: Some(p),
-            settings: vec!["baud=5".into()],
+            config: Some(p.clone()),
+            settings: vec!["baud=115200".into()],
             ..Default::default()
         };
         let e = args.settings::<Gnss>("gnss").unwrap_err();
-        assert_eq!(e.file, "<command line>");
+        assert_eq!(
+            (e.file.as_str(), e.line),
+            (p.to_str().unwrap(), Some(6)),
+            "{e}"
+        );
+        // …and a bad override is the command line's.
+        std::fs::write(&p, "[sensors.gnss]\nbackend = \"hw\"\nbaud = 9600\n").unwrap();
+        let args = ProducerArgs {
+            config: Some(p),
+            settings: vec!["baud=\"fast\"".into()],
+            ..Default::default()
+        };
+        let e = args.settings::<Gnss>("gnss").unwrap_err();
+        assert_eq!(e.file, "<command line>", "{e}");
+        assert_eq!(e.field.as_deref(), Some("sensors.gnss.baud"), "{e}");
         std::fs::remove_dir_all(&dir).ok();
     }
 }
