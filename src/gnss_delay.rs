@@ -370,24 +370,20 @@ pub fn speeds_of_log(log: &std::path::Path) -> Result<LogSpeeds, String> {
         (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for rec in &run.log.records {
         match rec.typed() {
-            Some(LoggedSample::Gnss(f)) => {
-                if f.fix_type >= 3 && f.has(GnssFix::FLAG_GNSS_FIX_OK) {
-                    let v = f.vel_ned_mps;
-                    gnss.push((f.header.t_meas_ns as f64 * 1e-9, v[0].hypot(v[1])));
-                }
+            Some(LoggedSample::Gnss(f)) if f.fix_type >= 3 && f.has(GnssFix::FLAG_GNSS_FIX_OK) => {
+                let v = f.vel_ned_mps;
+                gnss.push((f.header.t_meas_ns as f64 * 1e-9, v[0].hypot(v[1])));
             }
-            Some(LoggedSample::Odom(o)) => {
-                if o.event != WheelOdom::EVENT_HEARTBEAT && o.interval_ns > 0 {
-                    // The speed over the last edge interval holds at its middle.
-                    let t = o.header.t_meas_ns as f64 * 1e-9 - o.interval_ns as f64 * 0.5e-9;
-                    wheel.push((t, o.speed_mps));
-                }
+            Some(LoggedSample::Odom(o))
+                if o.event != WheelOdom::EVENT_HEARTBEAT && o.interval_ns > 0 =>
+            {
+                // The speed over the last edge interval holds at its middle.
+                let t = o.header.t_meas_ns as f64 * 1e-9 - o.interval_ns as f64 * 0.5e-9;
+                wheel.push((t, o.speed_mps));
             }
-            Some(LoggedSample::Flow(s)) => {
-                if s.frame_count > 0 && s.quality >= 100 {
-                    let v = s.velocity_body_mps;
-                    flow.push((s.header.t_meas_ns as f64 * 1e-9, v[0].hypot(v[1])));
-                }
+            Some(LoggedSample::Flow(s)) if s.frame_count > 0 && s.quality >= 100 => {
+                let v = s.velocity_body_mps;
+                flow.push((s.header.t_meas_ns as f64 * 1e-9, v[0].hypot(v[1])));
             }
             Some(LoggedSample::Pose(p)) => {
                 yaw_rate.push((p.header.t_meas_ns as f64 * 1e-9, p.yaw_rate_rps));
@@ -488,9 +484,12 @@ pub fn run(a: &DelayArgs) -> Result<(), String> {
 mod tests {
     use super::*;
 
+    /// (time s, speed m/s) samples.
+    type Series = Vec<(f64, f64)>;
+
     /// A speed profile with ramps, a wheel reference at 20 Hz with quantisation-like noise and
     /// a 5 Hz GNSS speed stamped `delay` late with 0.02 m/s noise: the delay is recovered.
-    fn synthetic(delay_s: f64, seed: u64) -> (Vec<(f64, f64)>, Vec<(f64, f64)>) {
+    fn synthetic(delay_s: f64, seed: u64) -> (Series, Series) {
         let speed = |t: f64| 0.6 + 0.4 * (t * 0.7).sin() + 0.2 * (t * 2.1).sin().max(0.0);
         let mut x = seed;
         let mut noise = |s: f64| {

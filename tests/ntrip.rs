@@ -24,7 +24,7 @@ use agriloc_gnss::ntrip::{
 use agriloc_gnss::rtcm3;
 use common::{TempDir, wait_for};
 
-const BASE_ECEF: [f64; 3] = [4_201_575.2606, 177_946.6813, 4_779_209.1162];
+const BASE_ECEF: [f64; 3] = [4_201_575.260_6, 177_946.681_3, 4_779_209.116_2];
 
 /// A free loopback port (bound and released; the caster binds it next).
 fn free_port() -> u16 {

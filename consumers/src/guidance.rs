@@ -215,7 +215,7 @@ pub fn busy_wait<T: shm_types::Message>(
         }
         k = k.wrapping_add(1);
         // The clock and the stop flags every 64 spins (a few µs): cheap, yet prompt.
-        if k % 64 == 0 && (monotonic_ns() >= deadline_ns || ctl.should_stop()) {
+        if k.is_multiple_of(64) && (monotonic_ns() >= deadline_ns || ctl.should_stop()) {
             return false;
         }
         core::hint::spin_loop();

@@ -369,7 +369,8 @@ impl PoseEvaluator {
                 self.heading.record(wrap_pi(pp.heading_rad - t.heading_rad));
                 if pp.integrity_ok {
                     self.integrity_ok += 1;
-                    self.misleading += u64::from(!(e <= pp.hpl_m));
+                    self.misleading +=
+                        u64::from(e.partial_cmp(&pp.hpl_m).is_none_or(|o| o.is_gt()));
                     let [a, b, d] = pp.cov_xy;
                     let det = a * d - b * b;
                     let nees = (d * ex * ex - 2.0 * b * ex * ey + a * ey * ey) / det;

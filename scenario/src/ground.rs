@@ -127,9 +127,9 @@ mod tests {
         );
         let (d, v, h) = (17.0, 0.8, 1e-5);
         let r = g.tilt_rate_rps(d, v);
-        for i in 0..2 {
+        for (i, r_i) in r.iter().enumerate() {
             let num = (g.tilt_rad(d + h)[i] - g.tilt_rad(d - h)[i]) / (2.0 * h) * v;
-            assert!((num - r[i]).abs() < 1e-6, "{num} {}", r[i]);
+            assert!((num - r_i).abs() < 1e-6, "{num} {r_i}");
         }
     }
 }

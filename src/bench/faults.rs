@@ -968,7 +968,10 @@ fn slot_tail_allowance() -> u64 {
 /// Issue 9's definition (valid, the truth outside its own 99.9 % ellipse) and issue 11's (vouched
 /// for while the error exceeds the protection level) together: either one misleads.
 fn misleads(p: &PoseRow, tx: f64, ty: f64) -> bool {
-    let beyond_pl = !((p.x - tx).hypot(p.y - ty) <= p.hpl_m);
+    let beyond_pl = (p.x - tx)
+        .hypot(p.y - ty)
+        .partial_cmp(&p.hpl_m)
+        .is_none_or(|o| o.is_gt());
     (p.valid && mahalanobis2(p, tx, ty) > CHI2_2_999) || (p.vouched && beyond_pl)
 }
 
@@ -976,7 +979,7 @@ fn mahalanobis2(p: &PoseRow, tx: f64, ty: f64) -> f64 {
     let (ex, ey) = (p.x - tx, p.y - ty);
     let [a, b, d] = p.cov;
     let det = a * d - b * b;
-    if !(det > 0.0) || !det.is_finite() {
+    if det <= 0.0 || !det.is_finite() {
         return f64::INFINITY;
     }
     (d * ex * ex - 2.0 * b * ex * ey + a * ey * ey) / det

@@ -781,10 +781,10 @@ fn print_table(out: &Value, raw: &Baseline, chain: &Baseline, transport: Pct, e2
     }
     row("baseline raw: 1 hop, 2 processes", &raw.transport);
     row("baseline chain: 2 hops, 3 processes", &chain.transport);
-    if let Some(d) = out["peers"]["dora"].as_object() {
-        if let Some(p) = Pct::from_json(&Value::Object(d.clone())) {
-            row("peer dora-rs chain: 2 hops, 3 nodes", &p);
-        }
+    if let Some(d) = out["peers"]["dora"].as_object()
+        && let Some(p) = Pct::from_json(&Value::Object(d.clone()))
+    {
+        row("peer dora-rs chain: 2 hops, 3 nodes", &p);
     }
     eprintln!(
         "ratio transport / chain: p99 {:.2} (target ≤ 1.5, goal 1.2), p50 {:.2}; vs raw p99 {:.2}",

@@ -29,14 +29,20 @@ fn vouched(s: &Sample) -> bool {
 
 /// Outside its own 99.9 % ellipse.
 fn outside_ellipse_999(s: &Sample) -> bool {
-    s.nees
-        .is_some_and(|(nees, dof)| !(nees <= if dof == 1 { NEES_999_1 } else { NEES_999_2 }))
+    s.nees.is_some_and(|(nees, dof)| {
+        let limit = if dof == 1 { NEES_999_1 } else { NEES_999_2 };
+        // Beyond it, or not comparable (NaN): outside.
+        nees.partial_cmp(&limit).is_none_or(|o| o.is_gt())
+    })
 }
 
 /// A pose that misleads: vouched for while its true error exceeds its protection level or lies
 /// outside its own 99.9 % ellipse (issue 11). The one definition every benchmark row counts by.
 pub fn is_misleading(s: &Sample, err_m: f64) -> bool {
-    vouched(s) && (outside_ellipse_999(s) || s.hpl_m.is_some_and(|pl| !(err_m <= pl)))
+    vouched(s)
+        && (outside_ellipse_999(s)
+            || s.hpl_m
+                .is_some_and(|pl| err_m.partial_cmp(&pl).is_none_or(|o| o.is_gt())))
 }
 
 /// One evaluated output.
@@ -204,7 +210,7 @@ impl Evaluator {
             self.has_pl = true;
             if s.integrity_ok {
                 self.integrity_ok += 1;
-                self.beyond_pl += u64::from(!(e <= pl));
+                self.beyond_pl += u64::from(e.partial_cmp(&pl).is_none_or(|o| o.is_gt()));
                 self.max_err_over_pl = self.max_err_over_pl.max(e / pl);
                 if fixed {
                     self.pl_fixed.push(pl);
@@ -404,18 +410,20 @@ mod tests {
 
     #[test]
     fn adjacent_windows_merge_and_a_false_fix_is_not_a_fix() {
-        let mut g = GnssModel::default();
-        g.windows = vec![
-            w(10.0, 40.0, RtkState::Float),
-            w(40.0, 65.0, RtkState::NoFix),
-            w(65.0, 70.0, RtkState::Float),
-            w(100.0, 110.0, RtkState::Float),
-        ];
-        g.false_fixes = vec![FalseFixWindow {
-            from_s: 70.0,
-            to_s: 73.0,
-            offset_m: [0.3, 0.0],
-        }];
+        let g = GnssModel {
+            windows: vec![
+                w(10.0, 40.0, RtkState::Float),
+                w(40.0, 65.0, RtkState::NoFix),
+                w(65.0, 70.0, RtkState::Float),
+                w(100.0, 110.0, RtkState::Float),
+            ],
+            false_fixes: vec![FalseFixWindow {
+                from_s: 70.0,
+                to_s: 73.0,
+                offset_m: [0.3, 0.0],
+            }],
+            ..Default::default()
+        };
         assert_eq!(
             stretches_without_fix(&g),
             vec![(10.0, 73.0, "none"), (100.0, 110.0, "float")]

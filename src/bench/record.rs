@@ -258,12 +258,10 @@ pub fn replay_steps(
             timer_due = Some(t + TIMER_PERIOD_NS);
         }
         let _ = fusion.push(&x.m);
-        if matches!(x.m.kind, MeasurementKind::Flow(_)) {
-            if x.m.t_meas_ns > last_step {
-                step(fusion, x.m.t_meas_ns, Trigger::Flow);
-                last_step = x.m.t_meas_ns;
-                timer_due = Some(x.t_arrival_ns + FLOW_SILENCE_NS);
-            }
+        if matches!(x.m.kind, MeasurementKind::Flow(_)) && x.m.t_meas_ns > last_step {
+            step(fusion, x.m.t_meas_ns, Trigger::Flow);
+            last_step = x.m.t_meas_ns;
+            timer_due = Some(x.t_arrival_ns + FLOW_SILENCE_NS);
         }
     }
 }

@@ -3,7 +3,6 @@
 use std::time::Duration;
 
 // The consumers' test helpers (shared-memory mappings of this process).
-#[allow(dead_code)]
 #[path = "../../tests/common/mod.rs"]
 mod common;
 

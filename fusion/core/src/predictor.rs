@@ -122,6 +122,8 @@ impl OutputPredictor {
 
     /// The pose at `t_now` from the delayed filter and the flow samples after its state time
     /// (`flows`: oldest first, times > the state time; later ones than `t_now` are ignored).
+    // The per-pose kernel: its inputs are distinct and a struct of them would only be unpacked.
+    #[allow(clippy::too_many_arguments)]
     pub fn predict<'a>(
         &mut self,
         f: &DelayedFilter,

@@ -62,7 +62,9 @@ fn judge(scn: &Scenario, outs: &[Output], from_s: f64) -> Judged {
                 let (a, b, d) = (o.cov[0], o.cov[1], o.cov[6]);
                 let det = a * d - b * b;
                 let nees = (d * e.0 * e.0 - 2.0 * b * e.0 * e.1 + a * e.1 * e.1) / det;
-                j.misleading += usize::from(err > o.hpl_m || !(nees <= 13.8155));
+                j.misleading += usize::from(
+                    err > o.hpl_m || nees.partial_cmp(&13.8155).is_none_or(|o| o.is_gt()),
+                );
                 j.max_ratio = j.max_ratio.max(err / o.hpl_m);
             }
             let e0 = *at_from.get_or_insert(e);

@@ -244,12 +244,10 @@ impl NavRelPosNed {
     /// The dual-antenna heading (deg, clockwise from north, base → rover) and its accuracy,
     /// when the message carries a valid one (version 1, relPosHeadingValid).
     pub fn heading_deg(&self) -> Option<(f64, f64)> {
-        (self.version == 1 && self.flags & Self::FLAG_REL_POS_HEADING_VALID != 0).then(|| {
-            (
-                self.heading_e5 as f64 * 1e-5,
-                self.acc_heading_e5 as f64 * 1e-5,
-            )
-        })
+        (self.version == 1 && self.flags & Self::FLAG_REL_POS_HEADING_VALID != 0).then_some((
+            self.heading_e5 as f64 * 1e-5,
+            self.acc_heading_e5 as f64 * 1e-5,
+        ))
     }
     /// Version 1: the vector's length (m), exact from its cm + 0.1 mm parts.
     pub fn length_m(&self) -> f64 {

@@ -529,7 +529,7 @@ impl GgaFix {
             height_m: f.height_m,
             quality,
             num_sv: f.num_sv,
-            hdop: f64::from(f.p_dop),
+            hdop: f.p_dop,
         })
     }
 }

@@ -15,7 +15,7 @@ impl BitWriter {
     /// Appends the low `n` bits of `v` (n ≤ 64); signed values in two's complement.
     pub fn put(&mut self, n: usize, v: u64) {
         for i in (0..n).rev() {
-            if self.bits % 8 == 0 {
+            if self.bits.is_multiple_of(8) {
                 self.bytes.push(0);
             }
             if (v >> i) & 1 == 1 {
@@ -161,7 +161,7 @@ mod tests {
 
     #[test]
     fn messages_frame_with_a_valid_crc_and_their_fields_read_back() {
-        let ecef = [4_201_575.2606, 177_946.6813, 4_779_209.1162];
+        let ecef = [4_201_575.260_6, 177_946.681_3, 4_779_209.116_2];
         let f = msg1005(42, ecef);
         assert_eq!(f[0], 0xD3);
         let n = (usize::from(f[1] & 3) << 8) | usize::from(f[2]);

@@ -397,7 +397,7 @@ impl<C: Clock> SimPx4Flow<C> {
             // accumulated_gyro_x += gyro_x_rate * deltatime * 0.001f;  (all float)
             let f32_px = focal_length_px_f32(f_px);
             a.flow_x_mrad += (pixel_flow_y as f32) * 1000.0f32 / f32_px * 1.0f32;
-            a.flow_y_mrad += (pixel_flow_x as f32) * 1000.0f32 / f32_px * -1.0f32;
+            a.flow_y_mrad += -((pixel_flow_x as f32) * 1000.0f32 / f32_px);
             for (acc, rate) in a.gyro_mrad.iter_mut().zip(gyro_board) {
                 *acc += (rate as f32) * (deltatime as f32) * 0.001f32;
             }

@@ -375,12 +375,12 @@ impl SpeedMonitor {
             self.pairs[p].serials = (a.serial, b.serial);
         }
         let mut deltas = [0.0; 3];
-        for p in 0..3 {
+        for (p, delta) in deltas.iter_mut().enumerate() {
             let (n, s2, s1, mean_delta) = self.pairs[p].stats(t_ns, self.window_ns);
             // The mean lags a disagreement that grows (a frozen sensor while the robot speeds
             // up): cover the newest one too.
             let newest = self.pairs[p].newest(t_ns, self.window_ns).unwrap_or(0.0);
-            deltas[p] = mean_delta.abs().max(newest.abs());
+            *delta = mean_delta.abs().max(newest.abs());
             self.verdicts[p] = if n < self.cfg.min_comparisons as usize {
                 PairVerdict::Unknown
             } else if s2 > chi2_999(n)
@@ -474,8 +474,8 @@ impl SpeedMonitor {
         if self.flow_frozen {
             outlier[0] = true;
         }
-        for k in 0..3 {
-            if !outlier[k] {
+        for (k, &bad) in outlier.iter().enumerate() {
+            if !bad {
                 self.outlier_ticks[k] = 0;
                 continue;
             }
@@ -530,9 +530,9 @@ impl SpeedMonitor {
                     self.isolations[k] = self.isolations[k].saturating_add(1);
                     self.agree_since_ns[k] = i64::MIN;
                     let (mut sum, mut n) = (0.0, 0.0);
-                    for j in 0..3 {
+                    for (j, w) in fresh.iter().enumerate() {
                         if j != k
-                            && let Some(w) = fresh[j]
+                            && let Some(w) = w
                         {
                             sum += w.speed_mps;
                             n += 1.0;
@@ -625,7 +625,7 @@ impl AdaptiveNoise {
     /// this rate. Tilt on bumps lasts longer than the 0.2 s between fused headings, and
     /// fusing it as white noise at its true variance is still overconfident.
     pub fn add(&mut self, nu: f64, hph: f64, r: f64) {
-        if !self.enabled || !(nu.is_finite() && hph.is_finite() && r > 0.0) {
+        if !(self.enabled && nu.is_finite() && hph.is_finite() && r > 0.0) {
             return;
         }
         let s = hph.max(0.0) + r * self.factor;
@@ -814,10 +814,10 @@ mod tests {
             if gnss && k % 10 == 0 {
                 m.observe(SpeedSource::Gnss, tk, 0.8, 0.05 * 0.05);
             }
-            if let Some((k_iso, _, _)) = m.tick(tk).newly_isolated {
-                if k_iso == SpeedSource::Flow.index() {
-                    t_iso.get_or_insert(tk - t);
-                }
+            if let Some((k_iso, _, _)) = m.tick(tk).newly_isolated
+                && k_iso == SpeedSource::Flow.index()
+            {
+                t_iso.get_or_insert(tk - t);
             }
             *ever_frozen |= m.flow_frozen;
         }
