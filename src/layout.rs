@@ -6,13 +6,14 @@
 //! every client without anyone copying a struct by hand.
 
 use agriloc_consumers::layout::{FieldType, Layout, message_layout, nested_layout, schema_json};
+use agriloc_defs::status;
 use serde_json::{Value, json};
 use shm_types::service::{
     EV_PUBLISHER_DEAD, EV_PUBLISHER_DOWN, EV_PUBLISHER_UP, EV_SAMPLE, EVENT_EXTRA_LISTENERS,
     EVENT_ID_MAX, EVENT_MAX_NOTIFIERS, FLOW, GNSS, MAG, ODOM, POSE, Qos, ServiceSpec, TRUTH,
     health,
 };
-use shm_types::{FusionStatus, Message, Role};
+use shm_types::{Message, Role};
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct LayoutArgs {
@@ -58,58 +59,20 @@ fn services() -> Vec<Info> {
     v
 }
 
-/// Named constants of the flag fields a type carries (values from the code).
+/// Named constants of the flag fields a type carries: every status bit and source state, from
+/// their one definition (`agriloc_defs::status`).
 fn constants(type_name: &str) -> Vec<(&'static str, &'static str, u64)> {
     if type_name != shm_types::FusedPose::TYPE_NAME {
         return Vec::new();
     }
     let g = "FusionStatus";
-    vec![
-        (g, "CONTRIB_GNSS_POS", FusionStatus::CONTRIB_GNSS_POS as u64),
-        (g, "CONTRIB_GNSS_VEL", FusionStatus::CONTRIB_GNSS_VEL as u64),
-        (g, "CONTRIB_FLOW", FusionStatus::CONTRIB_FLOW as u64),
-        (g, "CONTRIB_GYRO", FusionStatus::CONTRIB_GYRO as u64),
-        (g, "CONTRIB_MAG", FusionStatus::CONTRIB_MAG as u64),
-        (g, "CONTRIB_WHEEL", FusionStatus::CONTRIB_WHEEL as u64),
-        (
-            g,
-            "MODE_DEAD_RECKONING",
-            FusionStatus::MODE_DEAD_RECKONING as u64,
-        ),
-        (g, "MODE_YAW_ALIGNED", FusionStatus::MODE_YAW_ALIGNED as u64),
-        (
-            g,
-            "MODE_OUTPUT_VALID",
-            FusionStatus::MODE_OUTPUT_VALID as u64,
-        ),
-        (g, "MODE_TIMER_TICK", FusionStatus::MODE_TIMER_TICK as u64),
-        (g, "MODE_AT_REST", FusionStatus::MODE_AT_REST as u64),
-        (g, "INTEGRITY_OK", FusionStatus::INTEGRITY_OK as u64),
-        (
-            g,
-            "INTEGRITY_RTK_TRUSTED",
-            FusionStatus::INTEGRITY_RTK_TRUSTED as u64,
-        ),
-        (
-            g,
-            "INTEGRITY_GNSS_DEGRADED",
-            FusionStatus::INTEGRITY_GNSS_DEGRADED as u64,
-        ),
-        (
-            g,
-            "INTEGRITY_GNSS_DISAGREES",
-            FusionStatus::INTEGRITY_GNSS_DISAGREES as u64,
-        ),
-        (
-            g,
-            "INTEGRITY_CONFLICT",
-            FusionStatus::INTEGRITY_CONFLICT as u64,
-        ),
-        (g, "SOURCE_ABSENT", FusionStatus::SOURCE_ABSENT as u64),
-        (g, "SOURCE_OK", FusionStatus::SOURCE_OK as u64),
-        (g, "SOURCE_LOST", FusionStatus::SOURCE_LOST as u64),
-        (g, "SOURCE_REJECTING", FusionStatus::SOURCE_REJECTING as u64),
-    ]
+    let bits = status::FLAGS
+        .iter()
+        .map(|n| (g, n.name, u64::from(n.value)));
+    let states = status::SOURCE_STATES
+        .iter()
+        .map(|n| (g, n.name, u64::from(n.value)));
+    bits.chain(states).collect()
 }
 
 fn find(what: &str) -> Result<Info, String> {
@@ -390,6 +353,7 @@ pub fn run(a: &LayoutArgs) -> Result<(), String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use shm_types::FusionStatus;
 
     #[test]
     fn every_service_has_a_layout_that_tiles_and_an_ordered_definition() {
@@ -411,6 +375,32 @@ mod tests {
     }
 
     #[test]
+    fn every_status_bit_and_source_state_is_a_named_constant() {
+        let consts = constants(shm_types::FusedPose::TYPE_NAME);
+        assert_eq!(
+            consts.len(),
+            status::FLAGS.len() + status::SOURCE_STATES.len()
+        );
+        let named = |n: &str| consts.iter().find(|c| c.1 == n).map(|c| c.2);
+        // Each bit of the wire type, by value: none left out.
+        for b in 0..32 {
+            let bit = 1u32 << b;
+            if let Some(n) = status::flag(bit) {
+                assert_eq!(named(n.name), Some(u64::from(bit)), "{}", n.name);
+            }
+        }
+        assert_eq!(
+            named("MODE_WARM_START"),
+            Some(u64::from(FusionStatus::MODE_WARM_START))
+        );
+        assert_eq!(
+            named("SOURCE_ISOLATED"),
+            Some(u64::from(FusionStatus::SOURCE_ISOLATED))
+        );
+        assert!(constants(shm_types::FlowSample::TYPE_NAME).is_empty());
+    }
+
+    #[test]
     fn generated_python_and_c_carry_the_pinned_name_sizes_and_qos() {
         let s = find("fusion/pose").unwrap();
         let top = message_layout(s.type_name).unwrap();
@@ -428,6 +418,9 @@ mod tests {
             "MODE_OUTPUT_VALID = {}",
             FusionStatus::MODE_OUTPUT_VALID
         )));
+        for name in ["MODE_WARM_START", "SOURCE_ISOLATED"] {
+            assert!(py.contains(&format!("    {name} = ")), "{name}");
+        }
         let h = c_header(&s, &top);
         assert!(h.contains("static constexpr const char* IOX2_TYPE_NAME"));
         assert!(h.contains(&format!(

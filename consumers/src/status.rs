@@ -11,12 +11,13 @@
 use std::fmt::Write as _;
 use std::io::{IsTerminal, Write as _};
 
+use agriloc_defs::status;
 use shm_types::clock::{monotonic_ns, sleep_until_ns};
 use shm_types::health::HEALTH_PERIOD_NS;
 use shm_types::service::{FLOW, GNSS, MAG, ODOM, POSE, ServiceSpec, TRUTH};
 use shm_types::{
-    Backend, FlowSample, FusedPose, FusionStatus, GnssFix, GroundTruth, Health, HealthReporter,
-    Ipc, MagSample, Message, Role, Source, Subscriber, WheelOdom,
+    Backend, FlowSample, FusedPose, GnssFix, GroundTruth, Health, HealthReporter, Ipc, MagSample,
+    Message, Role, Source, Subscriber, WheelOdom,
 };
 
 use crate::RunControl;
@@ -245,14 +246,7 @@ fn state_name(s: u8) -> &'static str {
 }
 
 fn source_state_name(s: u8) -> &'static str {
-    match s {
-        FusionStatus::SOURCE_ABSENT => "absent",
-        FusionStatus::SOURCE_OK => "ok",
-        FusionStatus::SOURCE_LOST => "LOST",
-        FusionStatus::SOURCE_REJECTING => "REJECTING",
-        FusionStatus::SOURCE_ISOLATED => "ISOLATED",
-        _ => "?",
-    }
+    status::source_state(s).map_or("?", |n| n.label)
 }
 
 fn rtk_name(s: u8) -> &'static str {
@@ -263,33 +257,15 @@ fn rtk_name(s: u8) -> &'static str {
     }
 }
 
-/// Names of the set `CONTRIB_*` and `MODE_*` flags.
+/// Names of the set status bits (`CONTRIB_*`, `MODE_*`, `INTEGRITY_*`), lowest first.
 pub fn flag_names(flags: u32, out: &mut String) {
-    const NAMES: [(u32, &str); 16] = [
-        (FusionStatus::CONTRIB_GNSS_POS, "gnss-pos"),
-        (FusionStatus::CONTRIB_GNSS_VEL, "gnss-vel"),
-        (FusionStatus::CONTRIB_FLOW, "flow"),
-        (FusionStatus::CONTRIB_GYRO, "gyro"),
-        (FusionStatus::CONTRIB_MAG, "mag"),
-        (FusionStatus::CONTRIB_WHEEL, "wheel"),
-        (FusionStatus::MODE_DEAD_RECKONING, "DEAD-RECKONING"),
-        (FusionStatus::MODE_YAW_ALIGNED, "yaw-aligned"),
-        (FusionStatus::MODE_OUTPUT_VALID, "valid"),
-        (FusionStatus::MODE_TIMER_TICK, "timer-tick"),
-        (FusionStatus::MODE_AT_REST, "at-rest"),
-        (FusionStatus::INTEGRITY_OK, "INTEGRITY-OK"),
-        (FusionStatus::INTEGRITY_RTK_TRUSTED, "rtk-trusted"),
-        (FusionStatus::INTEGRITY_GNSS_DEGRADED, "gnss-degraded"),
-        (FusionStatus::INTEGRITY_GNSS_DISAGREES, "GNSS-DISAGREES"),
-        (FusionStatus::INTEGRITY_CONFLICT, "CONFLICT"),
-    ];
     let mut first = true;
-    for (bit, name) in NAMES {
-        if flags & bit != 0 {
+    for n in status::FLAGS {
+        if flags & n.value != 0 {
             if !first {
                 out.push(' ');
             }
-            out.push_str(name);
+            out.push_str(n.label);
             first = false;
         }
     }
@@ -552,6 +528,7 @@ pub fn render_line(view: &StatusView, now: u64, out: &mut String) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use shm_types::FusionStatus;
 
     #[test]
     fn flag_names_list_set_bits() {
@@ -564,6 +541,11 @@ mod tests {
         s.clear();
         flag_names(0, &mut s);
         assert_eq!(s, "-");
+        s.clear();
+        flag_names(FusionStatus::MODE_WARM_START, &mut s);
+        assert_eq!(s, "warm-start");
+        assert_eq!(source_state_name(FusionStatus::SOURCE_ISOLATED), "ISOLATED");
+        assert_eq!(source_state_name(200), "?");
     }
 
     #[test]
