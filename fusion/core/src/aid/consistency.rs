@@ -699,6 +699,26 @@ mod tests {
         (t, out)
     }
 
+    /// Step `k` of a 50 Hz loop, at `tk`: the wheel (every 5th step, 10 Hz) and, with `gnss`,
+    /// the GNSS (every 10th, 5 Hz) read `v`.
+    fn feed_others(m: &mut SpeedMonitor, tk: i64, k: i64, v: f64, gnss: bool) {
+        if k % 5 == 0 {
+            m.observe(SpeedSource::Wheel, tk, v, 0.035 * 0.035);
+        }
+        if gnss && k % 10 == 0 {
+            m.observe(SpeedSource::Gnss, tk, v, 0.05 * 0.05);
+        }
+    }
+
+    /// Step `k` at `tk` of a flow frozen at exactly 0 (no wobble: bit-identical, velocity and
+    /// gyro) while wheel and GNSS read `v`; then the tick.
+    fn feed_frozen(m: &mut SpeedMonitor, tk: i64, k: i64, v: f64) -> TickResult {
+        m.observe(SpeedSource::Flow, tk, 0.0, 0.02 * 0.02);
+        m.observe_flow_raw(tk, [0.0, 0.0], 0.0);
+        feed_others(m, tk, k, v, true);
+        m.tick(tk)
+    }
+
     #[test]
     fn agreeing_sources_are_neither_isolated_nor_in_conflict() {
         let mut m = SpeedMonitor::new(&cfg());
@@ -720,15 +740,7 @@ mod tests {
         let (mut t_suspect, mut t_iso) = (None, None);
         for k in 1..100i64 {
             let tk = t + k * 20_000_000;
-            m.observe(SpeedSource::Flow, tk, 0.0, 0.02 * 0.02);
-            m.observe_flow_raw(tk, [0.0, 0.0], 0.0);
-            if k % 5 == 0 {
-                m.observe(SpeedSource::Wheel, tk, 0.8, 0.035 * 0.035);
-            }
-            if k % 10 == 0 {
-                m.observe(SpeedSource::Gnss, tk, 0.8, 0.05 * 0.05);
-            }
-            m.tick(tk);
+            feed_frozen(&mut m, tk, k, 0.8);
             if m.flow_suspect(tk) {
                 t_suspect.get_or_insert(tk - t);
             }
@@ -756,15 +768,7 @@ mod tests {
         let mut t_iso = None;
         for k in 1..100i64 {
             let tk = t + k * 20_000_000;
-            m.observe(SpeedSource::Flow, tk, 0.0, 0.02 * 0.02);
-            m.observe_flow_raw(tk, [0.0, 0.0], 0.0);
-            if k % 5 == 0 {
-                m.observe(SpeedSource::Wheel, tk, 0.8, 0.035 * 0.035);
-            }
-            if k % 10 == 0 {
-                m.observe(SpeedSource::Gnss, tk, 0.8, 0.05 * 0.05);
-            }
-            let r = m.tick(tk);
+            let r = feed_frozen(&mut m, tk, k, 0.8);
             if let Some((k_iso, consensus, _)) = r.newly_isolated {
                 assert_eq!(k_iso, SpeedSource::Flow.index());
                 assert!((consensus - 0.8).abs() < 0.01, "{consensus}");
@@ -808,12 +812,7 @@ mod tests {
             let v = flow_of_wheel * 0.8 + wob;
             m.observe(SpeedSource::Flow, tk, v, 0.02 * 0.02);
             m.observe_flow_raw(tk, [v, 0.01 * wob], 0.1 * wob);
-            if k % 5 == 0 {
-                m.observe(SpeedSource::Wheel, tk, 0.8, 0.035 * 0.035);
-            }
-            if gnss && k % 10 == 0 {
-                m.observe(SpeedSource::Gnss, tk, 0.8, 0.05 * 0.05);
-            }
+            feed_others(m, tk, k, 0.8, gnss);
             if let Some((k_iso, _, _)) = m.tick(tk).newly_isolated
                 && k_iso == SpeedSource::Flow.index()
             {
@@ -854,12 +853,7 @@ mod tests {
         // frozen one.
         for k in 1..50i64 {
             let tk = t + k * 20_000_000;
-            if k % 5 == 0 {
-                m.observe(SpeedSource::Wheel, tk, 0.8, 0.035 * 0.035);
-            }
-            if k % 10 == 0 {
-                m.observe(SpeedSource::Gnss, tk, 0.8, 0.05 * 0.05);
-            }
+            feed_others(&mut m, tk, k, 0.8, true);
             m.tick(tk);
             assert!(!m.flow_frozen, "dropout taken for frozen at {k}");
         }
@@ -872,15 +866,7 @@ mod tests {
         for k in 1..(50 * 10) as i64 {
             tk = t2 + k * 20_000_000;
             let v = if k < 100 { 0.8 } else { 0.0 };
-            m.observe(SpeedSource::Flow, tk, 0.0, 0.02 * 0.02);
-            m.observe_flow_raw(tk, [0.0, 0.0], 0.0);
-            if k % 5 == 0 {
-                m.observe(SpeedSource::Wheel, tk, v, 0.035 * 0.035);
-            }
-            if k % 10 == 0 {
-                m.observe(SpeedSource::Gnss, tk, v, 0.05 * 0.05);
-            }
-            m.tick(tk);
+            feed_frozen(&mut m, tk, k, v);
         }
         assert!(m.is_isolated(SpeedSource::Flow), "released at {tk}");
         assert_eq!(m.isolations, [1, 0, 0]);
