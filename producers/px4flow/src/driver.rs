@@ -49,11 +49,13 @@ impl Default for Config {
 
 impl Config {
     /// The address for the board's address-select offset (0..=7).
-    pub fn with_address_offset(mut self, offset: u8) -> Self {
+    #[cfg(test)]
+    pub(crate) fn with_address_offset(mut self, offset: u8) -> Self {
         self.address = ADDRESS_BASE.saturating_add(offset);
         self
     }
-    pub fn with_max_retries(mut self, n: u8) -> Self {
+    #[cfg(test)]
+    pub(crate) fn with_max_retries(mut self, n: u8) -> Self {
         self.max_retries = n;
         self
     }
@@ -87,14 +89,14 @@ impl<E: embedded_hal::i2c::Error> Error<E> {
     /// Nothing answered: a NACK, or `Other`, which is how linux-embedded-hal 0.5 reports a
     /// Raspberry Pi's NACK (EREMOTEIO) and a timeout (ETIMEDOUT). The device is absent,
     /// unpowered or at another address (or holds SCL low).
-    pub fn is_no_answer(&self) -> bool {
+    pub(crate) fn is_no_answer(&self) -> bool {
         matches!(self, Self::I2c { error, .. }
             if matches!(error.kind(), ErrorKind::NoAcknowledge(_) | ErrorKind::Other))
     }
 }
 
 /// The one-line message for a failed first read of the device at `address` on `bus`.
-pub fn probe_error_message<E: embedded_hal::i2c::Error>(
+pub(crate) fn probe_error_message<E: embedded_hal::i2c::Error>(
     e: &Error<E>,
     address: u8,
     bus: &str,
@@ -112,7 +114,7 @@ pub fn probe_error_message<E: embedded_hal::i2c::Error>(
 
 /// Bus counters, for the health report.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct BusStats {
+pub(crate) struct BusStats {
     /// Reads that returned data.
     pub reads: u64,
     /// Attempts that failed (each one counted once, by kind below).
@@ -167,27 +169,20 @@ impl<I2C: I2c> Px4Flow<I2C> {
         })
     }
 
-    pub fn address(&self) -> u8 {
-        self.config.address
-    }
-    pub fn config(&self) -> &Config {
-        &self.config
-    }
-    pub fn stats(&self) -> &BusStats {
+    pub(crate) fn stats(&self) -> &BusStats {
         &self.stats
     }
     /// Direct access to the bus (tests, the simulator's fault injection).
-    pub fn bus_mut(&mut self) -> &mut I2C {
+    #[cfg(test)]
+    pub(crate) fn bus_mut(&mut self) -> &mut I2C {
         &mut self.i2c
-    }
-    /// Gives the bus back.
-    pub fn release(self) -> I2C {
-        self.i2c
     }
 
     /// The 28 bytes of the integral frame, as read (for capture and the decoder). Completing
     /// this read makes the firmware start a new integration window.
-    pub fn read_integral_raw(&mut self) -> Result<[u8; INTEGRAL_FRAME_SIZE], Error<I2C::Error>> {
+    pub(crate) fn read_integral_raw(
+        &mut self,
+    ) -> Result<[u8; INTEGRAL_FRAME_SIZE], Error<I2C::Error>> {
         self.read_from::<INTEGRAL_FRAME_SIZE>(REG_INTEGRAL_FRAME)
     }
 
@@ -199,7 +194,7 @@ impl<I2C: I2c> Px4Flow<I2C> {
 
     /// `i2c_frame` followed by the integral frame (one 50-byte read from register 0x00), as
     /// read. Also resets the integration window.
-    pub fn read_frames_raw(&mut self) -> Result<[u8; COMBINED_SIZE], Error<I2C::Error>> {
+    pub(crate) fn read_frames_raw(&mut self) -> Result<[u8; COMBINED_SIZE], Error<I2C::Error>> {
         self.read_from::<COMBINED_SIZE>(REG_FRAME)
     }
 

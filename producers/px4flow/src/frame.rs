@@ -30,7 +30,9 @@
 //! | 24 | u8 | qual |
 //! | 25..28 | — | padding |
 
-use crate::registers::{FRAME_SIZE, INTEGRAL_FRAME_DATA_SIZE, INTEGRAL_FRAME_SIZE};
+#[cfg(test)]
+use crate::registers::INTEGRAL_FRAME_DATA_SIZE;
+use crate::registers::{FRAME_SIZE, INTEGRAL_FRAME_SIZE};
 
 fn u16_at(b: &[u8], off: usize) -> u16 {
     u16::from_le_bytes([b[off], b[off + 1]])
@@ -46,12 +48,14 @@ fn put(b: &mut [u8], off: usize, v: &[u8]) {
 }
 
 /// A buffer too short for the frame it should hold.
+#[cfg(test)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct TooShort {
+pub(crate) struct TooShort {
     pub len: usize,
     pub need: usize,
 }
 
+#[cfg(test)]
 impl core::fmt::Display for TooShort {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
         write!(f, "{} bytes, need at least {}", self.len, self.need)
@@ -89,8 +93,6 @@ pub struct IntegralFrame {
 }
 
 impl IntegralFrame {
-    pub const SIZE: usize = INTEGRAL_FRAME_SIZE;
-
     /// Decodes the 28 bytes read from register 0x16 (the padding is ignored).
     pub fn from_bytes(b: &[u8; INTEGRAL_FRAME_SIZE]) -> Self {
         Self {
@@ -109,7 +111,8 @@ impl IntegralFrame {
     }
 
     /// Decodes from a slice holding at least the 25 data bytes.
-    pub fn parse(b: &[u8]) -> Result<Self, TooShort> {
+    #[cfg(test)]
+    pub(crate) fn parse(b: &[u8]) -> Result<Self, TooShort> {
         if b.len() < INTEGRAL_FRAME_DATA_SIZE {
             return Err(TooShort {
                 len: b.len(),
@@ -144,7 +147,7 @@ impl IntegralFrame {
     }
 
     /// Nothing was accumulated since the last readout.
-    pub fn is_stale(&self) -> bool {
+    pub(crate) fn is_stale(&self) -> bool {
         self.frame_count_since_last_readout == 0
     }
 }
@@ -174,9 +177,7 @@ pub struct Frame {
 }
 
 impl Frame {
-    pub const SIZE: usize = FRAME_SIZE;
-
-    pub fn from_bytes(b: &[u8; FRAME_SIZE]) -> Self {
+    pub(crate) fn from_bytes(b: &[u8; FRAME_SIZE]) -> Self {
         Self {
             frame_count: u16_at(b, 0),
             pixel_flow_x_sum: i16_at(b, 2),
@@ -193,7 +194,8 @@ impl Frame {
         }
     }
 
-    pub fn parse(b: &[u8]) -> Result<Self, TooShort> {
+    #[cfg(test)]
+    pub(crate) fn parse(b: &[u8]) -> Result<Self, TooShort> {
         let arr: &[u8; FRAME_SIZE] =
             b.get(..FRAME_SIZE)
                 .and_then(|s| s.try_into().ok())
@@ -204,7 +206,7 @@ impl Frame {
         Ok(Self::from_bytes(arr))
     }
 
-    pub fn to_bytes(&self) -> [u8; FRAME_SIZE] {
+    pub(crate) fn to_bytes(self) -> [u8; FRAME_SIZE] {
         let mut b = [0u8; FRAME_SIZE];
         put(&mut b, 0, &self.frame_count.to_le_bytes());
         put(&mut b, 2, &self.pixel_flow_x_sum.to_le_bytes());
@@ -244,7 +246,7 @@ pub enum Corruption {
 }
 
 impl Corruption {
-    pub fn as_str(self) -> &'static str {
+    pub(crate) fn as_str(self) -> &'static str {
         match self {
             Self::AllOnes => "all bytes 0xff",
             Self::StaleWithData => "frame count 0 with non-zero data",
@@ -268,7 +270,7 @@ pub struct FrameCheck {
 }
 
 /// Block-matching search radius of the firmware (`PARAM_MAX_FLOW_PIXEL` 8 + half a pixel).
-pub const SEARCH_WINDOW_PX: f64 = 8.5;
+pub(crate) const SEARCH_WINDOW_PX: f64 = 8.5;
 
 impl FrameCheck {
     /// Limits for a firmware configured with focal length `focal_length_px`.

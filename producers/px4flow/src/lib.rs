@@ -1,7 +1,7 @@
 //! # agriloc-px4flow — PX4Flow optical-flow camera on I2C
 //!
 //! Side by side, as for every sensor:
-//! * [`registers`] — addresses and frame sizes of the firmware's I2C slave;
+//! * `registers` — addresses and frame sizes of the firmware's I2C slave;
 //! * [`frame`] — byte-exact decoders (and encoders) of `i2c_frame` and `i2c_integral_frame`,
 //!   with plausibility checks; pure, `core` only;
 //! * [`driver`] — `Px4Flow<I2C: embedded_hal::i2c::I2c>`: index write + one 28-byte read,
@@ -9,18 +9,20 @@
 //! * [`velocity`] — integral frame → body-frame (FLU) flow, gyro, metric velocity, yaw rate,
 //!   flags (stale, quality 0, sonar invalid, integration window);
 //! * [`sim`] — a simulated PX4Flow that implements `I2c` and models the firmware;
-//! * [`hw`] — the production bus (`/dev/i2c-N` via linux-embedded-hal);
-//! * [`source`] — the producer's `SensorSource` for hw, sim and replay, with capture;
+//! * `hw` — the production bus (`/dev/i2c-N` via linux-embedded-hal);
+//! * `source` — the producer's `SensorSource` for hw, sim and replay, with capture;
 //! * [`run`] — the `agriloc producer flow` role.
 //!
 //! Settings (`key=value`, or `[sensors.flow]` in a pipeline file), see [`FlowSettings`].
 
+#![deny(unreachable_pub)]
+
 pub mod driver;
 pub mod frame;
-pub mod hw;
-pub mod registers;
+pub(crate) mod hw;
+pub(crate) mod registers;
 pub mod sim;
-pub mod source;
+pub(crate) mod source;
 pub mod velocity;
 
 use std::path::PathBuf;
@@ -147,10 +149,10 @@ impl Default for FlowSettings {
 /// 250 Hz reads see every yaw rate below 1.4°/s as zero (slow turns, the gyro bias) — the
 /// filter then holds a confident wrong heading. At 25 Hz one count is 0.14°/s and the
 /// noise spreads the fractions (README, "Heading observability").
-pub const DEFAULT_RATE_HZ: f64 = 25.0;
-pub const DEFAULT_FRAME_RATE_HZ: f64 = 400.0;
-pub const DEFAULT_FOCAL_LENGTH_PX: f64 = 666.7;
-pub const DEFAULT_SONAR_MAX_AGE_MS: u32 = 500;
+pub(crate) const DEFAULT_RATE_HZ: f64 = 25.0;
+pub(crate) const DEFAULT_FRAME_RATE_HZ: f64 = 400.0;
+pub(crate) const DEFAULT_FOCAL_LENGTH_PX: f64 = 666.7;
+pub(crate) const DEFAULT_SONAR_MAX_AGE_MS: u32 = 500;
 
 /// The values that interpret the bytes, after filling in defaults.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -273,7 +275,7 @@ impl FlowSettings {
 }
 
 /// The flow source over any I2C bus (real or simulated).
-pub type BusFlowSource<I2C> = FlowSource<I2cInput<I2C>>;
+pub(crate) type BusFlowSource<I2C> = FlowSource<I2cInput<I2C>>;
 
 /// The simulated PX4Flow read through the real driver, for the producer and offline tools
 /// (the accuracy benchmark passes a `VirtualClock` and polls at the times it wants).
@@ -314,7 +316,10 @@ pub fn sim_source<C: Clock>(
 /// The PX4Flow on a real bus. Probes it with one read (which also discards the window
 /// accumulated since power-on); fails with a one-line error if the bus or device is absent.
 /// `t0_ns` is the pipeline's scenario time 0, recorded in a capture's header.
-pub fn hw_source(settings: &FlowSettings, t0_ns: u64) -> Result<BusFlowSource<I2cdev>, String> {
+pub(crate) fn hw_source(
+    settings: &FlowSettings,
+    t0_ns: u64,
+) -> Result<BusFlowSource<I2cdev>, String> {
     let r = settings.resolve(FlowSettings::hw_defaults())?;
     let path = hw::bus_path(&settings.bus).display().to_string();
     let bus = hw::open_bus(&settings.bus)?;
@@ -340,7 +345,7 @@ pub fn hw_source(settings: &FlowSettings, t0_ns: u64) -> Result<BusFlowSource<I2
 /// A capture played through the same checks and decoder, on the shared replay clock (the
 /// recording's t0 at `pipeline_t0_ns`). Header values interpret the bytes unless the settings
 /// give them explicitly.
-pub fn replay_source(
+pub(crate) fn replay_source(
     settings: &FlowSettings,
     pipeline_t0_ns: Option<u64>,
 ) -> Result<FlowSource<ReplayInput>, String> {

@@ -7,33 +7,31 @@
 
 /// 7-bit base address. The offset (0..7) comes from the inverted pins PC13–15, so a board with
 /// open pins answers at 0x42.
-pub const ADDRESS_BASE: u8 = 0x42;
+pub(crate) const ADDRESS_BASE: u8 = 0x42;
 /// Highest address (offset 7).
-pub const ADDRESS_MAX: u8 = 0x49;
+pub(crate) const ADDRESS_MAX: u8 = 0x49;
 
 /// Start index of `i2c_frame` (the firmware's latest-frame summary).
-pub const REG_FRAME: u8 = 0x00;
+pub(crate) const REG_FRAME: u8 = 0x00;
 /// Start index of `i2c_integral_frame` (accumulated since the last complete readout).
-pub const REG_INTEGRAL_FRAME: u8 = 0x16;
+pub(crate) const REG_INTEGRAL_FRAME: u8 = 0x16;
 
 /// `sizeof(i2c_frame)`: 22 bytes, no padding.
-pub const FRAME_SIZE: usize = 22;
+pub(crate) const FRAME_SIZE: usize = 22;
 /// `sizeof(i2c_integral_frame)`: 25 data bytes + 3 bytes of struct padding = 28. PX4 reads 28.
-pub const INTEGRAL_FRAME_SIZE: usize = 28;
+pub(crate) const INTEGRAL_FRAME_SIZE: usize = 28;
 /// Bytes of the integral frame that carry data.
-pub const INTEGRAL_FRAME_DATA_SIZE: usize = 25;
+#[cfg(test)]
+pub(crate) const INTEGRAL_FRAME_DATA_SIZE: usize = 25;
 /// A read from register 0x00 through the end of the integral frame.
-pub const COMBINED_SIZE: usize = FRAME_SIZE + INTEGRAL_FRAME_SIZE;
+pub(crate) const COMBINED_SIZE: usize = FRAME_SIZE + INTEGRAL_FRAME_SIZE;
 
 /// The firmware resets its accumulators (at its next flow frame) once its integral-frame
 /// transmit index reaches this value, i.e. once the host has clocked out byte 26. A shorter read
 /// (the Arduino library reads 25 bytes) leaves them running: the window keeps growing.
-pub const INTEGRAL_RESET_INDEX: usize = INTEGRAL_FRAME_SIZE - 1;
-
-/// Gyro full-scale ranges selectable in the firmware (`gyro_range` index 0, 1, 2), °/s.
-pub const GYRO_RANGES_DPS: [f64; 3] = [250.0, 500.0, 2000.0];
+pub(crate) const INTEGRAL_RESET_INDEX: usize = INTEGRAL_FRAME_SIZE - 1;
 
 /// Is `address` one of the eight addresses a PX4Flow can answer at?
-pub const fn is_valid_address(address: u8) -> bool {
+pub(crate) const fn is_valid_address(address: u8) -> bool {
     address >= ADDRESS_BASE && address <= ADDRESS_MAX
 }

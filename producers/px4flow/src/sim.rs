@@ -42,8 +42,8 @@ use crate::velocity::Mounting;
 const BUS_FAULT_STREAM: u64 = streams::FLOW ^ 0x4255_535f_4641_554c;
 
 /// Sonar range the firmware accepts (m).
-pub const SONAR_MIN_M: f64 = 0.12;
-pub const SONAR_MAX_M: f64 = 3.5;
+pub(crate) const SONAR_MIN_M: f64 = 0.12;
+pub(crate) const SONAR_MAX_M: f64 = 3.5;
 
 /// The firmware's default gyro range is ±250 °/s (settings.c `GYRO_SENS_DPS` 250, index 0);
 /// `i2c_frame` carries the rates times `getGyroScalingFactor()`, declared `int` in gyro.c
@@ -57,7 +57,7 @@ const MAX_CATCH_UP_S: f64 = 60.0;
 
 /// What the simulated device did (for tests and the health report).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct SimStats {
+pub(crate) struct SimStats {
     pub transactions: u64,
     pub flow_frames: u64,
     pub injected_nacks: u64,
@@ -231,11 +231,9 @@ impl<C: Clock> SimPx4Flow<C> {
         })
     }
 
-    pub fn stats(&self) -> &SimStats {
+    #[cfg(test)]
+    pub(crate) fn stats(&self) -> &SimStats {
         &self.stats
-    }
-    pub fn address(&self) -> u8 {
-        self.address
     }
 
     fn grid_ns(&self, period_ns: f64, k: i64) -> u64 {

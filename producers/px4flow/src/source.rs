@@ -23,7 +23,7 @@ use crate::registers::INTEGRAL_FRAME_SIZE;
 use crate::velocity::FlowDecoder;
 
 /// A raw 28-byte integral frame.
-pub type RawFrame = [u8; INTEGRAL_FRAME_SIZE];
+pub(crate) type RawFrame = [u8; INTEGRAL_FRAME_SIZE];
 
 /// Where integral frames come from.
 pub trait FrameInput {
@@ -45,7 +45,7 @@ pub trait FrameInput {
 /// A fixed-rate read schedule. With an anchor (simulation: scenario time 0) the reads sit on
 /// the grid `anchor + k·period`; without one the grid starts at the first read.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Pacer {
+pub(crate) struct Pacer {
     period_ns: u64,
     anchor_ns: Option<u64>,
     next_due_ns: u64,
@@ -55,7 +55,7 @@ pub struct Pacer {
 }
 
 impl Pacer {
-    pub fn new(period_ns: u64, anchor_ns: Option<u64>) -> Self {
+    pub(crate) fn new(period_ns: u64, anchor_ns: Option<u64>) -> Self {
         Self {
             period_ns: period_ns.max(1),
             anchor_ns,
@@ -65,16 +65,12 @@ impl Pacer {
         }
     }
 
-    pub fn period_ns(&self) -> u64 {
-        self.period_ns
-    }
-
-    pub fn due(&self) -> u64 {
+    pub(crate) fn due(&self) -> u64 {
         self.next_due_ns
     }
 
     /// Schedules the read after one done at `now_ns`.
-    pub fn advance(&mut self, now_ns: u64) {
+    pub(crate) fn advance(&mut self, now_ns: u64) {
         let p = self.period_ns;
         let mut next = if self.started {
             self.next_due_ns + p
@@ -104,18 +100,16 @@ pub struct I2cInput<I2C> {
 }
 
 impl<I2C: I2c> I2cInput<I2C> {
-    pub fn new(driver: Px4Flow<I2C>, pacer: Pacer, describe: impl Into<String>) -> Self {
+    pub(crate) fn new(driver: Px4Flow<I2C>, pacer: Pacer, describe: impl Into<String>) -> Self {
         Self {
             driver,
             pacer,
             describe: describe.into(),
         }
     }
-    pub fn driver(&self) -> &Px4Flow<I2C> {
+    #[cfg(test)]
+    pub(crate) fn driver(&self) -> &Px4Flow<I2C> {
         &self.driver
-    }
-    pub fn driver_mut(&mut self) -> &mut Px4Flow<I2C> {
-        &mut self.driver
     }
 }
 
@@ -162,7 +156,7 @@ impl<I2C: I2c> FrameInput for I2cInput<I2C> {
 }
 
 /// Frames played back from an `agriloc-capture v1` file, on the shared replay clock.
-pub struct ReplayInput {
+pub(crate) struct ReplayInput {
     records: ReplayRecords<(u64, RawFrame)>,
     clock: ReplayClock,
     /// Lines that were not a 28-byte integral frame (skipped).
@@ -175,7 +169,7 @@ impl ReplayInput {
     /// Loads a capture (parsed before `t0`); returns it with its header. The recording's t0
     /// plays at `live_t0_ns` (the pipeline's, else shortly after the parse), or with
     /// `restamp = false` every frame at its recorded time.
-    pub fn load(
+    pub(crate) fn load(
         path: &Path,
         restamp: bool,
         pipeline_t0_ns: Option<u64>,
@@ -201,7 +195,7 @@ impl ReplayInput {
         Ok((input, cap.header))
     }
 
-    pub fn from_records(
+    pub(crate) fn from_records(
         records: Vec<(u64, RawFrame)>,
         clock: ReplayClock,
         bad_records: u64,
@@ -214,13 +208,13 @@ impl ReplayInput {
         }
     }
 
-    pub fn clock(&self) -> &ReplayClock {
+    pub(crate) fn clock(&self) -> &ReplayClock {
         &self.clock
     }
 
     /// Lines whose time went backwards (an edited or concatenated capture): skipped, so that
     /// `t_meas` never goes backwards downstream.
-    pub fn out_of_order(&self) -> u64 {
+    pub(crate) fn out_of_order(&self) -> u64 {
         self.records.out_of_order()
     }
 }
@@ -297,7 +291,7 @@ pub struct FlowSource<In: FrameInput> {
 }
 
 impl<In: FrameInput> FlowSource<In> {
-    pub fn new(
+    pub(crate) fn new(
         input: In,
         decoder: FlowDecoder,
         check: FrameCheck,
@@ -320,7 +314,7 @@ impl<In: FrameInput> FlowSource<In> {
     }
 
     /// Writes every frame read (before any check) to `capture`.
-    pub fn with_capture(mut self, capture: CaptureWriter) -> Self {
+    pub(crate) fn with_capture(mut self, capture: CaptureWriter) -> Self {
         self.capture = Some(capture);
         self
     }
@@ -328,22 +322,13 @@ impl<In: FrameInput> FlowSource<In> {
     pub fn counters(&self) -> &FlowCounters {
         &self.counters
     }
-    pub fn decoder_config(&self) -> &crate::velocity::DecoderConfig {
+    #[cfg(test)]
+    pub(crate) fn decoder_config(&self) -> &crate::velocity::DecoderConfig {
         self.decoder.config()
     }
-    pub fn input(&self) -> &In {
+    #[cfg(test)]
+    pub(crate) fn input(&self) -> &In {
         &self.input
-    }
-    pub fn input_mut(&mut self) -> &mut In {
-        &mut self.input
-    }
-
-    /// Flushes the capture file (also done on drop).
-    pub fn flush_capture(&mut self) -> std::io::Result<()> {
-        match &mut self.capture {
-            Some(c) => c.flush(),
-            None => Ok(()),
-        }
     }
 }
 

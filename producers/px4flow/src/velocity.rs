@@ -33,7 +33,7 @@ pub struct Mounting {
 
 impl Mounting {
     /// PX4's recommended mounting: board Y axis forward (`SENS_FLOW_ROT` = yaw 270°).
-    pub const PX4_DEFAULT_YAW_DEG: f64 = 270.0;
+    pub(crate) const PX4_DEFAULT_YAW_DEG: f64 = 270.0;
 
     pub fn new(yaw_deg: f64) -> Self {
         // Multiples of 90° are exact, so a 270° mount maps axes without rounding noise.
@@ -53,7 +53,7 @@ impl Mounting {
     }
 
     /// Board-frame (x, y) → body FRD.
-    pub fn board_to_frd(&self, v: [f64; 2]) -> [f64; 2] {
+    pub(crate) fn board_to_frd(&self, v: [f64; 2]) -> [f64; 2] {
         [
             self.cos * v[0] - self.sin * v[1],
             self.sin * v[0] + self.cos * v[1],
@@ -61,7 +61,7 @@ impl Mounting {
     }
 
     /// Body FRD (x, y) → board frame (the inverse rotation; used by the simulator).
-    pub fn frd_to_board(&self, v: [f64; 2]) -> [f64; 2] {
+    pub(crate) fn frd_to_board(&self, v: [f64; 2]) -> [f64; 2] {
         [
             self.cos * v[0] + self.sin * v[1],
             -self.sin * v[0] + self.cos * v[1],
@@ -88,7 +88,7 @@ impl DecoderConfig {
     /// Window limits (µs) outside which `FLAG_BAD_INTERVAL` is set: a read collects between
     /// `min(T_read, T_frame)` and `T_read + T_frame` of whole frames in normal operation
     /// (250 Hz reads of 400 Hz frames alternate 2.5 / 5 ms), widened by ECL's 0.7 / 1.3.
-    pub fn window_limits_us(&self) -> (f64, f64) {
+    pub(crate) fn window_limits_us(&self) -> (f64, f64) {
         let lo = self.read_period_us.min(self.frame_period_us);
         let hi = self.read_period_us + self.frame_period_us;
         (0.7 * lo, 1.3 * hi)
@@ -107,7 +107,8 @@ impl FlowDecoder {
         Self { config }
     }
 
-    pub fn config(&self) -> &DecoderConfig {
+    #[cfg(test)]
+    pub(crate) fn config(&self) -> &DecoderConfig {
         &self.config
     }
 
