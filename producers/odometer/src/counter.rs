@@ -41,20 +41,20 @@ pub struct CounterConfig {
 
 impl CounterConfig {
     /// Distance per counted edge.
-    pub fn metres_per_edge(&self) -> f64 {
+    pub(crate) fn metres_per_edge(&self) -> f64 {
         // In f64: magnets × edges per magnet can exceed u32 for a nonsense setting.
         self.wheel_circumference_m
             / (f64::from(self.magnets_per_turn.max(1)) * f64::from(self.edges.edges_per_magnet()))
     }
     /// Distance between two magnets: the most the wheel can roll between two edges.
-    pub fn metres_per_sector(&self) -> f64 {
+    pub(crate) fn metres_per_sector(&self) -> f64 {
         self.wheel_circumference_m / self.magnets_per_turn.max(1) as f64
     }
 }
 
 /// Counters of the decoding stage.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct CounterStats {
+pub(crate) struct CounterStats {
     /// Events received (accepted or not).
     pub events: u64,
     pub rising: u64,
@@ -115,21 +115,21 @@ impl EdgeCounter {
         }
     }
 
-    pub fn config(&self) -> &CounterConfig {
+    pub(crate) fn config(&self) -> &CounterConfig {
         &self.cfg
     }
-    pub fn stats(&self) -> &CounterStats {
+    pub(crate) fn stats(&self) -> &CounterStats {
         &self.stats
     }
-    pub fn edges_total(&self) -> u64 {
+    pub(crate) fn edges_total(&self) -> u64 {
         self.edges_total
     }
-    pub fn distance_m(&self) -> f64 {
+    pub(crate) fn distance_m(&self) -> f64 {
         self.edges_total as f64 * self.metres_per_edge
     }
 
     /// Starts the clock of heartbeats (the first poll's time). Idempotent.
-    pub fn start(&mut self, t_ns: u64) {
+    pub(crate) fn start(&mut self, t_ns: u64) {
         if self.start_ns.is_none() {
             self.start_ns = Some(t_ns);
             self.next_heartbeat_ns = Some(t_ns.saturating_add(self.cfg.heartbeat_ns));
@@ -137,12 +137,12 @@ impl EdgeCounter {
     }
 
     /// When the next heartbeat is due (None before [`EdgeCounter::start`]).
-    pub fn heartbeat_due_ns(&self) -> Option<u64> {
+    pub(crate) fn heartbeat_due_ns(&self) -> Option<u64> {
         self.next_heartbeat_ns
     }
 
     /// The edge's time corrected for the kernel debounce delay.
-    pub fn edge_time_ns(&self, ev: &EdgeEvent) -> u64 {
+    pub(crate) fn edge_time_ns(&self, ev: &EdgeEvent) -> u64 {
         ev.timestamp_ns.saturating_sub(self.cfg.timestamp_offset_ns)
     }
 
@@ -254,7 +254,7 @@ impl EdgeCounter {
 
     /// The heartbeat due at [`EdgeCounter::heartbeat_due_ns`], if that is ≤ `now_ns`; schedules
     /// the next one.
-    pub fn heartbeat(&mut self, now_ns: u64) -> Option<WheelOdom> {
+    pub(crate) fn heartbeat(&mut self, now_ns: u64) -> Option<WheelOdom> {
         let t = self.next_heartbeat_ns.filter(|&t| t <= now_ns)?;
         let since_ns = self.history[0]
             .map(|(tl, _)| tl)

@@ -50,7 +50,7 @@ impl EdgeMode {
             Self::Both => "both",
         }
     }
-    pub fn parse(s: &str) -> Option<Self> {
+    pub(crate) fn parse(s: &str) -> Option<Self> {
         match s {
             "rising" => Some(Self::Rising),
             "both" => Some(Self::Both),
@@ -58,13 +58,13 @@ impl EdgeMode {
         }
     }
     /// Edges per magnet.
-    pub fn edges_per_magnet(self) -> u32 {
+    pub(crate) fn edges_per_magnet(self) -> u32 {
         match self {
             Self::Rising => 1,
             Self::Both => 2,
         }
     }
-    pub fn reports(self, kind: EdgeKind) -> bool {
+    pub(crate) fn reports(self, kind: EdgeKind) -> bool {
         self == Self::Both || kind == EdgeKind::Rising
     }
 }
@@ -134,7 +134,7 @@ pub enum BiasSetting {
 
 /// How to request the line.
 #[derive(Debug, Clone, PartialEq, Eq)]
-pub struct GpioConfig {
+pub(crate) struct GpioConfig {
     /// `gpiochip0` or `/dev/gpiochip0`; with a line name it may be left out (all chips are
     /// searched).
     pub chip: Option<String>,
@@ -170,7 +170,7 @@ fn chip_path(chip: &str) -> PathBuf {
 }
 
 /// The Hall line requested through the GPIO character device (uAPI v2).
-pub struct GpioCdevEdges {
+pub(crate) struct GpioCdevEdges {
     req: gpiocdev::Request,
     describe: String,
     kernel_debounce_us: u32,
@@ -180,7 +180,7 @@ impl GpioCdevEdges {
     /// Requests the line for edge events. Debounce is asked of the kernel; if the request fails
     /// with it (kernel before 5.10), it is made without, and [`Self::kernel_debounce_us`] is 0
     /// so the caller debounces in software.
-    pub fn open(cfg: &GpioConfig) -> Result<Self, String> {
+    pub(crate) fn open(cfg: &GpioConfig) -> Result<Self, String> {
         let (chip, offset) = match (&cfg.chip, &cfg.line) {
             (Some(chip), line) => {
                 let path = chip_path(chip);
@@ -275,12 +275,12 @@ impl GpioCdevEdges {
     }
 
     /// `chip:offset` of the requested line.
-    pub fn describe(&self) -> &str {
+    pub(crate) fn describe(&self) -> &str {
         &self.describe
     }
 
     /// The debounce the kernel applies (0 if it refused it).
-    pub fn kernel_debounce_us(&self) -> u32 {
+    pub(crate) fn kernel_debounce_us(&self) -> u32 {
         self.kernel_debounce_us
     }
 }
@@ -324,7 +324,7 @@ impl EdgeEventSource for GpioCdevEdges {
 /// A time-driven source of given events, on a [`ReplayClock`]: by default at their own
 /// timestamps; a replay gives it the shared clock (the recording's t0 at the pipeline's).
 #[derive(Debug, Clone)]
-pub struct ScriptedEdges {
+pub(crate) struct ScriptedEdges {
     events: VecDeque<EdgeEvent>,
     /// When the recording requested the line (recorded clock).
     origin_ns: Option<u64>,
@@ -339,7 +339,7 @@ pub struct ScriptedEdges {
 
 impl ScriptedEdges {
     /// Events in delivery order, delivered at their own timestamps.
-    pub fn new(events: impl IntoIterator<Item = EdgeEvent>) -> Self {
+    pub(crate) fn new(events: impl IntoIterator<Item = EdgeEvent>) -> Self {
         Self {
             events: events.into_iter().collect(),
             origin_ns: None,
@@ -351,7 +351,8 @@ impl ScriptedEdges {
     }
 
     /// Events with consecutive sequence numbers from 1.
-    pub fn from_edges(edges: impl IntoIterator<Item = (u64, EdgeKind)>) -> Self {
+    #[cfg(test)]
+    pub(crate) fn from_edges(edges: impl IntoIterator<Item = (u64, EdgeKind)>) -> Self {
         Self::new(
             edges
                 .into_iter()
@@ -366,24 +367,20 @@ impl ScriptedEdges {
     }
 
     /// The time the recording started (the line was requested).
-    pub fn with_origin(mut self, origin_ns: u64) -> Self {
+    pub(crate) fn with_origin(mut self, origin_ns: u64) -> Self {
         self.origin_ns = Some(origin_ns);
         self
     }
 
     /// Plays the events on `clock`.
-    pub fn with_clock(mut self, clock: ReplayClock) -> Self {
+    pub(crate) fn with_clock(mut self, clock: ReplayClock) -> Self {
         self.clock = clock;
         self.replay = true;
         self
     }
 
-    pub fn clock(&self) -> &ReplayClock {
+    pub(crate) fn clock(&self) -> &ReplayClock {
         &self.clock
-    }
-
-    pub fn remaining(&self) -> usize {
-        self.events.len()
     }
 
     fn origin(&self) -> Option<u64> {

@@ -4,16 +4,18 @@
 //! * [`edges`] — the [`edges::EdgeEventSource`] trait, the `gpiocdev` (GPIO uAPI v2) backend
 //!   with kernel timestamps, sequence numbers and debounce, and scripted events (replay, tests);
 //! * [`counter`] — the pure decoder: edges → distance, speed, missed edges, heartbeats;
-//! * [`sim`] — a simulated Hall sensor and kernel line driven by the scenario's wheel;
-//! * [`source`] — the producer's `SensorSource`, capture and replay;
+//! * `sim` — a simulated Hall sensor and kernel line driven by the scenario's wheel;
+//! * `source` — the producer's `SensorSource`, capture and replay;
 //! * [`run`] — the `agriloc producer odom` role.
 //!
 //! Settings (`key=value`, or `[sensors.odom]` in a pipeline file), see [`OdomSettings`].
 
+#![deny(unreachable_pub)]
+
 pub mod counter;
 pub mod edges;
-pub mod sim;
-pub mod source;
+pub(crate) mod sim;
+pub(crate) mod source;
 
 use std::path::PathBuf;
 
@@ -97,9 +99,9 @@ fn default_true() -> bool {
 }
 
 /// Default kernel debounce (µs): far below the ≈ 50 ms between edges at 1 m/s.
-pub const DEFAULT_DEBOUNCE_US: u32 = 500;
+pub(crate) const DEFAULT_DEBOUNCE_US: u32 = 500;
 /// Default heartbeat period (ms).
-pub const DEFAULT_HEARTBEAT_MS: u32 = 100;
+pub(crate) const DEFAULT_HEARTBEAT_MS: u32 = 100;
 
 fn line_selector<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<LineSelector>, D::Error> {
     #[derive(Deserialize)]
@@ -138,7 +140,7 @@ impl Default for OdomSettings {
 
 /// Everything that turns edges into distance, after defaults.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Resolved {
+pub(crate) struct Resolved {
     pub edges: EdgeMode,
     pub magnets_per_turn: u32,
     pub wheel_circumference_m: f64,
@@ -270,7 +272,10 @@ pub fn sim_source(
 
 /// The Hall sensor on a real GPIO line; a one-line error if the chip or line is absent.
 /// `t0_ns` is the pipeline's scenario time 0, recorded in a capture's header.
-pub fn hw_source(settings: &OdomSettings, t0_ns: u64) -> Result<OdomSource<GpioCdevEdges>, String> {
+pub(crate) fn hw_source(
+    settings: &OdomSettings,
+    t0_ns: u64,
+) -> Result<OdomSource<GpioCdevEdges>, String> {
     let line = settings
         .line
         .clone()
@@ -302,7 +307,7 @@ pub fn hw_source(settings: &OdomSettings, t0_ns: u64) -> Result<OdomSource<GpioC
 /// A capture played through the same counter, on the shared replay clock (the recording's t0
 /// at `pipeline_t0_ns`). The header must say which edges it holds (`edges=`): counting a
 /// rising-only capture as both edges would halve the distance.
-pub fn replay_source(
+pub(crate) fn replay_source(
     settings: &OdomSettings,
     pipeline_t0_ns: Option<u64>,
 ) -> Result<OdomSource<ScriptedEdges>, String> {

@@ -30,7 +30,7 @@ const STEP_NS: u64 = 1_000_000;
 
 /// What the kernel side of the simulated line is configured to do.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct SimLineConfig {
+pub(crate) struct SimLineConfig {
     pub edges: EdgeMode,
     /// Kernel debounce period (ns); 0 = off.
     pub debounce_ns: u64,
@@ -39,7 +39,7 @@ pub struct SimLineConfig {
 
 /// What the simulated sensor did.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct SimHallStats {
+pub(crate) struct SimHallStats {
     /// Transitions of the sensor output (before any kernel filtering).
     pub toggles: u64,
     pub bounces: u64,
@@ -81,7 +81,7 @@ pub struct SimHall {
 }
 
 impl SimHall {
-    pub fn new(ctx: &SimContext, line: SimLineConfig) -> Result<Self, String> {
+    pub(crate) fn new(ctx: &SimContext, line: SimLineConfig) -> Result<Self, String> {
         let m = &ctx.scenario.odom;
         if !m.enabled {
             return Err(format!(
@@ -131,12 +131,14 @@ impl SimHall {
         })
     }
 
-    pub fn stats(&self) -> &SimHallStats {
+    #[cfg(test)]
+    pub(crate) fn stats(&self) -> &SimHallStats {
         &self.stats
     }
 
     /// Rim distance rolled since scenario time 0 (m), as integrated so far.
-    pub fn rim_distance_m(&self) -> f64 {
+    #[cfg(test)]
+    pub(crate) fn rim_distance_m(&self) -> f64 {
         self.u / self.sectors_per_m
     }
 

@@ -9,7 +9,7 @@
 //! kernel applied), `sw_debounce_us`, `heartbeat_ms`, `t_start_ns` (when the line was
 //! requested), plus informative `backend` and `line`.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use agriloc_producer_runtime::capture::{
     CaptureError, CaptureEvent, CaptureHeader, CaptureSensor, CaptureWriter, SegmentError,
@@ -25,7 +25,7 @@ use crate::edges::{EdgeEvent, EdgeEventSource, EdgeKind, ScriptedEdges};
 const MAX_WAIT_NS: u64 = 100_000_000;
 /// A heartbeat is published this long after it is due when edges arrive over I/O: an edge
 /// just before it may still be on its way from the kernel.
-pub const IO_HEARTBEAT_GUARD_NS: u64 = 5_000_000;
+pub(crate) const IO_HEARTBEAT_GUARD_NS: u64 = 5_000_000;
 /// Most events handled in one poll.
 const MAX_EVENTS_PER_POLL: usize = 256;
 /// After this many failed waits in a row the line is considered gone.
@@ -35,31 +35,24 @@ const MAX_CONSECUTIVE_ERRORS: u32 = 50;
 /// file is created at once (a bad path fails at start-up) as the next free segment of `path`
 /// (an existing capture is never touched: [`create_capture_file`]); the header is written when
 /// the line is requested, with its start time.
-pub struct EdgeCapture {
+pub(crate) struct EdgeCapture {
     file: Option<std::fs::File>,
     header: CaptureHeader,
     writer: Option<CaptureWriter>,
-    path: PathBuf,
 }
 
 impl EdgeCapture {
-    pub fn create(path: &Path, header: CaptureHeader) -> Result<Self, SegmentError> {
+    pub(crate) fn create(path: &Path, header: CaptureHeader) -> Result<Self, SegmentError> {
         let seg = create_capture_file(path)?;
         Ok(Self {
             file: Some(seg.file),
             header,
             writer: None,
-            path: seg.path,
         })
     }
 
-    /// The file written (a later segment of the path asked for when that existed).
-    pub fn path(&self) -> &Path {
-        &self.path
-    }
-
     /// Writes the header with the time the line was requested.
-    pub fn begin(&mut self, t_start_ns: u64) -> std::io::Result<()> {
+    pub(crate) fn begin(&mut self, t_start_ns: u64) -> std::io::Result<()> {
         if let Some(file) = self.file.take() {
             let header = self.header.clone().with("t_start_ns", t_start_ns);
             self.writer = Some(CaptureWriter::new(Box::new(file), &header)?);
@@ -73,24 +66,17 @@ impl EdgeCapture {
             .ok_or_else(|| std::io::Error::other("capture written before its header"))
     }
 
-    pub fn edge(&mut self, t_ns: u64, kind: EdgeKind) -> std::io::Result<()> {
+    pub(crate) fn edge(&mut self, t_ns: u64, kind: EdgeKind) -> std::io::Result<()> {
         self.writer()?.edge(t_ns, kind == EdgeKind::Rising, None)
     }
 
-    pub fn missed(&mut self, n: u32) -> std::io::Result<()> {
+    pub(crate) fn missed(&mut self, n: u32) -> std::io::Result<()> {
         self.writer()?.missed(n)
-    }
-
-    pub fn flush(&mut self) -> std::io::Result<()> {
-        match &mut self.writer {
-            Some(w) => w.flush(),
-            None => Ok(()),
-        }
     }
 }
 
 /// A loaded odometer capture.
-pub struct LoadedCapture {
+pub(crate) struct LoadedCapture {
     pub header: CaptureHeader,
     /// Events with the kernel sequence numbers reconstructed (gaps included).
     pub events: Vec<EdgeEvent>,
@@ -101,7 +87,7 @@ pub struct LoadedCapture {
 }
 
 /// Reads an odometer capture; `# missed <n>` lines advance the sequence numbers.
-pub fn load_capture(path: &Path) -> Result<LoadedCapture, CaptureError> {
+pub(crate) fn load_capture(path: &Path) -> Result<LoadedCapture, CaptureError> {
     let cap = read_capture(path)?;
     cap.header.expect_sensor(CaptureSensor::Odometer)?;
     let mut events = Vec::with_capacity(cap.records.len());
@@ -136,7 +122,7 @@ pub fn load_capture(path: &Path) -> Result<LoadedCapture, CaptureError> {
 
 /// Counters of the source itself.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct SourceCounters {
+pub(crate) struct SourceCounters {
     pub samples: u64,
     pub wait_errors: u64,
     pub capture_lines: u64,
@@ -160,7 +146,7 @@ pub struct OdomSource<E: EdgeEventSource> {
 }
 
 impl<E: EdgeEventSource> OdomSource<E> {
-    pub fn new(
+    pub(crate) fn new(
         edges: E,
         counter: EdgeCounter,
         backend: Backend,
@@ -183,29 +169,21 @@ impl<E: EdgeEventSource> OdomSource<E> {
         }
     }
 
-    pub fn with_capture(mut self, capture: EdgeCapture) -> Self {
+    pub(crate) fn with_capture(mut self, capture: EdgeCapture) -> Self {
         self.capture = Some(capture);
         self
     }
 
     /// What a replay's load skipped: lines that were not edges, a cut-off last line.
-    pub fn with_bad_records(mut self, n: u64, truncated_lines: u64) -> Self {
+    pub(crate) fn with_bad_records(mut self, n: u64, truncated_lines: u64) -> Self {
         self.bad_records = n;
         self.truncated_lines = truncated_lines;
         self
     }
 
-    pub fn counter(&self) -> &EdgeCounter {
+    #[cfg(test)]
+    pub(crate) fn counter(&self) -> &EdgeCounter {
         &self.counter
-    }
-    pub fn edges(&self) -> &E {
-        &self.edges
-    }
-    pub fn counters(&self) -> &SourceCounters {
-        &self.counters
-    }
-    pub fn flush_capture(&mut self) -> std::io::Result<()> {
-        self.capture.as_mut().map_or(Ok(()), |c| c.flush())
     }
 
     fn capture_result(&mut self, r: std::io::Result<()>) {
@@ -377,7 +355,7 @@ impl<E: EdgeEventSource> SensorSource for OdomSource<E> {
 
 /// The replay's edge source from a loaded capture, on the shared replay clock (the recording's
 /// t0 at `live_t0_ns`; with `restamp = false` at the recorded times).
-pub fn scripted_from(
+pub(crate) fn scripted_from(
     cap: &LoadedCapture,
     restamp: bool,
     live_t0_ns: u64,
