@@ -20,14 +20,14 @@ use crate::capture::{MagCapture, MagRecord};
 
 /// One turntable mark.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Mark {
+pub(crate) struct Mark {
     pub t_ns: u64,
     /// As noted, degrees clockwise from true north.
     pub heading_deg: f64,
 }
 
 /// Parses a marks file. Errors name the line and what is wrong with it.
-pub fn parse_marks(text: &str) -> Result<Vec<Mark>, String> {
+pub(crate) fn parse_marks(text: &str) -> Result<Vec<Mark>, String> {
     let mut marks: Vec<Mark> = Vec::new();
     for (i, raw) in text.lines().enumerate() {
         let n = i + 1;
@@ -71,7 +71,7 @@ pub fn parse_marks(text: &str) -> Result<Vec<Mark>, String> {
 
 /// The marks' headings unwrapped: each step taken as the short way round, in (−180°, 180°).
 /// A step of 180° or more has no short way and is refused.
-pub fn unwrap_marks(marks: &[Mark]) -> Result<Vec<f64>, String> {
+pub(crate) fn unwrap_marks(marks: &[Mark]) -> Result<Vec<f64>, String> {
     let mut out: Vec<f64> = Vec::with_capacity(marks.len());
     for (k, m) in marks.iter().enumerate() {
         let u = match out.last() {
@@ -98,7 +98,7 @@ pub fn unwrap_marks(marks: &[Mark]) -> Result<Vec<f64>, String> {
 
 /// What [`annotate`] did.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct AnnotateSummary {
+pub(crate) struct AnnotateSummary {
     /// Lines given a reference heading.
     pub annotated: usize,
     /// Lines outside the marked span (left without one).
@@ -107,7 +107,7 @@ pub struct AnnotateSummary {
 
 /// The capture with every line's reference replaced by the heading interpolated from the marks
 /// (in [0°, 360°), rounded to 1e-4° as a bench log would be), or none outside the marked span.
-pub fn annotate(
+pub(crate) fn annotate(
     capture: &MagCapture,
     marks: &[Mark],
 ) -> Result<(MagCapture, AnnotateSummary), String> {

@@ -64,28 +64,28 @@ impl Default for FitOptions {
 }
 
 /// Acceptance thresholds (fusion.md §6.3).
-pub mod limits {
+pub(crate) mod limits {
     /// Smallest / largest spread of the raw points (√ of the covariance eigenvalues) below
     /// which the data count as planar.
-    pub const MIN_THICKNESS: f64 = 0.2;
+    pub(crate) const MIN_THICKNESS: f64 = 0.2;
     /// Largest raw spread (gauss) below which the sensor did not move.
-    pub const MIN_SPREAD_GAUSS: f64 = 0.02;
+    pub(crate) const MIN_SPREAD_GAUSS: f64 = 0.02;
     /// Per-axis span of the calibrated unit directions (half of max − min): reject below,
     /// warn below the second value.
-    pub const MIN_SPAN: f64 = 0.3;
-    pub const WARN_SPAN: f64 = 0.7;
+    pub(crate) const MIN_SPAN: f64 = 0.3;
+    pub(crate) const WARN_SPAN: f64 = 0.7;
     /// Octants of the sphere that must hold ≥ 0.5 % of the directions.
-    pub const MIN_OCTANTS: u8 = 6;
+    pub(crate) const MIN_OCTANTS: u8 = 6;
     /// Ellipsoid axis ratio: reject above, warn above the second value.
-    pub const MAX_AXIS_RATIO: f64 = 3.0;
-    pub const WARN_AXIS_RATIO: f64 = 1.5;
+    pub(crate) const MAX_AXIS_RATIO: f64 = 3.0;
+    pub(crate) const WARN_AXIS_RATIO: f64 = 1.5;
     /// Radius (gauss): reject outside the first range, warn outside PX4's 0.2..0.7.
-    pub const RADIUS_GAUSS: (f64, f64) = (0.1, 1.5);
-    pub const WARN_RADIUS_GAUSS: (f64, f64) = (0.2, 0.7);
+    pub(crate) const RADIUS_GAUSS: (f64, f64) = (0.1, 1.5);
+    pub(crate) const WARN_RADIUS_GAUSS: (f64, f64) = (0.2, 0.7);
     /// Residual RMS of |w| − 1: "< 1 % excellent, < 5 % fine for a compass".
-    pub const WARN_RESIDUAL_RMS: f64 = 0.05;
+    pub(crate) const WARN_RESIDUAL_RMS: f64 = 0.05;
     /// Above this the points do not lie on an ellipsoid at all.
-    pub const MAX_RESIDUAL_RMS: f64 = 0.10;
+    pub(crate) const MAX_RESIDUAL_RMS: f64 = 0.10;
 }
 
 /// Why a capture cannot be calibrated.
@@ -195,7 +195,7 @@ fn sorted_eigen(m: Matrix3<f64>) -> (Vector3<f64>, Matrix3<f64>) {
 }
 
 /// The symmetric square root of a symmetric positive-definite matrix.
-pub fn sqrtm_spd(m: &Matrix3<f64>) -> Option<Matrix3<f64>> {
+pub(crate) fn sqrtm_spd(m: &Matrix3<f64>) -> Option<Matrix3<f64>> {
     let (vals, vecs) = sorted_eigen(*m);
     if vals.iter().any(|&v| v.is_nan() || v <= 0.0) {
         return None;
@@ -512,7 +512,7 @@ pub fn root_rotation_deg_2x2(e: f64) -> f64 {
 // ---------------------------------------------------------------------------------------------
 
 /// Format tag on the first key of every calibration file.
-pub const FILE_FORMAT: &str = "agriloc-mag-calibration v1";
+pub(crate) const FILE_FORMAT: &str = "agriloc-mag-calibration v1";
 
 /// The calibration file (TOML). `w = matrix · (m − centre_gauss)` with m the raw field in
 /// gauss in **sensor** axes; the producer then applies its axis remap.
@@ -537,7 +537,7 @@ pub struct CalibrationFile {
 }
 
 /// ISO 8601 UTC of a Unix time (civil-from-days, H. Hinnant).
-pub fn utc_iso8601(unix_s: u64) -> String {
+pub(crate) fn utc_iso8601(unix_s: u64) -> String {
     let days = (unix_s / 86_400) as i64;
     let secs = unix_s % 86_400;
     let z = days + 719_468;
@@ -566,7 +566,7 @@ fn now_utc() -> String {
 }
 
 impl Calibration {
-    pub fn to_file(&self, source: &str, gain_lsb_per_gauss: u32) -> CalibrationFile {
+    pub(crate) fn to_file(&self, source: &str, gain_lsb_per_gauss: u32) -> CalibrationFile {
         CalibrationFile {
             format: FILE_FORMAT.into(),
             created_utc: now_utc(),
@@ -592,7 +592,7 @@ impl Calibration {
 impl CalibrationFile {
     /// The file's text. A serialisation error is returned, not replaced by an empty body (a
     /// calibration file with only its comment line would fail later, far from the cause).
-    pub fn to_toml(&self) -> Result<String, String> {
+    pub(crate) fn to_toml(&self) -> Result<String, String> {
         let body = toml::to_string(self).map_err(|e| format!("calibration to TOML: {e}"))?;
         Ok(format!(
             "# agriloc magnetometer calibration: w = matrix · (m − centre_gauss), m = raw field in gauss, sensor axes\n{body}"
@@ -601,7 +601,7 @@ impl CalibrationFile {
 
     /// Writes a new calibration file; an existing one (a calibration fitted from a capture) is
     /// never overwritten.
-    pub fn write(&self, path: &Path) -> Result<(), String> {
+    pub(crate) fn write(&self, path: &Path) -> Result<(), String> {
         use std::io::Write;
         let text = self.to_toml()?;
         let mut f = std::fs::OpenOptions::new()
@@ -620,7 +620,7 @@ impl CalibrationFile {
     }
 
     /// Parses and validates a calibration file's text.
-    pub fn parse(file: &str, text: &str) -> Result<Self, String> {
+    pub(crate) fn parse(file: &str, text: &str) -> Result<Self, String> {
         let c: Self = agriloc_scenario::parse_toml(file, text).map_err(|e| e.to_string())?;
         if c.format != FILE_FORMAT {
             return Err(format!(
@@ -648,14 +648,14 @@ impl CalibrationFile {
         Ok(c)
     }
 
-    pub fn load(path: &Path) -> Result<Self, String> {
+    pub(crate) fn load(path: &Path) -> Result<Self, String> {
         let file = path.display().to_string();
         let text = std::fs::read_to_string(path)
             .map_err(|e| format!("cannot read calibration {file}: {e}"))?;
         Self::parse(&file, &text)
     }
 
-    pub fn params(&self) -> CalibrationParams {
+    pub(crate) fn params(&self) -> CalibrationParams {
         CalibrationParams {
             centre_gauss: self.centre_gauss,
             matrix: self.matrix,
@@ -796,7 +796,12 @@ pub fn check_level_turn(
 
 /// Heading error (degrees) a level-formula compass makes when pitched by `pitch_deg` while
 /// heading `heading_deg`, at inclination `inclination_deg` (exact, no small-angle step).
-pub fn tilt_heading_error_deg(heading_deg: f64, pitch_deg: f64, inclination_deg: f64) -> f64 {
+#[cfg(test)]
+pub(crate) fn tilt_heading_error_deg(
+    heading_deg: f64,
+    pitch_deg: f64,
+    inclination_deg: f64,
+) -> f64 {
     let (i, p, h) = (
         inclination_deg.to_radians(),
         pitch_deg.to_radians(),

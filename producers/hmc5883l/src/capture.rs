@@ -45,12 +45,12 @@ pub struct MagCapture {
 }
 
 impl MagCapture {
-    pub fn declination_deg(&self) -> Option<f64> {
+    pub(crate) fn declination_deg(&self) -> Option<f64> {
         self.header.get::<f64>("declination_deg").ok().flatten()
     }
 
     /// The mounting the header records (`axis_remap=x,-y,-z`), if any.
-    pub fn axis_remap(&self) -> Result<Option<AxisRemap>, String> {
+    pub(crate) fn axis_remap(&self) -> Result<Option<AxisRemap>, String> {
         match self.header.get::<String>("axis_remap") {
             Ok(Some(s)) => parse_remap_list(&s)
                 .map(Some)
@@ -62,7 +62,7 @@ impl MagCapture {
 }
 
 /// `x,-y,-z` → the remap (the form used in capture headers and on the command line).
-pub fn parse_remap_list(s: &str) -> Result<AxisRemap, String> {
+pub(crate) fn parse_remap_list(s: &str) -> Result<AxisRemap, String> {
     let parts: Vec<&str> = s.split(',').map(str::trim).collect();
     match parts.as_slice() {
         [a, b, c] => AxisRemap::parse([a, b, c]).map_err(|e| e.to_string()),
@@ -73,12 +73,12 @@ pub fn parse_remap_list(s: &str) -> Result<AxisRemap, String> {
 }
 
 /// The header value for a remap: `x,-y,-z`.
-pub fn remap_list(remap: &AxisRemap) -> String {
+pub(crate) fn remap_list(remap: &AxisRemap) -> String {
     remap.names().join(",")
 }
 
 /// The header for a capture with this configuration.
-pub fn header(config: &Config, address: u8, backend: &str) -> CaptureHeader {
+pub(crate) fn header(config: &Config, address: u8, backend: &str) -> CaptureHeader {
     CaptureHeader::new(CaptureSensor::Hmc5883l)
         .with("gain_lsb_per_gauss", config.gain.lsb_per_gauss())
         .with("rate_hz", config.rate.hz())
@@ -88,7 +88,7 @@ pub fn header(config: &Config, address: u8, backend: &str) -> CaptureHeader {
 }
 
 /// Reads and checks an HMC5883L capture.
-pub fn read_mag_capture(path: &Path) -> Result<MagCapture, CaptureError> {
+pub(crate) fn read_mag_capture(path: &Path) -> Result<MagCapture, CaptureError> {
     let cap = read_capture(path)?;
     let header = cap.header;
     header.expect_sensor(CaptureSensor::Hmc5883l)?;
@@ -127,7 +127,7 @@ pub fn read_mag_capture(path: &Path) -> Result<MagCapture, CaptureError> {
 
 /// Writes a capture file: the next free segment of `path` (an existing file is never touched),
 /// whose path it returns.
-pub fn write_mag_capture(path: &Path, capture: &MagCapture) -> Result<PathBuf, String> {
+pub(crate) fn write_mag_capture(path: &Path, capture: &MagCapture) -> Result<PathBuf, String> {
     let w = CaptureWriter::create(path, &capture.header).map_err(|e| e.to_string())?;
     let written = w
         .segment()
@@ -138,7 +138,7 @@ pub fn write_mag_capture(path: &Path, capture: &MagCapture) -> Result<PathBuf, S
 }
 
 /// Writes a capture to a stream (standard output).
-pub fn write_mag_capture_to(
+pub(crate) fn write_mag_capture_to(
     out: Box<dyn std::io::Write + Send>,
     capture: &MagCapture,
 ) -> Result<(), String> {
@@ -170,13 +170,13 @@ pub enum SimCaptureKind {
 }
 
 impl SimCaptureKind {
-    pub fn name(&self) -> &'static str {
+    pub(crate) fn name(&self) -> &'static str {
         match self {
             Self::Rotations { .. } => "rotations",
             Self::LevelTurn { .. } => "level-turn",
         }
     }
-    pub fn duration_s(&self) -> f64 {
+    pub(crate) fn duration_s(&self) -> f64 {
         match *self {
             Self::Rotations { duration_s } => duration_s,
             Self::LevelTurn {

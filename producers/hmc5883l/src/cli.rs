@@ -262,7 +262,7 @@ fn to_json<T: Serialize>(v: &T) -> Result<String, String> {
 }
 
 /// Scenario context of the offline tools: fixed t0 so that captures are reproducible.
-pub fn tool_context(scenario: &str, seed: Option<u64>) -> Result<SimContext, String> {
+pub(crate) fn tool_context(scenario: &str, seed: Option<u64>) -> Result<SimContext, String> {
     let sc = Scenario::load(scenario).map_err(|e| e.to_string())?;
     Ok(SimContext::new(sc, seed, 1_000_000_000))
 }
@@ -278,7 +278,7 @@ struct CalibrateJson<'a> {
 }
 
 /// `agriloc mag calibrate`: returns the text to print.
-pub fn calibrate(
+pub(crate) fn calibrate(
     capture: &Path,
     out: Option<&Path>,
     root: RootArg,
@@ -381,7 +381,11 @@ pub fn calibrate(
 }
 
 /// `agriloc mag annotate`: returns a one-line summary.
-pub fn annotate_file(capture: &Path, marks: &Path, out: Option<&Path>) -> Result<String, String> {
+pub(crate) fn annotate_file(
+    capture: &Path,
+    marks: &Path,
+    out: Option<&Path>,
+) -> Result<String, String> {
     let cap = read_mag_capture(capture)?;
     let text = std::fs::read_to_string(marks)
         .map_err(|e| format!("--marks {}: cannot read: {e}", marks.display()))?;
@@ -419,7 +423,7 @@ pub fn annotate_file(capture: &Path, marks: &Path, out: Option<&Path>) -> Result
 }
 
 /// `agriloc mag check`.
-pub fn check(
+pub(crate) fn check(
     capture: &Path,
     cal: &Path,
     declination_deg: Option<f64>,
@@ -478,7 +482,7 @@ fn check_text(capture: &Path, cal: &Path, r: &CheckReport) -> String {
 
 /// `agriloc mag simulate-capture`: returns the number of reads written and the file written
 /// (the next free segment of `out`: an existing file is never touched).
-pub fn simulate_capture_file(
+pub(crate) fn simulate_capture_file(
     scenario: &str,
     seed: Option<u64>,
     kind: SimCaptureKind,
@@ -506,7 +510,7 @@ pub fn simulate_capture_file(
 }
 
 /// The self-test on the simulated chip of a scenario (virtual clock: instant, deterministic).
-pub fn self_test_sim(scenario: &str, seed: Option<u64>) -> Result<SelfTestReport, String> {
+pub(crate) fn self_test_sim(scenario: &str, seed: Option<u64>) -> Result<SelfTestReport, String> {
     let ctx = tool_context(scenario, seed)?;
     let clock = VirtualClock::new(ctx.t0_ns);
     let world = MagWorld::new(ctx.clone(), SimMotion::Scenario, AxisRemap::IDENTITY);
@@ -518,7 +522,7 @@ pub fn self_test_sim(scenario: &str, seed: Option<u64>) -> Result<SelfTestReport
 }
 
 /// The self-test on the bus.
-pub fn self_test_hw(bus: &str, address: u8) -> Result<SelfTestReport, String> {
+pub(crate) fn self_test_hw(bus: &str, address: u8) -> Result<SelfTestReport, String> {
     let i2c = hw::open_bus(bus)?;
     let mut d = Hmc5883l::with_address(i2c, address);
     d.init(Config::default()).map_err(|e| e.to_string())?;

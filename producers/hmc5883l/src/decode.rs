@@ -8,7 +8,9 @@
 //! * heading is clockwise from magnetic north, `atan2(−w_y, w_x)` for a level sensor, in
 //!   [0, 2π); the true heading adds the declination (east positive).
 
-use core::f64::consts::{PI, TAU};
+#[cfg(test)]
+use core::f64::consts::PI;
+use core::f64::consts::TAU;
 use core::fmt;
 
 use crate::registers::{COUNTS_MAX, COUNTS_MIN, OVERFLOW_COUNTS};
@@ -22,11 +24,11 @@ pub struct Counts {
 }
 
 impl Counts {
-    pub const fn as_array(&self) -> [i16; 3] {
+    pub(crate) const fn as_array(&self) -> [i16; 3] {
         [self.x, self.y, self.z]
     }
     /// An axis reads −4096: ADC overflow/underflow or bias-math overflow.
-    pub const fn overflow(&self) -> bool {
+    pub(crate) const fn overflow(&self) -> bool {
         self.x == OVERFLOW_COUNTS || self.y == OVERFLOW_COUNTS || self.z == OVERFLOW_COUNTS
     }
 }
@@ -50,7 +52,7 @@ impl fmt::Display for DecodeError {
 }
 
 /// Data registers 0x03..=0x08 (X MSB, X LSB, Z MSB, Z LSB, Y MSB, Y LSB) → counts.
-pub fn decode_counts(bytes: &[u8; 6]) -> Result<Counts, DecodeError> {
+pub(crate) fn decode_counts(bytes: &[u8; 6]) -> Result<Counts, DecodeError> {
     let x = i16::from_be_bytes([bytes[0], bytes[1]]);
     let z = i16::from_be_bytes([bytes[2], bytes[3]]);
     let y = i16::from_be_bytes([bytes[4], bytes[5]]);
@@ -63,7 +65,7 @@ pub fn decode_counts(bytes: &[u8; 6]) -> Result<Counts, DecodeError> {
 }
 
 /// Counts → the six data-register bytes, in wire order (what the device puts on the bus).
-pub fn encode_counts(c: Counts) -> [u8; 6] {
+pub(crate) fn encode_counts(c: Counts) -> [u8; 6] {
     let [x0, x1] = c.x.to_be_bytes();
     let [z0, z1] = c.z.to_be_bytes();
     let [y0, y1] = c.y.to_be_bytes();
@@ -71,7 +73,7 @@ pub fn encode_counts(c: Counts) -> [u8; 6] {
 }
 
 /// Counts → gauss in sensor axes.
-pub fn counts_to_gauss(c: Counts, gain_lsb_per_gauss: u32) -> [f64; 3] {
+pub(crate) fn counts_to_gauss(c: Counts, gain_lsb_per_gauss: u32) -> [f64; 3] {
     let g = gain_lsb_per_gauss.max(1) as f64;
     [c.x as f64 / g, c.y as f64 / g, c.z as f64 / g]
 }
@@ -105,7 +107,7 @@ impl Default for AxisRemap {
 
 /// A remap that is not a right-handed signed permutation.
 #[derive(Debug, Clone, PartialEq, Eq)]
-pub enum RemapError {
+pub(crate) enum RemapError {
     BadAxis { index: usize },
     Repeated,
     LeftHanded,
@@ -145,7 +147,7 @@ impl AxisRemap {
     };
 
     /// Parses `["x", "-y", "-z"]`-style strings.
-    pub fn parse(spec: [&str; 3]) -> Result<Self, RemapError> {
+    pub(crate) fn parse(spec: [&str; 3]) -> Result<Self, RemapError> {
         let mut body = Self::IDENTITY.body;
         for (i, s) in spec.iter().enumerate() {
             let s = s.trim();
@@ -173,14 +175,14 @@ impl AxisRemap {
     }
 
     /// The three strings [`AxisRemap::parse`] reads back.
-    pub fn names(&self) -> [&'static str; 3] {
+    pub(crate) fn names(&self) -> [&'static str; 3] {
         const N: [[&str; 3]; 2] = [["x", "y", "z"], ["-x", "-y", "-z"]];
         self.body
             .map(|a| N[a.negate as usize][(a.axis as usize).min(2)])
     }
 
     /// The 3×3 matrix P with body = P · sensor.
-    pub fn matrix(&self) -> [[f64; 3]; 3] {
+    pub(crate) fn matrix(&self) -> [[f64; 3]; 3] {
         let mut m = [[0.0; 3]; 3];
         for (i, a) in self.body.iter().enumerate() {
             m[i][a.axis as usize] = if a.negate { -1.0 } else { 1.0 };
@@ -197,7 +199,7 @@ impl AxisRemap {
     }
 
     /// Sensor vector → body vector.
-    pub fn to_body(&self, v: [f64; 3]) -> [f64; 3] {
+    pub(crate) fn to_body(self, v: [f64; 3]) -> [f64; 3] {
         self.body.map(|a| {
             let x = v[a.axis as usize];
             if a.negate { -x } else { x }
@@ -205,7 +207,7 @@ impl AxisRemap {
     }
 
     /// Body vector → sensor vector (the inverse, Pᵀ).
-    pub fn to_sensor(&self, b: [f64; 3]) -> [f64; 3] {
+    pub(crate) fn to_sensor(self, b: [f64; 3]) -> [f64; 3] {
         let mut s = [0.0; 3];
         for (i, a) in self.body.iter().enumerate() {
             s[a.axis as usize] = if a.negate { -b[i] } else { b[i] };
@@ -224,7 +226,7 @@ pub struct CalibrationParams {
 }
 
 impl CalibrationParams {
-    pub fn apply(&self, m: [f64; 3]) -> [f64; 3] {
+    pub(crate) fn apply(&self, m: [f64; 3]) -> [f64; 3] {
         let d = [
             m[0] - self.centre_gauss[0],
             m[1] - self.centre_gauss[1],
@@ -235,36 +237,38 @@ impl CalibrationParams {
     }
 
     /// All parameters finite.
-    pub fn is_finite(&self) -> bool {
+    pub(crate) fn is_finite(&self) -> bool {
         self.centre_gauss.iter().all(|v| v.is_finite())
             && self.matrix.iter().flatten().all(|v| v.is_finite())
     }
 }
 
-pub fn norm(v: [f64; 3]) -> f64 {
+pub(crate) fn norm(v: [f64; 3]) -> f64 {
     libm::sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
 }
 
 /// Wraps to [0, 2π).
-pub fn wrap_2pi(a: f64) -> f64 {
+pub(crate) fn wrap_2pi(a: f64) -> f64 {
     let w = a - TAU * libm::floor(a / TAU);
     if w >= TAU { 0.0 } else { w }
 }
 
 /// Wraps to (−π, π].
-pub fn wrap_pi(a: f64) -> f64 {
+#[cfg(test)]
+pub(crate) fn wrap_pi(a: f64) -> f64 {
     let w = wrap_2pi(a + PI) - PI;
     if w <= -PI { w + TAU } else { w }
 }
 
 /// Heading clockwise from magnetic north of a **level** sensor: atan2(−w_y, w_x) in [0, 2π).
-pub fn heading_level_rad(w_body: [f64; 3]) -> f64 {
+pub(crate) fn heading_level_rad(w_body: [f64; 3]) -> f64 {
     wrap_2pi(libm::atan2(-w_body[1], w_body[0]))
 }
 
 /// Tilt-compensated heading from roll φ and pitch θ (rad, FRD; for a future accelerometer):
 /// the field is rotated into the horizontal plane first (fusion.md §2.3(d)).
-pub fn heading_tilt_compensated_rad(w: [f64; 3], roll_rad: f64, pitch_rad: f64) -> f64 {
+#[cfg(test)]
+pub(crate) fn heading_tilt_compensated_rad(w: [f64; 3], roll_rad: f64, pitch_rad: f64) -> f64 {
     let (sr, cr) = (libm::sin(roll_rad), libm::cos(roll_rad));
     let (sp, cp) = (libm::sin(pitch_rad), libm::cos(pitch_rad));
     let mxh = w[0] * cp + w[1] * sr * sp + w[2] * cr * sp;
@@ -273,13 +277,14 @@ pub fn heading_tilt_compensated_rad(w: [f64; 3], roll_rad: f64, pitch_rad: f64) 
 }
 
 /// True heading (clockwise from geographic north) = magnetic heading + declination (east +).
-pub fn heading_true_rad(heading_mag_rad: f64, declination_rad: f64) -> f64 {
+pub(crate) fn heading_true_rad(heading_mag_rad: f64, declination_rad: f64) -> f64 {
     wrap_2pi(heading_mag_rad + declination_rad)
 }
 
 /// A compass heading (clockwise from north) as the ENU yaw the fusion uses (counter-clockwise
 /// from east), in (−π, π].
-pub fn heading_enu_rad(heading_true_rad: f64) -> f64 {
+#[cfg(test)]
+pub(crate) fn heading_enu_rad(heading_true_rad: f64) -> f64 {
     wrap_pi(core::f64::consts::FRAC_PI_2 - heading_true_rad)
 }
 
@@ -321,7 +326,7 @@ impl MagDecoder {
         }
     }
 
-    pub fn with_calibration(mut self, cal: Option<CalibrationParams>) -> Self {
+    pub(crate) fn with_calibration(mut self, cal: Option<CalibrationParams>) -> Self {
         self.calibration = cal;
         self
     }
@@ -331,7 +336,7 @@ impl MagDecoder {
     }
 
     /// Counts → reading (the part after the byte layout).
-    pub fn reading(&self, counts: Counts) -> MagReading {
+    pub(crate) fn reading(&self, counts: Counts) -> MagReading {
         if counts.overflow() {
             return MagReading {
                 counts,

@@ -21,7 +21,7 @@ use crate::registers::{
 
 /// Bus traffic counters (they go to the health report).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct BusStats {
+pub(crate) struct BusStats {
     /// Transactions attempted, retries included.
     pub transactions: u64,
     /// Attempts repeated after a failed one.
@@ -46,7 +46,7 @@ impl BusStats {
 
 /// Driver errors, wrapping the bus's own error type.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Error<E> {
+pub(crate) enum Error<E> {
     /// The bus failed (after the bounded retries).
     I2c(E),
     /// The identification read failed on every attempt (NACK, timeout or another bus error)
@@ -90,7 +90,7 @@ impl<E> From<DecodeError> for Error<E> {
 
 /// Result of the bias-field self-test.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct SelfTestReport {
+pub(crate) struct SelfTestReport {
     /// Gain of the accepted (or last) attempt.
     pub gain: Gain,
     /// Acceptance limits (counts) at that gain; the negative test must lie in −hi..=−lo.
@@ -104,15 +104,15 @@ pub struct SelfTestReport {
 }
 
 impl SelfTestReport {
-    pub fn passed(&self) -> bool {
+    pub(crate) fn passed(&self) -> bool {
         self.positive_ok && self.negative_ok
     }
 }
 
 /// Default bound on retries after a failed transaction.
-pub const DEFAULT_MAX_RETRIES: u8 = 3;
+pub(crate) const DEFAULT_MAX_RETRIES: u8 = 3;
 
-pub struct Hmc5883l<I2C> {
+pub(crate) struct Hmc5883l<I2C> {
     i2c: I2C,
     address: u8,
     config: Config,
@@ -122,11 +122,11 @@ pub struct Hmc5883l<I2C> {
 
 impl<I2C: I2c> Hmc5883l<I2C> {
     /// A driver for the chip at [`ADDRESS`]; nothing is sent until [`Hmc5883l::init`].
-    pub fn new(i2c: I2C) -> Self {
+    pub(crate) fn new(i2c: I2C) -> Self {
         Self::with_address(i2c, ADDRESS)
     }
 
-    pub fn with_address(i2c: I2C, address: u8) -> Self {
+    pub(crate) fn with_address(i2c: I2C, address: u8) -> Self {
         Self {
             i2c,
             address,
@@ -136,25 +136,22 @@ impl<I2C: I2c> Hmc5883l<I2C> {
         }
     }
 
-    pub fn set_max_retries(&mut self, n: u8) {
+    pub(crate) fn set_max_retries(&mut self, n: u8) {
         self.max_retries = n;
     }
 
-    pub fn address(&self) -> u8 {
+    pub(crate) fn address(&self) -> u8 {
         self.address
     }
-    pub fn config(&self) -> Config {
+    pub(crate) fn config(&self) -> Config {
         self.config
     }
-    pub fn stats(&self) -> BusStats {
+    pub(crate) fn stats(&self) -> BusStats {
         self.stats
     }
     /// The bus (tests use it to reach a simulated device).
-    pub fn bus_mut(&mut self) -> &mut I2C {
+    pub(crate) fn bus_mut(&mut self) -> &mut I2C {
         &mut self.i2c
-    }
-    pub fn release(self) -> I2C {
-        self.i2c
     }
 
     /// Runs `op` once, then again after any error, at most `max_retries` more times. Every kind
@@ -190,7 +187,7 @@ impl<I2C: I2c> Hmc5883l<I2C> {
     /// Checks the identification registers for "H43". If the read fails (whatever the error
     /// kind: a Pi reports a NACK as `Other`), looks for a QMC5883L at 0x0D so that the error can
     /// say what the board really carries.
-    pub fn identify(&mut self) -> Result<(), Error<I2C::Error>> {
+    pub(crate) fn identify(&mut self) -> Result<(), Error<I2C::Error>> {
         let mut id = [0u8; 3];
         match self.retry(|i2c, a| i2c.write_read(a, &[Register::IdA.addr()], &mut id)) {
             Ok(()) if id == IDENTITY => Ok(()),
@@ -220,20 +217,20 @@ impl<I2C: I2c> Hmc5883l<I2C> {
     }
 
     /// Writes CRA (averaging, rate, normal bias) and CRB (gain).
-    pub fn configure(&mut self, config: Config) -> Result<(), Error<I2C::Error>> {
+    pub(crate) fn configure(&mut self, config: Config) -> Result<(), Error<I2C::Error>> {
         self.write_register(Register::ConfigA, config.cra())?;
         self.write_register(Register::ConfigB, config.crb())?;
         self.config = config;
         Ok(())
     }
 
-    pub fn set_mode(&mut self, mode: OperatingMode) -> Result<(), Error<I2C::Error>> {
+    pub(crate) fn set_mode(&mut self, mode: OperatingMode) -> Result<(), Error<I2C::Error>> {
         self.write_register(Register::Mode, mode as u8)
     }
 
     /// Identity check, configuration, continuous-measurement mode: the datasheet's power-on
     /// sequence. Data are valid [`Hmc5883l::settle_ns`] after this returns.
-    pub fn init(&mut self, config: Config) -> Result<(), Error<I2C::Error>> {
+    pub(crate) fn init(&mut self, config: Config) -> Result<(), Error<I2C::Error>> {
         self.identify()?;
         self.configure(config)?;
         self.set_mode(OperatingMode::Continuous)
@@ -242,12 +239,12 @@ impl<I2C: I2c> Hmc5883l<I2C> {
     /// Time after a configuration write until a reading surely uses the new gain: the first
     /// measurement after a gain change still uses the old one (datasheet p. 13), so wait for the
     /// second: measurement time + two periods.
-    pub fn settle_ns(&self) -> u64 {
+    pub(crate) fn settle_ns(&self) -> u64 {
         MEASUREMENT_TIME_NS + 2 * self.config.rate.period_ns()
     }
 
     /// The six data registers in wire order (X, Z, Y big-endian), in one transaction.
-    pub fn read_data_registers(&mut self) -> Result<[u8; 6], Error<I2C::Error>> {
+    pub(crate) fn read_data_registers(&mut self) -> Result<[u8; 6], Error<I2C::Error>> {
         let mut buf = [0u8; 6];
         self.retry(|i2c, a| i2c.write_read(a, &[Register::DataXMsb.addr()], &mut buf))
             .map_err(Error::I2c)?;
@@ -256,21 +253,14 @@ impl<I2C: I2c> Hmc5883l<I2C> {
 
     /// One reading as counts; overflow (−4096) is reported by [`Counts::overflow`], not as an
     /// error.
-    pub fn read_counts(&mut self) -> Result<Counts, Error<I2C::Error>> {
+    pub(crate) fn read_counts(&mut self) -> Result<Counts, Error<I2C::Error>> {
         let b = self.read_data_registers()?;
         Ok(decode_counts(&b)?)
     }
 
-    pub fn read_status(&mut self) -> Result<u8, Error<I2C::Error>> {
-        let mut b = [0u8; 1];
-        self.retry(|i2c, a| i2c.write_read(a, &[Register::Status.addr()], &mut b))
-            .map_err(Error::I2c)?;
-        Ok(b[0])
-    }
-
     /// CRA and CRB as the device holds them. (The Mode register is not read: reading it would
     /// lock the data registers.)
-    pub fn read_config_registers(&mut self) -> Result<[u8; 2], Error<I2C::Error>> {
+    pub(crate) fn read_config_registers(&mut self) -> Result<[u8; 2], Error<I2C::Error>> {
         let mut b = [0u8; 2];
         self.retry(|i2c, a| i2c.write_read(a, &[Register::ConfigA.addr()], &mut b))
             .map_err(Error::I2c)?;
@@ -279,13 +269,13 @@ impl<I2C: I2c> Hmc5883l<I2C> {
 
     /// True if CRA and CRB still hold the configuration (false after a brown-out reset, which
     /// brings back the power-on 0x10 / 0x20 and single-measurement mode).
-    pub fn config_intact(&mut self) -> Result<bool, Error<I2C::Error>> {
+    pub(crate) fn config_intact(&mut self) -> Result<bool, Error<I2C::Error>> {
         let [a, b] = self.read_config_registers()?;
         Ok(a == self.config.cra() && b == self.config.crb())
     }
 
     /// Writes the configuration and continuous mode again.
-    pub fn restore(&mut self) -> Result<(), Error<I2C::Error>> {
+    pub(crate) fn restore(&mut self) -> Result<(), Error<I2C::Error>> {
         let c = self.config;
         self.configure(c)?;
         self.set_mode(OperatingMode::Continuous)
@@ -296,7 +286,7 @@ impl<I2C: I2c> Hmc5883l<I2C> {
     /// each axis must read within 243..=575 counts (negated for negative bias); while an axis
     /// fails, the gain is lowered one step (limits scaled by gain/390) down to gain 7. The
     /// configuration is restored afterwards, also when the bus fails midway.
-    pub fn self_test<D: DelayNs>(
+    pub(crate) fn self_test<D: DelayNs>(
         &mut self,
         delay: &mut D,
     ) -> Result<SelfTestReport, Error<I2C::Error>> {

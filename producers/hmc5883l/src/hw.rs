@@ -1,4 +1,4 @@
 //! The production bus: linux-embedded-hal 0.5 `I2cdev` on `/dev/i2c-N` (shared with the
 //! PX4Flow through the producer runtime).
 
-pub use agriloc_producer_runtime::i2c::{I2cdev, bus_path, open_bus};
+pub(crate) use agriloc_producer_runtime::i2c::{bus_path, open_bus};

@@ -1,20 +1,20 @@
 //! # agriloc-hmc5883l — HMC5883L magnetometer on I2C, and its calibration
 //!
 //! Side by side, one concern per file:
-//! * [`registers`]: register map, bit fields, typed configuration (averaging, rate, gain, bias,
+//! * `registers`: register map, bit fields, typed configuration (averaging, rate, gain, bias,
 //!   mode) — `no_std`-clean;
-//! * [`driver`]: `Hmc5883l<I2C: embedded_hal::i2c::I2c>`: identity check ("H43", QMC5883L
+//! * `driver`: `Hmc5883l<I2C: embedded_hal::i2c::I2c>`: identity check ("H43", QMC5883L
 //!   recognised), configuration, continuous mode, one-transaction 6-byte reads, bounded NACK
 //!   retries, the bias self-test — `no_std`-clean;
 //! * [`decode`]: bytes → counts → gauss → body frame → calibrated field → heading, pure and
 //!   `no_std`-clean; every backend runs it;
-//! * [`sim`]: the simulated chip, an `I2c` implementation producing the bytes the real chip
+//! * `sim`: the simulated chip, an `I2c` implementation producing the bytes the real chip
 //!   would, from the scenario's ground truth and its hard/soft-iron distortion;
-//! * [`hw`]: the production bus (`/dev/i2c-N` via linux-embedded-hal);
+//! * `hw`: the production bus (`/dev/i2c-N` via linux-embedded-hal);
 //! * [`capture`]: `agriloc-capture v1` files and simulated captures through the real driver;
 //! * [`calibration`]: ellipsoid fit (Li & Griffiths, symmetric root), fit quality, calibration
 //!   file, level-turn heading check;
-//! * [`source`]: the `SensorSource`s (I2C bus or simulated chip, replay);
+//! * `source`: the `SensorSource`s (I2C bus or simulated chip, replay);
 //! * [`cli`]: `agriloc mag calibrate | check | self-test | simulate-capture`.
 //!
 //! ## Conventions
@@ -30,23 +30,25 @@
 //! ≈ θ·tan I·sin ψ (nose-up θ, FRD; a roll φ gives ≈ −φ·tan I·cos ψ). At I = 64° (tan I =
 //! 2.05) every degree of tilt costs up to 2° of heading: 1° → 2.05°, 2° → 4.1°, 5° → 10.1°,
 //! 10° → 19.6° at worst (east/west for pitch), 0.64× that averaged over a turn.
-//! [`decode::heading_tilt_compensated_rad`] removes it once roll and pitch are known.
+//! `decode::heading_tilt_compensated_rad` (unit-tested, not yet used) removes it once roll and pitch are known.
 //!
 //! ## Calibration on the simulator
 //! [`calibrate_sim`] is what the launcher calls at demo start: it captures free rotations from
 //! the same simulated chip the sim producer runs, fits, and writes the calibration file that
 //! the producer then loads with `calibration=FILE`.
 
-pub mod annotate;
+#![deny(unreachable_pub)]
+
+pub(crate) mod annotate;
 pub mod calibration;
 pub mod capture;
 pub mod cli;
 pub mod decode;
-pub mod driver;
-pub mod hw;
-pub mod registers;
-pub mod sim;
-pub mod source;
+pub(crate) mod driver;
+pub(crate) mod hw;
+pub(crate) mod registers;
+pub(crate) mod sim;
+pub(crate) mod source;
 
 use std::path::{Path, PathBuf};
 
@@ -69,7 +71,7 @@ use crate::sim::{MagWorld, SimHmc5883l, SimMotion};
 use crate::source::{I2cMagSource, ReplayMagSource, VirtualSimSource};
 
 /// The `[sensors.<key>]` table and the role name of this producer.
-pub const SETTINGS_KEY: &str = "mag";
+pub(crate) const SETTINGS_KEY: &str = "mag";
 
 /// Where the bytes come from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize, Default)]
@@ -96,7 +98,7 @@ impl Default for BusSpec {
 }
 
 impl BusSpec {
-    pub fn path(&self) -> PathBuf {
+    pub(crate) fn path(&self) -> PathBuf {
         match self {
             Self::Number(n) => hw::bus_path(&n.to_string()),
             Self::Path(p) => hw::bus_path(p),
@@ -178,7 +180,7 @@ pub struct ResolvedSettings {
 }
 
 impl ResolvedSettings {
-    pub fn decoder(&self, gain_lsb_per_gauss: u32) -> MagDecoder {
+    pub(crate) fn decoder(&self, gain_lsb_per_gauss: u32) -> MagDecoder {
         let mut d =
             MagDecoder::new(gain_lsb_per_gauss, self.remap).with_calibration(self.calibration);
         d.nominal_field_gauss = self.nominal_field_gauss;
@@ -384,7 +386,7 @@ fn run_replay(args: &ProducerArgs, settings: &MagSettings) -> Result<(), String>
 /// with `restamp` (default) the recording's t0 plays at `pipeline_t0_ns` (standalone: shortly
 /// after the parse), keeping the recorded spacing; without, every read plays at its recorded
 /// time.
-pub fn replay_source(
+pub(crate) fn replay_source(
     settings: &MagSettings,
     pipeline_t0_ns: Option<u64>,
 ) -> Result<ReplayMagSource, String> {
@@ -455,7 +457,7 @@ pub struct DecodedCapture {
 
 impl DecodedCapture {
     /// The fields that carry a reference heading, for the level-turn check.
-    pub fn check_points(&self) -> Vec<CheckPoint> {
+    pub(crate) fn check_points(&self) -> Vec<CheckPoint> {
         self.fields_gauss
             .iter()
             .zip(&self.references_deg)
@@ -500,7 +502,7 @@ pub struct CalibrationReport {
 }
 
 /// Seconds of free rotation in the simulated calibration capture.
-pub const SIM_CALIBRATION_S: f64 = 60.0;
+pub(crate) const SIM_CALIBRATION_S: f64 = 60.0;
 
 /// For the launcher, at demo start: captures 60 s of free 3-D rotations from the simulated
 /// chip of `ctx` (same scenario, seed and distortion as the sim producer, through the real

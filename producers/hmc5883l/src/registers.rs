@@ -3,31 +3,33 @@
 //! `no_std`-clean: `core` only.
 
 /// 7-bit I2C address of the HMC5883L (0x3C write / 0x3D read).
-pub const ADDRESS: u8 = 0x1E;
+pub(crate) const ADDRESS: u8 = 0x1E;
 
 /// 7-bit address of the QMC5883L, the chip many "GY-271 / HMC5883L" boards actually carry.
-pub const QMC5883L_ADDRESS: u8 = 0x0D;
+pub(crate) const QMC5883L_ADDRESS: u8 = 0x0D;
 /// QMC5883L chip-id register and the value it reads.
-pub const QMC5883L_CHIP_ID_REGISTER: u8 = 0x0D;
-pub const QMC5883L_CHIP_ID: u8 = 0xFF;
+pub(crate) const QMC5883L_CHIP_ID_REGISTER: u8 = 0x0D;
+pub(crate) const QMC5883L_CHIP_ID: u8 = 0xFF;
 
 /// The identification registers A, B, C read `"H43"`.
-pub const IDENTITY: [u8; 3] = *b"H43";
+pub(crate) const IDENTITY: [u8; 3] = *b"H43";
 
 /// An axis reads −4096 (0xF000) on an ADC overflow/underflow or a bias-math overflow.
-pub const OVERFLOW_COUNTS: i16 = -4096;
+pub(crate) const OVERFLOW_COUNTS: i16 = -4096;
 /// Valid data range of every axis (0xF800..=0x07FF).
-pub const COUNTS_MIN: i16 = -2048;
-pub const COUNTS_MAX: i16 = 2047;
+pub(crate) const COUNTS_MIN: i16 = -2048;
+pub(crate) const COUNTS_MAX: i16 = 2047;
 
 /// Time from a mode write (or a rate period) to the measurement being in the data registers:
 /// the datasheet's "wait 6 ms".
-pub const MEASUREMENT_TIME_NS: u64 = 6_000_000;
+pub(crate) const MEASUREMENT_TIME_NS: u64 = 6_000_000;
 
 /// Register addresses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 #[repr(u8)]
-pub enum Register {
+// The whole map, as the datasheet lists it, though only some registers are addressed by name.
+#[allow(dead_code)]
+pub(crate) enum Register {
     ConfigA = 0x00,
     ConfigB = 0x01,
     Mode = 0x02,
@@ -45,21 +47,21 @@ pub enum Register {
 }
 
 impl Register {
-    pub const fn addr(self) -> u8 {
+    pub(crate) const fn addr(self) -> u8 {
         self as u8
     }
 }
 
 /// Number of registers (0x00..=0x0C).
-pub const REGISTER_COUNT: usize = 13;
+pub(crate) const REGISTER_COUNT: usize = 13;
 
 /// Status register bits.
-pub mod status {
+pub(crate) mod status {
     /// Data-output registers locked: set after a partial 6-byte read or a Mode-register read,
     /// cleared when all six bytes are read, the Mode register or CRA is written.
-    pub const LOCK: u8 = 1 << 1;
+    pub(crate) const LOCK: u8 = 1 << 1;
     /// Set when all six data registers have been written.
-    pub const RDY: u8 = 1 << 0;
+    pub(crate) const RDY: u8 = 1 << 0;
 }
 
 /// CRA bits 6–5 (MA): samples averaged per measurement output.
@@ -73,10 +75,10 @@ pub enum SamplesAveraged {
 }
 
 impl SamplesAveraged {
-    pub const fn count(self) -> u8 {
+    pub(crate) const fn count(self) -> u8 {
         1 << (self as u8)
     }
-    pub fn from_count(n: u8) -> Option<Self> {
+    pub(crate) fn from_count(n: u8) -> Option<Self> {
         match n {
             1 => Some(Self::One),
             2 => Some(Self::Two),
@@ -110,7 +112,7 @@ pub enum DataRate {
 }
 
 impl DataRate {
-    pub const ALL: [Self; 7] = [
+    pub(crate) const ALL: [Self; 7] = [
         Self::Hz0_75,
         Self::Hz1_5,
         Self::Hz3,
@@ -120,7 +122,7 @@ impl DataRate {
         Self::Hz75,
     ];
 
-    pub const fn hz(self) -> f64 {
+    pub(crate) const fn hz(self) -> f64 {
         match self {
             Self::Hz0_75 => 0.75,
             Self::Hz1_5 => 1.5,
@@ -133,7 +135,7 @@ impl DataRate {
     }
 
     /// Measurement period in ns (1/rate, rounded).
-    pub const fn period_ns(self) -> u64 {
+    pub(crate) const fn period_ns(self) -> u64 {
         match self {
             Self::Hz0_75 => 1_333_333_333,
             Self::Hz1_5 => 666_666_667,
@@ -146,7 +148,7 @@ impl DataRate {
     }
 
     /// The rate whose nominal value is `hz` (exactly one of the seven).
-    pub fn from_hz(hz: f64) -> Option<Self> {
+    pub(crate) fn from_hz(hz: f64) -> Option<Self> {
         Self::ALL.into_iter().find(|r| (r.hz() - hz).abs() < 1e-9)
     }
 
@@ -168,7 +170,7 @@ impl DataRate {
 /// CRA bits 1–0 (MS): measurement configuration (bias for the self-test).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 #[repr(u8)]
-pub enum MeasurementBias {
+pub(crate) enum MeasurementBias {
     Normal = 0b00,
     /// The offset straps add ≈ +1.1 Ga; the output is (with bias) − (without).
     Positive = 0b01,
@@ -198,7 +200,7 @@ pub enum Gain {
 }
 
 impl Gain {
-    pub const ALL: [Self; 8] = [
+    pub(crate) const ALL: [Self; 8] = [
         Self::Ga0_88,
         Self::Ga1_3,
         Self::Ga1_9,
@@ -209,7 +211,7 @@ impl Gain {
         Self::Ga8_1,
     ];
 
-    pub const fn lsb_per_gauss(self) -> u32 {
+    pub(crate) const fn lsb_per_gauss(self) -> u32 {
         match self {
             Self::Ga0_88 => 1370,
             Self::Ga1_3 => 1090,
@@ -222,34 +224,20 @@ impl Gain {
         }
     }
 
-    /// Recommended sensor field range (±gauss).
-    pub const fn range_gauss(self) -> f64 {
-        match self {
-            Self::Ga0_88 => 0.88,
-            Self::Ga1_3 => 1.3,
-            Self::Ga1_9 => 1.9,
-            Self::Ga2_5 => 2.5,
-            Self::Ga4_0 => 4.0,
-            Self::Ga4_7 => 4.7,
-            Self::Ga5_6 => 5.6,
-            Self::Ga8_1 => 8.1,
-        }
-    }
-
-    pub fn from_lsb_per_gauss(lsb: u32) -> Option<Self> {
+    pub(crate) fn from_lsb_per_gauss(lsb: u32) -> Option<Self> {
         Self::ALL.into_iter().find(|g| g.lsb_per_gauss() == lsb)
     }
 
     /// The next lower sensitivity (larger range), if any.
-    pub fn next_lower(self) -> Option<Self> {
+    pub(crate) fn next_lower(self) -> Option<Self> {
         Self::ALL.get(self as usize + 1).copied()
     }
 
-    pub const fn crb(self) -> u8 {
+    pub(crate) const fn crb(self) -> u8 {
         (self as u8) << 5
     }
 
-    pub const fn from_crb(crb: u8) -> Self {
+    pub(crate) const fn from_crb(crb: u8) -> Self {
         match crb >> 5 {
             0 => Self::Ga0_88,
             1 => Self::Ga1_3,
@@ -266,26 +254,20 @@ impl Gain {
 /// Mode register bits 1–0 (MD). Bit 7 (HS) selects 3.4 MHz I2C and is never set here.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 #[repr(u8)]
-pub enum OperatingMode {
+// Every MD encoding the datasheet defines, though only continuous mode is set.
+#[allow(dead_code)]
+pub(crate) enum OperatingMode {
     Continuous = 0b00,
     /// Power-on default: one measurement, then idle.
     Single = 0b01,
     Idle = 0b10,
 }
 
-impl OperatingMode {
-    pub const fn from_bits(b: u8) -> Self {
-        match b & 0b11 {
-            0b00 => Self::Continuous,
-            0b01 => Self::Single,
-            _ => Self::Idle,
-        }
-    }
-}
+impl OperatingMode {}
 
 /// Configuration register A.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct ConfigA {
+pub(crate) struct ConfigA {
     pub averaging: SamplesAveraged,
     pub rate: DataRate,
     pub bias: MeasurementBias,
@@ -293,14 +275,14 @@ pub struct ConfigA {
 
 impl ConfigA {
     /// Power-on value 0x10: 1 sample, 15 Hz, normal.
-    pub const POWER_ON: u8 = 0x10;
+    pub(crate) const POWER_ON: u8 = 0x10;
 
-    pub const fn bits(self) -> u8 {
+    pub(crate) const fn bits(self) -> u8 {
         ((self.averaging as u8) << 5) | ((self.rate as u8) << 2) | self.bias as u8
     }
 
     /// `None` for the reserved rate 111 or bias 11, or bit 7 set.
-    pub fn from_bits(b: u8) -> Option<Self> {
+    pub(crate) fn from_bits(b: u8) -> Option<Self> {
         let bias = match b & 0b11 {
             0b00 => MeasurementBias::Normal,
             0b01 => MeasurementBias::Positive,
@@ -338,7 +320,7 @@ impl Default for Config {
 }
 
 impl Config {
-    pub const fn cra(&self) -> u8 {
+    pub(crate) const fn cra(&self) -> u8 {
         ConfigA {
             averaging: self.averaging,
             rate: self.rate,
@@ -346,19 +328,19 @@ impl Config {
         }
         .bits()
     }
-    pub const fn crb(&self) -> u8 {
+    pub(crate) const fn crb(&self) -> u8 {
         self.gain.crb()
     }
 }
 
 /// Self-test bias field (gauss) the offset straps produce, per the datasheet: X and Y 1.16,
 /// Z 1.08 (≈ +452 / +421 counts at gain 5).
-pub const SELF_TEST_BIAS_GAUSS: [f64; 3] = [1.16, 1.16, 1.08];
+pub(crate) const SELF_TEST_BIAS_GAUSS: [f64; 3] = [1.16, 1.16, 1.08];
 /// Acceptance limits at gain 5 (390 LSB/Ga), counts; at other gains scale by gain/390.
-pub const SELF_TEST_LIMITS_GAIN5: (i16, i16) = (243, 575);
+pub(crate) const SELF_TEST_LIMITS_GAIN5: (i16, i16) = (243, 575);
 
 /// Self-test limits (counts) at `gain`: the gain-5 limits scaled by gain / 390.
-pub fn self_test_limits(gain: Gain) -> (i16, i16) {
+pub(crate) fn self_test_limits(gain: Gain) -> (i16, i16) {
     let g = gain.lsb_per_gauss() as f64 / 390.0;
     let (lo, hi) = SELF_TEST_LIMITS_GAIN5;
     (

@@ -32,10 +32,12 @@ use embedded_hal::i2c::{ErrorKind, ErrorType, I2c, NoAcknowledgeSource, Operatio
 use shm_types::clock::Clock;
 
 use crate::decode::{AxisRemap, Counts, encode_counts};
+#[cfg(test)]
+use crate::registers::QMC5883L_ADDRESS;
 use crate::registers::{
     ADDRESS, COUNTS_MAX, COUNTS_MIN, ConfigA, DataRate, Gain, IDENTITY, MEASUREMENT_TIME_NS,
-    MeasurementBias, OVERFLOW_COUNTS, QMC5883L_ADDRESS, QMC5883L_CHIP_ID,
-    QMC5883L_CHIP_ID_REGISTER, REGISTER_COUNT, Register, SELF_TEST_BIAS_GAUSS, status,
+    MeasurementBias, OVERFLOW_COUNTS, QMC5883L_CHIP_ID, QMC5883L_CHIP_ID_REGISTER, REGISTER_COUNT,
+    Register, SELF_TEST_BIAS_GAUSS, status,
 };
 
 type Mat3 = [[f64; 3]; 3];
@@ -53,7 +55,7 @@ fn mat_t_vec(m: &Mat3, v: [f64; 3]) -> [f64; 3] {
 }
 
 /// Body (FRD) → NED rotation from yaw ψ (clockwise from north), pitch θ, roll φ (Z-Y-X).
-pub fn body_to_ned(yaw_rad: f64, pitch_rad: f64, roll_rad: f64) -> Mat3 {
+pub(crate) fn body_to_ned(yaw_rad: f64, pitch_rad: f64, roll_rad: f64) -> Mat3 {
     let (sy, cy) = yaw_rad.sin_cos();
     let (sp, cp) = pitch_rad.sin_cos();
     let (sr, cr) = roll_rad.sin_cos();
@@ -65,7 +67,7 @@ pub fn body_to_ned(yaw_rad: f64, pitch_rad: f64, roll_rad: f64) -> Mat3 {
 }
 
 /// Earth field in NED (gauss) from intensity, inclination (down +) and declination (east +).
-pub fn earth_field_ned(model: &MagModel) -> [f64; 3] {
+pub(crate) fn earth_field_ned(model: &MagModel) -> [f64; 3] {
     let i = model.inclination_deg.to_radians();
     let d = model.declination_deg.to_radians();
     let f = model.field_gauss;
@@ -74,7 +76,7 @@ pub fn earth_field_ned(model: &MagModel) -> [f64; 3] {
 
 /// How the simulated sensor moves.
 #[derive(Debug, Clone, PartialEq)]
-pub enum SimMotion {
+pub(crate) enum SimMotion {
     /// Mounted on the scenario's robot: heading from the trajectory, roll and pitch from the
     /// ground's bumps (`ground`), near the metal objects of `mag.disturbance`.
     Scenario,
@@ -100,7 +102,7 @@ pub enum SimMotion {
 impl SimMotion {
     /// Free rotations with rates and phases drawn from the seed (stream `MAG_CALIBRATION`):
     /// about 0.3–0.8 rad/s per angle, a slow hand motion.
-    pub fn free_rotations(seed: u64, start_ns: u64) -> Self {
+    pub(crate) fn free_rotations(seed: u64, start_ns: u64) -> Self {
         let mut rng = Rng::stream(seed, streams::MAG_CALIBRATION);
         let base = [0.31, 0.53, 0.71];
         let rates_rps = base.map(|r| r * rng.range(0.85, 1.15));
@@ -115,7 +117,7 @@ impl SimMotion {
 
 /// The magnetic world one simulated sensor sees.
 #[derive(Debug, Clone)]
-pub struct MagWorld {
+pub(crate) struct MagWorld {
     ctx: SimContext,
     motion: SimMotion,
     remap: AxisRemap,
@@ -123,7 +125,7 @@ pub struct MagWorld {
 }
 
 impl MagWorld {
-    pub fn new(ctx: SimContext, motion: SimMotion, remap: AxisRemap) -> Self {
+    pub(crate) fn new(ctx: SimContext, motion: SimMotion, remap: AxisRemap) -> Self {
         let earth_ned = earth_field_ned(&ctx.scenario.mag);
         Self {
             ctx,
@@ -133,18 +135,12 @@ impl MagWorld {
         }
     }
 
-    pub fn model(&self) -> &MagModel {
+    pub(crate) fn model(&self) -> &MagModel {
         &self.ctx.scenario.mag
-    }
-    pub fn context(&self) -> &SimContext {
-        &self.ctx
-    }
-    pub fn motion(&self) -> &SimMotion {
-        &self.motion
     }
 
     /// Body → NED attitude at `t_ns`, and the ENU position where metal objects matter.
-    pub fn attitude(&self, t_ns: u64) -> (Mat3, Option<[f64; 2]>) {
+    pub(crate) fn attitude(&self, t_ns: u64) -> (Mat3, Option<[f64; 2]>) {
         let since = |start: u64| (t_ns as i128 - start as i128) as f64 * 1e-9;
         match &self.motion {
             SimMotion::Scenario => {
@@ -182,7 +178,7 @@ impl MagWorld {
 
     /// Heading of the body x axis, clockwise from true north, in [0, 360) degrees: the
     /// reference a turntable or RTK would give.
-    pub fn true_heading_deg(&self, t_ns: u64) -> f64 {
+    pub(crate) fn true_heading_deg(&self, t_ns: u64) -> f64 {
         let (r, _) = self.attitude(t_ns);
         // Body x in NED is the first column of R.
         let h = r[1][0].atan2(r[0][0]).to_degrees();
@@ -190,7 +186,7 @@ impl MagWorld {
     }
 
     /// Field of the environment at the sensor in NED (earth + nearby metal), gauss.
-    pub fn field_ned(&self, position_enu: Option<[f64; 2]>) -> [f64; 3] {
+    pub(crate) fn field_ned(&self, position_enu: Option<[f64; 2]>) -> [f64; 3] {
         let mut b = self.earth_ned;
         if let Some(p) = position_enu {
             for d in &self.model().disturbances {
@@ -208,7 +204,7 @@ impl MagWorld {
     }
 
     /// Noise-free measured field in sensor axes (gauss): `A · (sensor ← body) · Rᵀ · b + c`.
-    pub fn field_sensor_gauss(&self, t_ns: u64) -> [f64; 3] {
+    pub(crate) fn field_sensor_gauss(&self, t_ns: u64) -> [f64; 3] {
         let (r, pos) = self.attitude(t_ns);
         let b_body = mat_t_vec(&r, self.field_ned(pos));
         let b_sensor = self.remap.to_sensor(b_body);
@@ -220,7 +216,7 @@ impl MagWorld {
 
 /// Which chip the simulated board carries.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum SimChip {
+pub(crate) enum SimChip {
     Hmc5883l,
     /// The common substitute: answers at 0x0D with chip id 0xFF, nothing at 0x1E.
     Qmc5883l,
@@ -228,7 +224,7 @@ pub enum SimChip {
 
 /// Device-side counters (what a logic analyser would show).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct SimStats {
+pub(crate) struct SimStats {
     pub transactions: u64,
     pub nacks: u64,
     pub measurements: u64,
@@ -237,7 +233,7 @@ pub struct SimStats {
 }
 
 /// The simulated HMC5883L on its I2C bus.
-pub struct SimHmc5883l<C: Clock> {
+pub(crate) struct SimHmc5883l<C: Clock> {
     clock: C,
     world: MagWorld,
     chip: SimChip,
@@ -266,7 +262,7 @@ const MODE_IDLE: u8 = 0x03;
 
 impl<C: Clock> SimHmc5883l<C> {
     /// A freshly powered HMC5883L (power-on registers, one single measurement under way).
-    pub fn new(clock: C, world: MagWorld, seed: u64) -> Self {
+    pub(crate) fn new(clock: C, world: MagWorld, seed: u64) -> Self {
         let mut d = Self {
             clock,
             world,
@@ -291,30 +287,30 @@ impl<C: Clock> SimHmc5883l<C> {
     }
 
     /// The same board carrying a QMC5883L instead.
-    pub fn qmc5883l(clock: C, world: MagWorld, seed: u64) -> Self {
+    #[cfg(test)]
+    pub(crate) fn qmc5883l(clock: C, world: MagWorld, seed: u64) -> Self {
         let mut d = Self::new(clock, world, seed);
         d.chip = SimChip::Qmc5883l;
         d.address = QMC5883L_ADDRESS;
         d
     }
 
-    pub fn world(&self) -> &MagWorld {
+    pub(crate) fn world(&self) -> &MagWorld {
         &self.world
     }
-    pub fn stats(&self) -> SimStats {
+    #[cfg(test)]
+    pub(crate) fn stats(&self) -> SimStats {
         self.stats
-    }
-    pub fn clock(&self) -> &C {
-        &self.clock
     }
 
     /// The next `n` transactions are not acknowledged.
-    pub fn fail_next(&mut self, n: u32) {
+    #[cfg(test)]
+    pub(crate) fn fail_next(&mut self, n: u32) {
         self.fail_next = n;
     }
 
     /// A brown-out: registers return to their power-on values (CRA 0x10, CRB 0x20, single mode).
-    pub fn power_cycle(&mut self) {
+    pub(crate) fn power_cycle(&mut self) {
         self.regs = [0; REGISTER_COUNT];
         self.regs[Register::ConfigA as usize] = ConfigA::POWER_ON;
         self.regs[Register::ConfigB as usize] = Gain::Ga1_3.crb();
@@ -580,7 +576,7 @@ impl<C: Clock> I2c for SimHmc5883l<C> {
 
 /// A delay that advances a [`VirtualClock`] (the self-test on the simulated chip, offline).
 #[derive(Debug, Clone)]
-pub struct VirtualDelay(pub VirtualClock);
+pub(crate) struct VirtualDelay(pub VirtualClock);
 
 impl DelayNs for VirtualDelay {
     fn delay_ns(&mut self, ns: u32) {

@@ -16,7 +16,7 @@ use crate::driver::Hmc5883l;
 use crate::sim::{MagWorld, SimHmc5883l};
 
 /// Decoded reading → shared-memory sample.
-pub fn to_sample(t_meas_ns: u64, r: &MagReading, gain_lsb_per_gauss: u32) -> MagSample {
+pub(crate) fn to_sample(t_meas_ns: u64, r: &MagReading, gain_lsb_per_gauss: u32) -> MagSample {
     let mut s: MagSample = stamped(t_meas_ns);
     s.raw_counts = r.counts.as_array();
     s.flags = (if r.overflow {
@@ -38,7 +38,7 @@ pub fn to_sample(t_meas_ns: u64, r: &MagReading, gain_lsb_per_gauss: u32) -> Mag
 
 /// What a source counted (health counters).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct MagCounters {
+pub(crate) struct MagCounters {
     pub reads: u64,
     pub samples: u64,
     pub overflows: u64,
@@ -69,7 +69,7 @@ fn report_counters(c: &MagCounters, health: &mut Health) {
 }
 
 /// Reads the chip over I2C once per output period.
-pub struct I2cMagSource<I2C: I2c> {
+pub(crate) struct I2cMagSource<I2C: I2c> {
     driver: Hmc5883l<I2C>,
     decoder: MagDecoder,
     period_ns: u64,
@@ -87,7 +87,7 @@ pub struct I2cMagSource<I2C: I2c> {
 impl<I2C: I2c> I2cMagSource<I2C> {
     /// `driver` must be initialised; the first read is due at `first_due_ns` (after the
     /// driver's settle time), then every output period.
-    pub fn new(driver: Hmc5883l<I2C>, decoder: MagDecoder, first_due_ns: u64) -> Self {
+    pub(crate) fn new(driver: Hmc5883l<I2C>, decoder: MagDecoder, first_due_ns: u64) -> Self {
         let period_ns = driver.config().rate.period_ns();
         let status = format!(
             "{} Hz, {} LSB/G, {}",
@@ -113,30 +113,32 @@ impl<I2C: I2c> I2cMagSource<I2C> {
         }
     }
 
-    pub fn with_capture(mut self, w: CaptureWriter) -> Self {
+    pub(crate) fn with_capture(mut self, w: CaptureWriter) -> Self {
         self.capture = Some(w);
         self
     }
 
-    pub fn with_reference(mut self, world: MagWorld) -> Self {
+    pub(crate) fn with_reference(mut self, world: MagWorld) -> Self {
         self.reference = Some(world);
         self
     }
 
-    pub fn with_config_check_every(mut self, reads: u32) -> Self {
+    pub(crate) fn with_config_check_every(mut self, reads: u32) -> Self {
         self.config_check_every = reads;
         self
     }
 
-    pub fn counters(&self) -> MagCounters {
+    #[cfg(test)]
+    pub(crate) fn counters(&self) -> MagCounters {
         self.counters
     }
-    pub fn driver_mut(&mut self) -> &mut Hmc5883l<I2C> {
+    #[cfg(test)]
+    pub(crate) fn driver_mut(&mut self) -> &mut Hmc5883l<I2C> {
         &mut self.driver
     }
 
     /// Flushes the capture file (also on drop).
-    pub fn flush_capture(&mut self) {
+    pub(crate) fn flush_capture(&mut self) {
         if let Some(w) = &mut self.capture
             && w.flush().is_err()
         {
@@ -238,16 +240,17 @@ impl<I2C: I2c> SensorSource for I2cMagSource<I2C> {
 
 /// The simulated chip on a virtual clock that follows the times it is polled at: the offline
 /// form of the sim backend (accuracy benchmark, tests).
-pub struct VirtualSimSource {
+pub(crate) struct VirtualSimSource {
     clock: VirtualClock,
     inner: I2cMagSource<SimHmc5883l<VirtualClock>>,
 }
 
 impl VirtualSimSource {
-    pub fn new(clock: VirtualClock, inner: I2cMagSource<SimHmc5883l<VirtualClock>>) -> Self {
+    pub(crate) fn new(clock: VirtualClock, inner: I2cMagSource<SimHmc5883l<VirtualClock>>) -> Self {
         Self { clock, inner }
     }
-    pub fn inner_mut(&mut self) -> &mut I2cMagSource<SimHmc5883l<VirtualClock>> {
+    #[cfg(test)]
+    pub(crate) fn inner_mut(&mut self) -> &mut I2cMagSource<SimHmc5883l<VirtualClock>> {
         &mut self.inner
     }
 }
@@ -272,7 +275,7 @@ impl SensorSource for VirtualSimSource {
 
 /// Plays a capture through the decoder on the shared replay clock (the recording's t0 at the
 /// pipeline's), keeping the recorded spacing.
-pub struct ReplayMagSource {
+pub(crate) struct ReplayMagSource {
     records: ReplayRecords<MagRecord>,
     clock: ReplayClock,
     decoder: MagDecoder,
@@ -282,7 +285,12 @@ pub struct ReplayMagSource {
 }
 
 impl ReplayMagSource {
-    pub fn new(capture: MagCapture, decoder: MagDecoder, clock: ReplayClock, file: &str) -> Self {
+    pub(crate) fn new(
+        capture: MagCapture,
+        decoder: MagDecoder,
+        clock: ReplayClock,
+        file: &str,
+    ) -> Self {
         let counters = MagCounters {
             bad_records: capture.bad_records as u64,
             ..MagCounters::default()
@@ -297,7 +305,8 @@ impl ReplayMagSource {
         }
     }
 
-    pub fn counters(&self) -> MagCounters {
+    #[cfg(test)]
+    pub(crate) fn counters(&self) -> MagCounters {
         self.counters
     }
 }
