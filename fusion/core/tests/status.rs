@@ -3,7 +3,7 @@
 
 mod common;
 
-use agriloc_fusion::{Fusion, FusionConfig, MeasurementKind, Trigger, flags};
+use agriloc_fusion::{Fusion, FusionConfig, Measurement, MeasurementKind, Trigger, flags};
 use agriloc_scenario::Scenario;
 
 #[test]
@@ -48,15 +48,11 @@ fn sources_absent_before_their_first_sample_and_counted_per_sensor() {
     let mut f = Fusion::new(FusionConfig::default()).unwrap();
     // Everything but the wheel.
     let mut last = None;
-    for x in inputs
+    let no_wheel = inputs
         .iter()
-        .filter(|x| !matches!(x.m.kind, MeasurementKind::Wheel(_)))
-    {
-        let _ = f.push(&x.m);
-        if matches!(x.m.kind, MeasurementKind::Flow(_)) {
-            last = Some(f.step(x.m.t_meas_ns, Trigger::Flow));
-        }
-    }
+        .map(|x| x.m)
+        .filter(|m| !matches!(m.kind, MeasurementKind::Wheel(_)));
+    common::run_each(&mut f, no_wheel, |_, o| last = Some(o));
     let s = last.unwrap().status;
     assert_eq!(s.source_state[3], flags::SOURCE_ABSENT);
     assert_eq!(s.fused[3], 0);
@@ -83,29 +79,30 @@ fn gnss_state_after_silence(cfg: FusionConfig) -> [u8; 2] {
     let probes = [common::ns(10.6), common::ns(11.5)];
     let mut f = Fusion::new(cfg).unwrap();
     let mut states = [flags::SOURCE_ABSENT; 2];
-    for x in &inputs {
-        if matches!(x.m.kind, MeasurementKind::Gnss(_)) && x.m.t_meas_ns > cut {
-            continue;
-        }
-        let _ = f.push(&x.m);
-        if matches!(x.m.kind, MeasurementKind::Flow(_)) {
-            let o = f.step(x.m.t_meas_ns, Trigger::Flow);
-            for (s, &t) in states.iter_mut().zip(&probes) {
-                if o.t_ns <= t {
-                    *s = o.status.source_state[0];
-                }
+    common::run_each(&mut f, gnss_until(&inputs, cut), |_, o| {
+        for (s, &t) in states.iter_mut().zip(&probes) {
+            if o.t_ns <= t {
+                *s = o.status.source_state[0];
             }
-            // Flow, mag and wheel keep arriving: none of them is lost meanwhile.
-            assert!(
-                o.status.source_state[1..]
-                    .iter()
-                    .all(|&s| s == flags::SOURCE_OK
-                        || s == flags::SOURCE_REJECTING
-                        || o.t_ns < common::ns(2.0))
-            );
         }
-    }
+        // Flow, mag and wheel keep arriving: none of them is lost meanwhile.
+        assert!(
+            o.status.source_state[1..]
+                .iter()
+                .all(|&s| s == flags::SOURCE_OK
+                    || s == flags::SOURCE_REJECTING
+                    || o.t_ns < common::ns(2.0))
+        );
+    });
     states
+}
+
+/// The inputs with the GNSS silent after `cut`.
+fn gnss_until(inputs: &[common::Timed], cut: i64) -> impl Iterator<Item = Measurement> + '_ {
+    inputs
+        .iter()
+        .map(|x| x.m)
+        .filter(move |m| !(matches!(m.kind, MeasurementKind::Gnss(_)) && m.t_meas_ns > cut))
 }
 
 #[test]
@@ -149,25 +146,24 @@ fn yaw_aligned_only_once_the_heading_is_observed() {
     let vel_from = common::ns(6.0);
     let mut f = Fusion::new(FusionConfig::default()).unwrap();
     let (mut initialised_unaligned, mut aligned_at) = (0u32, None);
-    for x in &inputs {
+    let altered = inputs.iter().map(|x| {
         let mut m = x.m;
         match &mut m.kind {
             MeasurementKind::Mag(mg) => mg.calibrated = false,
             MeasurementKind::Gnss(g) if m.t_meas_ns < vel_from => g.vel_en_mps = None,
             _ => {}
         }
-        let _ = f.push(&m);
-        if matches!(m.kind, MeasurementKind::Flow(_)) {
-            let o = f.step(m.t_meas_ns, Trigger::Flow);
-            let aligned = o.status.flags & flags::MODE_YAW_ALIGNED != 0;
-            if f.delayed_state().is_some() && !aligned {
-                initialised_unaligned += 1;
-            }
-            if aligned && aligned_at.is_none() {
-                aligned_at = Some(o.t_horizon_ns);
-            }
+        m
+    });
+    common::run_each(&mut f, altered, |f, o| {
+        let aligned = o.status.flags & flags::MODE_YAW_ALIGNED != 0;
+        if f.delayed_state().is_some() && !aligned {
+            initialised_unaligned += 1;
         }
-    }
+        if aligned && aligned_at.is_none() {
+            aligned_at = Some(o.t_horizon_ns);
+        }
+    });
     assert_eq!(f.aid_records().mag.fused, 0);
     assert!(initialised_unaligned > 250, "{initialised_unaligned} steps");
     // The first GNSS velocity at speed after 6 s aligns it.
@@ -186,19 +182,12 @@ fn rtk_state_is_zero_once_the_receiver_is_lost() {
     let cut = common::ns(8.0);
     let mut f = Fusion::new(FusionConfig::default()).unwrap();
     let (mut at_cut, mut last) = (None, None);
-    for x in &inputs {
-        if matches!(x.m.kind, MeasurementKind::Gnss(_)) && x.m.t_meas_ns > cut {
-            continue;
+    common::run_each(&mut f, gnss_until(&inputs, cut), |_, o| {
+        if o.t_ns <= cut {
+            at_cut = Some(o.status);
         }
-        let _ = f.push(&x.m);
-        if matches!(x.m.kind, MeasurementKind::Flow(_)) {
-            let o = f.step(x.m.t_meas_ns, Trigger::Flow);
-            if o.t_ns <= cut {
-                at_cut = Some(o.status);
-            }
-            last = Some(o.status);
-        }
-    }
+        last = Some(o.status);
+    });
     assert_eq!(at_cut.unwrap().rtk_state, 2, "demo is RTK fixed");
     let last = last.unwrap();
     assert_eq!(last.source_state[0], flags::SOURCE_LOST);

@@ -304,13 +304,24 @@ fn wheel(scn: &Scenario, tr: &Trajectory, dur: f64, out: &mut Vec<Timed>) {
 /// flow sample's measurement time, as the fusion process does.
 pub fn run(fusion: &mut Fusion, inputs: &[Timed]) -> Vec<Output> {
     let mut outs = Vec::new();
-    for x in inputs {
-        let _ = fusion.push(&x.m);
-        if matches!(x.m.kind, MeasurementKind::Flow(_)) {
-            outs.push(fusion.step(x.m.t_meas_ns, Trigger::Flow));
+    run_each(fusion, inputs.iter().map(|x| x.m), |_, o| outs.push(o));
+    outs
+}
+
+/// [`run`] over the measurements a test picks or alters, handing every step's output (and
+/// the filter after it) to `each`.
+pub fn run_each(
+    fusion: &mut Fusion,
+    inputs: impl IntoIterator<Item = Measurement>,
+    mut each: impl FnMut(&Fusion, Output),
+) {
+    for m in inputs {
+        let _ = fusion.push(&m);
+        if matches!(m.kind, MeasurementKind::Flow(_)) {
+            let o = fusion.step(m.t_meas_ns, Trigger::Flow);
+            each(fusion, o);
         }
     }
-    outs
 }
 
 /// FNV-1a over the bits of every output field.
