@@ -385,7 +385,7 @@ pub fn run(args: &ProducerArgs) -> Result<(), String> {
 mod tests {
     use super::*;
     use agriloc_producer_runtime::{SensorSource, settings};
-    use agriloc_scenario::{Scenario, SegmentKind};
+    use agriloc_scenario::Scenario;
     use shm_types::WheelOdom;
 
     use crate::edges::{EdgeEvent, EdgeKind};
@@ -563,14 +563,7 @@ mod tests {
             s.odom.wheel_lateral_m = y;
             s.odom.edge_jitter_us = 0.0;
         });
-        let turn: Vec<_> = c
-            .trajectory
-            .segments()
-            .iter()
-            .filter(|s| s.kind == SegmentKind::Turn(0))
-            .cloned()
-            .collect();
-        let (t_a, t_b) = (turn[0].t0, turn.last().map(|s| s.t0 + s.duration).unwrap());
+        let (turn, t_a, t_b) = crate::sim::first_turn(&c);
         // |∫(v − ω y) dt| over the turn, on the simulator's own grid.
         let mut abs_rim = 0.0;
         let mut signed_rim = 0.0;

@@ -335,10 +335,24 @@ impl EdgeEventSource for SimHall {
     }
 }
 
+/// The segments of the trajectory's first turn, with the scenario times it starts and ends.
+#[cfg(test)]
+pub(crate) fn first_turn(c: &SimContext) -> (Vec<agriloc_scenario::trajectory::Segment>, f64, f64) {
+    let turn: Vec<_> = c
+        .trajectory
+        .segments()
+        .iter()
+        .filter(|s| s.kind == agriloc_scenario::SegmentKind::Turn(0))
+        .cloned()
+        .collect();
+    let (t_a, t_b) = (turn[0].t0, turn.last().map(|s| s.t0 + s.duration).unwrap());
+    (turn, t_a, t_b)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use agriloc_scenario::{Scenario, SegmentKind};
+    use agriloc_scenario::Scenario;
 
     const T0: u64 = 1_000_000_000;
 
@@ -463,14 +477,7 @@ mod tests {
             s.odom.wheel_lateral_m = y;
             s.odom.edge_jitter_us = 0.0;
         });
-        let turn: Vec<_> = c
-            .trajectory
-            .segments()
-            .iter()
-            .filter(|s| s.kind == SegmentKind::Turn(0))
-            .cloned()
-            .collect();
-        let (t_a, t_b) = (turn[0].t0, turn.last().map(|s| s.t0 + s.duration).unwrap());
+        let (turn, t_a, t_b) = crate::sim::first_turn(&c);
         let path: f64 = turn.iter().map(|s| s.length).sum();
         let (ev, _) = events(&c, line(EdgeMode::Both), t_a - 0.05, t_b + 0.05);
         let per_edge = 1.2475 / 16.0;
