@@ -57,7 +57,7 @@ use agriloc_producer_runtime::replay_clock::live_t0_ns;
 use agriloc_producer_runtime::{ProducerArgs, ReplayClock, SensorSource, SimContext, VirtualClock};
 use agriloc_scenario::MagModel;
 use serde::{Deserialize, Serialize};
-use shm_types::clock::{MonotonicClock, monotonic_ns};
+use shm_types::clock::{Clock, MonotonicClock, monotonic_ns};
 use shm_types::{Backend, MagSample, Role};
 
 use crate::calibration::{
@@ -350,17 +350,14 @@ fn run_sim(args: &ProducerArgs, settings: &MagSettings) -> Result<(), String> {
     }
     let r = settings.resolve(Some(&ctx.scenario.mag))?;
     let world = MagWorld::new(ctx.clone(), SimMotion::Scenario, r.remap);
-    let dev = SimHmc5883l::new(MonotonicClock, world.clone(), ctx.seed);
-    let mut driver = Hmc5883l::with_address(dev, settings.address);
-    driver.set_max_retries(settings.retries);
-    driver.init(r.config).map_err(|e| e.to_string())?;
-    let first = grid_after(
-        ctx.t0_ns,
-        r.config.rate.period_ns(),
-        monotonic_ns() + driver.settle_ns(),
-    );
-    let mut src = I2cMagSource::new(driver, r.decoder(r.config.gain.lsb_per_gauss()), first)
-        .with_config_check_every(settings.config_check_reads(r.config.rate));
+    let mut src = sim_chip_source(
+        &ctx,
+        settings,
+        &r,
+        MonotonicClock,
+        world.clone(),
+        monotonic_ns,
+    )?;
     if let Some(p) = &settings.capture {
         src = src
             .with_capture(open_capture(
@@ -430,18 +427,33 @@ pub fn sim_source(
     let boot = ctx.t0_ns.saturating_sub(1_000_000_000);
     let clock = VirtualClock::new(boot);
     let world = MagWorld::new(ctx.clone(), SimMotion::Scenario, r.remap);
-    let dev = SimHmc5883l::new(clock.clone(), world, ctx.seed);
+    let src = sim_chip_source(ctx, settings, &r, clock.clone(), world, || boot)?;
+    Ok(VirtualSimSource::new(clock, src))
+}
+
+/// The simulated chip on `clock`, initialised through the real driver, read from the first
+/// output-grid time after it has settled (from `now()`, taken once it is initialised).
+fn sim_chip_source<C: Clock>(
+    ctx: &SimContext,
+    settings: &MagSettings,
+    r: &ResolvedSettings,
+    clock: C,
+    world: MagWorld,
+    now: impl FnOnce() -> u64,
+) -> Result<I2cMagSource<SimHmc5883l<C>>, String> {
+    let dev = SimHmc5883l::new(clock, world, ctx.seed);
     let mut driver = Hmc5883l::with_address(dev, settings.address);
     driver.set_max_retries(settings.retries);
     driver.init(r.config).map_err(|e| e.to_string())?;
     let first = grid_after(
         ctx.t0_ns,
         r.config.rate.period_ns(),
-        boot + driver.settle_ns(),
+        now() + driver.settle_ns(),
     );
-    let src = I2cMagSource::new(driver, r.decoder(r.config.gain.lsb_per_gauss()), first)
-        .with_config_check_every(settings.config_check_reads(r.config.rate));
-    Ok(VirtualSimSource::new(clock, src))
+    Ok(
+        I2cMagSource::new(driver, r.decoder(r.config.gain.lsb_per_gauss()), first)
+            .with_config_check_every(settings.config_check_reads(r.config.rate)),
+    )
 }
 
 /// A capture's reads decoded to raw fields (gauss, sensor axes).
