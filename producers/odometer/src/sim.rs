@@ -30,7 +30,7 @@ const STEP_NS: u64 = 1_000_000;
 
 /// What the kernel side of the simulated line is configured to do.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct SimLineConfig {
+pub(crate) struct SimLineConfig {
     pub edges: EdgeMode,
     /// Kernel debounce period (ns); 0 = off.
     pub debounce_ns: u64,
@@ -39,7 +39,7 @@ pub struct SimLineConfig {
 
 /// What the simulated sensor did.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct SimHallStats {
+pub(crate) struct SimHallStats {
     /// Transitions of the sensor output (before any kernel filtering).
     pub toggles: u64,
     pub bounces: u64,
@@ -81,7 +81,7 @@ pub struct SimHall {
 }
 
 impl SimHall {
-    pub fn new(ctx: &SimContext, line: SimLineConfig) -> Result<Self, String> {
+    pub(crate) fn new(ctx: &SimContext, line: SimLineConfig) -> Result<Self, String> {
         let m = &ctx.scenario.odom;
         if !m.enabled {
             return Err(format!(
@@ -131,12 +131,14 @@ impl SimHall {
         })
     }
 
-    pub fn stats(&self) -> &SimHallStats {
+    #[cfg(test)]
+    pub(crate) fn stats(&self) -> &SimHallStats {
         &self.stats
     }
 
     /// Rim distance rolled since scenario time 0 (m), as integrated so far.
-    pub fn rim_distance_m(&self) -> f64 {
+    #[cfg(test)]
+    pub(crate) fn rim_distance_m(&self) -> f64 {
         self.u / self.sectors_per_m
     }
 
@@ -333,10 +335,24 @@ impl EdgeEventSource for SimHall {
     }
 }
 
+/// The segments of the trajectory's first turn, with the scenario times it starts and ends.
+#[cfg(test)]
+pub(crate) fn first_turn(c: &SimContext) -> (Vec<agriloc_scenario::trajectory::Segment>, f64, f64) {
+    let turn: Vec<_> = c
+        .trajectory
+        .segments()
+        .iter()
+        .filter(|s| s.kind == agriloc_scenario::SegmentKind::Turn(0))
+        .cloned()
+        .collect();
+    let (t_a, t_b) = (turn[0].t0, turn.last().map(|s| s.t0 + s.duration).unwrap());
+    (turn, t_a, t_b)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use agriloc_scenario::{Scenario, SegmentKind};
+    use agriloc_scenario::Scenario;
 
     const T0: u64 = 1_000_000_000;
 
@@ -461,14 +477,7 @@ mod tests {
             s.odom.wheel_lateral_m = y;
             s.odom.edge_jitter_us = 0.0;
         });
-        let turn: Vec<_> = c
-            .trajectory
-            .segments()
-            .iter()
-            .filter(|s| s.kind == SegmentKind::Turn(0))
-            .cloned()
-            .collect();
-        let (t_a, t_b) = (turn[0].t0, turn.last().map(|s| s.t0 + s.duration).unwrap());
+        let (turn, t_a, t_b) = crate::sim::first_turn(&c);
         let path: f64 = turn.iter().map(|s| s.length).sum();
         let (ev, _) = events(&c, line(EdgeMode::Both), t_a - 0.05, t_b + 0.05);
         let per_edge = 1.2475 / 16.0;

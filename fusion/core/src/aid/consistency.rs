@@ -375,12 +375,12 @@ impl SpeedMonitor {
             self.pairs[p].serials = (a.serial, b.serial);
         }
         let mut deltas = [0.0; 3];
-        for p in 0..3 {
+        for (p, delta) in deltas.iter_mut().enumerate() {
             let (n, s2, s1, mean_delta) = self.pairs[p].stats(t_ns, self.window_ns);
             // The mean lags a disagreement that grows (a frozen sensor while the robot speeds
             // up): cover the newest one too.
             let newest = self.pairs[p].newest(t_ns, self.window_ns).unwrap_or(0.0);
-            deltas[p] = mean_delta.abs().max(newest.abs());
+            *delta = mean_delta.abs().max(newest.abs());
             self.verdicts[p] = if n < self.cfg.min_comparisons as usize {
                 PairVerdict::Unknown
             } else if s2 > chi2_999(n)
@@ -474,8 +474,8 @@ impl SpeedMonitor {
         if self.flow_frozen {
             outlier[0] = true;
         }
-        for k in 0..3 {
-            if !outlier[k] {
+        for (k, &bad) in outlier.iter().enumerate() {
+            if !bad {
                 self.outlier_ticks[k] = 0;
                 continue;
             }
@@ -530,9 +530,9 @@ impl SpeedMonitor {
                     self.isolations[k] = self.isolations[k].saturating_add(1);
                     self.agree_since_ns[k] = i64::MIN;
                     let (mut sum, mut n) = (0.0, 0.0);
-                    for j in 0..3 {
+                    for (j, w) in fresh.iter().enumerate() {
                         if j != k
-                            && let Some(w) = fresh[j]
+                            && let Some(w) = w
                         {
                             sum += w.speed_mps;
                             n += 1.0;
@@ -625,7 +625,7 @@ impl AdaptiveNoise {
     /// this rate. Tilt on bumps lasts longer than the 0.2 s between fused headings, and
     /// fusing it as white noise at its true variance is still overconfident.
     pub fn add(&mut self, nu: f64, hph: f64, r: f64) {
-        if !self.enabled || !(nu.is_finite() && hph.is_finite() && r > 0.0) {
+        if !(self.enabled && nu.is_finite() && hph.is_finite() && r > 0.0) {
             return;
         }
         let s = hph.max(0.0) + r * self.factor;
@@ -699,6 +699,26 @@ mod tests {
         (t, out)
     }
 
+    /// Step `k` of a 50 Hz loop, at `tk`: the wheel (every 5th step, 10 Hz) and, with `gnss`,
+    /// the GNSS (every 10th, 5 Hz) read `v`.
+    fn feed_others(m: &mut SpeedMonitor, tk: i64, k: i64, v: f64, gnss: bool) {
+        if k % 5 == 0 {
+            m.observe(SpeedSource::Wheel, tk, v, 0.035 * 0.035);
+        }
+        if gnss && k % 10 == 0 {
+            m.observe(SpeedSource::Gnss, tk, v, 0.05 * 0.05);
+        }
+    }
+
+    /// Step `k` at `tk` of a flow frozen at exactly 0 (no wobble: bit-identical, velocity and
+    /// gyro) while wheel and GNSS read `v`; then the tick.
+    fn feed_frozen(m: &mut SpeedMonitor, tk: i64, k: i64, v: f64) -> TickResult {
+        m.observe(SpeedSource::Flow, tk, 0.0, 0.02 * 0.02);
+        m.observe_flow_raw(tk, [0.0, 0.0], 0.0);
+        feed_others(m, tk, k, v, true);
+        m.tick(tk)
+    }
+
     #[test]
     fn agreeing_sources_are_neither_isolated_nor_in_conflict() {
         let mut m = SpeedMonitor::new(&cfg());
@@ -720,15 +740,7 @@ mod tests {
         let (mut t_suspect, mut t_iso) = (None, None);
         for k in 1..100i64 {
             let tk = t + k * 20_000_000;
-            m.observe(SpeedSource::Flow, tk, 0.0, 0.02 * 0.02);
-            m.observe_flow_raw(tk, [0.0, 0.0], 0.0);
-            if k % 5 == 0 {
-                m.observe(SpeedSource::Wheel, tk, 0.8, 0.035 * 0.035);
-            }
-            if k % 10 == 0 {
-                m.observe(SpeedSource::Gnss, tk, 0.8, 0.05 * 0.05);
-            }
-            m.tick(tk);
+            feed_frozen(&mut m, tk, k, 0.8);
             if m.flow_suspect(tk) {
                 t_suspect.get_or_insert(tk - t);
             }
@@ -756,15 +768,7 @@ mod tests {
         let mut t_iso = None;
         for k in 1..100i64 {
             let tk = t + k * 20_000_000;
-            m.observe(SpeedSource::Flow, tk, 0.0, 0.02 * 0.02);
-            m.observe_flow_raw(tk, [0.0, 0.0], 0.0);
-            if k % 5 == 0 {
-                m.observe(SpeedSource::Wheel, tk, 0.8, 0.035 * 0.035);
-            }
-            if k % 10 == 0 {
-                m.observe(SpeedSource::Gnss, tk, 0.8, 0.05 * 0.05);
-            }
-            let r = m.tick(tk);
+            let r = feed_frozen(&mut m, tk, k, 0.8);
             if let Some((k_iso, consensus, _)) = r.newly_isolated {
                 assert_eq!(k_iso, SpeedSource::Flow.index());
                 assert!((consensus - 0.8).abs() < 0.01, "{consensus}");
@@ -808,16 +812,11 @@ mod tests {
             let v = flow_of_wheel * 0.8 + wob;
             m.observe(SpeedSource::Flow, tk, v, 0.02 * 0.02);
             m.observe_flow_raw(tk, [v, 0.01 * wob], 0.1 * wob);
-            if k % 5 == 0 {
-                m.observe(SpeedSource::Wheel, tk, 0.8, 0.035 * 0.035);
-            }
-            if gnss && k % 10 == 0 {
-                m.observe(SpeedSource::Gnss, tk, 0.8, 0.05 * 0.05);
-            }
-            if let Some((k_iso, _, _)) = m.tick(tk).newly_isolated {
-                if k_iso == SpeedSource::Flow.index() {
-                    t_iso.get_or_insert(tk - t);
-                }
+            feed_others(m, tk, k, 0.8, gnss);
+            if let Some((k_iso, _, _)) = m.tick(tk).newly_isolated
+                && k_iso == SpeedSource::Flow.index()
+            {
+                t_iso.get_or_insert(tk - t);
             }
             *ever_frozen |= m.flow_frozen;
         }
@@ -854,12 +853,7 @@ mod tests {
         // frozen one.
         for k in 1..50i64 {
             let tk = t + k * 20_000_000;
-            if k % 5 == 0 {
-                m.observe(SpeedSource::Wheel, tk, 0.8, 0.035 * 0.035);
-            }
-            if k % 10 == 0 {
-                m.observe(SpeedSource::Gnss, tk, 0.8, 0.05 * 0.05);
-            }
+            feed_others(&mut m, tk, k, 0.8, true);
             m.tick(tk);
             assert!(!m.flow_frozen, "dropout taken for frozen at {k}");
         }
@@ -872,15 +866,7 @@ mod tests {
         for k in 1..(50 * 10) as i64 {
             tk = t2 + k * 20_000_000;
             let v = if k < 100 { 0.8 } else { 0.0 };
-            m.observe(SpeedSource::Flow, tk, 0.0, 0.02 * 0.02);
-            m.observe_flow_raw(tk, [0.0, 0.0], 0.0);
-            if k % 5 == 0 {
-                m.observe(SpeedSource::Wheel, tk, v, 0.035 * 0.035);
-            }
-            if k % 10 == 0 {
-                m.observe(SpeedSource::Gnss, tk, v, 0.05 * 0.05);
-            }
-            m.tick(tk);
+            feed_frozen(&mut m, tk, k, v);
         }
         assert!(m.is_isolated(SpeedSource::Flow), "released at {tk}");
         assert_eq!(m.isolations, [1, 0, 0]);
