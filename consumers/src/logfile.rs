@@ -669,54 +669,13 @@ pub fn newest_samples(
     path: &Path,
     max_chunks: usize,
 ) -> Result<BTreeMap<String, (u32, u64)>, String> {
-    use mcap::records::op;
-    use std::io::{Read, SeekFrom};
-    let err = |e: std::io::Error| format!("{}: {e}", path.display());
-    let mut f = std::fs::File::open(path).map_err(err)?;
-    let len = f.metadata().map_err(err)?.len();
-    let mut magic = [0u8; 8];
-    if f.read_exact(&mut magic).is_err() || magic != MCAP_MAGIC {
-        return Err(format!("{}: not an MCAP file", path.display()));
-    }
-    // (offset of the body, body length) of every complete chunk; channel id → topic.
-    let mut chunks: Vec<(u64, u64)> = Vec::new();
-    let mut topics: BTreeMap<u16, String> = BTreeMap::new();
-    let read_body = |f: &mut std::fs::File, at: u64, n: u64| -> Result<Vec<u8>, String> {
-        let mut body = vec![0u8; usize::try_from(n).map_err(|_| "record too large".to_owned())?];
-        f.seek(SeekFrom::Start(at)).map_err(err)?;
-        f.read_exact(&mut body).map_err(err)?;
-        Ok(body)
-    };
-    let mut pos = 8u64;
-    loop {
-        let mut head = [0u8; 9];
-        f.seek(SeekFrom::Start(pos)).map_err(err)?;
-        if f.read_exact(&mut head).is_err() {
-            break;
-        }
-        let op_code = head[0];
-        let n = u64::from_le_bytes(head[1..9].try_into().unwrap_or([0; 8]));
-        let body_at = pos + 9;
-        let Some(end) = body_at.checked_add(n).filter(|e| *e <= len) else {
-            break; // the record runs past the end: a killed logger's unfinished chunk
-        };
-        match op_code {
-            op::CHUNK => chunks.push((body_at, n)),
-            op::CHANNEL => {
-                let body = read_body(&mut f, body_at, n)?;
-                if let Ok(Record::Channel(c)) = mcap::parse_record(op_code, &body) {
-                    topics.entry(c.id).or_insert(c.topic);
-                }
-            }
-            op::FOOTER | op::DATA_END => break,
-            _ => {}
-        }
-        pos = end;
-    }
+    let mut index = ChunkIndex::read(path)?;
+    let mut topics = std::mem::take(&mut index.topics);
+    let chunks = std::mem::take(&mut index.chunks);
     // The channels are written before the first message: in the header section, or at the
     // start of the first chunk.
     let first = match chunks.first() {
-        Some(&(at, n)) => chunk_messages(&read_body(&mut f, at, n)?, &mut topics),
+        Some(&(at, n)) => chunk_messages(&index.body(at, n)?, &mut topics),
         None => Vec::new(),
     };
     let mut newest: BTreeMap<String, (u32, u64)> = BTreeMap::new();
@@ -724,7 +683,7 @@ pub fn newest_samples(
         let msgs = if k == 0 {
             first.clone()
         } else {
-            chunk_messages(&read_body(&mut f, at, n)?, &mut topics)
+            chunk_messages(&index.body(at, n)?, &mut topics)
         };
         // The last record of a service in file order is its newest.
         for &(ch, pid, seq) in msgs.iter().rev() {
@@ -739,6 +698,158 @@ pub fn newest_samples(
         }
     }
     Ok(newest)
+}
+
+/// Every record of a segment's last `max_chunks` complete chunks, in file order (the logger
+/// closes a chunk at each flush, 1 s): what a supervisor resuming a run reads of it (the time
+/// base in its predecessor's health, fusion's newest state) without reading a long segment
+/// whole. A killed logger's unfinished last chunk is not among them (see [`newest_samples`]).
+pub fn tail_records(path: &Path, max_chunks: usize) -> Result<Vec<LogRecord>, String> {
+    let mut index = ChunkIndex::read(path)?;
+    // Channel id → (topic, type name); schemas and channels are in the header section or at
+    // the start of the first chunk.
+    let mut schemas = std::mem::take(&mut index.schemas);
+    let mut channels: BTreeMap<u16, (Arc<str>, Arc<str>)> = BTreeMap::new();
+    for (id, (topic, schema_id)) in &index.header_channels {
+        let type_name = schemas.get(schema_id).cloned().unwrap_or(Arc::from(""));
+        channels.insert(*id, (Arc::from(topic.as_str()), type_name));
+    }
+    let mut out: Vec<LogRecord> = Vec::new();
+    let chunks = std::mem::take(&mut index.chunks);
+    let n_chunks = chunks.len();
+    let first_tail = n_chunks.saturating_sub(max_chunks.max(1));
+    for (k, &(at, n)) in chunks.iter().enumerate() {
+        if k != 0 && k < first_tail {
+            continue;
+        }
+        let body = index.body(at, n)?;
+        let Ok(Record::Chunk { header, data }) =
+            mcap::parse_record(mcap::records::op::CHUNK, &body)
+        else {
+            continue;
+        };
+        let Ok(reader) = mcap::read::ChunkReader::new(header, &data) else {
+            continue;
+        };
+        for rec in reader {
+            match rec {
+                Ok(Record::Schema { header, .. }) => {
+                    schemas
+                        .entry(header.id)
+                        .or_insert(Arc::from(header.name.as_str()));
+                }
+                Ok(Record::Channel(c)) => {
+                    let type_name = schemas.get(&c.schema_id).cloned().unwrap_or(Arc::from(""));
+                    channels
+                        .entry(c.id)
+                        .or_insert((Arc::from(c.topic.as_str()), type_name));
+                }
+                Ok(Record::Message { header, data }) if k >= first_tail => {
+                    let Some((service, type_name)) = channels.get(&header.channel_id) else {
+                        continue;
+                    };
+                    out.push(LogRecord {
+                        service: service.clone(),
+                        type_name: type_name.clone(),
+                        log_time_ns: header.log_time,
+                        publish_time_ns: header.publish_time,
+                        sequence: header.sequence,
+                        bytes: data.into_owned(),
+                    });
+                }
+                Ok(_) => {}
+                Err(_) => break,
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Where a segment's complete chunks are, found by walking its top-level records by their
+/// length prefixes (seeking over their bodies); a partial record at the end (a killed logger's
+/// open chunk) ends the walk, as do the summary section and the footer.
+struct ChunkIndex {
+    file: std::fs::File,
+    path: PathBuf,
+    /// (offset of the body, body length) of every complete chunk.
+    chunks: Vec<(u64, u64)>,
+    /// Channel id → topic, of the channels outside chunks.
+    topics: BTreeMap<u16, String>,
+    /// Channel id → (topic, schema id), of the channels outside chunks.
+    header_channels: BTreeMap<u16, (String, u16)>,
+    /// Schema id → type name, of the schemas outside chunks.
+    schemas: BTreeMap<u16, Arc<str>>,
+}
+
+impl ChunkIndex {
+    fn read(path: &Path) -> Result<Self, String> {
+        use mcap::records::op;
+        use std::io::{Read, SeekFrom};
+        let err = |e: std::io::Error| format!("{}: {e}", path.display());
+        let mut f = std::fs::File::open(path).map_err(err)?;
+        let len = f.metadata().map_err(err)?.len();
+        let mut magic = [0u8; 8];
+        if f.read_exact(&mut magic).is_err() || magic != MCAP_MAGIC {
+            return Err(format!("{}: not an MCAP file", path.display()));
+        }
+        let mut index = Self {
+            file: f,
+            path: path.to_path_buf(),
+            chunks: Vec::new(),
+            topics: BTreeMap::new(),
+            header_channels: BTreeMap::new(),
+            schemas: BTreeMap::new(),
+        };
+        let mut pos = 8u64;
+        loop {
+            let mut head = [0u8; 9];
+            index.file.seek(SeekFrom::Start(pos)).map_err(err)?;
+            if index.file.read_exact(&mut head).is_err() {
+                break;
+            }
+            let op_code = head[0];
+            let n = u64::from_le_bytes(head[1..9].try_into().unwrap_or([0; 8]));
+            let body_at = pos + 9;
+            let Some(end) = body_at.checked_add(n).filter(|e| *e <= len) else {
+                break; // the record runs past the end: a killed logger's unfinished chunk
+            };
+            match op_code {
+                op::CHUNK => index.chunks.push((body_at, n)),
+                op::CHANNEL | op::SCHEMA => {
+                    let body = index.body(body_at, n)?;
+                    match mcap::parse_record(op_code, &body) {
+                        Ok(Record::Channel(c)) => {
+                            index
+                                .header_channels
+                                .entry(c.id)
+                                .or_insert((c.topic.clone(), c.schema_id));
+                            index.topics.entry(c.id).or_insert(c.topic);
+                        }
+                        Ok(Record::Schema { header, .. }) => {
+                            index
+                                .schemas
+                                .entry(header.id)
+                                .or_insert(Arc::from(header.name.as_str()));
+                        }
+                        _ => {}
+                    }
+                }
+                op::FOOTER | op::DATA_END => break,
+                _ => {}
+            }
+            pos = end;
+        }
+        Ok(index)
+    }
+
+    fn body(&mut self, at: u64, n: u64) -> Result<Vec<u8>, String> {
+        use std::io::{Read, SeekFrom};
+        let err = |e: std::io::Error| format!("{}: {e}", self.path.display());
+        let mut body = vec![0u8; usize::try_from(n).map_err(|_| "record too large".to_owned())?];
+        self.file.seek(SeekFrom::Start(at)).map_err(err)?;
+        self.file.read_exact(&mut body).map_err(err)?;
+        Ok(body)
+    }
 }
 
 /// (channel id, producer pid, seq) of every message of one chunk record's body, in order; the
@@ -1246,8 +1357,14 @@ mod tests {
         let _ = std::fs::remove_dir_all(&dir);
     }
 
+    fn junk_path(dir: &Path) -> PathBuf {
+        let junk = dir.join("junk.mcap");
+        std::fs::write(&junk, b"not mcap at all").unwrap();
+        junk
+    }
+
     #[test]
-    fn newest_samples_reads_the_tail_of_a_killed_loggers_segment() {
+    fn newest_samples_and_tail_records_read_the_tail_of_a_killed_loggers_segment() {
         let dir = std::env::temp_dir().join(format!("agriloc-newest-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).unwrap();
@@ -1304,11 +1421,17 @@ mod tests {
         let all = newest_samples(&path, 64).unwrap();
         assert_eq!(all.get(TRUTH.path).copied(), Some((9, 29)), "{all:?}");
         assert_eq!(all.len(), 2, "{all:?}");
+        // The last two closed chunks, typed: 20 flow samples of pid 8, the last seq 99.
+        let tail = tail_records(&path, 2).unwrap();
+        assert_eq!(tail.len(), 20, "{} records", tail.len());
+        let flows: Vec<FlowSample> = tail.iter().filter_map(|r| r.decode()).collect();
+        assert_eq!(flows.len(), 20);
+        assert!(flows.iter().all(|f| f.header.producer_pid == 8));
+        assert_eq!(flows.last().map(|f| f.header.seq), Some(99));
+        assert!(tail_records(&junk_path(&dir), 2).is_err());
 
         // Not an MCAP file: an error, no panic.
-        let junk = dir.join("junk.mcap");
-        std::fs::write(&junk, b"not mcap at all").unwrap();
-        assert!(newest_samples(&junk, 4).is_err());
+        assert!(newest_samples(&junk_path(&dir), 4).is_err());
         let _ = std::fs::remove_dir_all(&dir);
     }
 
