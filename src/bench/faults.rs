@@ -12,7 +12,8 @@
 //!   1e18 ns ahead or going back), published by this process on the real service;
 //! * a flood: the flow service at 10× its rate (2500 Hz) for 2 s, published by this process in
 //!   place of the killed flow producer (no setting runs the sensor that fast);
-//! * SIGKILL of the supervisor, then a new supervisor on the same namespace and log path.
+//! * SIGKILL of the supervisor, then a new supervisor on the same namespace and log path (it
+//!   resumes the run: detected by that successor's "resuming run" line naming the dead pid).
 //!
 //! Per fault: whether it was detected (the supervisor's exit / watchdog / refusal line, or fusion
 //! counting the bad inputs), the recovery time, the longest pose outage (time between valid
@@ -641,7 +642,11 @@ pub fn run(args: &FaultArgs) -> Result<(), String> {
                 {
                     obs.run_for(50_000_000);
                 }
-                match start_demo(&exe, ns.as_str(), &log, after_restart_ns as f64 * 1e-9) {
+                // The new supervisor resumes the run, so its --duration is the run's scenario
+                // time: at least what ran since this bench started, plus the time after.
+                let resumed_duration_s =
+                    (monotonic_ns() - t_start + after_restart_ns) as f64 * 1e-9;
+                match start_demo(&exe, ns.as_str(), &log, resumed_duration_s) {
                     Ok(d) => first_demo = Some(std::mem::replace(&mut demo, d)),
                     Err(e) => inj.note = e,
                 }
@@ -783,7 +788,17 @@ fn evaluate(
     // Detection: the supervisor's line about that role in the window, or fusion counting the
     // bad inputs of that sensor.
     let mut detect_ns = None;
-    if let Some(r) = role {
+    if matches!(inj.fault, Fault::KillSupervisor) {
+        // Detected by the successor: the supervisor started on the same log names the dead one
+        // as it resumes the run.
+        let tag = format!("previous supervisor (pid {}) gone", inj.pid);
+        detect_ns = lines
+            .iter()
+            .find(|(t, l)| {
+                *t >= a && *t < b && l.starts_with("[supervisor] resuming run") && l.contains(&tag)
+            })
+            .map(|(t, _)| *t);
+    } else if let Some(r) = role {
         let tag = format!("{r} (pid");
         for (t, l) in lines {
             if *t >= a
@@ -814,11 +829,7 @@ fn evaluate(
             detect_ns = Some(detect_ns.map_or(p.t_pub, |d: u64| d.min(p.t_pub)));
         }
     }
-    // Nobody is there to detect the supervisor's death: its row is about recovery.
-    let detected = match inj.fault {
-        Fault::KillSupervisor => Value::Null,
-        _ => json!(inj.detected.unwrap_or(detect_ns.is_some())),
-    };
+    let detected = json!(inj.detected.unwrap_or(detect_ns.is_some()));
     // Recovery: the role reports again from a live process (a new pid after a kill), and for
     // fusion and the supervisor a valid pose follows.
     let fusion_pid = obs

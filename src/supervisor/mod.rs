@@ -10,6 +10,7 @@
 pub mod child;
 pub mod pipeline;
 pub mod record;
+pub(crate) mod resume;
 pub mod watch;
 
 use std::path::PathBuf;
@@ -58,6 +59,10 @@ pub struct DemoArgs {
     /// restarted.
     #[arg(long, default_value_t = pipeline::DEFAULT_HANG_GRACE_S)]
     pub hang_grace_s: f64,
+    /// Start a new run even if the log ends with an interrupted run of this pipeline (which is
+    /// otherwise resumed: see README, "Fault tolerance").
+    #[arg(long)]
+    pub new_run: bool,
 }
 
 /// `agriloc up CONFIG`.
@@ -88,6 +93,10 @@ pub struct UpArgs {
     /// No live status view.
     #[arg(long)]
     pub quiet: bool,
+    /// Start a new run even if the log ends with an interrupted run of this pipeline (which is
+    /// otherwise resumed: see README, "Fault tolerance").
+    #[arg(long)]
+    pub new_run: bool,
 }
 
 /// `agriloc swap SENSOR BACKEND [KEY=VALUE...]`.
@@ -161,7 +170,9 @@ pub fn demo(args: &DemoArgs) -> Result<(), String> {
         Source::Odom => scenario.odom.enabled,
         _ => true,
     });
-    Supervisor::new(spec, args.json, args.quiet)?.run()
+    let mut sup = Supervisor::new(spec, args.json, args.quiet)?;
+    sup.new_run = args.new_run;
+    sup.run()
 }
 
 pub fn up(args: &UpArgs) -> Result<(), String> {
@@ -198,6 +209,7 @@ pub fn up(args: &UpArgs) -> Result<(), String> {
     };
     let mut sup = Supervisor::new(spec, args.json, args.quiet)?;
     sup.recording = recording;
+    sup.new_run = args.new_run;
     sup.run()
 }
 
@@ -345,6 +357,10 @@ struct Supervisor {
     run_files: Vec<PathBuf>,
     /// `up --record DIR`: told t0 and the end.
     recording: Option<record::Recording>,
+    /// `--new-run`: never resume the log's interrupted run.
+    new_run: bool,
+    /// The interrupted run this supervisor resumes (its time base, fusion's state).
+    resumed: Option<resume::Resumable>,
 }
 
 impl Supervisor {
@@ -390,6 +406,8 @@ impl Supervisor {
             fusion_config_text: String::new(),
             run_files: Vec::new(),
             recording: None,
+            new_run: false,
+            resumed: None,
         })
     }
 
@@ -480,8 +498,14 @@ impl Supervisor {
 
     fn run(mut self) -> Result<(), String> {
         let server = self.server.take().ok_or("the control server is gone")?;
-        // Holds fusion's state while fusion is down, so a restarted fusion resumes (warm start).
-        let _state_keeper = agriloc_fusion_node::warm::StateKeeper::spawn(&self.spec.ns)?;
+        // The interrupted run this one resumes, if the log ends with one: decided before anything
+        // starts (its time base goes to the producers, fusion's state to the keeper).
+        self.fusion_config_text = self.fusion_config()?;
+        self.resume_previous_run()?;
+        // Holds fusion's state while fusion is down, so a restarted fusion resumes (warm start);
+        // seeded with the interrupted run's newest state, so the new fusion resumes from it.
+        let seed = self.resumed.as_ref().and_then(|r| r.state);
+        let _state_keeper = agriloc_fusion_node::warm::StateKeeper::spawn(&self.spec.ns, seed)?;
         let started = self.start();
         let outcome = match started {
             Ok(()) => self.supervise(&server),
@@ -541,8 +565,21 @@ impl Supervisor {
             ]);
             a.extend([
                 "--meta".into(),
-                format!("fusion_config={}", self.fusion_config_text),
+                format!("{}={}", resume::META_FUSION_CONFIG, self.fusion_config_text),
+                "--meta".into(),
+                format!(
+                    "{}={}",
+                    resume::META_SEED,
+                    resume::seed_text(self.spec.seed)
+                ),
             ]);
+            if let Some(b) = resume::boot_id() {
+                a.extend(["--meta".into(), format!("{}={b}", resume::META_BOOT_ID)]);
+            }
+            // A resumed run's segments continue its run id: replay and `log` read them as one.
+            if let Some(r) = &self.resumed {
+                a.extend(["--run-id".into(), r.run_id.clone()]);
+            }
             self.spawn(Role::Logger, a, Output::Prefixed)?;
             // Its first health report comes after it subscribed to every service: only then
             // may anything publish, or the log would miss the first samples.
@@ -576,7 +613,12 @@ impl Supervisor {
         self.wait_ready(&early)?;
 
         self.calibrate_sim_mag()?;
-        self.t0_ns = monotonic_ns() + T0_MARGIN_NS;
+        // A resumed run keeps its time base: the simulated producers and truth resume at the
+        // current scenario time, as after a producer restart.
+        self.t0_ns = match &self.resumed {
+            Some(r) => r.t0_ns,
+            None => monotonic_ns() + T0_MARGIN_NS,
+        };
         if let Some(r) = &mut self.recording {
             r.started(self.t0_ns, &self.spec)?;
         }
@@ -601,12 +643,13 @@ impl Supervisor {
         Ok(())
     }
 
-    /// Writes the effective fusion configuration: the pipeline file's `[fusion]` table, plus — in
+    /// The effective fusion configuration: the pipeline file's `[fusion]` table, plus — in
     /// a simulated run — the simulated site as a real robot's configuration would state it
     /// (magnetic declination, antenna lever arm, flow-sensor position, wheel offset) wherever the
-    /// file does not set them. Fusion loads this file; the logger records its text, so a replay
-    /// of the log runs the core with exactly this configuration.
-    fn write_fusion_config(&mut self) -> Result<(), String> {
+    /// file does not set them. Fusion loads it from the file [`Self::write_fusion_config`]
+    /// writes; the logger records its text, so a replay of the log runs the core with exactly
+    /// this configuration.
+    fn fusion_config(&self) -> Result<String, String> {
         let mut fusion: toml::Table = self
             .spec
             .config_file
@@ -636,12 +679,110 @@ impl Supervisor {
         }
         let mut doc = toml::Table::new();
         doc.insert("fusion".into(), toml::Value::Table(fusion));
-        let text = toml::to_string(&doc).map_err(|e| format!("fusion configuration: {e}"))?;
+        toml::to_string(&doc).map_err(|e| format!("fusion configuration: {e}"))
+    }
+
+    /// Writes [`Self::fusion_config`]'s text (computed in [`Self::run`]) for fusion to load.
+    fn write_fusion_config(&mut self) -> Result<(), String> {
         let path = self.new_run_file("fusion.toml");
-        write_new_file(&path, &text)?;
+        write_new_file(&path, &self.fusion_config_text)?;
         self.fusion_config_file = path;
-        self.fusion_config_text = text;
         Ok(())
+    }
+
+    /// Decides whether this supervisor resumes the run its log ends with (see [`resume`]), says
+    /// so in one line and as an event, and refuses a resumed run that is already past its
+    /// `--duration`.
+    fn resume_previous_run(&mut self) -> Result<(), String> {
+        let Some(log) = self.spec.log.clone() else {
+            return Ok(());
+        };
+        let boot = resume::boot_id();
+        let id = resume::RunIdentity {
+            namespace: self.spec.ns.as_str(),
+            scenario: &self.spec.scenario,
+            seed: self.spec.seed,
+            fusion_config: &self.fusion_config_text,
+            boot_id: boot.as_deref(),
+        };
+        let now = monotonic_ns();
+        let r = match resume::examine(&log, &id, now) {
+            resume::Previous::Nothing => return Ok(()),
+            resume::Previous::NewRun(why) => {
+                eprintln!(
+                    "[supervisor] {} holds an earlier run, not resumed ({why}): a new run in new segments",
+                    log.display()
+                );
+                return Ok(());
+            }
+            resume::Previous::Resume(_) if self.new_run => {
+                eprintln!(
+                    "[supervisor] {} ends with an interrupted run: not resumed (--new-run), a new run in new segments",
+                    log.display()
+                );
+                return Ok(());
+            }
+            resume::Previous::Resume(r) => r,
+        };
+        let scenario_s = now.saturating_sub(r.t0_ns) as f64 * 1e-9;
+        if let Some(d) = self.spec.duration_s
+            && scenario_s >= d
+        {
+            return Err(format!(
+                "{} ends with an interrupted run already past its end (scenario time {scenario_s:.1} s, --duration {d} s): nothing to resume (--new-run starts a new run)",
+                log.display()
+            ));
+        }
+        let state = match &r.state {
+            None => "no fusion state logged: fusion starts cold".to_owned(),
+            Some(s) => {
+                let age_ns = now.saturating_sub(s.header.t_meas_ns);
+                let verdict = match self.fusion_config_hash() {
+                    Ok(hash) => {
+                        let d = agriloc_fusion_node::warm::judge(s, hash, now);
+                        if d.resume.is_some() {
+                            "warm start".to_owned()
+                        } else {
+                            d.reason
+                        }
+                    }
+                    Err(e) => format!("cold start: {e}"),
+                };
+                format!(
+                    "fusion state of pid {} age {} ms ({verdict})",
+                    s.origin_pid,
+                    age_ns / 1_000_000
+                )
+            }
+        };
+        let msg = format!(
+            "resuming run of {}: previous supervisor (pid {}) gone, t0 {} ns (scenario time {scenario_s:.2} s, newest record {} ms old), {state}",
+            log.display(),
+            r.previous_pid,
+            r.t0_ns,
+            now.saturating_sub(r.newest_record_ns) / 1_000_000
+        );
+        eprintln!("[supervisor] {msg}");
+        self.event(Some(Role::Supervisor), EventKind::Resume, msg);
+        self.resumed = Some(r);
+        Ok(())
+    }
+
+    /// The hash fusion will compute of the configuration it loads (the warm-start rule: a state
+    /// of another configuration is refused).
+    fn fusion_config_hash(&self) -> Result<u64, String> {
+        let origin = "the effective fusion configuration";
+        let doc: toml::Table = agriloc_scenario::parse_toml(origin, &self.fusion_config_text)
+            .map_err(|e| e.to_string())?;
+        let table = doc
+            .get("fusion")
+            .and_then(|f| f.as_table())
+            .cloned()
+            .unwrap_or_default();
+        let cfg =
+            agriloc_scenario::config::from_table::<agriloc_fusion::FusionConfig>(table, origin)
+                .map_err(|e| e.to_string())?;
+        Ok(agriloc_fusion_node::warm::config_hash(&cfg))
     }
 
     /// The GNSS producer's settings as it will read them (the file's `[sensors.gnss]` table,
@@ -786,6 +927,13 @@ impl Supervisor {
         self.health.set_counter("restarts", restarts as i64);
         self.health.set_counter("waiting_restart", waiting as i64);
         self.health.set_counter("swaps", self.swaps as i64);
+        // The run's time base, in the log with every report: a successor resumes from it.
+        if self.t0_ns > 0 {
+            self.health.set_counter(
+                resume::COUNTER_T0,
+                i64::try_from(self.t0_ns).unwrap_or(i64::MAX),
+            );
+        }
         if let Some(e) = self.events.last() {
             self.health.set_message(&e.text);
         }
@@ -1100,6 +1248,10 @@ impl Supervisor {
         self.streams.poll(now);
         let threshold = self.streams.outage_threshold_ns();
         self.streams.pose_outages.close(now, threshold);
+        // Recorded by the logger (stopped last): this run ended in order and is not resumed.
+        self.fill_health();
+        self.health.set_counter(resume::COUNTER_STOPPING, 1);
+        self.health.publish_now(now);
         let order: [&[Role]; 4] = [
             &[Role::Gnss, Role::Flow, Role::Mag, Role::Odom, Role::Truth],
             &[Role::Fusion],
@@ -1107,6 +1259,11 @@ impl Supervisor {
             &[Role::Logger],
         ];
         for group in order {
+            if group.contains(&Role::Logger) {
+                // The newest report the log holds says "stopping", however long the rest took.
+                self.fill_health();
+                self.health.publish_now(monotonic_ns());
+            }
             for m in self.children.iter_mut().filter(|m| group.contains(&m.role)) {
                 m.child.signal(libc::SIGTERM);
             }
@@ -1163,6 +1320,18 @@ impl Supervisor {
             let events: Vec<String> = self.events.iter().map(|e| e.text.clone()).collect();
             obj.insert("events".into(), events.into());
             obj.insert("error".into(), error.cloned().into());
+            obj.insert(
+                "resumed".into(),
+                self.resumed.as_ref().map_or(serde_json::Value::Null, |r| {
+                    serde_json::json!({
+                        "previous_supervisor_pid": r.previous_pid,
+                        "run_id": r.run_id,
+                        "t0_ns": r.t0_ns,
+                        "segment": r.segment.display().to_string(),
+                        "fusion_state_from_pid": r.state.map(|s| s.origin_pid),
+                    })
+                }),
+            );
             // Time gaps beside the sequence gaps, as the supervisor saw each stream.
             if let Some(services) = obj.get_mut("services").and_then(|v| v.as_object_mut()) {
                 for g in &self.streams.streams {

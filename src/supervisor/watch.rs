@@ -290,6 +290,8 @@ pub enum EventKind {
     Recovered,
     Swap,
     Info,
+    /// This supervisor resumed an interrupted run (its predecessor died).
+    Resume,
 }
 
 /// Sensor producers and the ground-truth producer.
@@ -318,6 +320,7 @@ pub fn outage_cause(o: &Outage, events: &[Event]) -> String {
             }
             (EventKind::Exit | EventKind::Restart, r) => format!("{r} restart"),
             (EventKind::Swap, r) => format!("swap ({r})"),
+            (EventKind::Resume, _) => "supervisor restart (run resumed)".into(),
             _ => continue,
         };
         if !causes.contains(&what) {

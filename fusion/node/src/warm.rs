@@ -197,14 +197,17 @@ pub fn judge(kept: &FusionState, config_hash: u64, now_ns: u64) -> StartDecision
 }
 
 /// Republishes the newest `fusion/state` sample on `fusion/state_kept` from a thread that
-/// outlives fusion. Stops (and joins) on drop.
+/// outlives fusion. Stops (and joins) on drop. A supervisor resuming a run its predecessor left
+/// (that keeper died with it) seeds it with the newest state of the run's log.
 pub struct StateKeeper {
     stop: Arc<AtomicBool>,
     thread: Option<JoinHandle<()>>,
 }
 
 impl StateKeeper {
-    pub fn spawn(ns: &Namespace) -> Result<Self, String> {
+    /// `seed`: the state to keep until fusion publishes one (its `origin_pid`/`origin_seq` name
+    /// the fusion that published it, as for a republished state).
+    pub fn spawn(ns: &Namespace, seed: Option<FusionState>) -> Result<Self, String> {
         let stop = Arc::new(AtomicBool::new(false));
         let (ns, stop2) = (ns.clone(), stop.clone());
         let (tx, rx) = std::sync::mpsc::channel::<Result<(), String>>();
@@ -223,7 +226,12 @@ impl StateKeeper {
                     Ok::<_, String>((ipc, sub, publ))
                 })();
                 let (_ipc, sub, mut publ) = match opened {
-                    Ok(v) => {
+                    Ok(mut v) => {
+                        // Published before the keeper reports ready, so before any fusion of
+                        // this supervisor starts: it is in the kept service's history.
+                        if let Some(s) = seed {
+                            let _ = v.2.publish(&s);
+                        }
                         let _ = tx.send(Ok(()));
                         v
                     }
