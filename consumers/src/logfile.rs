@@ -644,18 +644,11 @@ pub fn is_finished(path: &Path) -> std::io::Result<bool> {
     Ok(tail == MCAP_MAGIC)
 }
 
-/// The `agriloc.run` metadata of a log file, read from its beginning only (it is written right
-/// after the schemas and channels, so also an unfinished file has it).
+/// The `agriloc.run` metadata of a log file (it is written right after the schemas and
+/// channels, so also an unfinished file has it): the top-level records are walked up to it,
+/// no chunk is decompressed.
 pub fn run_metadata_of(path: &Path) -> Option<BTreeMap<String, String>> {
-    use std::io::Read;
-    let mut head = Vec::new();
-    std::fs::File::open(path)
-        .ok()?
-        .take(4 << 20)
-        .read_to_end(&mut head)
-        .ok()?;
-    let (log, _) = LogReader::parse(&head, true);
-    log.metadata(METADATA_RUN).cloned()
+    ChunkIndex::walk(path, true).ok()?.run_metadata
 }
 
 /// The newest sample of each service in a log segment, as (service path → producer pid, seq),
@@ -779,10 +772,17 @@ struct ChunkIndex {
     header_channels: BTreeMap<u16, (String, u16)>,
     /// Schema id → type name, of the schemas outside chunks.
     schemas: BTreeMap<u16, Arc<str>>,
+    /// The first `agriloc.run` metadata record.
+    run_metadata: Option<BTreeMap<String, String>>,
 }
 
 impl ChunkIndex {
     fn read(path: &Path) -> Result<Self, String> {
+        Self::walk(path, false)
+    }
+
+    /// `until_run_metadata`: stop at the run metadata record (all [`run_metadata_of`] needs).
+    fn walk(path: &Path, until_run_metadata: bool) -> Result<Self, String> {
         use mcap::records::op;
         use std::io::{Read, SeekFrom};
         let err = |e: std::io::Error| format!("{}: {e}", path.display());
@@ -799,6 +799,7 @@ impl ChunkIndex {
             topics: BTreeMap::new(),
             header_channels: BTreeMap::new(),
             schemas: BTreeMap::new(),
+            run_metadata: None,
         };
         let mut pos = 8u64;
         loop {
@@ -832,6 +833,17 @@ impl ChunkIndex {
                                 .or_insert(Arc::from(header.name.as_str()));
                         }
                         _ => {}
+                    }
+                }
+                op::METADATA if index.run_metadata.is_none() => {
+                    let body = index.body(body_at, n)?;
+                    if let Ok(Record::Metadata(m)) = mcap::parse_record(op_code, &body)
+                        && m.name == METADATA_RUN
+                    {
+                        index.run_metadata = Some(m.metadata);
+                        if until_run_metadata {
+                            break;
+                        }
                     }
                 }
                 op::FOOTER | op::DATA_END => break,

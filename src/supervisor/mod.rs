@@ -581,9 +581,17 @@ impl Supervisor {
                 a.extend(["--run-id".into(), r.run_id.clone()]);
             }
             self.spawn(Role::Logger, a, Output::Prefixed)?;
+            // Computed while the logger starts (a resumed run's gap without sensors is short).
+            self.calibrate_sim_mag()?;
             // Its first health report comes after it subscribed to every service: only then
-            // may anything publish, or the log would miss the first samples.
-            self.wait_ready(&[Role::Logger])?;
+            // may anything publish, or the log would miss the first samples. A resumed run's
+            // logger takes every service's history (≥ 4 s) like a restarted logger, so the rest
+            // need not wait for it: the sensors' silence since the supervisor died is short.
+            if self.resumed.is_none() {
+                self.wait_ready(&[Role::Logger])?;
+            }
+        } else {
+            self.calibrate_sim_mag()?;
         }
         if self.spec.status {
             // Always runs: it also evaluates the pose against ground truth for the summary.
@@ -609,10 +617,14 @@ impl Supervisor {
             self.fusion_config_file.display().to_string(),
         ]);
         self.spawn(Role::Fusion, a, Output::Prefixed)?;
-        let early: Vec<Role> = self.children.iter().map(|m| m.role).collect();
-        self.wait_ready(&early)?;
-
-        self.calibrate_sim_mag()?;
+        // A new run's producers start once fusion is ready, so it receives their first
+        // samples. A resumed run's sensors have been silent since its supervisor died: every
+        // moment until they publish again is predicted blind by the warm-started fusion, which
+        // asks for the streams' history and so fuses what they publish before it subscribed.
+        if self.resumed.is_none() {
+            let early: Vec<Role> = self.children.iter().map(|m| m.role).collect();
+            self.wait_ready(&early)?;
+        }
         // A resumed run keeps its time base: the simulated producers and truth resume at the
         // current scenario time, as after a producer restart.
         self.t0_ns = match &self.resumed {
