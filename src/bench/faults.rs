@@ -42,6 +42,9 @@ use agriloc_consumers::board::HealthBoard;
 /// Mahalanobis distance (with its own xy covariance) is misleading.
 const CHI2_2_999: f64 = 13.815_510_557_964_274;
 
+/// Scenario time the first supervisor runs beyond the planned schedule (see `run`).
+const FIRST_RUN_MARGIN_S: f64 = 120.0;
+
 /// The streams the observer reads, in its index order (`Observer::seen`).
 const STREAM_NAMES: [&str; 6] = [
     service::GNSS.path,
@@ -347,6 +350,12 @@ fn signal(pid: u32, sig: libc::c_int) {
     }
 }
 
+/// True while process `pid` exists (a stopped child of a dead supervisor is reaped by init).
+fn alive(pid: u32) -> bool {
+    // SAFETY: kill(2) with signal 0 only checks that the process exists.
+    pid > 1 && unsafe { libc::kill(pid as libc::pid_t, 0) } == 0
+}
+
 /// The supervisor under test and the lines it prints, with their times.
 struct Demo {
     child: Child,
@@ -490,8 +499,13 @@ pub fn run(args: &FaultArgs) -> Result<(), String> {
     } else {
         8_000_000_000
     };
-    let duration_s =
-        (warmup_ns + slot_ns * faults.len() as u64 + after_restart_ns) as f64 * 1e-9 + 5.0;
+    // The first supervisor must still be running when the schedule reaches its kill: the slots
+    // do not include the injections' own time (SIGSTOP holds, frozen and flood publishing) nor
+    // the wait for the first valid pose, so it gets a wide margin (a full run once reached its
+    // end just before the kill, and that orderly stop is not resumed). The supervisor started
+    // after the kill resumes the run and ends `after_restart_ns` later (see below).
+    let duration_s = (warmup_ns + slot_ns * faults.len() as u64 + after_restart_ns) as f64 * 1e-9
+        + FIRST_RUN_MARGIN_S;
 
     let ipc = Ipc::open(&ns, Role::Supervisor).map_err(|e| e.to_string())?;
     let mut obs = Observer::new(&ipc)?;
@@ -632,13 +646,19 @@ pub fn run(args: &FaultArgs) -> Result<(), String> {
                 inj.pid = demo.child.id();
                 signal(inj.pid, libc::SIGKILL);
                 let _ = demo.child.wait();
-                // Its children get SIGTERM (PR_SET_PDEATHSIG) and stop; wait until they did.
+                // Its children get SIGTERM (PR_SET_PDEATHSIG) and stop; wait until they did. A
+                // role whose last report is not final may be one this bench killed just before
+                // (its restart was pending): only a live process counts.
                 let wait_end = monotonic_ns() + 15_000_000_000;
                 while monotonic_ns() < wait_end
                     && Role::ALL
                         .iter()
                         .filter(|r| **r != Role::Supervisor)
-                        .any(|r| obs.board.get(*r).is_some_and(|e| !e.is_final()))
+                        .any(|r| {
+                            obs.board
+                                .get(*r)
+                                .is_some_and(|e| !e.is_final() && alive(e.report.pid))
+                        })
                 {
                     obs.run_for(50_000_000);
                 }
