@@ -12,7 +12,8 @@
 //!   1e18 ns ahead or going back), published by this process on the real service;
 //! * a flood: the flow service at 10× its rate (2500 Hz) for 2 s, published by this process in
 //!   place of the killed flow producer (no setting runs the sensor that fast);
-//! * SIGKILL of the supervisor, then a new supervisor on the same namespace and log path.
+//! * SIGKILL of the supervisor, then a new supervisor on the same namespace and log path (it
+//!   resumes the run: detected by that successor's "resuming run" line naming the dead pid).
 //!
 //! Per fault: whether it was detected (the supervisor's exit / watchdog / refusal line, or fusion
 //! counting the bad inputs), the recovery time, the longest pose outage (time between valid
@@ -40,6 +41,9 @@ use agriloc_consumers::board::HealthBoard;
 /// χ² quantile, 2 degrees of freedom, 99.9 %: a valid pose whose error vs truth has a larger
 /// Mahalanobis distance (with its own xy covariance) is misleading.
 const CHI2_2_999: f64 = 13.815_510_557_964_274;
+
+/// Scenario time the first supervisor runs beyond the planned schedule (see `run`).
+const FIRST_RUN_MARGIN_S: f64 = 120.0;
 
 /// The streams the observer reads, in its index order (`Observer::seen`).
 const STREAM_NAMES: [&str; 6] = [
@@ -363,6 +367,12 @@ fn signal(pid: u32, sig: libc::c_int) {
     }
 }
 
+/// True while process `pid` exists (a stopped child of a dead supervisor is reaped by init).
+fn alive(pid: u32) -> bool {
+    // SAFETY: kill(2) with signal 0 only checks that the process exists.
+    pid > 1 && unsafe { libc::kill(pid as libc::pid_t, 0) } == 0
+}
+
 /// The supervisor under test and the lines it prints, with their times.
 struct Demo {
     child: Child,
@@ -506,12 +516,13 @@ pub fn run(args: &FaultArgs) -> Result<(), String> {
     } else {
         8_000_000_000
     };
-    // The first supervisor is always ended by the last fault (its SIGKILL), never by its own
-    // duration: the start-up wait and the longer slots (stop/cont) push the schedule past its
-    // nominal length, and an orderly end before the kill read as a ~1 s pose outage in the
-    // slot before it. Hence the margin.
-    let duration_s =
-        (warmup_ns + slot_ns * faults.len() as u64 + after_restart_ns) as f64 * 1e-9 + 60.0;
+    // The first supervisor must still be running when the schedule reaches its kill: the slots
+    // do not include the injections' own time (SIGSTOP holds, frozen and flood publishing) nor
+    // the wait for the first valid pose, so it gets a wide margin (a full run once reached its
+    // end just before the kill, and that orderly stop is not resumed). The supervisor started
+    // after the kill resumes the run and ends `after_restart_ns` later (see below).
+    let duration_s = (warmup_ns + slot_ns * faults.len() as u64 + after_restart_ns) as f64 * 1e-9
+        + FIRST_RUN_MARGIN_S;
 
     let ipc = Ipc::open(&ns, Role::Supervisor).map_err(|e| e.to_string())?;
     let mut obs = Observer::new(&ipc)?;
@@ -652,17 +663,27 @@ pub fn run(args: &FaultArgs) -> Result<(), String> {
                 inj.pid = demo.child.id();
                 signal(inj.pid, libc::SIGKILL);
                 let _ = demo.child.wait();
-                // Its children get SIGTERM (PR_SET_PDEATHSIG) and stop; wait until they did.
+                // Its children get SIGTERM (PR_SET_PDEATHSIG) and stop; wait until they did. A
+                // role whose last report is not final may be one this bench killed just before
+                // (its restart was pending): only a live process counts.
                 let wait_end = monotonic_ns() + 15_000_000_000;
                 while monotonic_ns() < wait_end
                     && Role::ALL
                         .iter()
                         .filter(|r| **r != Role::Supervisor)
-                        .any(|r| obs.board.get(*r).is_some_and(|e| !e.is_final()))
+                        .any(|r| {
+                            obs.board
+                                .get(*r)
+                                .is_some_and(|e| !e.is_final() && alive(e.report.pid))
+                        })
                 {
                     obs.run_for(50_000_000);
                 }
-                match start_demo(&exe, ns.as_str(), &log, after_restart_ns as f64 * 1e-9) {
+                // The new supervisor resumes the run, so its --duration is the run's scenario
+                // time: at least what ran since this bench started, plus the time after.
+                let resumed_duration_s =
+                    (monotonic_ns() - t_start + after_restart_ns) as f64 * 1e-9;
+                match start_demo(&exe, ns.as_str(), &log, resumed_duration_s) {
                     Ok(d) => first_demo = Some(std::mem::replace(&mut demo, d)),
                     Err(e) => inj.note = e,
                 }
@@ -804,7 +825,17 @@ fn evaluate(
     // Detection: the supervisor's line about that role in the window, or fusion counting the
     // bad inputs of that sensor.
     let mut detect_ns = None;
-    if let Some(r) = role {
+    if matches!(inj.fault, Fault::KillSupervisor) {
+        // Detected by the successor: the supervisor started on the same log names the dead one
+        // as it resumes the run.
+        let tag = format!("previous supervisor (pid {}) gone", inj.pid);
+        detect_ns = lines
+            .iter()
+            .find(|(t, l)| {
+                *t >= a && *t < b && l.starts_with("[supervisor] resuming run") && l.contains(&tag)
+            })
+            .map(|(t, _)| *t);
+    } else if let Some(r) = role {
         let tag = format!("{r} (pid");
         for (t, l) in lines {
             if *t >= a
@@ -835,11 +866,7 @@ fn evaluate(
             detect_ns = Some(detect_ns.map_or(p.t_pub, |d: u64| d.min(p.t_pub)));
         }
     }
-    // Nobody is there to detect the supervisor's death: its row is about recovery.
-    let detected = match inj.fault {
-        Fault::KillSupervisor => Value::Null,
-        _ => json!(inj.detected.unwrap_or(detect_ns.is_some())),
-    };
+    let detected = json!(inj.detected.unwrap_or(detect_ns.is_some()));
     // Recovery: the role reports again from a live process (a new pid after a kill), and for
     // fusion and the supervisor a valid pose follows.
     let fusion_pid = obs
