@@ -734,7 +734,7 @@ impl Supervisor {
                 );
                 return Ok(());
             }
-            resume::Previous::Resume(r) => r,
+            resume::Previous::Resume(r) => *r,
         };
         let scenario_s = now.saturating_sub(r.t0_ns) as f64 * 1e-9;
         if let Some(d) = self.spec.duration_s

@@ -136,7 +136,8 @@ pub(crate) enum Previous {
     /// No segment yet: a new run.
     Nothing,
     NewRun(NewRun),
-    Resume(Resumable),
+    /// Boxed: the state it carries is ~1 kB, the other variants a few words.
+    Resume(Box<Resumable>),
 }
 
 /// Looks at the log `log` (its base path: `run.mcap` for `run.mcap`, `run.1.mcap`, …) for a run
@@ -253,14 +254,14 @@ fn decide(newest: &Path, run_id: String, tails: &[Vec<LogRecord>], now_ns: u64) 
         s.origin_seq = s.header.seq;
         s
     });
-    Previous::Resume(Resumable {
+    Previous::Resume(Box::new(Resumable {
         segment: newest.to_path_buf(),
         run_id,
         previous_pid: report.pid,
         t0_ns,
         newest_record_ns,
         state,
-    })
+    }))
 }
 
 #[cfg(test)]
@@ -334,7 +335,12 @@ mod tests {
         let live = vec![rec(sup, &report(40, 1_000, false), 10_000)];
         let late = 10_000 + MAX_RESUME_GAP_NS + 1;
         assert!(matches!(
-            decide(Path::new("a"), "r".into(), &[live.clone()], late),
+            decide(
+                Path::new("a"),
+                "r".into(),
+                std::slice::from_ref(&live),
+                late
+            ),
             Previous::NewRun(NewRun::TooOld { .. })
         ));
         let no_t0 = vec![rec(sup, &report(40, 0, false), 10_000)];
@@ -352,11 +358,7 @@ mod tests {
         let young = vec![rec(FUSION_STATE.path, &state(50, 1), 10_000)];
         assert!(matches!(
             decide(Path::new("a"), "r".into(), &[young, older], 20_000),
-            Previous::Resume(Resumable {
-                previous_pid: 41,
-                t0_ns: 2_000,
-                ..
-            })
+            Previous::Resume(r) if r.previous_pid == 41 && r.t0_ns == 2_000
         ));
     }
 
