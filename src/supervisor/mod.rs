@@ -783,17 +783,12 @@ impl Supervisor {
     /// The hash fusion will compute of the configuration it loads (the warm-start rule: a state
     /// of another configuration is refused).
     fn fusion_config_hash(&self) -> Result<u64, String> {
-        let origin = "the effective fusion configuration";
-        let doc: toml::Table = agriloc_scenario::parse_toml(origin, &self.fusion_config_text)
-            .map_err(|e| e.to_string())?;
-        let table = doc
-            .get("fusion")
-            .and_then(|f| f.as_table())
-            .cloned()
-            .unwrap_or_default();
-        let cfg =
-            agriloc_scenario::config::from_table::<agriloc_fusion::FusionConfig>(table, origin)
-                .map_err(|e| e.to_string())?;
+        let cfg = agriloc_fusion_node::config::fusion_config(
+            "the effective fusion configuration",
+            Some(&self.fusion_config_text),
+            toml::Table::new(),
+        )
+        .map_err(|e| e.to_string())?;
         Ok(agriloc_fusion_node::warm::config_hash(&cfg))
     }
 
